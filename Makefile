@@ -1,0 +1,32 @@
+# Two commands do everything on a fresh clone:
+#   make demo   -- set up, then run the main job on built-in defaults
+#   make test   -- set up, then run the whole test suite
+# Both are idempotent: finished set-up steps are skipped via stamp files in .venv/.
+
+PY      ?= python3
+VENV    := .venv
+VPY     := $(VENV)/bin/python
+STAMP   := $(VENV)/.bidex-installed
+export MUJOCO_GL ?= egl
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+
+.PHONY: setup demo test lint clean-venv
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml scripts/setup.sh
+	bash scripts/setup.sh $(PY) $(VENV)
+	touch $(STAMP)
+
+demo: setup
+	$(VENV)/bin/bidex demo
+
+test: setup
+	$(VPY) -m ruff check .
+	$(VPY) -m pytest -q
+
+lint: setup
+	$(VPY) -m ruff check .
+
+clean-venv:
+	rm -rf $(VENV)

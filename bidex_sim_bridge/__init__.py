@@ -1,0 +1,1 @@
+"""bidex_sim_bridge."""
