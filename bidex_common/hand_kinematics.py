@@ -1,0 +1,364 @@
+"""Batched, differentiable ShadowHand forward kinematics and hand geometry in torch.
+
+Everything is read from the compiled MuJoCo model of :mod:`bidex_common.hand`: the body tree,
+joint axes and limits, and the capsule/box collision geoms. Point sets used by the energies
+(contact candidates, self-penetration keypoints, surface samples) are generated once on the
+right hand by fixed rules and mirrored for the left hand, so the two hands' point sets are
+exact mirror images (tested).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+import torch
+
+from bidex_common.hand import MIRROR, SIDES, hand_model
+from bidex_common.rotations import axis_angle_to_matrix, quat_to_matrix
+
+CONTACTS_PER_LINK = 10
+N_SPEN_KEYPOINTS = 41
+N_SURFACE_POINTS = 2048
+_CONTACT_LINK_SUFFIXES = ("proximal", "middle", "distal")
+# BimanGrasp puts no contact candidates on the thumb's proximal link (nor on the palm).
+_CONTACT_LINK_EXCLUDED = ("thproximal",)
+# Keypoints per collision capsule, by link suffix, for the self-penetration term (41 in all).
+_SPEN_PER_CAPSULE = {"proximal": 3, "middle": 2, "distal": 2}
+
+
+@dataclass(frozen=True)
+class HandPointSet:
+    """Points rigidly attached to hand bodies: ``body`` [P] indexes the kinematic bodies."""
+
+    body: np.ndarray  # (P,) int
+    local: np.ndarray  # (P, 3) position in the body frame
+    normal: np.ndarray | None = None  # (P, 3) outward normal in the body frame
+    radius: np.ndarray | None = None  # (P,) for sphere-like keypoints
+
+    def mirrored(self) -> HandPointSet:
+        return HandPointSet(
+            body=self.body.copy(),
+            local=self.local @ MIRROR.T,
+            normal=None if self.normal is None else self.normal @ MIRROR.T,
+            radius=None if self.radius is None else self.radius.copy(),
+        )
+
+
+@dataclass(frozen=True)
+class _Geoms:
+    cap_body: np.ndarray
+    cap_p0: np.ndarray
+    cap_p1: np.ndarray
+    cap_radius: np.ndarray
+    box_body: np.ndarray
+    box_center: np.ndarray
+    box_rot: np.ndarray
+    box_half: np.ndarray
+
+
+def _mat(quat: np.ndarray) -> np.ndarray:
+    out = np.zeros(9)
+    mujoco.mju_quat2Mat(out, quat)
+    return out.reshape(3, 3)
+
+
+def _collision_geoms(m: mujoco.MjModel) -> _Geoms:
+    caps: list[tuple[int, np.ndarray, np.ndarray, float]] = []
+    boxes: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
+    for g in range(m.ngeom):
+        if m.geom_contype[g] == 0 and m.geom_conaffinity[g] == 0:
+            continue  # visual
+        body = int(m.geom_bodyid[g]) - 1
+        rot = _mat(m.geom_quat[g])
+        pos = m.geom_pos[g].copy()
+        if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE:
+            half = m.geom_size[g, 1] * rot[:, 2]
+            caps.append((body, pos - half, pos + half, float(m.geom_size[g, 0])))
+        elif m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX:
+            boxes.append((body, pos, rot, m.geom_size[g].copy()))
+        else:
+            raise NotImplementedError(f"hand collision geom type {m.geom_type[g]} unsupported")
+    return _Geoms(
+        cap_body=np.array([c[0] for c in caps]),
+        cap_p0=np.array([c[1] for c in caps]),
+        cap_p1=np.array([c[2] for c in caps]),
+        cap_radius=np.array([c[3] for c in caps]),
+        box_body=np.array([b[0] for b in boxes]),
+        box_center=np.array([b[1] for b in boxes]),
+        box_rot=np.array([b[2] for b in boxes]),
+        box_half=np.array([b[3] for b in boxes]),
+    )
+
+
+def _pad_direction(m: mujoco.MjModel, body: int) -> np.ndarray:
+    """Unit direction (body frame) in which the link moves when its finger flexes.
+
+    Rule: the body's own hinge, signed toward its larger-magnitude limit (flexion); a
+    symmetric joint (the thumb's THJ1) defers to its child's joint, which flexes the same way.
+    """
+    b = body
+    while True:
+        j = int(m.body_jntadr[b])
+        lo, hi = m.jnt_range[j]
+        if abs(abs(hi) - abs(lo)) > 1e-6:
+            break
+        b = next(c for c in range(m.nbody) if m.body_parentid[c] == b)
+    axis = m.jnt_axis[j]
+    # Axis of body b expressed in `body`'s frame (only a rest-pose offset between them).
+    rel = np.eye(3)
+    cur = b
+    while cur != body:
+        rel = _mat(m.body_quat[cur]) @ rel
+        cur = int(m.body_parentid[cur])
+    axis = rel @ axis
+    sign = 1.0 if abs(hi) > abs(lo) else -1.0
+    d = sign * np.cross(axis, [0.0, 0.0, 1.0])
+    return d / np.linalg.norm(d)
+
+
+def _right_hand_point_sets() -> dict[str, HandPointSet]:
+    m = hand_model("right")
+    geoms = _collision_geoms(m)
+    names = [m.body(i + 1).name for i in range(m.nbody - 1)]
+
+    # Contact candidates: 10 per finger link on the palmar side of its capsule:
+    # 5 heights x 2 columns at +-35 degrees around the pad direction.
+    cb, cp, cn = [], [], []
+    for k, body in enumerate(geoms.cap_body):
+        name = names[body]
+        if not name.endswith(_CONTACT_LINK_SUFFIXES) or name in _CONTACT_LINK_EXCLUDED:
+            continue
+        p0, p1, r = geoms.cap_p0[k], geoms.cap_p1[k], geoms.cap_radius[k]
+        axis = (p1 - p0) / np.linalg.norm(p1 - p0)
+        e1 = _pad_direction(m, body + 1)
+        e1 = e1 - axis * (e1 @ axis)
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(axis, e1)
+        for s in np.linspace(0.1, 0.9, CONTACTS_PER_LINK // 2):
+            for phi in (-np.deg2rad(35), np.deg2rad(35)):
+                n = np.cos(phi) * e1 + np.sin(phi) * e2
+                cb.append(body)
+                cp.append(p0 + s * (p1 - p0) + r * n)
+                cn.append(n)
+    contacts = HandPointSet(np.array(cb), np.array(cp), np.array(cn))
+
+    # Self-penetration keypoints along capsule axes and on the palm boxes.
+    sb, sp, sr = [], [], []
+    for k, body in enumerate(geoms.cap_body):
+        suffix = next(s for s in _SPEN_PER_CAPSULE if names[body].endswith(s))
+        n_pts = _SPEN_PER_CAPSULE[suffix]
+        for s in np.linspace(0.0, 1.0, n_pts + 2)[1:-1] if n_pts > 2 else (0.2, 0.8)[:n_pts]:
+            sb.append(body)
+            sp.append(geoms.cap_p0[k] + s * (geoms.cap_p1[k] - geoms.cap_p0[k]))
+            sr.append(geoms.cap_radius[k])
+    # The palm (largest box) gets its centre plus a 2 x 2 grid, the other boxes their centre.
+    order = np.argsort(-np.prod(geoms.box_half, axis=1))
+    for rank, k in enumerate(order):
+        c, rot, h = geoms.box_center[k], geoms.box_rot[k], geoms.box_half[k]
+        offsets = [np.zeros(3)]
+        if rank == 0:
+            offsets += [np.array([sx * h[0] * 0.6, 0.0, sz * h[2] * 0.6])
+                        for sx in (-1, 1) for sz in (-1, 1)]  # fmt: skip
+        for off in offsets:
+            sb.append(geoms.box_body[k])
+            sp.append(c + rot @ off)
+            sr.append(float(h[1]))
+    if len(sb) != N_SPEN_KEYPOINTS:
+        raise RuntimeError(f"expected {N_SPEN_KEYPOINTS} self-penetration keypoints, got {len(sb)}")
+    spen = HandPointSet(np.array(sb), np.array(sp), radius=np.array(sr))
+
+    # Surface samples, area-weighted over collision geoms, fixed seed.
+    rng = np.random.default_rng(0)
+    cap_area = 2 * np.pi * geoms.cap_radius * np.linalg.norm(geoms.cap_p1 - geoms.cap_p0, axis=1)
+    cap_area += 4 * np.pi * geoms.cap_radius**2
+    box_area = 8 * (
+        geoms.box_half[:, 0] * geoms.box_half[:, 1]
+        + geoms.box_half[:, 1] * geoms.box_half[:, 2]
+        + geoms.box_half[:, 0] * geoms.box_half[:, 2]
+    )
+    area = np.concatenate([cap_area, box_area])
+    counts = np.floor(area / area.sum() * N_SURFACE_POINTS).astype(int)
+    counts[np.argmax(area)] += N_SURFACE_POINTS - counts.sum()
+    ub, up, un = [], [], []
+    for k in range(len(geoms.cap_body)):
+        p0, p1, r = geoms.cap_p0[k], geoms.cap_p1[k], geoms.cap_radius[k]
+        dirs = rng.normal(size=(counts[k], 3))
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        axis = (p1 - p0) / np.linalg.norm(p1 - p0)
+        # Cylinder part: project directions off the axis; caps: hemispheres at the ends.
+        length = np.linalg.norm(p1 - p0)
+        on_cyl = rng.random(counts[k]) < (2 * np.pi * r * length) / cap_area[k]
+        t = rng.random(counts[k])
+        radial = dirs - (dirs @ axis)[:, None] * axis
+        radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+        end = np.where((dirs @ axis)[:, None] > 0, p1, p0)
+        pts = np.where(on_cyl[:, None], p0 + t[:, None] * (p1 - p0) + r * radial, end + r * dirs)
+        nrm = np.where(on_cyl[:, None], radial, dirs)
+        ub += [geoms.cap_body[k]] * counts[k]
+        up.append(pts)
+        un.append(nrm)
+    for i, k in enumerate(range(len(geoms.box_body))):
+        n = counts[len(geoms.cap_body) + i]
+        h, rot, c = geoms.box_half[k], geoms.box_rot[k], geoms.box_center[k]
+        face_area = np.array([h[1] * h[2], h[1] * h[2], h[0] * h[2], h[0] * h[2],
+                              h[0] * h[1], h[0] * h[1]])  # fmt: skip
+        face = rng.choice(6, size=n, p=face_area / face_area.sum())
+        local = (rng.random((n, 3)) * 2 - 1) * h
+        axis_idx, sign = face // 2, np.where(face % 2 == 0, 1.0, -1.0)
+        local[np.arange(n), axis_idx] = sign * h[axis_idx]
+        nrm = np.zeros((n, 3))
+        nrm[np.arange(n), axis_idx] = sign
+        ub += [geoms.box_body[k]] * n
+        up.append(c + local @ rot.T)
+        un.append(nrm @ rot.T)
+    surface = HandPointSet(np.array(ub), np.concatenate(up), np.concatenate(un))
+    return {"contacts": contacts, "spen": spen, "surface": surface}
+
+
+@functools.lru_cache(maxsize=1)
+def _cached_right_sets() -> dict[str, HandPointSet]:
+    return _right_hand_point_sets()
+
+
+class HandKinematics:
+    """Forward kinematics of one ShadowHand over a batch: wrist pose + 22 joints -> body frames.
+
+    ``forward`` returns body rotations [B, nb, 3, 3] and positions [B, nb, 3] in the frame the
+    wrist pose is expressed in; body 0 is the palm (the wrist frame itself).
+    """
+
+    def __init__(self, side: str, dtype: torch.dtype = torch.float32) -> None:
+        if side not in SIDES:
+            raise ValueError(f"hand side must be one of {SIDES}, got {side!r}")
+        m = hand_model(side)
+        self.side = side
+        self.dtype = dtype
+        self.n_bodies = m.nbody - 1
+        self.body_names = tuple(m.body(i + 1).name for i in range(self.n_bodies))
+        self.joint_names = tuple(m.joint(j).name for j in range(m.njnt))
+        self.n_joints = m.njnt
+        t = functools.partial(torch.as_tensor, dtype=dtype)
+        self.lower = t(m.jnt_range[:, 0].copy())
+        self.upper = t(m.jnt_range[:, 1].copy())
+        self.parent = [int(m.body_parentid[i + 1]) - 1 for i in range(self.n_bodies)]
+        self.body_pos = t(m.body_pos[1:].copy())
+        self.body_rot = quat_to_matrix(t(m.body_quat[1:].copy()))
+        self.body_joint = [
+            int(m.body_jntadr[i + 1]) if m.body_jntnum[i + 1] else -1 for i in range(self.n_bodies)
+        ]
+        for i, j in enumerate(self.body_joint):
+            if m.body_jntnum[i + 1] > 1:
+                raise NotImplementedError(f"body {self.body_names[i]} has several joints")
+            if j >= 0 and m.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
+                raise NotImplementedError("only hinge finger joints are supported")
+        self.jnt_axis = t(m.jnt_axis.copy())
+        self.jnt_pos = t(m.jnt_pos.copy())
+
+        g = _collision_geoms(m)
+        self.cap_body = torch.as_tensor(g.cap_body, dtype=torch.long)
+        self.cap_p0, self.cap_p1 = t(g.cap_p0), t(g.cap_p1)
+        self.cap_radius = t(g.cap_radius)
+        self.box_body = torch.as_tensor(g.box_body, dtype=torch.long)
+        self.box_center, self.box_rot, self.box_half = (
+            t(g.box_center), t(g.box_rot), t(g.box_half)
+        )  # fmt: skip
+
+        sets = _cached_right_sets()
+        if side == "left":
+            sets = {k: v.mirrored() for k, v in sets.items()}
+        self.point_sets = sets
+        self.contact_body = torch.as_tensor(sets["contacts"].body, dtype=torch.long)
+        self.contact_local = t(sets["contacts"].local)
+        self.contact_normal_local = t(sets["contacts"].normal)
+        self.spen_body = torch.as_tensor(sets["spen"].body, dtype=torch.long)
+        self.spen_local = t(sets["spen"].local)
+        self.spen_radius = t(sets["spen"].radius)
+        self.surface_body = torch.as_tensor(sets["surface"].body, dtype=torch.long)
+        self.surface_local = t(sets["surface"].local)
+        self.surface_normal_local = t(sets["surface"].normal)
+        # Finger a body belongs to (its first two letters: ff/mf/rf/lf/th, or the palm), used
+        # to skip keypoint pairs that are close by construction along one finger.
+        group = [n[:2] if n != "palm" else "pa" for n in self.body_names]
+        codes = {gname: i for i, gname in enumerate(sorted(set(group)))}
+        self.body_group = torch.as_tensor([codes[gname] for gname in group])
+
+    @property
+    def n_contacts(self) -> int:
+        return int(self.contact_body.shape[0])
+
+    def forward(
+        self, wrist_pos: torch.Tensor, wrist_rot: torch.Tensor, joints: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """wrist_pos [B,3], wrist_rot [B,3,3], joints [B,22] -> (rot [B,nb,3,3], pos [B,nb,3])."""
+        if joints.shape[-1] != self.n_joints:
+            raise ValueError(f"joints must have {self.n_joints} columns, got {joints.shape}")
+        rots: list[torch.Tensor] = []
+        poss: list[torch.Tensor] = []
+        for i in range(self.n_bodies):  # loop over the ~24 bodies, batched over candidates
+            if self.parent[i] < 0:
+                r_parent, p_parent = wrist_rot, wrist_pos
+                # body 0's own offset in the single-hand model is the identity by construction
+                r = r_parent @ self.body_rot[i]
+                p = p_parent + (r_parent @ self.body_pos[i].unsqueeze(-1)).squeeze(-1)
+            else:
+                r_parent, p_parent = rots[self.parent[i]], poss[self.parent[i]]
+                r = r_parent @ self.body_rot[i]
+                p = p_parent + (r_parent @ self.body_pos[i].unsqueeze(-1)).squeeze(-1)
+            j = self.body_joint[i]
+            if j >= 0:
+                rj = axis_angle_to_matrix(self.jnt_axis[j].expand(joints.shape[0], 3), joints[:, j])
+                # Rotation about the joint anchor: p' = p + R (a - Rj a)
+                anchor = self.jnt_pos[j]
+                if bool(anchor.abs().sum() > 0):
+                    shift = anchor - (rj @ anchor.unsqueeze(-1)).squeeze(-1)
+                    p = p + (r @ shift.unsqueeze(-1)).squeeze(-1)
+                r = r @ rj
+            rots.append(r)
+            poss.append(p)
+        return torch.stack(rots, dim=1), torch.stack(poss, dim=1)
+
+    @staticmethod
+    def transform(
+        rot: torch.Tensor, pos: torch.Tensor, body: torch.Tensor, local: torch.Tensor
+    ) -> torch.Tensor:
+        """Attach body-frame points to posed bodies: -> [B, P, 3]."""
+        return (rot[:, body] @ local.unsqueeze(-1)).squeeze(-1) + pos[:, body]
+
+    @staticmethod
+    def rotate(rot: torch.Tensor, body: torch.Tensor, local_dir: torch.Tensor) -> torch.Tensor:
+        return (rot[:, body] @ local_dir.unsqueeze(-1)).squeeze(-1)
+
+    def signed_distance(
+        self, rot: torch.Tensor, pos: torch.Tensor, x: torch.Tensor
+    ) -> torch.Tensor:
+        """Signed distance of points x [B, N, 3] to the posed hand (union of collision geoms).
+
+        Positive outside, negative inside; exact for capsules and boxes (min over geoms).
+        Differentiable in x and in the body poses.
+        """
+        p0 = self.transform(rot, pos, self.cap_body, self.cap_p0)  # [B, C, 3]
+        p1 = self.transform(rot, pos, self.cap_body, self.cap_p1)
+        seg = p1 - p0
+        rel = x.unsqueeze(2) - p0.unsqueeze(1)  # [B, N, C, 3]
+        t = ((rel * seg.unsqueeze(1)).sum(-1) / (seg * seg).sum(-1).unsqueeze(1)).clamp(0, 1)
+        closest = rel - t.unsqueeze(-1) * seg.unsqueeze(1)
+        d_cap = (closest.square().sum(-1) + 1e-12).sqrt() - self.cap_radius  # [B, N, C]
+        d = d_cap.min(dim=-1).values
+        if self.box_body.numel():
+            r_box = rot[:, self.box_body] @ self.box_rot  # [B, K, 3, 3]
+            c_box = self.transform(rot, pos, self.box_body, self.box_center)  # [B, K, 3]
+            local = ((x.unsqueeze(2) - c_box.unsqueeze(1)).unsqueeze(-2) @ r_box.unsqueeze(1))
+            q = local.squeeze(-2).abs() - self.box_half  # [B, N, K, 3]
+            outside = (q.clamp(min=0).square().sum(-1) + 1e-12).sqrt()
+            inside = q.max(dim=-1).values.clamp(max=0)
+            d = torch.minimum(d, (outside + inside).min(dim=-1).values)
+        return d
+
+
+@functools.lru_cache(maxsize=4)
+def hand_kinematics(side: str, dtype: torch.dtype = torch.float32) -> HandKinematics:
+    """Cached :class:`HandKinematics` per side and dtype."""
+    return HandKinematics(side, dtype)
