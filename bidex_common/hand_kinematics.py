@@ -154,13 +154,13 @@ def _right_hand_point_sets() -> dict[str, HandPointSet]:
             sb.append(body)
             sp.append(geoms.cap_p0[k] + s * (geoms.cap_p1[k] - geoms.cap_p0[k]))
             sr.append(geoms.cap_radius[k])
-    # The palm (largest box) gets its centre plus a 2 x 2 grid, the other boxes their centre.
+    # The palm (largest box) gets a 2 x 2 grid, the other boxes their centre.
     order = np.argsort(-np.prod(geoms.box_half, axis=1))
     for rank, k in enumerate(order):
         c, rot, h = geoms.box_center[k], geoms.box_rot[k], geoms.box_half[k]
         offsets = [np.zeros(3)]
         if rank == 0:
-            offsets += [np.array([sx * h[0] * 0.6, 0.0, sz * h[2] * 0.6])
+            offsets = [np.array([sx * h[0] * 0.6, 0.0, sz * h[2] * 0.6])
                         for sx in (-1, 1) for sz in (-1, 1)]  # fmt: skip
         for off in offsets:
             sb.append(geoms.box_body[k])
