@@ -28,6 +28,11 @@ class ContactParams:
     solref: tuple[float, float] = (0.008, 1.0)
     solimp: tuple[float, float, float, float, float] = (0.95, 0.99, 0.001, 0.5, 2.0)
     impratio: float = 10.0
+    # Compliance of the wrist weld: the palms are free bodies pulled to their mocap targets.
+    # Rigid (mocap) palms let MuJoCo's solver invent squeeze forces between opposing contacts
+    # (internal forces cost almost nothing there), which "holds" a 3 kg box between two palms
+    # that merely touch it. A compliant wrist makes squeeze come from real penetration.
+    wrist_solref: tuple[float, float] = (0.02, 1.0)
     timestep: float = 0.004  # implicitfast is stable here; 2.5x cheaper than 0.002 (bench)
 
 
@@ -65,9 +70,12 @@ def add_object(spec: mujoco.MjSpec, asset, contact: ContactParams, free: bool = 
 
 
 def attach_hand(spec: mujoco.MjSpec, side: str, parent, contact: ContactParams,
-                actuation: HandActuation = HandActuation(), mocap: bool = False,
+                actuation: HandActuation = HandActuation(), floating: bool = False,
                 pos=(0.0, 0.0, 0.0), quat=(1.0, 0.0, 0.0, 0.0)) -> mujoco.MjsBody:  # fmt: skip
-    """Attach one ShadowHand under ``parent`` (world or an arm flange) with prefixed names."""
+    """Attach one ShadowHand under ``parent`` (world or an arm flange) with prefixed names.
+
+    ``floating``: the palm gets a free joint and gravity compensation (validation scenes
+    weld it to a mocap target); otherwise it is rigidly fixed to ``parent``."""
     hspec = hand_spec(side, actuation)
     other = HAND_BITS["left" if side == "right" else "right"]
     for geom in hspec.geoms:
@@ -79,19 +87,23 @@ def attach_hand(spec: mujoco.MjSpec, side: str, parent, contact: ContactParams,
         geom.solref = list(contact.solref)
         geom.solimp = list(contact.solimp)
     palm = hspec.body("palm")
-    palm.mocap = mocap
+    if floating:
+        palm.add_freejoint(name="wrist_free")
+        for body in hspec.bodies:
+            body.gravcomp = 1.0  # a floating hand is carried by its (absent) arm
     frame = parent.add_frame(pos=list(pos), quat=list(quat))
     return frame.attach_body(palm, HAND_PREFIX[side], "")
 
 
 @dataclass
 class ValidationScene:
-    """Two mocap-driven hands and one free object; indices into the compiled model."""
+    """Two floating hands welded to mocap targets and one free object (model indices)."""
 
     model: mujoco.MjModel
     object_body: int
     object_qpos: slice  # 7 entries of the object's free joint
     hand_qpos: dict[str, np.ndarray]  # 22 qpos indices per side, ShadowHand order
+    wrist_qpos: dict[str, slice]  # 7 entries of each palm's free joint
     hand_ctrl: dict[str, np.ndarray]  # 22 actuator indices per side
     mocap_id: dict[str, int]
     hand_bodies: dict[str, np.ndarray]  # body ids per side
@@ -111,14 +123,24 @@ def build_validation_scene(
     spec.option.gravity = [0.0, 0.0, -9.81]
     add_object(spec, asset, contact)
     for side in SIDES:
-        attach_hand(spec, side, spec.worldbody, contact, actuation, mocap=True)
+        prefix = HAND_PREFIX[side]
+        spec.worldbody.add_body(name=f"{prefix}target", mocap=True)
+        attach_hand(spec, side, spec.worldbody, contact, actuation, floating=True)
+        spec.add_equality(
+            type=mujoco.mjtEq.mjEQ_WELD, objtype=mujoco.mjtObj.mjOBJ_BODY,
+            name1=f"{prefix}target", name2=f"{prefix}palm", solref=list(contact.wrist_solref),
+            data=[0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 1, 0],  # anchor, relpose = identity, torque 1
+        )  # fmt: skip
     model = spec.compile()
     obj = model.body("object").id
     jnt = model.joint("object_free")
-    hand_qpos, hand_ctrl, hand_bodies, mocap = {}, {}, {}, {}
+    hand_qpos, hand_ctrl, hand_bodies, mocap, wrist_qpos = {}, {}, {}, {}, {}
     for side in SIDES:
         prefix = HAND_PREFIX[side]
-        joints = [j for j in range(model.njnt) if model.joint(j).name.startswith(prefix)]
+        free = model.joint(f"{prefix}wrist_free")
+        wrist_qpos[side] = slice(int(free.qposadr[0]), int(free.qposadr[0]) + 7)
+        joints = [j for j in range(model.njnt) if model.joint(j).name.startswith(prefix)
+                  and model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]  # fmt: skip
         hand_qpos[side] = np.array([model.jnt_qposadr[j] for j in joints])
         hand_ctrl[side] = np.array(
             [model.actuator(f"{prefix}{model.joint(j).name[len(prefix):]}").id for j in joints]
@@ -126,8 +148,8 @@ def build_validation_scene(
         hand_bodies[side] = np.array(
             [b for b in range(model.nbody) if model.body(b).name.startswith(prefix)]
         )
-        mocap[side] = int(model.body_mocapid[model.body(f"{prefix}palm").id])
+        mocap[side] = int(model.body_mocapid[model.body(f"{prefix}target").id])
     object_geoms = np.flatnonzero(model.geom_bodyid == obj)
     adr = int(model.jnt_qposadr[jnt.id])
-    return ValidationScene(model, obj, slice(adr, adr + 7), hand_qpos, hand_ctrl, mocap,
-                           hand_bodies, object_geoms)  # fmt: skip
+    return ValidationScene(model, obj, slice(adr, adr + 7), hand_qpos, wrist_qpos, hand_ctrl,
+                           mocap, hand_bodies, object_geoms)  # fmt: skip

@@ -1,8 +1,8 @@
 """The MuJoCo grasp validation protocol (DESIGN.md section 5).
 
-Per grasp: both palms are mocap bodies held at the grasp's wrist poses, the 44 finger joints
-start at the grasp joints and are servoed to them plus a small pre-squeeze in the flexion
-direction, the object (real hollow-object mass) is free. From that same start the world's
+Per grasp: both palms float, welded (compliantly) to mocap targets at the wrist poses; the
+44 finger joints start at the grasp joints and are servoed to them plus a small pre-squeeze
+in the flexion direction; the object (real hollow-object mass) is free. From that same start the world's
 gravity points along +x, -x, +y, -y, +z, -z in turn, each held for ``hold_s``. A grasp
 succeeds iff in every direction the object never moves more than 2 cm nor turns more than
 15 degrees during the hold, and the hand-object penetration at the start is below 1 mm.
@@ -158,6 +158,7 @@ class GraspValidator:
                 d.ctrl[sc.hand_ctrl[side]] = target
                 d.mocap_pos[sc.mocap_id[side]] = grasps.wrist_pos[i, h]
                 d.mocap_quat[sc.mocap_id[side]] = quats[i, h]
+                d.qpos[sc.wrist_qpos[side]] = np.concatenate([grasps.wrist_pos[i, h], quats[i, h]])
             mujoco.mj_forward(m, d)
             for c in d.contact[: d.ncon]:
                 depth = -float(c.dist)

@@ -1,0 +1,136 @@
+"""MuJoCo validation protocol: physics verdicts that must be able to fail."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from bidex_common.grasp import BimanualGrasp, GraspError
+from bidex_common.hand import finger_joint_names
+from bidex_common.objects import ObjectAsset
+from bidex_common.objects.asset import mass_properties, sample_surface
+from bidex_sim_bridge.validator import DIRECTIONS, GraspValidator, ValidationConfig
+
+BOX = (0.16, 0.12, 0.12)
+PALM_HALF_THICKNESS = 0.0111  # C_palm0's half size along the palm normal (hand MJCF)
+# Palm frames (fingers +z, palm normal -y) facing the box's +x and -x faces.
+R_RIGHT = np.array([[0, 1, 0], [-1, 0, 0], [0, 0, 1.0]])
+R_LEFT = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
+
+
+def box_asset(size=BOX, mass=0.3) -> ObjectAsset:
+    mesh = trimesh.creation.box(size)
+    com, inertia = mass_properties(mesh, mass)
+    pts, nrm = sample_surface(mesh, seed=0)
+    return ObjectAsset(id="test/box", category="box", split="user", mesh=mesh,
+                       convex_parts=[mesh], mass=mass, com=com, inertia=inertia, points=pts,
+                       normals=nrm, geometry_hash="test")  # fmt: skip
+
+
+def clamp(depth: float = 0.0005, gap: float = 0.0, n: int = 1) -> BimanualGrasp:
+    """Two palms pressed onto opposite faces of the box, ``depth`` into it.
+
+    The palms sit 4.5 cm off-centre so the thumbs (which stand 11 mm proud of the palm)
+    overhang the box edge instead of cutting into it, and high enough that the straight
+    fingers stand above the box: only the palms touch it."""
+    x = BOX[0] / 2 - depth + gap + PALM_HALF_THICKNESS
+    pos = np.array([[x, -0.045, -0.005], [-x, -0.045, -0.005]])
+    rot = np.stack([R_RIGHT, R_LEFT])
+    return BimanualGrasp(np.repeat(pos[None], n, 0), np.repeat(rot[None], n, 0),
+                         np.zeros((n, 2, 22)))  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def validator():
+    return GraspValidator(box_asset())
+
+
+def test_two_palm_clamp_holds_in_all_six_directions(validator):
+    res = validator.validate(clamp())
+    assert res.reason == [""], res.rows()
+    assert res.success.all() and res.direction_ok.all()
+    assert np.nanmax(res.translation_m) < 0.005
+    assert 0.3 < res.max_penetration_mm[0] < 1.0
+
+
+def test_hands_far_from_the_object_fail_all_directions():
+    far = clamp(gap=0.3)
+    # run every direction (no early exit) by validating each gravity direction alone
+    v = GraspValidator(box_asset())
+    res = v.validate(far)
+    assert res.reason == ["slip:+x"] and not res.success.any()
+    for k in range(6):
+        t, _, fail = v._hold(*_initial_for(v, far), k)
+        assert fail.all() and t[0] >= 0.02, DIRECTIONS[k]
+
+
+def _initial_for(v, grasps):
+    states, controls, _, _ = v._initial(grasps)
+    return states, controls
+
+
+def test_five_millimetres_deep_fails_on_penetration(validator):
+    res = validator.validate(clamp(depth=0.005))
+    assert res.reason == ["penetration"]
+    assert res.max_penetration_mm[0] == pytest.approx(5.0, abs=0.2)
+
+
+def test_hands_in_each_other_fail_as_hand_collision():
+    g = clamp(gap=0.3)
+    g.wrist_pos[0, 1] = g.wrist_pos[0, 0] + [0.0, 0.0, 0.03]  # left palm inside the right
+    g.wrist_rot[0, 1] = g.wrist_rot[0, 0]
+    res = GraspValidator(box_asset()).validate(g)
+    assert res.reason == ["hand_collision"]
+
+
+def test_heavy_object_slips_out_of_a_light_clamp():
+    """Touching palms without squeeze cannot carry 3 kg: friction needs normal force."""
+    res = GraspValidator(box_asset(mass=3.0)).validate(clamp(depth=0.0))
+    assert res.reason[0].startswith("slip:")
+
+
+def test_verdicts_do_not_depend_on_batch_size_or_threads():
+    asset = box_asset()
+    mixed = BimanualGrasp.concatenate([clamp(), clamp(gap=0.3), clamp(depth=0.005),
+                                       clamp(depth=0.0002), clamp(gap=0.002)])  # fmt: skip
+    one = GraspValidator(asset, ValidationConfig(threads=1))
+    two = GraspValidator(asset, ValidationConfig(threads=2))
+    batch = two.validate(mixed)
+    singles = [one.validate(mixed[i]) for i in range(len(mixed))]
+    assert batch.reason == [s.reason[0] for s in singles]
+    per_grasp = np.concatenate([s.translation_m for s in singles])
+    np.testing.assert_allclose(batch.translation_m, per_grasp, equal_nan=True, atol=1e-9)
+
+
+def test_one_bad_grasp_never_takes_down_a_batch(validator):
+    g = BimanualGrasp.concatenate([clamp(), clamp(), clamp()])
+    g.wrist_pos[1, 0, 0] = np.nan
+    g.joints[2, 1, finger_joint_names().index("THJ0")] = 0.5  # THJ0 range is [-1.571, 0]
+    res = validator.validate(g)
+    assert res.reason[0] == ""
+    assert res.reason[1].startswith("invalid:wrist_pos")
+    assert res.reason[2].startswith("invalid:joints[left]") and "0.5000" in res.reason[2]
+    with pytest.raises(GraspError, match="wrist_pos"):
+        validator.validate(g, on_invalid="raise")
+
+
+def test_wrong_shapes_raise_naming_the_field():
+    with pytest.raises(GraspError, match="joints"):
+        BimanualGrasp(np.zeros((2, 2, 3)), np.tile(np.eye(3), (2, 2, 1, 1)), np.zeros((2, 2, 21)))
+    with pytest.raises(GraspError, match="wrist_rot"):
+        BimanualGrasp(np.zeros((2, 2, 3)), np.zeros((2, 2, 3)), np.zeros((2, 2, 22)))
+    bad_rot = clamp()
+    bad_rot.wrist_rot[0, 0] *= 2.0
+    assert "rotation" in bad_rot.problems()[0]
+
+
+def test_grasp_file_round_trip(tmp_path):
+    g = clamp(n=3)
+    g.first_hand[:] = [0, 1, 0]
+    g.save(tmp_path / "g.npz", extra={"energy": np.arange(3.0)}, meta={"method": "test"})
+    back, extra, header = BimanualGrasp.load(tmp_path / "g.npz")
+    np.testing.assert_array_equal(back.wrist_pos, g.wrist_pos)
+    np.testing.assert_array_equal(back.first_hand, [0, 1, 0])
+    assert header["method"] == "test" and list(extra["energy"]) == [0, 1, 2]
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(GraspError, match="bad.npz"):
+        BimanualGrasp.load(tmp_path / "bad.npz")
