@@ -22,6 +22,7 @@ from bidex_common.rotations import axis_angle_to_matrix, quat_to_matrix
 CONTACTS_PER_LINK = 10
 N_SPEN_KEYPOINTS = 41
 N_SURFACE_POINTS = 2048
+PROBE_SPACING = 0.008  # m, grid of penetration probes on box geoms
 _CONTACT_LINK_SUFFIXES = ("proximal", "middle", "distal")
 # BimanGrasp puts no contact candidates on the thumb's proximal link (nor on the palm).
 _CONTACT_LINK_EXCLUDED = ("thproximal",)
@@ -215,7 +216,33 @@ def _right_hand_point_sets() -> dict[str, HandPointSet]:
         up.append(c + local @ rot.T)
         un.append(nrm @ rot.T)
     surface = HandPointSet(np.array(ub), np.concatenate(up), np.concatenate(un))
-    return {"contacts": contacts, "spen": spen, "surface": surface}
+
+    # Penetration probes: points whose distance to the object must stay above their radius.
+    # A capsule is exactly the set of points within r of its axis, so probes on the axis every
+    # r/2 with radius r measure capsule penetration to within ~3% of r. Boxes (the palm) get
+    # zero-radius probes on a grid over their surface, edges included: inscribed spheres
+    # would leave the edges and corners of the palm uncovered by several millimetres.
+    kb, kp, kr = [], [], []
+    for k in range(len(geoms.cap_body)):
+        p0, p1, r = geoms.cap_p0[k], geoms.cap_p1[k], geoms.cap_radius[k]
+        n_probe = int(np.ceil(np.linalg.norm(p1 - p0) / (0.5 * r))) + 1
+        for t in np.linspace(0.0, 1.0, n_probe):
+            kb.append(geoms.cap_body[k])
+            kp.append(p0 + t * (p1 - p0))
+            kr.append(r)
+    for k in range(len(geoms.box_body)):
+        c, rot, h = geoms.box_center[k], geoms.box_rot[k], geoms.box_half[k]
+        grids = [np.linspace(-h[i], h[i], max(2, int(np.ceil(2 * h[i] / PROBE_SPACING)) + 1))
+                 for i in range(3)]  # fmt: skip
+        gx, gy, gz = np.meshgrid(*grids, indexing="ij")
+        local = np.stack([gx, gy, gz], -1).reshape(-1, 3)
+        on_face = (np.isclose(np.abs(local), h).any(axis=1))
+        for q in local[on_face]:
+            kb.append(geoms.box_body[k])
+            kp.append(c + rot @ q)
+            kr.append(0.0)
+    probes = HandPointSet(np.array(kb), np.array(kp), radius=np.array(kr))
+    return {"contacts": contacts, "spen": spen, "surface": surface, "probes": probes}
 
 
 @functools.lru_cache(maxsize=1)
@@ -256,6 +283,24 @@ class HandKinematics:
                 raise NotImplementedError("only hinge finger joints are supported")
         self.jnt_axis = t(m.jnt_axis.copy())
         self.jnt_pos = t(m.jnt_pos.copy())
+        jointed = [i for i, j in enumerate(self.body_joint) if j >= 0]
+        self._jointed = torch.as_tensor(jointed, dtype=torch.long)
+        self._body_joint_idx = torch.as_tensor([self.body_joint[i] for i in jointed])
+        self._joint_axis_of_body = self.jnt_axis[self._body_joint_idx]
+        self._anchor_of_body = self.jnt_pos[self._body_joint_idx]
+        if self.parent[0] != -1 or any(p < 0 for p in self.parent[1:]):
+            raise NotImplementedError("the palm must be the single root body")
+        depth = [0] * self.n_bodies
+        for i in range(1, self.n_bodies):
+            depth[i] = depth[self.parent[i]] + 1
+        order = [0]  # bodies in output-slot order: level by level
+        self._levels: list[tuple[torch.Tensor, torch.Tensor]] = []
+        for level in range(1, max(depth) + 1):
+            bodies = [i for i in range(self.n_bodies) if depth[i] == level]
+            parent_slots = [order.index(self.parent[i]) for i in bodies]
+            self._levels.append((torch.as_tensor(bodies), torch.as_tensor(parent_slots)))
+            order += bodies
+        self._slot_of_body = torch.as_tensor([order.index(i) for i in range(self.n_bodies)])
 
         g = _collision_geoms(m)
         self.cap_body = torch.as_tensor(g.cap_body, dtype=torch.long)
@@ -279,6 +324,9 @@ class HandKinematics:
         self.surface_body = torch.as_tensor(sets["surface"].body, dtype=torch.long)
         self.surface_local = t(sets["surface"].local)
         self.surface_normal_local = t(sets["surface"].normal)
+        self.probe_body = torch.as_tensor(sets["probes"].body, dtype=torch.long)
+        self.probe_local = t(sets["probes"].local)
+        self.probe_radius = t(sets["probes"].radius)
         # Finger a body belongs to (its first two letters: ff/mf/rf/lf/th, or the palm), used
         # to skip keypoint pairs that are close by construction along one finger.
         group = [n[:2] if n != "palm" else "pa" for n in self.body_names]
@@ -295,30 +343,31 @@ class HandKinematics:
         """wrist_pos [B,3], wrist_rot [B,3,3], joints [B,22] -> (rot [B,nb,3,3], pos [B,nb,3])."""
         if joints.shape[-1] != self.n_joints:
             raise ValueError(f"joints must have {self.n_joints} columns, got {joints.shape}")
-        rots: list[torch.Tensor] = []
-        poss: list[torch.Tensor] = []
-        for i in range(self.n_bodies):  # loop over the ~24 bodies, batched over candidates
-            if self.parent[i] < 0:
-                r_parent, p_parent = wrist_rot, wrist_pos
-                # body 0's own offset in the single-hand model is the identity by construction
-                r = r_parent @ self.body_rot[i]
-                p = p_parent + (r_parent @ self.body_pos[i].unsqueeze(-1)).squeeze(-1)
-            else:
-                r_parent, p_parent = rots[self.parent[i]], poss[self.parent[i]]
-                r = r_parent @ self.body_rot[i]
-                p = p_parent + (r_parent @ self.body_pos[i].unsqueeze(-1)).squeeze(-1)
-            j = self.body_joint[i]
-            if j >= 0:
-                rj = axis_angle_to_matrix(self.jnt_axis[j].expand(joints.shape[0], 3), joints[:, j])
-                # Rotation about the joint anchor: p' = p + R (a - Rj a)
-                anchor = self.jnt_pos[j]
-                if bool(anchor.abs().sum() > 0):
-                    shift = anchor - (rj @ anchor.unsqueeze(-1)).squeeze(-1)
-                    p = p + (r @ shift.unsqueeze(-1)).squeeze(-1)
-                r = r @ rj
-            rots.append(r)
-            poss.append(p)
-        return torch.stack(rots, dim=1), torch.stack(poss, dim=1)
+        b = joints.shape[0]
+        # Local transform of every body w.r.t. its parent: T(pos, rot) * [anchor-rotation(q)].
+        r_local = self.body_rot.expand(b, -1, -1, -1)
+        p_local = self.body_pos.expand(b, -1, -1)
+        if self._jointed.numel():
+            q = joints[:, self._body_joint_idx]  # [B, nj_bodies]
+            rj = axis_angle_to_matrix(self._joint_axis_of_body.expand(b, -1, -1), q)
+            shift = self._anchor_of_body - (rj @ self._anchor_of_body.unsqueeze(-1)).squeeze(-1)
+            r_j = r_local[:, self._jointed]
+            p_local = p_local.clone()
+            p_local[:, self._jointed] = p_local[:, self._jointed] + (
+                r_j @ shift.unsqueeze(-1)).squeeze(-1)  # fmt: skip
+            r_local = r_local.clone()
+            r_local[:, self._jointed] = r_j @ rj
+        # Compose level by level (bodies at equal depth are independent): ~7 batched steps
+        # instead of one per body.
+        rots = [wrist_rot.unsqueeze(1) @ r_local[:, :1]]
+        poss = [wrist_pos.unsqueeze(1) + (wrist_rot.unsqueeze(1) @ p_local[:, :1, :, None])[..., 0]]
+        for bodies, parent_slots in self._levels:
+            r_all, p_all = torch.cat(rots, dim=1), torch.cat(poss, dim=1)
+            r_par, p_par = r_all[:, parent_slots], p_all[:, parent_slots]
+            rots.append(r_par @ r_local[:, bodies])
+            poss.append(p_par + (r_par @ p_local[:, bodies, :, None])[..., 0])
+        r_out, p_out = torch.cat(rots, dim=1), torch.cat(poss, dim=1)
+        return r_out[:, self._slot_of_body], p_out[:, self._slot_of_body]
 
     @staticmethod
     def transform(
