@@ -22,7 +22,7 @@ from bidex_common.rotations import axis_angle_to_matrix, quat_to_matrix
 CONTACTS_PER_LINK = 10
 N_SPEN_KEYPOINTS = 41
 N_SURFACE_POINTS = 2048
-PROBE_SPACING = 0.008  # m, grid of penetration probes on box geoms
+PROBE_SPACING = 0.015  # m, grid of penetration probes on box geoms (palm)
 _CONTACT_LINK_SUFFIXES = ("proximal", "middle", "distal")
 # BimanGrasp puts no contact candidates on the thumb's proximal link (nor on the palm).
 _CONTACT_LINK_EXCLUDED = ("thproximal",)

@@ -2,8 +2,8 @@
 
 Per grasp: both palms float, welded (compliantly) to mocap targets at the wrist poses; the
 44 finger joints start at the grasp joints and are servoed to them plus a small pre-squeeze
-in the flexion direction; the object (real hollow-object mass) is free. From that same start the world's
-gravity points along +x, -x, +y, -y, +z, -z in turn, each held for ``hold_s``. A grasp
+in the flexion direction; the object (real hollow-object mass) is free. From that same
+start the world's gravity points along +x, -x, +y, -y, +z, -z in turn, each held for ``hold_s``. A grasp
 succeeds iff in every direction the object never moves more than 2 cm nor turns more than
 15 degrees during the hold, and the hand-object penetration at the start is below 1 mm.
 
@@ -174,9 +174,12 @@ class GraspValidator:
         return states, controls, pen, hand_pen
 
     # --- protocol --------------------------------------------------------------------------
-    def validate(self, grasps: BimanualGrasp, on_invalid: str = "mark") -> ValidationResult:
+    def validate(self, grasps: BimanualGrasp, on_invalid: str = "mark",
+                 skip: list[str | None] | None = None) -> ValidationResult:  # fmt: skip
         """Run the protocol. ``on_invalid="mark"`` fails bad grasps with ``invalid:<field>``
-        and validates the rest; ``"raise"`` raises GraspError naming the field instead."""
+        and validates the rest; ``"raise"`` raises GraspError naming the field instead.
+        ``skip[i]``, when not None, fails grasp i with that reason without simulating it
+        (e.g. candidates an energy filter already rejected)."""
         import time
 
         t0 = time.perf_counter()
@@ -187,12 +190,16 @@ class GraspValidator:
         if on_invalid == "raise":
             grasps.check()
         reason = [f"invalid:{p}" if p else "" for p in problems]
+        if skip is not None:
+            if len(skip) != b:
+                raise ValueError(f"skip has {len(skip)} entries for {b} grasps")
+            reason = [r or (s or "") for r, s in zip(reason, skip, strict=True)]
         trans = np.full((b, 6), np.nan)
         rot = np.full((b, 6), np.nan)
         ok_dir = np.zeros((b, 6), dtype=bool)
         pen_mm = np.full(b, np.nan)
         hand_mm = np.full(b, np.nan)
-        valid = np.array([p is None for p in problems], dtype=bool)
+        valid = np.array([r == "" for r in reason], dtype=bool)
         idx = np.flatnonzero(valid)
         if idx.size:
             states, controls, pen, hand_pen = self._initial(grasps[idx])

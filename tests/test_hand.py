@@ -134,7 +134,8 @@ def test_sdf_sign_and_gradient():
     assert hk.signed_distance(r, p, far).item() > 0.8
     # gradient w.r.t. query points is a unit vector (an SDF is 1-Lipschitz, |grad| = 1)
     gen = torch.Generator().manual_seed(0)
-    x = torch.randn(1, 200, 3, dtype=torch.float64, generator=gen) * 0.06 + torch.tensor([0, 0, 0.1])
+    x = torch.randn(1, 200, 3, dtype=torch.float64, generator=gen) * 0.06
+    x = x + torch.tensor([0, 0, 0.1])
     x.requires_grad_()
     sd = hk.signed_distance(r, p, x)
     (g,) = torch.autograd.grad(sd.sum(), x)

@@ -1,0 +1,5 @@
+import sys
+
+from bidex.cli import main
+
+sys.exit(main())

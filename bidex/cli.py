@@ -1,0 +1,219 @@
+"""The ``bidex`` command. Subcommands import their libraries lazily so ``bidex --help`` is fast."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+
+def write_json(path: str | None, payload: Any) -> None:
+    """Write ``payload`` to ``path`` atomically (if a path was given)."""
+    if not path:
+        return
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(target.name + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2, default=_json_default) + "\n")
+    tmp.replace(target)
+    print(f"wrote {target}")
+
+
+def _json_default(obj: Any) -> Any:
+    import numpy as np
+
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"not JSON serialisable: {type(obj)}")
+
+
+def command_line() -> str:
+    return "bidex " + " ".join(sys.argv[1:])
+
+
+# --- objects ---------------------------------------------------------------------------------
+def cmd_objects(args: argparse.Namespace) -> int:
+    from bidex_common.objects import list_objects
+
+    infos = list_objects(args.split)
+    rows = [info.to_dict() for info in infos]
+    print(f"{'id':<16} {'category':<10} {'split':<7} {'extent_m':>8} {'mass_kg':>8}")
+    for r in rows:
+        print(f"{r['id']:<16} {r['category']:<10} {r['split']:<7} "
+              f"{r['extent_m']:>8.3f} {r['mass_kg']:>8.2f}")  # fmt: skip
+    counts: dict[str, int] = {}
+    for r in rows:
+        counts[r["split"]] = counts.get(r["split"], 0) + 1
+    print(f"{len(rows)} objects: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
+    write_json(args.json, rows)
+    if args.render:
+        from bidex_common.objects.render import render_contact_sheet
+
+        print(f"rendered {render_contact_sheet(args.render, split=args.split)}")
+    return 0
+
+
+# --- validate --------------------------------------------------------------------------------
+def _load_asset(spec: str, extent: float | None):
+    from bidex_common.objects import ObjectError, UnknownObjectError, load_object
+
+    try:
+        return load_object(spec, extent=extent)
+    except (ObjectError, UnknownObjectError) as exc:
+        raise SystemExit(f"error: {exc}") from None
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from bidex_common.grasp import BimanualGrasp, GraspError
+    from bidex_sim_bridge.validator import ValidationConfig, validate_grasps
+
+    try:
+        grasps, _, header = BimanualGrasp.load(args.grasps)
+    except (GraspError, FileNotFoundError) as exc:
+        raise SystemExit(f"error: {exc}") from None
+    object_spec = args.object or header.get("object_id")
+    if not object_spec:
+        raise SystemExit("error: the grasp file names no object; pass --object ID")
+    asset = _load_asset(object_spec, args.extent)
+    res = validate_grasps(asset, grasps, ValidationConfig(threads=args.threads))
+    summary = {"object": asset.id, "grasps_file": str(args.grasps), **res.summary()}
+    for k, v in summary.items():
+        print(f"{k:>16}: {v}")
+    write_json(args.json, {**summary, "command": command_line(), "grasps": res.rows()})
+    return 0
+
+
+# --- synth ---------------------------------------------------------------------------------
+def cmd_synth(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+
+    from bidex.synth import EnergyFilter, method_config_dict, synthesize
+    from bidex_refine.methods import get_method
+    from bidex_sim_bridge.validator import ValidationConfig
+
+    torch.set_num_threads(args.threads)
+    try:
+        method = get_method(args.method)
+    except KeyError as exc:
+        raise SystemExit(f"error: {exc.args[0]}") from None
+    steps = method.default_steps if args.steps is None else args.steps
+    if steps < 0 or args.batch <= 0:
+        raise SystemExit(f"error: need --steps >= 0 and --batch > 0 (got {steps}, {args.batch})")
+    keypoints = None
+    if method.init == "keypoints":
+        if not args.keypoints:
+            raise SystemExit(
+                f"error: method {method.name!r} starts from affordance keypoints; pass "
+                "--keypoints FILE (.npy, [B, 2, 3] right/left surface points). The trained "
+                "affordance model that predicts them is not part of this build yet."
+            )
+        keypoints = np.load(args.keypoints)
+    asset = _load_asset(args.object, args.extent)
+    print(f"synthesizing {args.batch} candidates for {asset.id} with {method.name}, "
+          f"{steps} steps ({method.description})")  # fmt: skip
+    try:
+        res = synthesize(asset, method, steps, args.batch, args.seed, keypoints=keypoints,
+                         validation=ValidationConfig(threads=args.threads),
+                         energy_filter=EnergyFilter(enabled=not args.no_filter))  # fmt: skip
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    summary = res.summary()
+    slug = asset.id.replace("/", "_")
+    out = Path(args.out) / f"{slug}__{method.name}__s{steps}_b{args.batch}_seed{args.seed}.npz"
+    res.save(out, {"method": method_config_dict(method), "seed": args.seed,
+                   "command": command_line()})  # fmt: skip
+    for k, v in summary.items():
+        print(f"{k:>20}: {v}")
+    print(f"saved candidates, energies and verdicts to {out}")
+    write_json(args.json, {**summary, "command": command_line(), "grasps_file": str(out)})
+    if args.render:
+        from bidex_sim_bridge.render import render_grasps
+
+        order = np.argsort(~res.validation.success, kind="stable")[:4]
+        titles = [f"#{i} {'valid' if res.validation.success[i] else res.validation.reason[i]}"
+                  for i in order]  # fmt: skip
+        print(f"rendered {render_grasps(asset, res.grasps[order], args.render, titles)}")
+    return 0
+
+
+# --- bench -----------------------------------------------------------------------------------
+def cmd_bench(args: argparse.Namespace) -> int:
+    from bidex import bench
+
+    return bench.run(args)
+
+
+# --- demo ------------------------------------------------------------------------------------
+def cmd_demo(args: argparse.Namespace) -> int:
+    from bidex import demo
+
+    return demo.run(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="bidex", description="Bimanual dexterous grasping with collaborative affordances."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("objects", help="list/export the object library")
+    p.add_argument("--split", choices=["seen", "unseen", "novel"], default=None)
+    p.add_argument("--json", metavar="PATH", help="write the list as JSON")
+    p.add_argument("--render", metavar="PNG", help="draw a contact sheet of the listed objects")
+    p.set_defaults(func=cmd_objects)
+
+    p = sub.add_parser("validate", help="validate stored grasps in MuJoCo (DESIGN.md section 5)")
+    p.add_argument("grasps", help="grasp file (.npz written by bidex synth)")
+    p.add_argument("--object", help="object id or mesh path (default: the file's object)")
+    p.add_argument("--extent", type=float, help="largest extent in metres for a mesh path")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--json", metavar="PATH")
+    p.set_defaults(func=cmd_validate)
+
+    p = sub.add_parser("synth", help="synthesize + validate grasps for one object")
+    p.add_argument("--object", required=True, help="library id (see bidex objects) or mesh path")
+    p.add_argument("--extent", type=float, help="largest extent in metres for a mesh path")
+    p.add_argument("--method", default="bimangrasp",
+                   help="bimangrasp | uni2bim | ours | ours-uni | ours-joint | oracle")
+    p.add_argument("--steps", type=int, default=None, help="optimiser iterations (method default)")
+    p.add_argument("--batch", type=int, default=64, help="number of candidate pairs")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--keypoints", help=".npy [B, 2, 3] keypoints for keypoint-init methods")
+    p.add_argument("--no-filter", action="store_true", help="validate every candidate")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--out", default="out/synth", help="folder for the .npz of candidates")
+    p.add_argument("--json", metavar="PATH")
+    p.add_argument("--render", metavar="PNG", help="picture of up to 4 grasps (valid first)")
+    p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("bench", help="performance benchmarks (prints and writes JSON)")
+    p.add_argument("what", choices=["validate"])
+    p.add_argument("--json", metavar="PATH")
+    p.add_argument("--quick", action="store_true", help="small sizes (smoke test)")
+    p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("demo", help="the main job on built-in defaults")
+    p.add_argument("--object", default="box/000")
+    p.add_argument("--out", default="out/demo", help="output folder")
+    p.add_argument("--json", metavar="PATH")
+    p.add_argument("--quick", action="store_true")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,154 @@
+"""BimanGrasp-style grasp energy: separate terms, weights in one dataclass.
+
+Every term returns a per-hand tensor [B, 2] (terms that couple the hands split their value
+evenly), so the same code serves bimanual optimisation (accept/reject a pair on the sum)
+and independent single-hand optimisation (Uni2Bim: accept/reject each hand on its own row,
+with force closure computed per hand and no hand-hand term).
+
+Units: distances in metres. Defaults follow FACTS.md section B (BimanGrasp):
+E = E_fc + 100 E_dis + 125 E_pen + 10 E_spen + 10 E_hand_hand + 1 E_joints (+ 0.5 E_vew).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from bidex_refine.hand_pair import HandPair, PosedHands
+from bidex_refine.object_model import ObjectModel
+
+FC_FORMS = ("dexgraspnet", "bimangrasp")
+COUPLINGS = ("bimanual", "independent")
+
+
+@dataclass(frozen=True)
+class EnergyConfig:
+    w_fc: float = 1.0
+    w_dis: float = 100.0
+    w_pen: float = 125.0
+    w_spen: float = 10.0
+    w_hand_hand: float = 10.0
+    w_joints: float = 1.0
+    w_vew: float = 0.0  # BimanGrasp's wrench-volume term; off by default (needs the SVD form)
+    # "dexgraspnet": ||sum_k w(n_k)||^2, the squared net wrench of unit normal forces. Smooth
+    # and cheap, and zero exactly when the normals balance. "bimangrasp": log(s_max/s_min+1)/10
+    # of the 6 x K grasp matrix; its SVD gradient is ill-conditioned when singular values
+    # meet, which the annealer tolerates but the gradient check does not.
+    fc_form: str = "dexgraspnet"
+    coupling: str = "bimanual"
+    spen_threshold: float = 0.02  # m, keypoint pairs closer than this are penalised
+    pen_margin: float = 0.0005  # m: keep the hand surface this far out (validation: < 1 mm)
+
+    def __post_init__(self) -> None:
+        if self.fc_form not in FC_FORMS:
+            raise ValueError(f"fc_form must be one of {FC_FORMS}, got {self.fc_form!r}")
+        if self.coupling not in COUPLINGS:
+            raise ValueError(f"coupling must be one of {COUPLINGS}, got {self.coupling!r}")
+
+
+def grasp_matrix(points: torch.Tensor, normals: torch.Tensor, centroid: torch.Tensor,
+                 scale: float) -> torch.Tensor:  # fmt: skip
+    """[B, K, 3] contacts with inward normals -> [B, 6, K] unit-normal-force wrenches.
+
+    Torques use lever arms divided by ``scale`` (the object radius) so force and torque rows
+    are comparable for objects of any size."""
+    arm = (points - centroid) / scale
+    torque = torch.cross(arm, normals, dim=-1)
+    return torch.cat([normals, torque], dim=-1).transpose(1, 2)
+
+
+def e_fc(points: torch.Tensor, normals: torch.Tensor, obj: ObjectModel, form: str) -> torch.Tensor:
+    """Force-closure energy of contact sets [B, K, 3] -> [B]."""
+    g = grasp_matrix(points, -normals, obj.centroid, obj.radius)
+    if form == "dexgraspnet":
+        return g.sum(-1).square().sum(-1)
+    s = torch.linalg.svdvals(g)  # [B, 6] when K >= 6; else the rank is deficient anyway
+    return torch.log(s[:, 0] / (s[:, -1] + 1e-6) + 1) / 10
+
+
+def e_vew(points: torch.Tensor, normals: torch.Tensor, obj: ObjectModel) -> torch.Tensor:
+    s = torch.linalg.svdvals(grasp_matrix(points, -normals, obj.centroid, obj.radius))
+    return torch.exp(-torch.log(s + 1e-6).sum(-1) / 10)
+
+
+def e_dis(contact_sdf: torch.Tensor) -> torch.Tensor:
+    """Contact points should touch the surface: sum |sdf| per hand. [B, 2, K] -> [B, 2]."""
+    return contact_sdf.abs().sum(-1)
+
+
+def e_pen(probe_sdf: torch.Tensor, radius: torch.Tensor, margin: float) -> torch.Tensor:
+    """Penetration depth of the hand into the object, summed per hand: [B, 2, P] -> [B, 2].
+
+    Probes (hand_kinematics) are capsule-axis points with the capsule radius and palm-surface
+    points with radius 0; a probe penetrates by radius + margin - sdf when positive."""
+    return torch.relu(radius + margin - probe_sdf).sum(-1)
+
+
+def e_spen(spen: torch.Tensor, pair_mask: torch.Tensor, threshold: float) -> torch.Tensor:
+    """Self-penetration: keypoints of different fingers closer than ``threshold`` -> [B, 2]."""
+    d = torch.cdist(spen.flatten(0, 1), spen.flatten(0, 1)).view(*spen.shape[:2], *pair_mask.shape)
+    return (torch.relu(threshold - d) * pair_mask).sum((-1, -2)) / 2
+
+
+def e_hand_hand(spheres: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
+    """Symmetric hand-hand penetration of keypoint spheres (both directions) -> [B]."""
+    d = torch.cdist(spheres[:, 0], spheres[:, 1])
+    return torch.relu(radius[0][:, None] + radius[1][None, :] - d).sum((-1, -2))
+
+
+def e_joints(joints: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
+    """Hinge on joint limits: [B, 2, 22] -> [B, 2]."""
+    return (torch.relu(joints - upper) + torch.relu(lower - joints)).sum(-1)
+
+
+class GraspEnergy:
+    """Evaluates all terms for a batch of candidate pairs on one object."""
+
+    def __init__(self, obj: ObjectModel, config: EnergyConfig = EnergyConfig(),
+                 hands: HandPair | None = None) -> None:  # fmt: skip
+        self.obj = obj
+        self.config = config
+        self.hands = hands or HandPair()
+
+    def terms(self, pose: torch.Tensor, contact_idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Unweighted terms, each [B, 2] (pair terms split evenly over the two hands)."""
+        cfg, hands, obj = self.config, self.hands, self.obj
+        posed: PosedHands = hands.forward(pose, contact_idx)
+        b, _, k, _ = posed.contacts.shape
+        contact_sdf, contact_n = obj.query(posed.contacts)  # [B, 2, K], [B, 2, K, 3]
+        probe_sdf = obj.signed_distance(posed.probes)  # [B, 2, P]
+        out = {
+            "dis": e_dis(contact_sdf),
+            "pen": e_pen(probe_sdf, hands.probe_radius, cfg.pen_margin),
+            "spen": e_spen(posed.spen, hands.spen_pair_mask, cfg.spen_threshold),
+            "joints": e_joints(pose[..., 9:], hands.lower, hands.upper),
+        }
+        if cfg.coupling == "bimanual":
+            both_p = posed.contacts.reshape(b, 2 * k, 3)
+            both_n = contact_n.reshape(b, 2 * k, 3)
+            fc = e_fc(both_p, both_n, obj, cfg.fc_form)
+            out["fc"] = fc.unsqueeze(1).expand(b, 2) / 2
+            hh = e_hand_hand(posed.spen, hands.spen_radius)
+            out["hand_hand"] = hh.unsqueeze(1).expand(b, 2) / 2
+            if cfg.w_vew:
+                out["vew"] = e_vew(both_p, both_n, obj).unsqueeze(1).expand(b, 2) / 2
+        else:
+            fc = e_fc(posed.contacts.flatten(0, 1), contact_n.flatten(0, 1), obj, cfg.fc_form)
+            out["fc"] = fc.view(b, 2)
+            out["hand_hand"] = torch.zeros_like(out["fc"])
+            if cfg.w_vew:
+                vew = e_vew(posed.contacts.flatten(0, 1), contact_n.flatten(0, 1), obj)
+                out["vew"] = vew.view(b, 2)
+        return out
+
+    def weighted(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Per-hand weighted sum [B, 2]."""
+        cfg = self.config
+        total = torch.zeros_like(terms["dis"])
+        for name, value in terms.items():
+            total = total + getattr(cfg, f"w_{name}") * value
+        return total
+
+    def __call__(self, pose: torch.Tensor, contact_idx: torch.Tensor) -> torch.Tensor:
+        return self.weighted(self.terms(pose, contact_idx))

@@ -1,0 +1,172 @@
+"""Initial hand-pair poses for the optimiser: random (inflated convex hull) and keypoints.
+
+Palm convention (hand MJCF): the palm normal is the wrist frame's -y axis, fingers point
+along +z. A pose "approaching along a" has -y = a. The palm centre is the centre of the front
+face of the palm's largest collision box, read from the model.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import trimesh
+
+from bidex_common.hand import SIDES, finger_joint_limits
+from bidex_common.hand_kinematics import hand_kinematics
+from bidex_refine.hand_pair import N_ACTIVE_CONTACTS, HandPair
+
+
+@dataclass(frozen=True)
+class InitConfig:
+    hull_inflation: float = 0.2  # x object radius (DexGraspNet)
+    palm_distance: tuple[float, float] = (0.03, 0.08)  # m beyond the inflated hull (random)
+    keypoint_offset: float = 0.05  # m from the keypoint to the palm centre (keypoints)
+    cone_deg: float = 30.0  # approach jitter
+    joint_sigma: float = 0.1  # x joint range, truncated normal around the open pose
+    open_flexion: float = 0.2  # open pose: each flexion joint at this fraction of its range
+    thumb_opposition: float = 0.6  # THJ4 fraction of its range toward the palm
+
+
+def palm_center_local(side: str) -> np.ndarray:
+    """Centre of the palm's front face (largest collision box, -y face) in the wrist frame."""
+    hk = hand_kinematics(side, torch.float64)
+    k = int(torch.argmax(hk.box_half.prod(-1)))
+    c, rot, h = hk.box_center[k].numpy(), hk.box_rot[k].numpy(), hk.box_half[k].numpy()
+    return c + rot @ np.array([0.0, -h[1], 0.0])
+
+
+def open_pose(side: str, config: InitConfig = InitConfig()) -> np.ndarray:
+    """A canonical open hand: flexion joints slightly bent, thumb rotated toward the palm."""
+    from bidex_common.hand import finger_joint_names
+
+    lim = finger_joint_limits(side)
+    names = finger_joint_names(side)
+    lo, hi = lim[:, 0], lim[:, 1]
+    q = np.zeros(len(names))
+    flex = ~np.isclose(np.abs(lo), np.abs(hi))
+    toward = np.where(np.abs(hi) > np.abs(lo), hi, lo)
+    q[flex] = config.open_flexion * toward[flex]
+    q[names.index("THJ4")] = config.thumb_opposition * hi[names.index("THJ4")]
+    return q
+
+
+def rotation_from_approach(approach: np.ndarray, twist: np.ndarray) -> np.ndarray:
+    """[B,3] unit approach directions + [B] twist angles -> [B,3,3] with -y = approach."""
+    a = approach / np.linalg.norm(approach, axis=-1, keepdims=True)
+    helper = np.where(np.abs(a[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+    u = np.cross(a, helper)
+    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    v = np.cross(a, u)
+    fingers = np.cos(twist)[:, None] * u + np.sin(twist)[:, None] * v  # perpendicular to a
+    y = -a
+    x = np.cross(y, fingers)
+    return np.stack([x, y, fingers], axis=-1)
+
+
+def _jitter_in_cone(dirs: np.ndarray, cone_deg: float, rng: np.random.Generator) -> np.ndarray:
+    """Rotate each unit direction by a random angle in [0, cone] about a random axis."""
+    n = dirs.shape[0]
+    axis = np.cross(dirs, rng.normal(size=(n, 3)))
+    axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+    ang = np.deg2rad(cone_deg) * rng.random(n)
+    c, s = np.cos(ang)[:, None], np.sin(ang)[:, None]
+    along = axis * (axis * dirs).sum(-1, keepdims=True)
+    out = dirs * c + np.cross(axis, dirs) * s + along * (1 - c)
+    return out / np.linalg.norm(out, axis=-1, keepdims=True)
+
+
+def _sample_joints(n: int, config: InitConfig, rng: np.random.Generator) -> np.ndarray:
+    out = np.empty((n, 2, 22))
+    for h, side in enumerate(SIDES):
+        lim = finger_joint_limits(side)
+        mu = open_pose(side, config)
+        sigma = config.joint_sigma * (lim[:, 1] - lim[:, 0])
+        q = mu + sigma * rng.normal(size=(n, 22))
+        # truncated normal: resample the few draws outside the limits, then clip
+        for _ in range(8):
+            bad = (q < lim[:, 0]) | (q > lim[:, 1])
+            if not bad.any():
+                break
+            q[bad] = (mu + sigma * rng.normal(size=(n, 22)))[bad]
+        out[:, h] = np.clip(q, lim[:, 0], lim[:, 1])
+    return out
+
+
+def _wrist_from_palm(palm_center: np.ndarray, rot: np.ndarray, side: str) -> np.ndarray:
+    return palm_center - np.einsum("bij,j->bi", rot, palm_center_local(side))
+
+
+def _assemble(palm_centers: np.ndarray, approaches: np.ndarray, config: InitConfig,
+              rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """[B,2,3] palm centres and [B,2,3] approach directions -> wrist pos, rot, joints."""
+    n = palm_centers.shape[0]
+    pos = np.empty((n, 2, 3))
+    rot = np.empty((n, 2, 3, 3))
+    for h, side in enumerate(SIDES):
+        rot[:, h] = rotation_from_approach(approaches[:, h], rng.uniform(0, 2 * np.pi, n))
+        pos[:, h] = _wrist_from_palm(palm_centers[:, h], rot[:, h], side)
+    return pos, rot, _sample_joints(n, config, rng)
+
+
+def random_init(asset, n: int, seed: int, config: InitConfig = InitConfig()
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """DexGraspNet-style: points on the object's inflated convex hull, approach inward with
+    cone jitter and random roll; the second hand starts on the opposite side (the first
+    point mirrored through the centre of mass, projected back onto the inflated hull).
+
+    Uses ``asset``'s own hull (a public implementation reused the last object's hull for
+    every object's right hand)."""
+    if n <= 0:
+        raise ValueError(f"number of candidates must be positive, got {n}")
+    rng = np.random.default_rng(seed)
+    hull = asset.mesh.convex_hull
+    center = np.asarray(asset.com, dtype=float)
+    radius = float(asset.bbox_diagonal) / 2
+    inflated = hull.copy()
+    offset = inflated.vertices - center
+    inflated.vertices = inflated.vertices + config.hull_inflation * radius * offset / (
+        np.linalg.norm(offset, axis=1, keepdims=True) + 1e-12)  # fmt: skip
+    first, _ = trimesh.sample.sample_surface(inflated, n, seed=int(rng.integers(2**31)))
+    mirrored = 2 * center - first
+    second, _, _ = trimesh.proximity.closest_point(inflated, mirrored)
+    points = np.stack([first, second], axis=1)  # [n, 2, 3] on the inflated hull
+    on_hull, _, _ = trimesh.proximity.closest_point(hull, points.reshape(-1, 3))
+    inward = on_hull.reshape(n, 2, 3) - points
+    inward /= np.linalg.norm(inward, axis=-1, keepdims=True) + 1e-12
+    approach = _jitter_in_cone(inward.reshape(-1, 3), config.cone_deg, rng).reshape(n, 2, 3)
+    dist = rng.uniform(*config.palm_distance, size=(n, 2, 1))
+    return _assemble(points - approach * dist, approach, config, rng)
+
+
+def keypoint_init(asset, keypoints: np.ndarray, seed: int, config: InitConfig = InitConfig()
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """Paper section II-D: per candidate and hand a surface keypoint x_h [B, 2, 3] (hand order
+    right, left). Approach a_h = (c_O - x_h)/|c_O - x_h|, palm normal along a_h, random twist
+    about a_h, palm centre ``keypoint_offset`` outside the surface along -a_h."""
+    keypoints = np.asarray(keypoints, dtype=float)
+    if keypoints.ndim != 3 or keypoints.shape[1:] != (2, 3):
+        raise ValueError(f"keypoints must be [B, 2, 3], got {keypoints.shape}")
+    if not np.isfinite(keypoints).all():
+        raise ValueError("keypoints contain NaN or inf")
+    rng = np.random.default_rng(seed)
+    center = np.asarray(asset.com, dtype=float)
+    approach = center - keypoints
+    norm = np.linalg.norm(approach, axis=-1, keepdims=True)
+    if (norm < 1e-6).any():
+        raise ValueError("a keypoint coincides with the object's centre of mass")
+    approach /= norm
+    return _assemble(keypoints - approach * config.keypoint_offset, approach, config, rng)
+
+
+def initial_state(hands: HandPair, pos: np.ndarray, rot: np.ndarray, joints: np.ndarray,
+                  seed: int) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """Packed pose [B,2,31] and random active contact indices [B,2,4]."""
+    pose = hands.pack(*(torch.as_tensor(a, dtype=hands.dtype) for a in (pos, rot, joints)))
+    if not torch.isfinite(pose).all():
+        raise ValueError("initial poses contain NaN or inf")
+    gen = torch.Generator().manual_seed(seed)
+    idx = torch.randint(hands.n_contact_candidates, (pose.shape[0], 2, N_ACTIVE_CONTACTS),
+                        generator=gen)  # fmt: skip
+    return pose, idx

@@ -1,0 +1,64 @@
+"""Grasp synthesis methods as configurations of one machinery (init + energy + annealer)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from bidex_refine.energy import EnergyConfig
+from bidex_refine.initializations import InitConfig
+from bidex_refine.optimizer import AnnealingConfig
+
+INITS = ("random", "keypoints")
+
+
+@dataclass(frozen=True)
+class MethodConfig:
+    name: str
+    init: str  # "random" (inflated hull) or "keypoints" (affordance / label keypoints)
+    keypoint_source: str = ""  # for keypoint inits: "model", "joint-model", "labels"
+    default_steps: int = 10_000
+    energy: EnergyConfig = field(default_factory=EnergyConfig)
+    annealing: AnnealingConfig = field(default_factory=AnnealingConfig)
+    init_config: InitConfig = field(default_factory=InitConfig)
+    description: str = ""
+
+
+_INDEPENDENT = EnergyConfig(coupling="independent")
+
+METHODS: dict[str, MethodConfig] = {
+    "bimangrasp": MethodConfig(
+        "bimangrasp", "random",
+        description="BimanGrasp: random inflated-hull init, bimanual energy, 10K steps",
+    ),
+    "uni2bim": MethodConfig(
+        "uni2bim", "random", energy=_INDEPENDENT,
+        description="two independent single-hand optimisations (no hand-hand term, per-hand "
+                    "force closure), combined afterwards",
+    ),
+    "ours": MethodConfig(
+        "ours", "keypoints", keypoint_source="model", default_steps=1000,
+        description="predicted first + conditional second keypoints, bimanual refinement",
+    ),
+    "ours-uni": MethodConfig(
+        "ours-uni", "keypoints", keypoint_source="model", default_steps=1000,
+        energy=_INDEPENDENT,
+        description="affordance keypoint init refined with single-hand energies",
+    ),
+    "ours-joint": MethodConfig(
+        "ours-joint", "keypoints", keypoint_source="joint-model", default_steps=1000,
+        description="keypoints from the joint (non-sequential) affordance ablation",
+    ),
+    "oracle": MethodConfig(
+        "oracle", "keypoints", keypoint_source="labels", default_steps=1000,
+        description="ground-truth label keypoints, same optimiser and budget as ours",
+    ),
+}  # fmt: skip
+
+
+def get_method(name: str, **overrides) -> MethodConfig:
+    """Look up a method by name (``bidex synth --method``), optionally overriding fields."""
+    if name not in METHODS:
+        known = ", ".join(sorted(METHODS))
+        raise KeyError(f"unknown method {name!r}; known methods: {known}")
+    method = METHODS[name]
+    return replace(method, **overrides) if overrides else method
