@@ -4,8 +4,9 @@ Per grasp: both palms float, welded (compliantly) to mocap targets at the wrist 
 44 finger joints start at the grasp joints and are servoed to them plus a small pre-squeeze
 in the flexion direction; the object (real hollow-object mass) is free. From that same
 start the world's gravity points along +x, -x, +y, -y, +z, -z in turn, each held for
-``hold_s``. A grasp succeeds iff in every direction the object never moves more than 2 cm nor turns more than
-15 degrees during the hold, and the hand-object penetration at the start is below 1 mm.
+``hold_s``. A grasp succeeds iff in every direction the object never moves more than 2 cm
+nor turns more than 15 degrees during the hold, and the hand-object penetration at the start
+is below 1 mm.
 
 Taking the maximum displacement over the hold (not only the end value) is stricter than
 "at the end" and is what lets us stop a rollout early. Directions run stage by stage over
