@@ -196,8 +196,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser("bench", help="performance benchmarks (prints and writes JSON)")
-    p.add_argument("what", choices=["validate"])
+    p.add_argument("what", choices=["validate", "synth"])
     p.add_argument("--json", metavar="PATH")
+    p.add_argument("--png", metavar="PATH", help="plot path (bench synth)")
+    p.add_argument("--batch", type=int, default=16, help="candidates per object (bench synth)")
+    p.add_argument("--methods", default="bimangrasp,uni2bim", help="bench synth methods")
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--skip-step-time", action="store_true", help="bench synth: no step timing")
+    p.add_argument("--merge", nargs="+", metavar="JSON", help="bench synth: merge result files")
     p.add_argument("--quick", action="store_true", help="small sizes (smoke test)")
     p.set_defaults(func=cmd_bench)
 

@@ -2,41 +2,15 @@
 
 import numpy as np
 import pytest
-import trimesh
 
 from bidex_common.grasp import BimanualGrasp, GraspError
 from bidex_common.hand import finger_joint_names
-from bidex_common.objects import ObjectAsset
-from bidex_common.objects.asset import mass_properties, sample_surface
+from bidex_sim_bridge.fixtures import box_asset, palm_clamp
 from bidex_sim_bridge.validator import DIRECTIONS, GraspValidator, ValidationConfig
-
-BOX = (0.16, 0.12, 0.12)
-PALM_HALF_THICKNESS = 0.0111  # C_palm0's half size along the palm normal (hand MJCF)
-# Palm frames (fingers +z, palm normal -y) facing the box's +x and -x faces.
-R_RIGHT = np.array([[0, 1, 0], [-1, 0, 0], [0, 0, 1.0]])
-R_LEFT = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
-
-
-def box_asset(size=BOX, mass=0.3) -> ObjectAsset:
-    mesh = trimesh.creation.box(size)
-    com, inertia = mass_properties(mesh, mass)
-    pts, nrm = sample_surface(mesh, seed=0)
-    return ObjectAsset(id="test/box", category="box", split="user", mesh=mesh,
-                       convex_parts=[mesh], mass=mass, com=com, inertia=inertia, points=pts,
-                       normals=nrm, geometry_hash="test")  # fmt: skip
 
 
 def clamp(depth: float = 0.0005, gap: float = 0.0, n: int = 1) -> BimanualGrasp:
-    """Two palms pressed onto opposite faces of the box, ``depth`` into it.
-
-    The palms sit 4.5 cm off-centre so the thumbs (which stand 11 mm proud of the palm)
-    overhang the box edge instead of cutting into it, and high enough that the straight
-    fingers stand above the box: only the palms touch it."""
-    x = BOX[0] / 2 - depth + gap + PALM_HALF_THICKNESS
-    pos = np.array([[x, -0.045, -0.005], [-x, -0.045, -0.005]])
-    rot = np.stack([R_RIGHT, R_LEFT])
-    return BimanualGrasp(np.repeat(pos[None], n, 0), np.repeat(rot[None], n, 0),
-                         np.zeros((n, 2, 22)))  # fmt: skip
+    return palm_clamp(depth=depth, gap=gap, n=n)
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,227 @@
+"""``bidex bench``: measurements printed and saved as JSON (never timed assertions in tests).
+
+Speeds are compared as ratios measured within one run; this machine is shared and noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bidex.cli import command_line, write_json
+
+
+def _machine() -> dict:
+    import mujoco
+
+    return {"cpu_count": torch.get_num_threads(), "platform": platform.platform(),
+            "torch": torch.__version__, "mujoco": mujoco.__version__}  # fmt: skip
+
+
+def _synth_batch(object_id: str, steps: int, batch: int, seed: int):
+    from bidex_common.objects import load_object
+    from bidex_refine.energy import GraspEnergy
+    from bidex_refine.hand_pair import HandPair
+    from bidex_refine.initializations import initial_state, random_init
+    from bidex_refine.methods import get_method
+    from bidex_refine.object_model import ObjectModel
+    from bidex_refine.optimizer import optimize
+
+    asset = load_object(object_id)
+    method = get_method("bimangrasp")
+    hands = HandPair()
+    pose, idx = initial_state(hands, *random_init(asset, batch, seed), seed)
+    energy = GraspEnergy(ObjectModel.from_asset(asset), method.energy, hands)
+    res = optimize(energy, pose, idx, steps, method.annealing, seed=seed)
+    return asset, hands.to_grasp(res.pose, object_id=asset.id)
+
+
+def bench_validate(args: argparse.Namespace) -> dict:
+    """Validator throughput on optimiser output (a realistic mix of failures and successes),
+    with 1 and 2 rollout threads in the same run."""
+    from bidex_sim_bridge.validator import GraspValidator, ValidationConfig
+
+    objects = ["box/000", "pot/003"] if args.quick else ["box/000", "pot/003", "bucket/002",
+                                                          "crate/010"]  # fmt: skip
+    steps, batch = (200, 16) if args.quick else (1000, 64)
+    rows = []
+    for oid in objects:
+        asset, grasps = _synth_batch(oid, steps, batch, seed=0)
+        for threads in (1, 2):
+            v = GraspValidator(asset, ValidationConfig(threads=threads))
+            res = v.validate(grasps)
+            s = res.summary()
+            rows.append({"object": oid, "threads": threads, "n": len(grasps),
+                         "n_success": s["n_success"], "wall_s": s["wall_s"],
+                         "grasps_per_s": s["grasps_per_s"],
+                         "failure_reasons": s["failure_reasons"]})  # fmt: skip
+            print(f"{oid:<12} threads={threads} {len(grasps)} grasps in {s['wall_s']:.2f}s = "
+                  f"{s['grasps_per_s']} grasps/s  ({s['n_success']} valid, "
+                  f"{s['failure_reasons']})")  # fmt: skip
+    # Worst case: every grasp survives all six directions (full 6 x 1.7 s of physics each).
+    from bidex_sim_bridge.fixtures import box_asset, palm_clamp
+
+    clamp_n = 8 if args.quick else 32
+    for threads in (1, 2):
+        v = GraspValidator(box_asset(), ValidationConfig(threads=threads))
+        res = v.validate(palm_clamp(n=clamp_n))
+        s = res.summary()
+        rows.append({"object": "clamp-box (all valid)", "threads": threads, "n": clamp_n,
+                     "n_success": s["n_success"], "wall_s": s["wall_s"],
+                     "grasps_per_s": s["grasps_per_s"]})  # fmt: skip
+        print(f"all-valid clamp threads={threads}: {s['grasps_per_s']} grasps/s")
+    total = {t: sum(r["n"] for r in rows if r["threads"] == t and "clamp" not in r["object"])
+             for t in (1, 2)}  # fmt: skip
+    wall = {t: sum(r["wall_s"] for r in rows if r["threads"] == t and "clamp" not in r["object"])
+            for t in (1, 2)}  # fmt: skip
+    summary = {
+        "mixed_grasps_per_s_2threads": round(total[2] / wall[2], 2),
+        "mixed_grasps_per_s_1thread": round(total[1] / wall[1], 2),
+        "thread_speedup": round(wall[1] / wall[2], 2),
+    }
+    print(summary)
+    return {"rows": rows, **summary}
+
+
+def bench_synth(args: argparse.Namespace) -> dict:
+    """Optimiser step time vs batch size, and validated success vs steps (Fig.-3 style) for
+    bimangrasp and uni2bim on a fixed subset (first seen and first unseen instance of every
+    seen category), with validated grasps per CPU-second."""
+    from bidex_common.objects import list_objects, load_object
+    from bidex_refine.energy import GraspEnergy
+    from bidex_refine.hand_pair import HandPair
+    from bidex_refine.initializations import initial_state, random_init
+    from bidex_refine.methods import get_method
+    from bidex_refine.object_model import ObjectModel
+    from bidex_refine.optimizer import optimize
+    from bidex_sim_bridge.validator import GraspValidator
+
+    hands = HandPair()
+    out: dict = {"step_time": [], "success_vs_steps": []}
+    asset = load_object("pot/003")
+    obj = ObjectModel.from_asset(asset)
+    sizes = (64, 256) if args.quick else (64, 256, 1024)
+    if args.skip_step_time:
+        sizes = ()
+    for b in sizes:
+        pose, idx = initial_state(hands, *random_init(asset, b, 0), 0)
+        energy = GraspEnergy(obj, get_method("bimangrasp").energy, hands)
+        optimize(energy, pose, idx, 2)  # warm-up
+        n = 5 if args.quick else 20
+        res = optimize(energy, pose, idx, n)
+        ms = res.wall_s / n * 1e3
+        out["step_time"].append({"batch": b, "ms_per_step": round(ms, 1)})
+        print(f"optimizer step B={b}: {ms:.1f} ms")
+
+    infos = list_objects()
+    cats = sorted({i.category for i in infos if i.split == "seen"})
+    subset = []
+    for c in cats:
+        for split in ("seen", "unseen"):
+            subset.append(next(i.id for i in infos if i.category == c and i.split == split))
+    if args.quick:
+        subset = subset[:2]
+    checkpoints = (10, 100) if args.quick else (10, 100, 1000, 10000)
+    batch = 8 if args.quick else args.batch
+    from tqdm import tqdm
+
+    for method_name in args.methods.split(","):
+        method = get_method(method_name)
+        counts = {k: [0, 0] for k in checkpoints}
+        cpu = {k: 0.0 for k in checkpoints}
+        for oid in tqdm(subset, desc=method_name, unit="object"):
+            asset = load_object(oid)
+            obj = ObjectModel.from_asset(asset)
+            energy = GraspEnergy(obj, method.energy, hands)
+            pose, idx = initial_state(hands, *random_init(asset, batch, 1), 1)
+            c0 = time.process_time()
+            res = optimize(energy, pose, idx, max(checkpoints), method.annealing, seed=1,
+                           snapshot_steps=checkpoints)  # fmt: skip
+            opt_cpu = time.process_time() - c0
+            validator = GraspValidator(asset)
+            for k in checkpoints:
+                c1 = time.process_time()
+                v = validator.validate(hands.to_grasp(res.snapshots[k][0], object_id=oid))
+                counts[k][0] += v.n_success
+                counts[k][1] += len(v)
+                cpu[k] += opt_cpu * k / max(checkpoints) + (time.process_time() - c1)
+                out["success_vs_steps"].append({"method": method_name, "object": oid,
+                                                "steps": k, "n": len(v),
+                                                "n_success": v.n_success})  # fmt: skip
+        for k in checkpoints:
+            s, n = counts[k]
+            rate = s / n if n else 0.0
+            out.setdefault("summary", []).append({
+                "method": method_name, "steps": k, "n_objects": len(subset), "n_candidates": n,
+                "success_rate": round(rate, 4),
+                "valid_per_cpu_s": round(s / cpu[k], 4) if cpu[k] else 0.0,
+            })  # fmt: skip
+            print(f"{method_name:<11} steps={k:<6} success {s}/{n} = {100 * rate:.1f}%")
+    if args.png:
+        _plot_steps(out["summary"], Path(args.png))
+        out["plot"] = args.png
+    return out
+
+
+def merge_synth(paths: list[str], json_out: str, png: str) -> None:
+    """Combine several ``bench synth`` JSON files (e.g. one per method, run in parallel)."""
+    import json
+
+    merged: dict = {"sources": [], "step_time": [], "success_vs_steps": [], "summary": []}
+    for p in paths:
+        data = json.loads(Path(p).read_text())
+        merged["sources"].append({"file": p, "command": data.get("command"),
+                                  "wall_s": data.get("wall_s")})  # fmt: skip
+        for key in ("step_time", "success_vs_steps", "summary"):
+            merged[key] += data.get(key, [])
+    _plot_steps(merged["summary"], Path(png))
+    merged["plot"] = png
+    write_json(json_out, merged)
+
+
+def _plot_steps(summary: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for method in sorted({r["method"] for r in summary}):
+        rows = [r for r in summary if r["method"] == method]
+        ax.plot([r["steps"] for r in rows], [100 * r["success_rate"] for r in rows], "o-",
+                label=method)  # fmt: skip
+    ax.set_xscale("log")
+    ax.set_xlabel("optimiser steps")
+    ax.set_ylabel("validated success (%)")
+    ax.set_title("success vs steps (MuJoCo protocol)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    print(f"wrote {path}")
+
+
+def run(args: argparse.Namespace) -> int:
+    torch.set_num_threads(args.threads)
+    if args.merge:
+        merge_synth(args.merge, args.json or "results/bench_synth.json",
+                    args.png or "results/bench_synth.png")  # fmt: skip
+        return 0
+    fn = {"validate": bench_validate, "synth": bench_synth}[args.what]
+    t0 = time.perf_counter()
+    result = fn(args)
+    payload = {"command": command_line(), "machine": _machine(),
+               "wall_s": round(time.perf_counter() - t0, 1), **result}  # fmt: skip
+    default = Path("out" if args.quick else "results") / f"bench_{args.what}.json"
+    write_json(args.json or str(default), payload)
+    return 0
+
+
+__all__ = ["run", "np"]
