@@ -209,6 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the main job on built-in defaults")
     p.add_argument("--object", default="box/000")
+    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="out/demo", help="output folder")
     p.add_argument("--json", metavar="PATH")
     p.add_argument("--quick", action="store_true")

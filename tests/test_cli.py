@@ -1,0 +1,113 @@
+"""The bidex command as a user runs it: outputs, JSON contracts, clear errors."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import trimesh
+
+from bidex.cli import main
+from bidex_sim_bridge.fixtures import palm_clamp
+
+
+def test_console_script_help_runs():
+    out = subprocess.run([sys.executable, "-m", "bidex", "--help"], capture_output=True,
+                         text=True, check=True)  # fmt: skip
+    for sub in ("objects", "validate", "synth", "bench", "demo"):
+        assert sub in out.stdout
+
+
+def test_objects_json_contract_and_render(tmp_path, capsys):
+    path = tmp_path / "objs.json"
+    assert main(["objects", "--split", "novel", "--json", str(path)]) == 0
+    rows = json.loads(path.read_text())
+    assert len(rows) == 16 and {r["category"] for r in rows} == {"lamp", "basket"}
+    assert set(rows[0]) == {"id", "category", "split", "extent_m", "mass_kg"}
+    assert main(["objects", "--json", str(path)]) == 0
+    rows = json.loads(path.read_text())
+    assert len(rows) == 170 and {r["split"] for r in rows} == {"seen", "unseen", "novel"}
+    assert "170 objects" in capsys.readouterr().out
+
+
+def test_validate_command_on_a_stored_clamp(tmp_path, capsys):
+    grasps = palm_clamp(n=2)
+    grasps.object_id = "box/000"
+    f = tmp_path / "clamp.npz"
+    grasps.save(f)
+    out = tmp_path / "v.json"
+    # the clamp was built for the fixture box, not box/000: the verdicts come from physics
+    assert main(["validate", str(f), "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["object"] == "box/000" and report["n_candidates"] == 2
+    assert len(report["grasps"]) == 2 and "directions" in report["grasps"][0]
+
+
+def test_validate_bad_inputs_are_clear(tmp_path):
+    with pytest.raises(SystemExit, match="does not exist"):
+        main(["validate", str(tmp_path / "missing.npz"), "--object", "box/000"])
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"junk")
+    with pytest.raises(SystemExit, match="not a readable"):
+        main(["validate", str(bad), "--object", "box/000"])
+    f = tmp_path / "ok.npz"
+    palm_clamp().save(f)
+    with pytest.raises(SystemExit, match="pot/999"):
+        main(["validate", str(f), "--object", "pot/999"])
+
+
+def test_synth_writes_contract_json_and_grasp_file(tmp_path):
+    js = tmp_path / "s.json"
+    assert main(["synth", "--object", "box/003", "--method", "uni2bim", "--steps", "30",
+                 "--batch", "4", "--out", str(tmp_path), "--json", str(js)]) == 0  # fmt: skip
+    report = json.loads(js.read_text())
+    for key in ("object", "method", "steps", "n_candidates", "n_success", "success_rate",
+                "wall_s"):  # fmt: skip
+        assert key in report
+    assert report["n_candidates"] == 4 and report["method"] == "uni2bim"
+    # the saved file feeds bidex validate
+    assert main(["validate", report["grasps_file"], "--json", str(tmp_path / "v.json")]) == 0
+    v = json.loads((tmp_path / "v.json").read_text())
+    assert v["n_candidates"] == 4
+
+
+def test_synth_on_a_user_mesh_file(tmp_path):
+    mesh = trimesh.creation.annulus(r_min=0.05, r_max=0.1, height=0.08)
+    path = tmp_path / "ring.obj"
+    mesh.export(path)
+    js = tmp_path / "s.json"
+    assert main(["synth", "--object", str(path), "--extent", "0.35", "--steps", "10",
+                 "--batch", "2", "--out", str(tmp_path), "--json", str(js)]) == 0  # fmt: skip
+    assert json.loads(js.read_text())["object"].startswith("user/")
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--object", "pot/999"], "pot/999"),
+    (["--object", "box/000", "--batch", "0"], "batch"),
+    (["--object", "box/000", "--method", "magic"], "unknown method"),
+    (["--object", "box/000", "--method", "ours"], "keypoints"),
+])  # fmt: skip
+def test_synth_bad_input(argv, message, tmp_path):
+    with pytest.raises(SystemExit, match=message):
+        main(["synth", *argv, "--steps", "1", "--out", str(tmp_path)])
+
+
+def test_synth_with_hand_picked_keypoints(tmp_path):
+    kp = np.array([[[0.14, 0.0, 0.0], [-0.14, 0.0, 0.0]]] * 3)
+    path = tmp_path / "kp.npy"
+    np.save(path, kp)
+    js = tmp_path / "s.json"
+    assert main(["synth", "--object", "box/000", "--method", "oracle", "--keypoints", str(path),
+                 "--steps", "20", "--batch", "3", "--out", str(tmp_path),
+                 "--json", str(js)]) == 0  # fmt: skip
+    assert json.loads(js.read_text())["n_candidates"] == 3
+
+
+def test_demo_quick_writes_report_and_picture(tmp_path):
+    out = tmp_path / "demo"
+    assert main(["demo", "--quick", "--out", str(out)]) == 0
+    report = json.loads((out / "demo.json").read_text())
+    assert "success" in report and "reason" in report
+    png = out / "demo.png"
+    assert png.exists() and png.stat().st_size > 10_000

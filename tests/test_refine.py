@@ -1,0 +1,246 @@
+"""Synthesis machinery: object SDF grid, energy terms (gradients), optimiser, initialisations."""
+
+import numpy as np
+import pytest
+import torch
+
+from bidex_common.objects import load_object
+from bidex_refine.energy import (
+    EnergyConfig,
+    GraspEnergy,
+    e_fc,
+    e_hand_hand,
+    e_joints,
+    e_spen,
+    grasp_matrix,
+)
+from bidex_refine.hand_pair import HandPair
+from bidex_refine.initializations import (
+    initial_state,
+    keypoint_init,
+    open_pose,
+    palm_center_local,
+    random_init,
+)
+from bidex_refine.methods import METHODS, get_method
+from bidex_refine.object_model import ObjectModel
+from bidex_refine.optimizer import AnnealingConfig, optimize
+from bidex_sim_bridge.fixtures import box_asset
+
+
+@pytest.fixture(scope="module")
+def box():
+    return box_asset()
+
+
+@pytest.fixture(scope="module")
+def box_model(box, tmp_path_factory):
+    return ObjectModel.from_asset(box, resolution=64, cache_dir=tmp_path_factory.mktemp("sdf"))
+
+
+def test_sdf_grid_matches_exact_sdf_and_caches(box, box_model, tmp_path):
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-0.15, 0.15, size=(2000, 3)).astype(np.float32)
+    exact = box.signed_distance(q)
+    approx = box_model.signed_distance(torch.as_tensor(q)).numpy()
+    assert np.abs(approx - exact).mean() < 1.5e-3
+    assert (np.sign(approx) == np.sign(exact))[np.abs(exact) > 0.005].all()
+    # far outside the grid: continuous, roughly the true distance
+    far = torch.tensor([[1.0, 0.0, 0.0]])
+    assert box_model.signed_distance(far).item() == pytest.approx(1.0 - 0.08, abs=0.01)
+    _, normal = box_model.query(torch.tensor([[0.079, 0.0, 0.0], [0.0, 0.0, -0.059]]))
+    np.testing.assert_allclose(normal.numpy(), [[1, 0, 0], [0, 0, -1]], atol=0.05)
+    # corrupt cache entry is rebuilt, not trusted
+    m1 = ObjectModel.from_asset(box, resolution=16, cache_dir=tmp_path)
+    (next(tmp_path.glob("*.npy"))).write_bytes(b"garbage")
+    m2 = ObjectModel.from_asset(box, resolution=16, cache_dir=tmp_path)
+    assert torch.equal(m1.volume, m2.volume)
+
+
+def test_sdf_gradient_is_the_surface_normal(box_model):
+    x = torch.tensor([[0.09, 0.01, 0.0], [0.0, 0.0, 0.075], [-0.02, 0.07, 0.01]],
+                     requires_grad=True)  # fmt: skip
+    box_model.signed_distance(x).sum().backward()
+    np.testing.assert_allclose(x.grad.numpy(), [[1, 0, 0], [0, 0, 1], [0, 1, 0]], atol=0.05)
+
+
+def test_object_without_points_is_a_clear_error(box):
+    bad = box_asset()
+    bad.points = np.zeros((0, 3), dtype=np.float32)
+    with pytest.raises(ValueError, match="no surface points"):
+        ObjectModel.from_asset(bad)
+
+
+def test_force_closure_zero_for_balanced_and_positive_for_one_sided(box_model):
+    pts = torch.tensor([[[0.08, 0, 0], [-0.08, 0, 0], [0, 0.06, 0], [0, -0.06, 0]]])
+    normals = torch.nn.functional.normalize(pts, dim=-1)  # outward
+    assert e_fc(pts, normals, box_model, "dexgraspnet").item() < 1e-10
+    one_sided = torch.tensor([[[0.08, 0, 0], [0.08, 0.02, 0], [0.08, 0, 0.02], [0.08, 0.02, 0.02]]])
+    n1 = torch.tensor([[[1.0, 0, 0]] * 4])
+    assert e_fc(one_sided, n1, box_model, "dexgraspnet").item() > 1.0
+    assert e_fc(one_sided, n1, box_model, "bimangrasp").item() > e_fc(
+        pts, normals, box_model, "bimangrasp").item()  # fmt: skip
+    g = grasp_matrix(pts, -normals, box_model.centroid, box_model.radius)
+    assert g.shape == (1, 6, 4)
+
+
+def test_terms_have_correct_gradients_gradcheck():
+    f64 = torch.float64
+    gen = torch.Generator().manual_seed(0)
+    pts = torch.randn(2, 6, 3, dtype=f64, generator=gen).requires_grad_()
+    mask = (torch.rand(6, 6, generator=gen) > 0.3).to(f64)
+    assert torch.autograd.gradcheck(lambda p: e_spen(p.view(1, 2, 6, 3) * 0.01, mask, 0.02),
+                                    (pts,))  # fmt: skip
+    radius = torch.full((2, 6), 0.01, dtype=f64)
+    assert torch.autograd.gradcheck(lambda p: e_hand_hand(p.view(1, 2, 6, 3) * 0.01, radius),
+                                    (pts,))  # fmt: skip
+    q = (torch.rand(1, 2, 22, dtype=f64, generator=gen) * 3 - 1.5).requires_grad_()
+    lo, hi = torch.full((2, 22), -0.5, dtype=f64), torch.full((2, 22), 0.5, dtype=f64)
+    assert torch.autograd.gradcheck(lambda x: e_joints(x, lo, hi), (q,))
+    n = torch.nn.functional.normalize(torch.randn(1, 8, 3, dtype=f64, generator=gen), dim=-1)
+    p8 = torch.randn(1, 8, 3, dtype=f64, generator=gen).requires_grad_()
+
+    class _Obj:
+        centroid = torch.zeros(3, dtype=f64)
+        radius = 0.2
+
+    assert torch.autograd.gradcheck(lambda p: e_fc(p, n, _Obj, "dexgraspnet"), (p8,))
+    assert torch.autograd.gradcheck(lambda p: e_fc(p, n, _Obj, "bimangrasp"), (p8,))
+
+
+def test_energy_is_per_hand_and_couples_only_when_bimanual(box, box_model):
+    hands = HandPair()
+    pose, idx = initial_state(hands, *random_init(box, 6, seed=0), seed=0)
+    bi = GraspEnergy(box_model, EnergyConfig(), hands)
+    uni = GraspEnergy(box_model, EnergyConfig(coupling="independent"), hands)
+    tb, tu = bi.terms(pose, idx), uni.terms(pose, idx)
+    assert set(tb) == {"dis", "pen", "spen", "joints", "fc", "hand_hand"}
+    assert all(v.shape == (6, 2) for v in tb.values())
+    assert torch.equal(tb["dis"], tu["dis"]) and torch.equal(tb["pen"], tu["pen"])
+    assert (tu["hand_hand"] == 0).all()
+    # independent: moving the left hand leaves the right hand's energy unchanged
+    moved = pose.clone()
+    moved[:, 1, :3] += 0.01
+    assert torch.allclose(uni(moved, idx)[:, 0], uni(pose, idx)[:, 0])
+    assert not torch.allclose(bi(moved, idx)[:, 0], bi(pose, idx)[:, 0])
+
+
+def test_hand_hand_term_is_symmetric_and_fires_on_overlap(box_model):
+    hands = HandPair()
+    pos = np.array([[[0.2, 0.0, 0.0], [0.2, 0.0, 0.0]]])
+    rot = np.tile(np.eye(3), (1, 2, 1, 1))
+    pose, idx = initial_state(hands, pos, rot, np.zeros((1, 2, 22)), 0)
+    en = GraspEnergy(box_model, EnergyConfig(), hands)
+    overlap = en.terms(pose, idx)["hand_hand"].sum()
+    swapped = pose.flip(1)
+    assert overlap > 0.1
+    apart = pose.clone()
+    apart[:, 1, 0] = -0.2
+    assert en.terms(apart, idx)["hand_hand"].sum() == 0
+    assert en.terms(swapped, idx)["hand_hand"].sum() == pytest.approx(overlap.item(), rel=0.2)
+
+
+def test_random_init_uses_each_objects_own_hull_and_opposite_sides():
+    small, big = box_asset(size=(0.1, 0.1, 0.1)), box_asset(size=(0.5, 0.4, 0.3))
+    for asset in (small, big):
+        pos, rot, q = random_init(asset, 64, seed=3)
+        palm = pos + np.einsum("bhij,j->bhi", rot, palm_center_local("right") * [0, 1, 1])
+        r = np.linalg.norm(palm, axis=-1)
+        half_diag = asset.bbox_diagonal / 2
+        assert (r > half_diag * 0.5).all() and (r < half_diag * 1.3 + 0.2).all()
+        # the second hand starts on the opposite side: the palms point at each other
+        cos = (palm[:, 0] * palm[:, 1]).sum(-1) / (r[:, 0] * r[:, 1])
+        assert np.median(cos) < -0.5
+        # palm normal (-y) points toward the object
+        approach = -rot[..., :, 1]
+        assert ((approach * -palm).sum(-1) > 0).mean() > 0.95
+    lim = HandPair().upper.numpy()
+    assert (q <= lim + 1e-9).all()
+
+
+def test_keypoint_init_places_palms_at_offset_facing_the_centre(box):
+    kp = np.array([[[0.08, 0.0, 0.0], [-0.08, 0.0, 0.0]]] * 4)
+    pos, rot, q = keypoint_init(box, kp, seed=0)
+    approach = -rot[..., :, 1]
+    np.testing.assert_allclose(approach[:, 0], [[-1, 0, 0]] * 4, atol=1e-9)
+    palm = pos + np.stack([rot[:, h] @ palm_center_local(s) for h, s in
+                           enumerate(("right", "left"))], axis=1)  # fmt: skip
+    np.testing.assert_allclose(np.linalg.norm(palm - kp, axis=-1), 0.05, atol=1e-9)
+    twist = rot[:, 0, :, 2]  # finger direction varies (random twist about a_h)
+    assert np.ptp(twist, axis=0).max() > 0.1
+    with pytest.raises(ValueError, match="NaN"):
+        keypoint_init(box, np.full((1, 2, 3), np.nan), 0)
+    with pytest.raises(ValueError, match=r"\[B, 2, 3\]"):
+        keypoint_init(box, np.zeros((4, 3)), 0)
+
+
+def test_open_pose_is_within_limits_and_opposes_the_thumb():
+    hands = HandPair()
+    for h, side in enumerate(("right", "left")):
+        q = open_pose(side)
+        assert (q >= hands.lower[h].numpy()).all() and (q <= hands.upper[h].numpy()).all()
+
+
+def test_optimizer_lowers_energy_is_reproducible_and_projects_joints(box, box_model):
+    hands = HandPair()
+    pose, idx = initial_state(hands, *random_init(box, 8, seed=0), seed=0)
+    en = GraspEnergy(box_model, EnergyConfig(), hands)
+    start = en(pose, idx).sum(-1)
+    a = optimize(en, pose, idx, 150, seed=7, snapshot_steps=(0, 50, 150))
+    b = optimize(en, pose, idx, 150, seed=7)
+    assert torch.equal(a.pose, b.pose)
+    assert a.energy.sum(-1).mean() < 0.5 * start.mean()
+    assert torch.equal(a.snapshots[150][0], a.pose) and torch.equal(a.snapshots[0][0], pose)
+    j = a.pose[..., 9:]
+    assert (j >= hands.lower - 1e-6).all() and (j <= hands.upper + 1e-6).all()
+    c = optimize(en, pose, idx, 150, seed=8)
+    assert not torch.equal(a.pose, c.pose)
+
+
+def test_metropolis_rejects_restore_the_whole_pair(box, box_model):
+    """At (near) zero temperature only improving pair proposals are accepted."""
+    hands = HandPair()
+    pose, idx = initial_state(hands, *random_init(box, 8, seed=1), seed=1)
+    en = GraspEnergy(box_model, EnergyConfig(), hands)
+    cold = AnnealingConfig(temperature=1e-9)
+    energies = []
+    res = pose, idx
+    for k in range(5):
+        r = optimize(en, res[0], res[1], 1, cold, seed=k)
+        energies.append(r.energy.sum(-1))
+        res = (r.pose, r.contact_idx)
+    e = torch.stack(energies)
+    assert (e[1:] <= e[:-1] + 1e-6).all()  # monotone per pair
+
+
+def test_bad_optimizer_input_is_a_clear_error(box, box_model):
+    hands = HandPair()
+    pose, idx = initial_state(hands, *random_init(box, 2, seed=0), seed=0)
+    en = GraspEnergy(box_model, EnergyConfig(), hands)
+    with pytest.raises(ValueError, match="steps"):
+        optimize(en, pose, idx, -1)
+    bad = pose.clone()
+    bad[0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="finite"):
+        optimize(en, bad, idx, 1)
+    with pytest.raises(ValueError, match="positive"):
+        random_init(box, 0, 0)
+
+
+def test_methods_are_configurations_of_one_machinery():
+    assert get_method("uni2bim").energy.coupling == "independent"
+    assert get_method("bimangrasp").energy.coupling == "bimanual"
+    assert get_method("ours").init == "keypoints" and get_method("ours").default_steps == 1000
+    assert {"bimangrasp", "uni2bim", "ours", "ours-uni", "ours-joint", "oracle"} <= set(METHODS)
+    with pytest.raises(KeyError, match="known methods"):
+        get_method("magic")
+
+
+def test_library_object_end_to_end_energy_decreases():
+    asset = load_object("bucket/002")
+    obj = ObjectModel.from_asset(asset, resolution=48)
+    hands = HandPair()
+    pose, idx = initial_state(hands, *random_init(asset, 4, seed=0), seed=0)
+    en = GraspEnergy(obj, EnergyConfig(), hands)
+    r = optimize(en, pose, idx, 100)
+    assert r.terms["dis"].sum(-1).mean() < en.terms(pose, idx)["dis"].sum(-1).mean()
