@@ -153,6 +153,8 @@ def bench_synth(args: argparse.Namespace) -> dict:
                 out["success_vs_steps"].append({"method": method_name, "object": oid,
                                                 "steps": k, "n": len(v),
                                                 "n_success": v.n_success})  # fmt: skip
+            if args.json:  # partial results survive an interrupted run
+                write_json(args.json, {"command": command_line(), "complete": False, **out})
         for k in checkpoints:
             s, n = counts[k]
             rate = s / n if n else 0.0
@@ -217,7 +219,7 @@ def run(args: argparse.Namespace) -> int:
     fn = {"validate": bench_validate, "synth": bench_synth}[args.what]
     t0 = time.perf_counter()
     result = fn(args)
-    payload = {"command": command_line(), "machine": _machine(),
+    payload = {"command": command_line(), "complete": True, "machine": _machine(),
                "wall_s": round(time.perf_counter() - t0, 1), **result}  # fmt: skip
     default = Path("out" if args.quick else "results") / f"bench_{args.what}.json"
     write_json(args.json or str(default), payload)
