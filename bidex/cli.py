@@ -96,7 +96,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
 
-    from bidex.synth import EnergyFilter, method_config_dict, synthesize
+    from bidex_affordance.synthesis import EnergyFilter, method_config_dict, synthesize
     from bidex_refine.methods import get_method
     from bidex_sim_bridge.validator import ValidationConfig
 
@@ -142,6 +142,32 @@ def cmd_synth(args: argparse.Namespace) -> int:
         titles = [f"#{i} {'valid' if res.validation.success[i] else res.validation.reason[i]}"
                   for i in order]  # fmt: skip
         print(f"rendered {render_grasps(asset, res.grasps[order], args.render, titles)}")
+    return 0
+
+
+# --- datagen -------------------------------------------------------------------------------
+def cmd_datagen(args: argparse.Namespace) -> int:
+    from bidex_affordance.datagen import DatagenConfig, run_datagen
+    from bidex_common.objects import list_objects
+
+    if args.objects:
+        ids = args.objects
+    else:
+        ids = [o.id for o in list_objects(args.split)]
+    if args.limit:
+        ids = ids[: args.limit]
+    config = DatagenConfig(method=args.method, steps=args.steps, candidates=args.candidates,
+                           chunk=min(args.chunk, args.candidates), seed=args.seed)  # fmt: skip
+    print(f"datagen: {len(ids)} objects x {config.candidates} candidates x {config.steps} "
+          f"steps ({config.method}), {args.workers} worker(s), backend {args.backend}, "
+          f"config {config.hash()} -> {args.out}")  # fmt: skip
+    manifest = run_datagen(args.out, config, ids, workers=args.workers, backend=args.backend,
+                           address=args.address)  # fmt: skip
+    summary = {k: manifest[k] for k in ("objects_planned", "objects_done", "n_candidates",
+                                        "n_valid", "compute_s", "config_hash")}  # fmt: skip
+    for k, v in summary.items():
+        print(f"{k:>16}: {v}")
+    write_json(args.json, {"command": command_line(), **summary})
     return 0
 
 
@@ -194,6 +220,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="PATH")
     p.add_argument("--render", metavar="PNG", help="picture of up to 4 grasps (valid first)")
     p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("datagen", help="build the affordance dataset (resumable, parallel)")
+    p.add_argument("--split", default="seen", choices=["seen", "unseen", "novel"])
+    p.add_argument("--objects", nargs="+", help="explicit object ids (default: the split)")
+    p.add_argument("--limit", type=int, default=0, help="only the first N objects")
+    p.add_argument("--method", default="bimangrasp")
+    p.add_argument("--candidates", type=int, default=512, help="candidate pairs per object")
+    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--chunk", type=int, default=128, help="candidates optimised together")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--backend", choices=["local", "ray"], default="local")
+    p.add_argument("--address", help="Ray cluster address (--backend ray); 'local' = local mode")
+    p.add_argument("--out", default="data/affordance")
+    p.add_argument("--json", metavar="PATH")
+    p.set_defaults(func=cmd_datagen)
 
     p = sub.add_parser("bench", help="performance benchmarks (prints and writes JSON)")
     p.add_argument("what", choices=["validate", "synth"])

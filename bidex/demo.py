@@ -19,7 +19,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from bidex.cli import _load_asset, command_line, write_json
-    from bidex.synth import synthesize
+    from bidex_affordance.synthesis import synthesize
     from bidex_refine.methods import get_method
     from bidex_sim_bridge.render import render_grasps
 

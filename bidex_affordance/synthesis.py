@@ -1,6 +1,7 @@
 """Synthesize + validate: composes bidex_refine (optimiser) with bidex_sim_bridge (MuJoCo).
 
-Lives in the face package because the refine library must not import the simulator.
+Lives here (not in bidex_refine) because the refine library must not import the simulator;
+the affordance dataset generation is its main user.
 """
 
 from __future__ import annotations

@@ -1,0 +1,233 @@
+"""Affordance dataset generation: synthesize, validate, label; one shard per object.
+
+Shards are written atomically (temp file + rename), so an interrupted run loses nothing
+already written and a rerun skips finished shards (same config hash). A manifest records
+the format version, the config and its hash, and per-object counts. Labels are compact:
+valid grasps and their keypoint indices; heatmaps are regenerated from the object's seeded
+surface points when the dataset is loaded.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from bidex_affordance.labels import LabelConfig, gaussian_heatmap, label_object
+
+DATASET_VERSION = 1
+
+
+@dataclass(frozen=True)
+class DatagenConfig:
+    method: str = "bimangrasp"
+    steps: int = 2000
+    candidates: int = 512
+    chunk: int = 128  # candidates optimised together (memory and progress granularity)
+    seed: int = 0
+    labels: LabelConfig = field(default_factory=LabelConfig)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def hash(self) -> str:
+        blob = json.dumps({"version": DATASET_VERSION, **self.to_dict()}, sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def shard_path(out_dir: Path, object_id: str) -> Path:
+    return Path(out_dir) / "shards" / f"{object_id.replace('/', '_')}.npz"
+
+
+def _read_shard_header(path: Path) -> dict | None:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return json.loads(str(data["header"]))
+    except Exception:  # a corrupt or foreign file is regenerated, never trusted
+        return None
+
+
+def shard_is_done(out_dir: Path, object_id: str, config: DatagenConfig) -> bool:
+    header = _read_shard_header(shard_path(out_dir, object_id))
+    return bool(header) and header.get("config_hash") == config.hash()
+
+
+def generate_shard(object_id: str, config: DatagenConfig, out_dir: str | Path,
+                   threads: int = 1) -> dict:  # fmt: skip
+    """Synthesize ``config.candidates`` pairs for one object, validate, label, write shard."""
+    import torch
+
+    from bidex_affordance.synthesis import EnergyFilter, synthesize
+    from bidex_common.grasp import BimanualGrasp
+    from bidex_common.objects import load_object
+    from bidex_refine.methods import get_method
+    from bidex_refine.object_model import ObjectModel
+    from bidex_sim_bridge.validator import GraspValidator, ValidationConfig
+
+    torch.set_num_threads(threads)
+    t0 = time.perf_counter()
+    asset = load_object(object_id)
+    method = get_method(config.method)
+    obj = ObjectModel.from_asset(asset)
+    validator = GraspValidator(asset, ValidationConfig(threads=threads))
+    valid: list[BimanualGrasp] = []
+    reasons: dict[str, int] = {}
+    n_done = 0
+    for k, start in enumerate(range(0, config.candidates, config.chunk)):
+        n = min(config.chunk, config.candidates - start)
+        res = synthesize(asset, method, config.steps, n, seed=config.seed * 1000 + k,
+                         energy_filter=EnergyFilter(), progress=False, object_model=obj,
+                         validator=validator)  # fmt: skip
+        n_done += n
+        for r in res.validation.reason:
+            key = r or "success"
+            reasons[key] = reasons.get(key, 0) + 1
+        if res.validation.success.any():
+            valid.append(res.grasps[np.flatnonzero(res.validation.success)])
+    grasps = BimanualGrasp.concatenate(valid) if valid else None
+    return write_shard(out_dir, asset, config, grasps, n_done, reasons,
+                       time.perf_counter() - t0)  # fmt: skip
+
+
+def write_shard(out_dir: str | Path, asset, config: DatagenConfig, valid_grasps, n_candidates: int,
+                reasons: dict[str, int], wall_s: float) -> dict:  # fmt: skip
+    """Label ``valid_grasps`` (or None) of ``asset`` and write its shard atomically."""
+    object_id = asset.id
+    n_valid = 0 if valid_grasps is None else len(valid_grasps)
+    header = {"version": DATASET_VERSION, "object_id": object_id, "config_hash": config.hash(),
+              "config": config.to_dict(), "n_candidates": n_candidates, "n_valid": n_valid,
+              "reasons": reasons, "wall_s": round(wall_s, 1)}  # fmt: skip
+    arrays: dict[str, np.ndarray] = {}
+    if n_valid:
+        labels = label_object(asset, valid_grasps, config.labels)
+        arrays = {**{f"grasp_{k}": v for k, v in valid_grasps.to_arrays().items()},
+                  "keypoints": labels.keypoints, "sigma": np.array(labels.sigma)}  # fmt: skip
+    path = shard_path(Path(out_dir), object_id)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        np.savez_compressed(fh, header=np.array(json.dumps(header)), **arrays)
+    tmp.replace(path)
+    return header
+
+
+def write_manifest(out_dir: Path, config: DatagenConfig, object_ids: Sequence[str]) -> dict:
+    rows = []
+    for oid in object_ids:
+        header = _read_shard_header(shard_path(out_dir, oid))
+        if header and header.get("config_hash") == config.hash():
+            rows.append({k: header[k] for k in ("object_id", "n_candidates", "n_valid",
+                                                "reasons", "wall_s")})  # fmt: skip
+    manifest = {
+        "version": DATASET_VERSION, "config": config.to_dict(), "config_hash": config.hash(),
+        "objects_planned": len(object_ids), "objects_done": len(rows),
+        "n_candidates": sum(r["n_candidates"] for r in rows),
+        "n_valid": sum(r["n_valid"] for r in rows),
+        "compute_s": round(sum(r["wall_s"] for r in rows), 1), "shards": rows,
+    }  # fmt: skip
+    path = Path(out_dir) / "manifest.json"
+    tmp = path.with_name("manifest.json.tmp")
+    tmp.write_text(json.dumps(manifest, indent=1) + "\n")
+    tmp.replace(path)
+    return manifest
+
+
+def run_datagen(out_dir: str | Path, config: DatagenConfig, object_ids: Sequence[str],
+                workers: int = 2, backend: str = "local", address: str | None = None,
+                progress: bool = True,
+                on_shard: Callable[[dict], None] | None = None) -> dict:  # fmt: skip
+    """Generate every missing shard; returns the manifest. Resumable and parallel."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    todo = [oid for oid in object_ids if not shard_is_done(out, oid, config)]
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(object_ids), initial=len(object_ids) - len(todo), desc="datagen",
+               unit="object", disable=not progress)  # fmt: skip
+
+    def done(header: dict) -> None:
+        write_manifest(out, config, object_ids)
+        bar.set_postfix(valid=header["n_valid"], refresh=False)
+        bar.update(1)
+        if on_shard:
+            on_shard(header)
+
+    threads = max(1, (os.cpu_count() or 2) // max(workers, 1))
+    if backend == "ray":
+        _run_ray(todo, config, out, threads, address, done)
+    elif workers <= 1:
+        for oid in todo:
+            done(generate_shard(oid, config, out, threads))
+    else:
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+        from multiprocessing import get_context
+
+        # spawn: forked torch/OpenMP state is not safe to reuse in children
+        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+            futures = [pool.submit(generate_shard, oid, config, out, threads) for oid in todo]
+            for fut in as_completed(futures):
+                done(fut.result())
+    bar.close()
+    return write_manifest(out, config, object_ids)
+
+
+def _run_ray(todo: Sequence[str], config: DatagenConfig, out: Path, threads: int,
+             address: str | None, done: Callable[[dict], None]) -> None:  # fmt: skip
+    try:
+        import ray
+    except ImportError as exc:
+        raise RuntimeError("--backend ray needs Ray: pip install 'ray>=2.9'") from exc
+    started_here = not ray.is_initialized()
+    if started_here:
+        # address=None starts a local Ray; "local" runs tasks in this process (tests)
+        if address == "local":
+            ray.init(local_mode=True, include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False)
+    task = ray.remote(num_cpus=threads)(generate_shard)
+    pending = [task.remote(oid, config, str(out), threads) for oid in todo]
+    while pending:
+        ready, pending = ray.wait(pending, num_returns=1)
+        done(ray.get(ready[0]))
+    if started_here:
+        ray.shutdown()
+
+
+def load_samples(out_dir: str | Path, object_ids: Sequence[str] | None = None,
+                 loader: Callable | None = None) -> list[dict]:  # fmt: skip
+    """Training samples from finished shards: per (valid grasp, hand order) one dict with
+    points, normals, first_heatmap (the object's multi-centre map), first_index,
+    second_heatmap, first_side, object_id. ``loader`` maps an id to its ObjectAsset."""
+    if loader is None:
+        from bidex_common.objects import load_object as loader
+
+    out = Path(out_dir)
+    paths = sorted((out / "shards").glob("*.npz"))
+    samples: list[dict] = []
+    for path in paths:
+        with np.load(path, allow_pickle=False) as data:
+            header = json.loads(str(data["header"]))
+            if object_ids is not None and header["object_id"] not in object_ids:
+                continue
+            if "keypoints" not in data.files:
+                continue  # an object without valid grasps contributes no labels
+            keypoints, sigma = data["keypoints"], float(data["sigma"])
+        asset = loader(header["object_id"])
+        pts = np.asarray(asset.points, dtype=np.float32)
+        nrm = np.asarray(asset.normals, dtype=np.float32)
+        first = gaussian_heatmap(pts, pts[keypoints.reshape(-1)], sigma)
+        for right, left in keypoints:
+            for f, s, side in ((right, left, "right"), (left, right, "left")):
+                samples.append({
+                    "object_id": header["object_id"], "points": pts, "normals": nrm,
+                    "first_heatmap": first, "first_index": int(f), "first_side": side,
+                    "second_index": int(s),
+                    "second_heatmap": gaussian_heatmap(pts, pts[s], sigma),
+                })  # fmt: skip
+    return samples

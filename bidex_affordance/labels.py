@@ -1,0 +1,144 @@
+"""Affordance labels from validated grasps (paper section II-B).
+
+Per valid grasp and hand: the hand's surface samples are posed at the grasp; object points
+near the hand are selected by their hand distance normalised by the object's bounding-box
+diagonal; their inverse-distance-weighted centroid is projected to the nearest sampled
+object point: that index is the hand's keypoint x*_h.
+
+Heatmaps are Gaussians A(x_i) = exp(-|x_i - x*|^2 / (2 sigma^2)) with
+sigma = SIGMA_FACTOR x bbox diagonal. The first-hand target of an object aggregates all its
+keypoints (max over Gaussians: a multi-centre map). Which hand is "first": both orders of a
+valid pair are cooperative pairs, so every valid grasp yields two second-hand samples,
+(first = right keypoint, second = left) and (first = left, second = right); each sample keeps
+the physical side of its first hand.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from bidex_common.grasp import BimanualGrasp
+from bidex_common.hand import SIDES
+from bidex_common.hand_kinematics import hand_kinematics
+
+SIGMA_FACTOR = 0.05  # sigma = 5% of the bbox diagonal: 2-3.5 cm on our 0.3-0.7 m objects
+CONTACT_RADIUS_FACTOR = 0.02  # object points within 2% of the diagonal of the hand count
+MIN_CONTACT_POINTS = 8  # else fall back to the nearest points
+
+
+@dataclass(frozen=True)
+class LabelConfig:
+    sigma_factor: float = SIGMA_FACTOR
+    contact_radius_factor: float = CONTACT_RADIUS_FACTOR
+    min_contact_points: int = MIN_CONTACT_POINTS
+
+
+def posed_hand_surface(grasps: BimanualGrasp) -> np.ndarray:
+    """Hand surface samples at each grasp: [B, 2, P, 3] in the grasps' frame."""
+    out = []
+    for h, side in enumerate(SIDES):
+        hk = hand_kinematics(side, torch.float64)
+        rot, pos = hk.forward(torch.as_tensor(grasps.wrist_pos[:, h]),
+                              torch.as_tensor(grasps.wrist_rot[:, h]),
+                              torch.as_tensor(grasps.joints[:, h]))  # fmt: skip
+        out.append(hk.transform(rot, pos, hk.surface_body, hk.surface_local).numpy())
+    return np.stack(out, axis=1)
+
+
+def contact_keypoints(object_points: np.ndarray, bbox_diagonal: float, grasps: BimanualGrasp,
+                      config: LabelConfig = LabelConfig()) -> np.ndarray:  # fmt: skip
+    """Keypoint index into ``object_points`` per grasp and hand: [B, 2] (hands right, left)."""
+    obj = torch.as_tensor(np.asarray(object_points, dtype=np.float64))
+    hands = torch.as_tensor(posed_hand_surface(grasps))  # [B, 2, P, 3]
+    b = hands.shape[0]
+    # distance from every object point to the hand (nearest hand surface sample), normalised
+    d = torch.cdist(hands.reshape(b * 2, -1, 3), obj.unsqueeze(0).expand(b * 2, -1, -1))
+    dist = d.min(dim=1).values / bbox_diagonal  # [B*2, N]
+    radius = config.contact_radius_factor
+    near = dist <= radius
+    # too few points in contact range: take the closest ones instead (a light touch)
+    kth = torch.topk(dist, config.min_contact_points, largest=False).values[:, -1:]
+    near = near | ((near.sum(-1, keepdim=True) < config.min_contact_points) & (dist <= kth))
+    weight = torch.where(near, 1.0 / (dist + 1e-3), torch.zeros_like(dist))
+    centroid = (weight @ obj) / weight.sum(-1, keepdim=True)  # [B*2, 3]
+    idx = torch.cdist(centroid, obj).argmin(-1)
+    return idx.view(b, 2).numpy()
+
+
+def gaussian_heatmap(points: np.ndarray, centers: np.ndarray, sigma: float) -> np.ndarray:
+    """max_k exp(-|x - c_k|^2 / 2 sigma^2) over centres [K, 3] -> [N] (K = 1: one Gaussian)."""
+    centers = np.atleast_2d(centers)
+    d2 = ((points[None, :, :] - centers[:, None, :]) ** 2).sum(-1)
+    return np.exp(-d2 / (2 * sigma**2)).max(axis=0).astype(np.float32)
+
+
+@dataclass
+class ObjectLabels:
+    """All labels of one object (aligned with its 8192 surface points)."""
+
+    object_id: str
+    keypoints: np.ndarray  # [G, 2] per valid grasp: keypoint index of (right, left) hand
+    first_heatmap: np.ndarray  # [N] multi-centre first-hand target
+    sigma: float
+
+    def second_samples(self, points: np.ndarray) -> list[dict]:
+        """(first keypoint, compatible second heatmap) pairs, both hand orders."""
+        samples = []
+        for right, left in self.keypoints:
+            for first, second, side in ((right, left, "right"), (left, right, "left")):
+                samples.append({
+                    "first_index": int(first),
+                    "second_index": int(second),
+                    "first_side": side,
+                    "second_heatmap": gaussian_heatmap(points, points[second], self.sigma),
+                })  # fmt: skip
+        return samples
+
+
+def label_object(asset, grasps: BimanualGrasp, config: LabelConfig = LabelConfig()
+                 ) -> ObjectLabels:  # fmt: skip
+    """Labels from an object's *valid* grasps (object frame)."""
+    if len(grasps) == 0:
+        raise ValueError(f"no valid grasps to label for {asset.id}")
+    points = np.asarray(asset.points, dtype=np.float64)
+    kp = contact_keypoints(points, asset.bbox_diagonal, grasps, config)
+    sigma = config.sigma_factor * asset.bbox_diagonal
+    first = gaussian_heatmap(points, points[kp.reshape(-1)], sigma)
+    return ObjectLabels(asset.id, kp, first, sigma)
+
+
+def render_labels(asset, labels: ObjectLabels, path: str, n_pairs: int = 3) -> str:
+    """PNG: object points coloured by the first-hand target, and a few (first, second)
+    pairs coloured by the second-hand map, keypoints marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pts = np.asarray(asset.points)
+    rng = np.random.default_rng(0)
+    show = rng.choice(len(pts), size=min(3000, len(pts)), replace=False)
+    samples = labels.second_samples(pts)[: 2 * n_pairs : 2]
+    fig = plt.figure(figsize=(4 * (1 + len(samples)), 4))
+    panels = [("first-hand target (all keypoints)", labels.first_heatmap, labels.keypoints.ravel(),
+               None)]  # fmt: skip
+    for s in samples:
+        panels.append((f"second | first ({s['first_side']} hand)", s["second_heatmap"],
+                       [s["second_index"]], s["first_index"]))  # fmt: skip
+    for k, (title, heat, marks, first) in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), k + 1, projection="3d")
+        ax.scatter(*pts[show].T, c=heat[show], cmap="inferno", s=2, vmin=0, vmax=1)
+        ax.scatter(*pts[np.asarray(marks)].T, c="cyan", s=30, marker="o", edgecolors="k")
+        if first is not None:
+            ax.scatter(*pts[[first]].T, c="lime", s=60, marker="^", edgecolors="k")
+        ax.set_title(title, fontsize=9)
+        ax.set_box_aspect(np.ptp(pts, axis=0))
+        ax.set_axis_off()
+    fig.suptitle(f"{asset.id}: affordance labels from {len(labels.keypoints)} valid grasps")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

@@ -1,0 +1,98 @@
+"""Affordance labels and resumable dataset generation."""
+
+import json
+
+import numpy as np
+import pytest
+
+from bidex_affordance.datagen import (
+    DatagenConfig,
+    load_samples,
+    run_datagen,
+    shard_is_done,
+    shard_path,
+    write_shard,
+)
+from bidex_affordance.labels import contact_keypoints, gaussian_heatmap, label_object
+from bidex_sim_bridge.fixtures import box_asset, palm_clamp
+
+
+def test_keypoints_sit_under_the_palms():
+    asset = box_asset()
+    kp = contact_keypoints(asset.points, asset.bbox_diagonal, palm_clamp(n=1))
+    right, left = asset.points[kp[0]]
+    assert right[0] == pytest.approx(0.08, abs=1e-3) and left[0] == pytest.approx(-0.08, abs=1e-3)
+    # under the palm's front face: 4.5 cm toward -y, near the palm box's centre height
+    assert -0.06 < right[1] < 0.0 and -0.03 < right[2] < 0.06
+
+
+def test_far_hand_falls_back_to_nearest_points_and_heatmaps_peak_at_keypoints():
+    asset = box_asset()
+    kp = contact_keypoints(asset.points, asset.bbox_diagonal, palm_clamp(gap=0.2))
+    assert kp.shape == (1, 2)
+    heat = gaussian_heatmap(asset.points, asset.points[kp[0]], 0.02)
+    assert heat.max() == pytest.approx(1.0) and heat.min() >= 0
+    assert set(np.argsort(-heat)[:2]) <= set(np.flatnonzero(heat > 0.999))
+
+
+def test_label_object_both_hand_orders():
+    asset = box_asset()
+    labels = label_object(asset, palm_clamp(n=3))
+    samples = labels.second_samples(asset.points)
+    assert len(samples) == 6 and {s["first_side"] for s in samples} == {"right", "left"}
+    s = samples[0]
+    assert s["second_heatmap"][s["second_index"]] == pytest.approx(1.0)
+    assert labels.first_heatmap[labels.keypoints.ravel()].min() == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="no valid grasps"):
+        label_object(asset, palm_clamp(n=1)[np.array([], dtype=int)])
+
+
+def test_datagen_is_resumable_and_writes_a_manifest(tmp_path):
+    config = DatagenConfig(steps=20, candidates=4, chunk=2)
+    ids = ["box/000", "tray/001"]
+    seen_headers = []
+    manifest = run_datagen(tmp_path, config, ids, workers=1, progress=False,
+                           on_shard=seen_headers.append)  # fmt: skip
+    assert manifest["objects_done"] == 2 and manifest["n_candidates"] == 8
+    assert json.loads((tmp_path / "manifest.json").read_text())["config_hash"] == config.hash()
+    assert all(shard_is_done(tmp_path, oid, config) for oid in ids)
+    # a rerun generates nothing; a corrupt shard is regenerated; a new config redoes all
+    before = shard_path(tmp_path, "box/000").stat().st_mtime_ns
+    run_datagen(tmp_path, config, ids, workers=1, progress=False, on_shard=seen_headers.append)
+    assert len(seen_headers) == 2
+    assert shard_path(tmp_path, "box/000").stat().st_mtime_ns == before
+    shard_path(tmp_path, "tray/001").write_bytes(b"truncated")
+    run_datagen(tmp_path, config, ids, workers=1, progress=False, on_shard=seen_headers.append)
+    assert len(seen_headers) == 3 and shard_is_done(tmp_path, "tray/001", config)
+    assert not shard_is_done(tmp_path, "box/000", DatagenConfig(steps=21, candidates=4))
+
+
+def test_shards_with_valid_grasps_load_as_training_samples(tmp_path):
+    """A shard of known-valid grasps (the palm clamp on the fixture box) goes through the same
+    labelling and loading path as a generated one."""
+    asset = box_asset()
+    config = DatagenConfig(steps=0, candidates=3)
+    header = write_shard(tmp_path, asset, config, palm_clamp(n=3), 3, {"success": 3}, 0.0)
+    assert header["n_valid"] == 3
+    samples = load_samples(tmp_path, loader=lambda oid: asset)
+    assert len(samples) == 6
+    for s in samples:
+        assert s["points"].shape == (8192, 3) and s["first_heatmap"].shape == (8192,)
+        assert s["second_heatmap"][s["second_index"]] == pytest.approx(1.0)
+        assert s["points"][s["first_index"]][0] == pytest.approx(
+            0.08 if s["first_side"] == "right" else -0.08, abs=1e-3)  # fmt: skip
+    # an object whose candidates all failed contributes a shard but no samples
+    write_shard(tmp_path, box_asset(), DatagenConfig(steps=1), None, 3, {"penetration": 3}, 0)
+
+
+def test_parallel_workers_give_the_same_shards_as_serial(tmp_path):
+    config = DatagenConfig(steps=10, candidates=2, chunk=2)
+    ids = ["box/000", "pot/001"]
+    run_datagen(tmp_path / "a", config, ids, workers=1, progress=False)
+    run_datagen(tmp_path / "b", config, ids, workers=2, progress=False)
+    for oid in ids:
+        with np.load(shard_path(tmp_path / "a", oid)) as a, np.load(
+            shard_path(tmp_path / "b", oid)
+        ) as b:  # fmt: skip
+            ha, hb = json.loads(str(a["header"])), json.loads(str(b["header"]))
+            assert ha["reasons"] == hb["reasons"] and ha["n_valid"] == hb["n_valid"]
