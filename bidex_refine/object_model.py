@@ -18,7 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-GRID_VERSION = 1
+GRID_VERSION = 2
 
 
 @dataclass
@@ -52,7 +52,7 @@ class ObjectModel:
         if not np.isfinite(points).all():
             raise ValueError(f"object {asset.id} has non-finite surface points")
         lo = asset.mesh.bounds[0] - pad
-        hi = asset.mesh.bounds[1] + pad
+        hi, _ = grid_box(lo, asset.mesh.bounds[1] + pad, resolution)
         volume = _cached_grid(asset, lo, hi, resolution, cache_dir)
         return cls(
             object_id=asset.id,
@@ -121,13 +121,19 @@ def _cached_grid(asset, lo: np.ndarray, hi: np.ndarray, resolution: int,
     return vol
 
 
-def _sample_grid(asset, lo: np.ndarray, hi: np.ndarray, resolution: int) -> np.ndarray:
-    """Resolution along the longest side; cells are cubes (same spacing on every axis)."""
+def grid_box(lo: np.ndarray, hi: np.ndarray, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+    """Cubic cells, ``resolution`` samples along the longest side: the upper corner rounded
+    up to whole cells (the lookup maps [lo, hi] onto the sample grid, so it must be exact)
+    and the sample counts per axis (x, y, z)."""
     spacing = float((hi - lo).max()) / (resolution - 1)
-    counts = np.maximum(2, np.ceil((hi - lo) / spacing).astype(int) + 1)
-    axes = [np.linspace(lo[i], lo[i] + spacing * (counts[i] - 1), counts[i]) for i in range(3)]
-    # The box corner `hi` is implied by the counts: recompute it so the lookup stays exact.
-    hi[:] = [a[-1] for a in axes]
+    counts = np.maximum(2, np.ceil((hi - lo) / spacing - 1e-9).astype(int) + 1)
+    return lo + spacing * (counts - 1), counts
+
+
+def _sample_grid(asset, lo: np.ndarray, hi: np.ndarray, resolution: int) -> np.ndarray:
+    spacing = float((hi - lo).max()) / (resolution - 1)
+    _, counts = grid_box(lo, hi, resolution)
+    axes = [np.linspace(lo[i], hi[i], counts[i]) for i in range(3)]
     zz, yy, xx = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
     query = np.stack([xx, yy, zz], axis=-1).reshape(-1, 3)
     sdf = np.asarray(asset.signed_distance(query), dtype=np.float32).reshape(zz.shape)
