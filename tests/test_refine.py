@@ -50,6 +50,12 @@ def test_sdf_grid_matches_exact_sdf_and_caches(box, box_model, tmp_path):
     assert box_model.signed_distance(far).item() == pytest.approx(1.0 - 0.08, abs=0.01)
     _, normal = box_model.query(torch.tensor([[0.079, 0.0, 0.0], [0.0, 0.0, -0.059]]))
     np.testing.assert_allclose(normal.numpy(), [[1, 0, 0], [0, 0, -1]], atol=0.05)
+    # a cache hit answers exactly like the fresh build (the grid box must match)
+    fresh = ObjectModel.from_asset(box, resolution=20, cache_dir=tmp_path / "c")
+    cached = ObjectModel.from_asset(box, resolution=20, cache_dir=tmp_path / "c")
+    assert torch.equal(fresh.hi, cached.hi)
+    assert torch.equal(fresh.signed_distance(torch.as_tensor(q)),
+                       cached.signed_distance(torch.as_tensor(q)))  # fmt: skip
     # corrupt cache entry is rebuilt, not trusted
     m1 = ObjectModel.from_asset(box, resolution=16, cache_dir=tmp_path)
     (next(tmp_path.glob("*.npy"))).write_bytes(b"garbage")
