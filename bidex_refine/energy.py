@@ -91,10 +91,27 @@ def e_spen(spen: torch.Tensor, pair_mask: torch.Tensor, threshold: float) -> tor
     return (torch.relu(threshold - d) * pair_mask).sum((-1, -2)) / 2
 
 
-def e_hand_hand(spheres: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
-    """Symmetric hand-hand penetration of keypoint spheres (both directions) -> [B]."""
-    d = torch.cdist(spheres[:, 0], spheres[:, 1])
-    return torch.relu(radius[0][:, None] + radius[1][None, :] - d).sum((-1, -2))
+HAND_PAIR_RANGE = 0.3  # m between hand centres beyond which two hands cannot touch
+
+
+def e_hand_hand(hands: HandPair, posed: PosedHands) -> torch.Tensor:
+    """Symmetric hand-hand penetration -> [B]: each hand's penetration probes against the
+    other hand's exact capsule/box SDF, in both directions (the released BimanGrasp code
+    checks only one). Evaluated only for pairs whose hands are within reach of each other."""
+    b = posed.probes.shape[0]
+    centre = posed.spen.mean(2)  # [B, 2, 3]
+    near = torch.nonzero((centre[:, 0] - centre[:, 1]).norm(dim=-1) < HAND_PAIR_RANGE)[:, 0]
+    out = posed.probes.new_zeros(b)
+    if near.numel() == 0:
+        return out
+    rot, pos, probes = posed.rot[near], posed.pos[near], posed.probes[near]
+    right, left = hands.hands
+    into_left = left.signed_distance(rot[:, 1], pos[:, 1], probes[:, 0])
+    into_right = right.signed_distance(rot[:, 0], pos[:, 0], probes[:, 1])
+    radius = hands.probe_radius
+    pen = (torch.relu(radius[0] - into_left).sum(-1)
+           + torch.relu(radius[1] - into_right).sum(-1))  # fmt: skip
+    return out.index_add(0, near, pen)
 
 
 def e_joints(joints: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
@@ -129,7 +146,7 @@ class GraspEnergy:
             both_n = contact_n.reshape(b, 2 * k, 3)
             fc = e_fc(both_p, both_n, obj, cfg.fc_form)
             out["fc"] = fc.unsqueeze(1).expand(b, 2) / 2
-            hh = e_hand_hand(posed.spen, hands.spen_radius)
+            hh = e_hand_hand(hands, posed)
             out["hand_hand"] = hh.unsqueeze(1).expand(b, 2) / 2
             if cfg.w_vew:
                 out["vew"] = e_vew(both_p, both_n, obj).unsqueeze(1).expand(b, 2) / 2

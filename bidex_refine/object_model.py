@@ -43,7 +43,7 @@ class ObjectModel:
         self._dims = torch.tensor(self.volume.shape[2:][::-1])  # (W, H, D) = x, y, z counts
 
     @classmethod
-    def from_asset(cls, asset, resolution: int = 80, pad: float = 0.12,
+    def from_asset(cls, asset, resolution: int = 128, pad: float = 0.05,
                    cache_dir: Path | None = None) -> ObjectModel:  # fmt: skip
         """Build (or load from cache) the SDF grid of ``asset``; ``pad`` metres around it."""
         points = np.asarray(asset.points, dtype=np.float32)

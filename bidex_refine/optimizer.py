@@ -26,8 +26,13 @@ class AnnealingConfig:
     temperature_decay: float = 0.95
     temperature_decay_every: int = 30
     rmsprop_decay: float = 0.98
-    noise_scale: float = 0.1  # Langevin noise, in preconditioned step units
+    # Langevin noise std = noise_scale * sqrt(2 * step * T / sqrt(ema)) per dimension
+    # (BimanGrasp's form): wide exploration while hot, vanishing as T and the step decay.
+    noise_scale: float = 0.1
     switch_probability: float = 0.5  # scaled by sqrt(T / T0) (BimanGrasp)
+    # Return each candidate's lowest-energy state seen rather than its last one: while the
+    # temperature is still high (short budgets) the last state carries Langevin jitter.
+    keep_best: bool = True
 
     def step_at(self, t: int) -> float:
         return self.step_size * self.step_decay ** (t // self.step_decay_every)
@@ -75,12 +80,21 @@ def optimize(energy: GraspEnergy, pose: torch.Tensor, contact_idx: torch.Tensor,
     pose = pose.detach().clone()
     idx = contact_idx.clone()
     e, grad = evaluate(pose, idx)
-    ema = torch.zeros(pose.shape[1:], dtype=pose.dtype)
+    # Seed the RMSProp average with the first squared gradient: a zero start would make the
+    # first steps ~7x too long, which throws good keypoint initialisations away.
+    ema = grad.square().mean(0)
     accepted = 0.0
     history: list[float] = []
     snapshots: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+    best_pose, best_idx, best_e = pose.clone(), idx.clone(), e.clone()
+
+    def current() -> tuple[torch.Tensor, torch.Tensor]:
+        if config.keep_best:
+            return best_pose.clone(), best_idx.clone()
+        return pose.clone(), idx.clone()
+
     if 0 in snapshot_steps:
-        snapshots[0] = (pose.clone(), idx.clone())
+        snapshots[0] = current()
     bar = None
     if progress:
         from tqdm import tqdm
@@ -90,9 +104,10 @@ def optimize(energy: GraspEnergy, pose: torch.Tensor, contact_idx: torch.Tensor,
         step, temp = config.step_at(t), config.temperature_at(t)
         mu = config.rmsprop_decay
         ema = mu * ema + (1 - mu) * grad.square().mean(0)
-        precond = step / (ema.sqrt() + 1e-6)
+        rms = ema.sqrt() + 1e-6
         noise = torch.randn(pose.shape, generator=gen, dtype=pose.dtype)
-        proposal = pose - precond * grad + config.noise_scale * step * noise
+        noise_std = config.noise_scale * torch.sqrt(2 * step * temp / rms)
+        proposal = pose - step / rms * grad + noise_std * noise
         # Project the joints onto their limits (hardware cannot leave them; a clipped-afterwards
         # grasp would not be the one the energy scored).
         proposal[..., 9:] = torch.maximum(torch.minimum(proposal[..., 9:], upper), lower)
@@ -100,26 +115,39 @@ def optimize(energy: GraspEnergy, pose: torch.Tensor, contact_idx: torch.Tensor,
         switch = torch.rand(idx.shape, generator=gen) < p_switch
         new_idx = torch.where(switch, torch.randint(n_cand, idx.shape, generator=gen), idx)
         e_new, grad_new = evaluate(proposal, new_idx)
-        if independent:
-            delta = e - e_new  # [B, 2]: each hand decides alone
-        else:
+        if independent:  # each hand decides alone on its own energy
+            delta = e - e_new
+            u = torch.rand(b, 2, generator=gen)
+            finite = torch.isfinite(e_new)
+        else:  # one draw per pair: both hands move together or are both restored
             delta = (e - e_new).sum(-1, keepdim=True).expand(b, 2)
-        accept = torch.rand(b, 2, generator=gen) < torch.exp((delta / temp).clamp(max=0))
-        accept &= torch.isfinite(e_new)
+            u = torch.rand(b, 1, generator=gen).expand(b, 2)
+            finite = torch.isfinite(e_new).all(-1, keepdim=True).expand(b, 2)
+        accept = (u < torch.exp((delta / temp).clamp(max=0))) & finite
         pose = torch.where(accept[..., None], proposal, pose)
         idx = torch.where(accept[..., None], new_idx, idx)
         e = torch.where(accept, e_new, e)
         grad = torch.where(accept[..., None], grad_new, grad)
+        if config.keep_best:  # per pair (bimanual) or per hand (independent)
+            if independent:
+                better = e < best_e
+            else:
+                better = (e.sum(-1) < best_e.sum(-1))[:, None].expand(b, 2)
+            best_pose = torch.where(better[..., None], pose, best_pose)
+            best_idx = torch.where(better[..., None], idx, best_idx)
+            best_e = torch.where(better, e, best_e)
         accepted += accept.float().mean().item()
         if log_every and t % log_every == 0:
             history.append(float(e.sum(-1).mean()))
         if t + 1 in snapshot_steps:
-            snapshots[t + 1] = (pose.clone(), idx.clone())
+            snapshots[t + 1] = current()
         if bar is not None:
             bar.update(1)
     if bar is not None:
         bar.close()
+    pose, idx = current()
     with torch.no_grad():
         terms = energy.terms(pose, idx)
+        e = energy.weighted(terms)
     return OptimizationResult(pose, idx, e, terms, accepted / max(steps, 1),
                               time.perf_counter() - t0, history, snapshots)  # fmt: skip

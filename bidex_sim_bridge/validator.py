@@ -45,7 +45,9 @@ class ValidationConfig:
     max_rotation_deg: float = 15.0
     max_penetration_m: float = 0.001
     max_hand_hand_penetration_m: float = 0.001
-    squeeze_rad: float = 0.1  # pre-squeeze added to every flexion joint target
+    # Pre-squeeze added to every flexion joint target: with kp = 6 N m/rad that is 0.3 N m
+    # per joint, ~12 N at a fingertip (a firm human pinch), on top of the grasp pose.
+    squeeze_rad: float = 0.05
     gravity: float = 9.81
     check_every_s: float = 0.2  # early-exit granularity
     threads: int = 2

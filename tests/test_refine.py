@@ -97,9 +97,6 @@ def test_terms_have_correct_gradients_gradcheck():
     mask = (torch.rand(6, 6, generator=gen) > 0.3).to(f64)
     assert torch.autograd.gradcheck(lambda p: e_spen(p.view(1, 2, 6, 3) * 0.01, mask, 0.02),
                                     (pts,))  # fmt: skip
-    radius = torch.full((2, 6), 0.01, dtype=f64)
-    assert torch.autograd.gradcheck(lambda p: e_hand_hand(p.view(1, 2, 6, 3) * 0.01, radius),
-                                    (pts,))  # fmt: skip
     q = (torch.rand(1, 2, 22, dtype=f64, generator=gen) * 3 - 1.5).requires_grad_()
     lo, hi = torch.full((2, 22), -0.5, dtype=f64), torch.full((2, 22), 0.5, dtype=f64)
     assert torch.autograd.gradcheck(lambda x: e_joints(x, lo, hi), (q,))
@@ -112,6 +109,18 @@ def test_terms_have_correct_gradients_gradcheck():
 
     assert torch.autograd.gradcheck(lambda p: e_fc(p, n, _Obj, "dexgraspnet"), (p8,))
     assert torch.autograd.gradcheck(lambda p: e_fc(p, n, _Obj, "bimangrasp"), (p8,))
+    # hand-hand penetration through FK and both hands' exact SDFs, w.r.t. the packed pose
+    hands = HandPair(f64)
+    pos = np.array([[[0.0, 0.0, 0.0], [0.03, -0.02, 0.05]]])
+    rot = np.tile(np.eye(3), (1, 2, 1, 1))
+    pose, _ = initial_state(hands, pos, rot, np.full((1, 2, 22), 0.2), 0)
+    idx = torch.zeros(1, 2, 4, dtype=torch.long)
+
+    def hh(p):
+        return e_hand_hand(hands, hands.forward(p, idx))
+
+    assert hh(pose).item() > 0
+    assert torch.autograd.gradcheck(hh, (pose.clone().requires_grad_(),), eps=1e-7, atol=1e-4)
 
 
 def test_energy_is_per_hand_and_couples_only_when_bimanual(box, box_model):
@@ -133,17 +142,20 @@ def test_energy_is_per_hand_and_couples_only_when_bimanual(box, box_model):
 
 def test_hand_hand_term_is_symmetric_and_fires_on_overlap(box_model):
     hands = HandPair()
-    pos = np.array([[[0.2, 0.0, 0.0], [0.2, 0.0, 0.0]]])
+    pos = np.array([[[0.2, 0.0, 0.0], [0.2, 0.0, 0.02]]])
     rot = np.tile(np.eye(3), (1, 2, 1, 1))
     pose, idx = initial_state(hands, pos, rot, np.zeros((1, 2, 22)), 0)
     en = GraspEnergy(box_model, EnergyConfig(), hands)
     overlap = en.terms(pose, idx)["hand_hand"].sum()
-    swapped = pose.flip(1)
     assert overlap > 0.1
     apart = pose.clone()
     apart[:, 1, 0] = -0.2
     assert en.terms(apart, idx)["hand_hand"].sum() == 0
-    assert en.terms(swapped, idx)["hand_hand"].sum() == pytest.approx(overlap.item(), rel=0.2)
+    # mirror the configuration across x = 0.2 and swap the hands: same penetration
+    mirrored = pose.clone()
+    mirrored[:, 0, :3] = pose[:, 1, :3] * torch.tensor([-1.0, 1, 1]) + torch.tensor([0.4, 0, 0])
+    mirrored[:, 1, :3] = pose[:, 0, :3] * torch.tensor([-1.0, 1, 1]) + torch.tensor([0.4, 0, 0])
+    assert en.terms(mirrored, idx)["hand_hand"].sum() == pytest.approx(overlap.item(), rel=0.05)
 
 
 def test_random_init_uses_each_objects_own_hull_and_opposite_sides():

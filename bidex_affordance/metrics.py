@@ -1,0 +1,146 @@
+"""Heatmap metrics per object (3D AffordanceNet protocol, FACTS.md section E; paper Table II).
+
+For one object, ``pred`` are the predicted per-point scores in [0, 1] and ``target`` the soft
+ground-truth heatmap; the ground truth is binarised at ``target >= 0.5``.
+
+* ``ap``: average precision of the scores (step-wise, as ``sklearn.metrics.
+  average_precision_score``: sum over distinct score thresholds of (R_n - R_{n-1}) P_n).
+* ``auc``: ROC AUC (Mann-Whitney U with average ranks for tied scores).
+* ``aiou``: mean IoU of ``pred >= t`` against the binarised target over 20 thresholds
+  ``t = linspace(0, 1, 20)``.
+* ``mse``: mean squared error against the soft target.
+* ``iou1``, ``iou5`` (the paper's IoU@k%): the top-k% points of the prediction and the top-k%
+  points of the target (k% of N, at least one point; ties broken by the lower index), IoU.
+
+Degenerate cases, explicitly: with no positive point (``target.max() < 0.5``) ``ap``, ``auc``
+and ``aiou`` are NaN (as the 3D AffordanceNet evaluation does); with no negative point
+``auc`` is NaN (``ap`` is 1 and ``aiou`` is defined). A constant target has no top-k%, so
+``iou1``/``iou5`` are NaN then. ``aggregate`` averages with ``nanmean``, so such objects drop
+out of the affected means only.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+
+THRESHOLD = 0.5
+IOU_THRESHOLDS = np.linspace(0.0, 1.0, 20)
+TOPK_PERCENTS = (1, 5)
+
+
+def _check(pred, target) -> tuple[np.ndarray, np.ndarray]:
+    p = np.asarray(pred, dtype=np.float64)
+    t = np.asarray(target, dtype=np.float64)
+    if p.ndim != 1 or t.ndim != 1 or p.shape != t.shape:
+        raise ValueError(f"pred and target must be 1-D arrays of equal length, got {p.shape} "
+                         f"and {t.shape}")
+    if p.size == 0:
+        raise ValueError("pred and target are empty")
+    if not (np.isfinite(p).all() and np.isfinite(t).all()):
+        raise ValueError("pred and target must be finite (found NaN or inf)")
+    return p, t
+
+
+def average_precision(scores: np.ndarray, labels: np.ndarray) -> float:
+    """AP of ``scores`` for boolean ``labels``; NaN without positives."""
+    y = np.asarray(labels, dtype=bool)
+    npos = int(y.sum())
+    if npos == 0:
+        return math.nan
+    order = np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable")
+    s, y = np.asarray(scores, dtype=np.float64)[order], y[order]
+    # last position of each distinct score: the thresholds
+    ends = np.r_[np.flatnonzero(np.diff(s) != 0), s.size - 1]
+    tps = np.cumsum(y)[ends].astype(np.float64)
+    precision = tps / (ends + 1)
+    recall = tps / npos
+    return float(np.sum(np.diff(np.r_[0.0, recall]) * precision))
+
+
+def _average_ranks(x: np.ndarray) -> np.ndarray:
+    """1-based ranks with ties given their average rank."""
+    order = np.argsort(x, kind="stable")
+    xs = x[order]
+    starts = np.r_[0, np.flatnonzero(np.diff(xs) != 0) + 1]
+    ends = np.r_[starts[1:], xs.size]
+    avg = (starts + ends + 1) / 2.0  # mean of 1-based ranks starts+1 .. ends
+    ranks = np.empty(x.size, dtype=np.float64)
+    ranks[order] = np.repeat(avg, ends - starts)
+    return ranks
+
+
+def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
+    """ROC AUC; NaN unless there are both positives and negatives."""
+    y = np.asarray(labels, dtype=bool)
+    npos, nneg = int(y.sum()), int((~y).sum())
+    if npos == 0 or nneg == 0:
+        return math.nan
+    ranks = _average_ranks(np.asarray(scores, dtype=np.float64))
+    return float((ranks[y].sum() - npos * (npos + 1) / 2.0) / (npos * nneg))
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    union = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / union) if union else math.nan
+
+
+def _topk_mask(x: np.ndarray, percent: float) -> np.ndarray:
+    k = max(1, int(round(x.size * percent / 100.0)))
+    mask = np.zeros(x.size, dtype=bool)
+    mask[np.argsort(-x, kind="stable")[:k]] = True
+    return mask
+
+
+def topk_iou(pred: np.ndarray, target: np.ndarray, percent: float) -> float:
+    """IoU of the top-``percent``% points of pred and of target; NaN for a constant target."""
+    p, t = _check(pred, target)
+    if t.max() == t.min():
+        return math.nan
+    return _iou(_topk_mask(p, percent), _topk_mask(t, percent))
+
+
+def heatmap_metrics(pred: np.ndarray, target: np.ndarray, threshold: float = THRESHOLD) -> dict:
+    """ap, auc, aiou, mse, iou1, iou5 of one object's predicted heatmap (see module doc)."""
+    p, t = _check(pred, target)
+    y = t >= threshold
+    if y.any():
+        aiou = float(np.mean([_iou(p >= thr, y) for thr in IOU_THRESHOLDS]))
+    else:
+        aiou = math.nan
+    out = {
+        "ap": average_precision(p, y),
+        "auc": roc_auc(p, y),
+        "aiou": aiou,
+        "mse": float(np.mean((p - t) ** 2)),
+    }
+    for k in TOPK_PERCENTS:
+        out[f"iou{k}"] = topk_iou(p, t, k)
+    return out
+
+
+def aggregate(results: Iterable[dict], keys: Sequence[str] | None = None) -> dict:
+    """Means over objects (``nanmean``: NaN entries are skipped; all-NaN -> NaN).
+
+    Numeric keys of the first dict (or ``keys``) are averaged; ``count`` is the number of
+    dicts and ``count_<key>`` the number of finite values behind each mean when it differs.
+    """
+    rows = list(results)
+    out: dict = {"count": len(rows)}
+    if not rows:
+        return out
+    if keys is None:
+        keys = [k for k, v in rows[0].items() if isinstance(v, int | float | np.number)
+                and not isinstance(v, bool)]
+    for k in keys:
+        vals = np.array([float(r.get(k, math.nan)) for r in rows], dtype=np.float64)
+        finite = int(np.isfinite(vals).sum())
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", category=RuntimeWarning)  # all-NaN slice
+            out[k] = float(np.nanmean(vals)) if finite else math.nan
+        if finite != len(rows):
+            out[f"count_{k}"] = finite
+    return out

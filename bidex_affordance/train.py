@@ -1,0 +1,346 @@
+"""Training and evaluation of the collaborative affordance model (paper section II-C).
+
+Samples are dicts of numpy arrays: ``points`` [N, 3] (metres), ``normals`` [N, 3],
+``first_heatmap`` [N] (multi-centre target in [0, 1]), ``first_index`` (a first-hand keypoint,
+an index into the points), ``second_heatmap`` [N] (the compatible second-hand map for that first
+keypoint) and optionally ``object_id`` (samples of one object share it; evaluation then scores
+each object's first map once).
+
+Training, per step: ``batch_size`` samples (epoch-wise shuffled), each subsampled to
+``train_points`` random points that always keep the first keypoint (its coordinate is the
+conditioning ``first_xyz``); per-point L1 loss on both heads, ``L = L1(first) + w L1(second)``,
+each L1 reweighted per point so that a map's hot and cold mass count equally
+(``point_weights``; plain means with ``weighting="none"``).
+In joint mode the 2-channel joint output is trained against (first_heatmap, second_heatmap).
+AdamW with a cosine learning-rate decay over the planned steps.
+
+Every random choice of step ``s`` (batch, point subsets, FPS starts, ball-query priorities,
+dropout) is seeded from ``(seed, s)``, so a run resumed from ``last.pt`` continues exactly like
+an uninterrupted one. ``out_dir/last.pt`` is written every ``checkpoint_every`` steps and at the
+end (atomically; it carries the optimiser state, step, history and the command), and
+``out_dir/train_log.jsonl`` gets a line every ``log_every`` steps.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from bidex_affordance.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from bidex_affordance.metrics import aggregate, heatmap_metrics
+from bidex_affordance.model import AffordanceNet
+
+REQUIRED_KEYS = ("points", "normals", "first_heatmap", "first_index", "second_heatmap")
+LAST = "last.pt"
+LOG = "train_log.jsonl"
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 4000
+    epochs: int | None = None  # if set: steps = epochs * ceil(len(samples) / batch_size)
+    batch_size: int = 4
+    lr: float = 1e-3
+    min_lr_factor: float = 0.05  # cosine decay from lr to lr * min_lr_factor
+    warmup_steps: int = 50
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0  # max gradient norm (0: off)
+    seed: int = 0
+    train_points: int | None = None  # None: the model config's train_points
+    second_weight: float = 1.0  # weight of the second-hand L1 term
+    weighting: str = "balanced"  # per-point loss weights: "balanced", "heat" or "none"
+    heat_weight: float = 100.0  # for weighting="heat": w_i = 1 + heat_weight * target_i
+    loss: str = "l1"  # "l1" (paper) or "bce" (binary cross-entropy on the logits, same weights)
+    checkpoint_every: int = 200
+    log_every: int = 20
+
+    def total_steps(self, num_samples: int) -> int:
+        if self.epochs is not None:
+            return int(self.epochs) * math.ceil(num_samples / self.batch_size)
+        return int(self.steps)
+
+
+def check_samples(samples: Sequence[dict]) -> None:
+    """ValueError naming the first malformed sample."""
+    if len(samples) == 0:
+        raise ValueError("no training samples")
+    for i, s in enumerate(samples):
+        missing = [k for k in REQUIRED_KEYS if k not in s]
+        if missing:
+            raise ValueError(f"sample {i}: missing keys {missing}")
+        n = np.shape(s["points"])[0] if np.ndim(s["points"]) == 2 else -1
+        if n < 1 or np.shape(s["points"]) != (n, 3) or np.shape(s["normals"]) != (n, 3):
+            raise ValueError(f"sample {i}: points/normals must be [N, 3]")
+        for k in ("first_heatmap", "second_heatmap"):
+            if np.shape(s[k]) != (n,):
+                raise ValueError(f"sample {i}: {k} must be [N]={n}, got {np.shape(s[k])}")
+        if not 0 <= int(s["first_index"]) < n:
+            raise ValueError(f"sample {i}: first_index {s['first_index']} out of range")
+
+
+def _lr_at(step: int, total: int, cfg: TrainConfig) -> float:
+    if cfg.warmup_steps > 0 and step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    t = min(1.0, (step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps))
+    lo = cfg.lr * cfg.min_lr_factor
+    return lo + 0.5 * (cfg.lr - lo) * (1.0 + math.cos(math.pi * t))
+
+
+def _batch_indices(step: int, n: int, cfg: TrainConfig) -> list[int]:
+    """Sample positions of one step: epoch-wise random permutations seeded by (seed, epoch)."""
+    out = []
+    for pos in range(step * cfg.batch_size, (step + 1) * cfg.batch_size):
+        epoch, r = divmod(pos, n)
+        out.append(int(np.random.default_rng([cfg.seed, 7, epoch]).permutation(n)[r]))
+    return out
+
+
+def make_batch(samples: Sequence[dict], indices: Sequence[int], train_points: int,
+               rng: np.random.Generator) -> dict[str, torch.Tensor]:
+    """Stack random point subsets (each keeping its first keypoint) into batch tensors."""
+    tp = min(train_points, min(len(samples[i]["points"]) for i in indices))
+    cols = {k: [] for k in ("points", "normals", "first", "second", "first_xyz")}
+    for i in indices:
+        s = samples[i]
+        n, fi = len(s["points"]), int(s["first_index"])
+        sub = rng.permutation(n)[:tp]
+        if fi not in sub:
+            sub[rng.integers(tp)] = fi
+        pts = np.asarray(s["points"], dtype=np.float32)
+        cols["points"].append(pts[sub])
+        cols["normals"].append(np.asarray(s["normals"], dtype=np.float32)[sub])
+        cols["first"].append(np.asarray(s["first_heatmap"], dtype=np.float32)[sub])
+        cols["second"].append(np.asarray(s["second_heatmap"], dtype=np.float32)[sub])
+        cols["first_xyz"].append(pts[fi])
+    return {k: torch.from_numpy(np.stack(v)) for k, v in cols.items()}
+
+
+def point_weights(target: torch.Tensor, weighting: str = "balanced",
+                  heat_weight: float = 100.0) -> torch.Tensor:
+    """Per-point loss weights [B, N], normalised to sum 1 per map.
+
+    A plain mean L1 (``"none"``) on maps whose hot region covers ~1% of the points is
+    minimised near "all zero" (the per-point median), where the sigmoid saturates and learning
+    stalls. ``"balanced"`` gives the hot mass (sum of t_i) and the cold mass (sum of 1 - t_i) of
+    each map half the weight each: w_i = t_i / sum t + (1 - t_i) / sum (1 - t); ``"heat"``
+    uses w_i = 1 + heat_weight * t_i. The loss stays a per-point L1, only reweighted.
+    """
+    if weighting == "none":
+        w = torch.ones_like(target)
+    elif weighting == "heat":
+        w = 1.0 + heat_weight * target
+    elif weighting == "balanced":
+        hot = target.sum(dim=-1, keepdim=True).clamp_min(1e-6)
+        cold = (1.0 - target).sum(dim=-1, keepdim=True).clamp_min(1e-6)
+        w = target / hot + (1.0 - target) / cold
+    else:
+        raise ValueError(f"weighting must be 'balanced', 'heat' or 'none', got {weighting!r}")
+    return w / w.sum(dim=-1, keepdim=True)
+
+
+def weighted_l1(pred: torch.Tensor, target: torch.Tensor, weighting: str = "balanced",
+                heat_weight: float = 100.0) -> torch.Tensor:
+    """Per-point L1 |pred - target| weighted by ``point_weights``, averaged over maps."""
+    w = point_weights(target, weighting, heat_weight)
+    return (w * (pred - target).abs()).sum(dim=-1).mean()
+
+
+def weighted_bce(logits: torch.Tensor, target: torch.Tensor, weighting: str = "balanced",
+                 heat_weight: float = 100.0) -> torch.Tensor:
+    w = point_weights(target, weighting, heat_weight)
+    err = torch.nn.functional.binary_cross_entropy_with_logits(logits, target, reduction="none")
+    return (w * err).sum(dim=-1).mean()
+
+
+def compute_loss(model: AffordanceNet, batch: dict[str, torch.Tensor],
+                 cfg: TrainConfig | None = None) -> tuple[torch.Tensor, float, float]:
+    """Per-point (weighted) L1 on both heads: (total, first term, second term)."""
+    cfg = cfg or TrainConfig()
+    wkw = {"weighting": cfg.weighting, "heat_weight": cfg.heat_weight}
+    f = model.encode(batch["points"], batch["normals"])
+    if model.config.mode == "joint":
+        z = model.joint_logits(f)
+        z1, z2 = z[..., 0], z[..., 1]
+    else:
+        z1 = model.first_logits(f)
+        z2 = model.second_logits(f, batch["points"], batch["first_xyz"])
+    if cfg.loss == "bce":
+        l1 = weighted_bce(z1, batch["first"], **wkw)
+        l2 = weighted_bce(z2, batch["second"], **wkw)
+    elif cfg.loss == "l1":
+        l1 = weighted_l1(torch.sigmoid(z1), batch["first"], **wkw)
+        l2 = weighted_l1(torch.sigmoid(z2), batch["second"], **wkw)
+    else:
+        raise ValueError(f"loss must be 'l1' or 'bce', got {cfg.loss!r}")
+    return l1 + cfg.second_weight * l2, l1.item(), l2.item()
+
+
+def train(model: AffordanceNet, samples: Sequence[dict], config: TrainConfig | None = None,
+          out_dir: str | Path = "out/affordance", resume: bool = True, progress: bool = True,
+          command: str | None = None, stop_after: int | None = None) -> dict:
+    """Train ``model`` in place; checkpoints in ``out_dir/last.pt``. Returns losses and steps.
+
+    With ``resume`` and an existing ``last.pt`` the weights, optimiser state and step count are
+    restored first (its model config must equal ``model.config``, else CheckpointError).
+    ``stop_after``: run at most this many steps in this call (time-sliced training; the next
+    call resumes), checkpointing where it stops. ``command`` is stored for provenance.
+    """
+    cfg = config or TrainConfig()
+    check_samples(samples)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    last = out_dir / LAST
+    total = cfg.total_steps(len(samples))
+    tp = cfg.train_points or model.config.train_points
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    step, history, elapsed = 0, [], 0.0
+    if resume and last.exists():
+        ck_model, ck_config, extra = load_checkpoint(last)
+        if ck_config != model.config:
+            raise CheckpointError(f"checkpoint {last}: model config differs from the model "
+                                  f"being trained ({ck_config} vs {model.config})")
+        model.load_state_dict(ck_model.state_dict())
+        if "optimizer" in extra:
+            opt.load_state_dict(extra["optimizer"])
+        step = int(extra.get("step", 0))
+        history = list(extra.get("history", []))
+        elapsed = float(extra.get("seconds", 0.0))
+    else:
+        (out_dir / LOG).unlink(missing_ok=True)  # a fresh run starts a fresh log
+    start_step = step
+    saved = [step if last.exists() else -1]
+
+    def save():
+        saved[0] = step
+        save_checkpoint(last, model, model.config, {
+            "kind": "train_state", "step": step, "total_steps": total,
+            "epoch": step * cfg.batch_size / len(samples), "train_config": asdict(cfg),
+            "optimizer": opt.state_dict(), "history": history, "command": command,
+            "num_samples": len(samples), "seconds": elapsed,
+        })
+
+    model.train()
+    window: list[tuple[float, float, float]] = []
+    t_run = time.perf_counter()
+    bar = tqdm(total=total, initial=step, disable=not progress, desc="train", dynamic_ncols=True)
+    try:
+        while step < total:
+            if stop_after is not None and step - start_step >= stop_after:
+                break
+            t0 = time.perf_counter()
+            rng = np.random.default_rng([cfg.seed, 11, step])
+            torch.manual_seed(cfg.seed * 1_000_003 + step)
+            batch = make_batch(samples, _batch_indices(step, len(samples), cfg), tp, rng)
+            lr = _lr_at(step, total, cfg)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            loss, l1, l2 = compute_loss(model, batch, cfg)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            step += 1
+            elapsed += time.perf_counter() - t0
+            window.append((loss.item(), l1, l2))
+            bar.update(1)
+            if step % cfg.log_every == 0 or step == total:
+                m = np.mean(window, axis=0)
+                entry = {"step": step, "loss": float(m[0]), "loss_first": float(m[1]),
+                         "loss_second": float(m[2]), "lr": lr, "seconds": round(elapsed, 2)}
+                history.append(entry)
+                window.clear()
+                bar.set_postfix(loss=f"{m[0]:.4f}", l1=f"{m[1]:.4f}", l2=f"{m[2]:.4f}")
+                with open(out_dir / LOG, "a") as f:
+                    f.write(json.dumps(entry) + "\n")
+            if step % cfg.checkpoint_every == 0 or step == total:
+                save()
+    finally:
+        bar.close()
+    if saved[0] != step:
+        save()
+    final = history[-1] if history else {}
+    return {
+        "step": step, "start_step": start_step, "total_steps": total,
+        "loss": final.get("loss", math.nan), "loss_first": final.get("loss_first", math.nan),
+        "loss_second": final.get("loss_second", math.nan), "history": history,
+        "checkpoint": str(last), "seconds": elapsed,
+        "seconds_this_run": time.perf_counter() - t_run,
+    }
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+def _groups(samples: Sequence[dict]) -> list[list[int]]:
+    """Sample indices grouped by object (``object_id``, else the identity of the points)."""
+    keys: dict = {}
+    for i, s in enumerate(samples):
+        key = ("id", s["object_id"]) if "object_id" in s else ("arr", id(s["points"]))
+        keys.setdefault(key, []).append(i)
+    return list(keys.values())
+
+
+@torch.no_grad()
+def evaluate(model: AffordanceNet, samples: Sequence[dict], conditioning: str = "gt",
+             pred_target: str = "own", chunk: int = 16, return_rows: bool = False) -> dict:
+    """Table II metrics on full clouds (``heatmap_metrics``, aggregated with nanmean).
+
+    ``first``: the first-hand map against ``first_heatmap``, once per object. ``second``: per
+    sample, the second map conditioned on the ground-truth ``first_index`` (``"gt"``) or on the
+    model's own argmax first keypoint (``"pred"``), against the sample's ``second_heatmap``
+    (``pred_target="own"``), or, with ``pred_target="nearest"``, against the second map of the
+    object's sample whose first keypoint lies nearest to the predicted one (scored once per
+    object). In joint mode the second map does not depend on the conditioning.
+    """
+    if conditioning not in ("gt", "pred"):
+        raise ValueError(f"conditioning must be 'gt' or 'pred', got {conditioning!r}")
+    if pred_target not in ("own", "nearest"):
+        raise ValueError(f"pred_target must be 'own' or 'nearest', got {pred_target!r}")
+    check_samples(samples)
+    was_training = model.training
+    model.eval()
+    first_rows, second_rows = [], []
+    try:
+        for group in _groups(samples):
+            s0 = samples[group[0]]
+            pts = torch.from_numpy(np.asarray(s0["points"], dtype=np.float32))[None]
+            nrm = torch.from_numpy(np.asarray(s0["normals"], dtype=np.float32))[None]
+            f = model.encode(pts, nrm)
+            h1 = model.first_heatmap(f)[0]
+            first_rows.append(heatmap_metrics(h1.numpy(), np.asarray(s0["first_heatmap"])))
+            if conditioning == "pred":
+                ip = int(h1.argmax())
+                if pred_target == "nearest":
+                    gt = np.array([int(samples[i]["first_index"]) for i in group])
+                    d = np.linalg.norm(pts[0, gt].numpy() - pts[0, ip].numpy(), axis=1)
+                    targets = [samples[group[int(d.argmin())]]["second_heatmap"]]
+                else:
+                    targets = [samples[i]["second_heatmap"] for i in group]
+                h2 = model.second_heatmap(f, pts, pts[:, ip])[0].numpy()
+                second_rows += [heatmap_metrics(h2, np.asarray(t)) for t in targets]
+                continue
+            for c in range(0, len(group), chunk):
+                part = group[c:c + chunk]
+                fi = torch.tensor([int(samples[i]["first_index"]) for i in part])
+                b = len(part)
+                h2 = model.second_heatmap(f.expand(b, -1, -1), pts.expand(b, -1, -1),
+                                          pts[0, fi]).numpy()
+                second_rows += [heatmap_metrics(h2[j], np.asarray(samples[i]["second_heatmap"]))
+                                for j, i in enumerate(part)]
+    finally:
+        model.train(was_training)
+    out = {"conditioning": conditioning, "num_objects": len(first_rows),
+           "num_pairs": len(second_rows), "first": aggregate(first_rows),
+           "second": aggregate(second_rows)}
+    if return_rows:
+        out["first_rows"], out["second_rows"] = first_rows, second_rows
+    return out

@@ -1,0 +1,138 @@
+"""Heatmap metrics (FACTS.md section E): hand-made cases and brute-force references."""
+
+import math
+
+import numpy as np
+import pytest
+
+from bidex_affordance.metrics import (
+    IOU_THRESHOLDS,
+    aggregate,
+    average_precision,
+    heatmap_metrics,
+    roc_auc,
+    topk_iou,
+)
+
+
+def _gaussian_target(n=400, centre=37, sigma=6.0):
+    i = np.arange(n)
+    return np.exp(-((i - centre) ** 2) / (2 * sigma**2))
+
+
+def _brute_auc(s, y):
+    pos, neg = s[y], s[~y]
+    diff = pos[:, None] - neg[None, :]
+    return float(((diff > 0) + 0.5 * (diff == 0)).mean())
+
+
+def _brute_ap(s, y):
+    """sum over distinct thresholds (descending) of (R_n - R_{n-1}) * P_n."""
+    ap, prev_r = 0.0, 0.0
+    for thr in np.unique(s)[::-1]:
+        sel = s >= thr
+        tp = np.sum(sel & y)
+        p, r = tp / sel.sum(), tp / y.sum()
+        ap += (r - prev_r) * p
+        prev_r = r
+    return ap
+
+
+def test_perfect_prediction():
+    t = _gaussian_target()
+    m = heatmap_metrics(t, t)
+    assert m["ap"] == pytest.approx(1.0) and m["auc"] == pytest.approx(1.0)
+    assert m["iou1"] == 1.0 and m["iou5"] == 1.0 and m["mse"] == 0.0
+    # binary perfect prediction: every threshold in (0, 1] recovers the positives exactly;
+    # t = 0 selects all points (IoU = positive fraction)
+    y = (t >= 0.5).astype(float)
+    mb = heatmap_metrics(y, t)
+    frac = y.mean()
+    assert mb["ap"] == 1.0 and mb["auc"] == 1.0
+    assert mb["aiou"] == pytest.approx((19 + frac) / 20)
+
+
+def test_inverted_prediction_is_bad():
+    t = _gaussian_target()
+    m = heatmap_metrics(1.0 - t, t)
+    assert m["auc"] == pytest.approx(0.0)
+    assert m["ap"] < 0.1
+    assert m["iou1"] == 0.0 and m["iou5"] == 0.0
+    assert m["mse"] > 0.5
+
+
+def test_constant_prediction():
+    t = _gaussian_target()
+    y = t >= 0.5
+    m = heatmap_metrics(np.full_like(t, 0.3), t)
+    assert m["auc"] == pytest.approx(0.5)
+    assert m["ap"] == pytest.approx(y.mean())  # one threshold: precision = prevalence
+    n_low = int(np.sum(IOU_THRESHOLDS <= 0.3))  # thresholds that select every point
+    assert n_low == 6
+    assert m["aiou"] == pytest.approx(n_low / 20 * y.mean())
+    assert m["mse"] == pytest.approx(np.mean((0.3 - t) ** 2))
+
+
+def test_hand_computed_ap_auc():
+    s = np.array([0.9, 0.8, 0.7, 0.6])
+    y = np.array([1, 0, 1, 0], dtype=bool)
+    assert average_precision(s, y) == pytest.approx(0.5 * 1.0 + 0.5 * 2 / 3)
+    assert roc_auc(s, y) == pytest.approx(0.75)
+
+
+def test_against_brute_force_with_ties():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        s = np.round(rng.random(300), 1)  # many ties
+        y = rng.random(300) < 0.2
+        assert average_precision(s, y) == pytest.approx(_brute_ap(s, y))
+        assert roc_auc(s, y) == pytest.approx(_brute_auc(s, y))
+
+
+def test_no_positives_gives_nan():
+    t = _gaussian_target() * 0.4  # max 0.4 < 0.5
+    m = heatmap_metrics(t, t)
+    assert math.isnan(m["ap"]) and math.isnan(m["auc"]) and math.isnan(m["aiou"])
+    assert m["mse"] == 0.0 and m["iou1"] == 1.0  # top-k of a non-constant target is defined
+    m0 = heatmap_metrics(np.random.default_rng(1).random(50), np.zeros(50))
+    assert math.isnan(m0["iou1"]) and math.isnan(m0["iou5"])  # constant target: no top-k
+
+
+def test_all_positive():
+    t = np.ones(20)
+    m = heatmap_metrics(np.linspace(0, 1, 20), t)
+    assert m["ap"] == 1.0 and math.isnan(m["auc"])
+
+
+def test_topk_iou_hand_made():
+    n = 100
+    t = np.zeros(n)
+    t[[3, 10, 20, 30, 40]] = [1.0, 0.9, 0.8, 0.7, 0.6]
+    p = np.zeros(n)
+    p[[3, 10, 20, 50, 60]] = [0.9, 0.8, 0.7, 0.6, 0.5]
+    assert topk_iou(p, t, 1) == 1.0  # top-1: index 3 both
+    assert topk_iou(p, t, 5) == pytest.approx(3 / 7)
+    p2 = np.zeros(n)
+    p2[99] = 1.0
+    assert topk_iou(p2, t, 1) == 0.0
+
+
+def test_input_validation():
+    with pytest.raises(ValueError, match="equal length"):
+        heatmap_metrics(np.zeros(3), np.zeros(4))
+    with pytest.raises(ValueError, match="finite"):
+        heatmap_metrics(np.array([0.1, np.nan]), np.array([0.0, 1.0]))
+    with pytest.raises(ValueError, match="empty"):
+        heatmap_metrics(np.zeros(0), np.zeros(0))
+    with pytest.raises(ValueError, match="1-D"):
+        heatmap_metrics(np.zeros((2, 2)), np.zeros((2, 2)))
+
+
+def test_aggregate_nanmean_and_counts():
+    rows = [{"ap": 1.0, "mse": 0.1}, {"ap": math.nan, "mse": 0.3}, {"ap": 0.5, "mse": 0.2}]
+    out = aggregate(rows)
+    assert out["ap"] == pytest.approx(0.75) and out["mse"] == pytest.approx(0.2)
+    assert out["count"] == 3 and out["count_ap"] == 2 and "count_mse" not in out
+    allnan = aggregate([{"ap": math.nan}, {"ap": math.nan}])
+    assert math.isnan(allnan["ap"]) and allnan["count_ap"] == 0
+    assert aggregate([]) == {"count": 0}
