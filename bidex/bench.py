@@ -130,11 +130,26 @@ def bench_synth(args: argparse.Namespace) -> dict:
     batch = 8 if args.quick else args.batch
     from tqdm import tqdm
 
+    # Resume: an interrupted run's JSON already holds finished objects (rows are per object).
+    previous: list[dict] = []
+    if args.json and Path(args.json).exists():
+        import json
+
+        previous = json.loads(Path(args.json).read_text()).get("success_vs_steps", [])
+    out["success_vs_steps"] = [r for r in previous if r["steps"] in checkpoints]
     for method_name in args.methods.split(","):
         method = get_method(method_name)
         counts = {k: [0, 0] for k in checkpoints}
         cpu = {k: 0.0 for k in checkpoints}
         for oid in tqdm(subset, desc=method_name, unit="object"):
+            done = [r for r in out["success_vs_steps"]
+                    if r["method"] == method_name and r["object"] == oid]  # fmt: skip
+            if len(done) == len(checkpoints):
+                for r in done:
+                    counts[r["steps"]][0] += r["n_success"]
+                    counts[r["steps"]][1] += r["n"]
+                    cpu[r["steps"]] += r.get("cpu_s", 0.0)
+                continue
             asset = load_object(oid)
             obj = ObjectModel.from_asset(asset)
             energy = GraspEnergy(obj, method.energy, hands)
@@ -149,10 +164,13 @@ def bench_synth(args: argparse.Namespace) -> dict:
                 v = validator.validate(hands.to_grasp(res.snapshots[k][0], object_id=oid))
                 counts[k][0] += v.n_success
                 counts[k][1] += len(v)
-                cpu[k] += opt_cpu * k / max(checkpoints) + (time.process_time() - c1)
-                out["success_vs_steps"].append({"method": method_name, "object": oid,
-                                                "steps": k, "n": len(v),
-                                                "n_success": v.n_success})  # fmt: skip
+                cpu_k = opt_cpu * k / max(checkpoints) + (time.process_time() - c1)
+                cpu[k] += cpu_k
+                out["success_vs_steps"].append({
+                    "method": method_name, "object": oid, "steps": k, "n": len(v),
+                    "n_success": v.n_success, "cpu_s": round(cpu_k, 2),
+                    "reasons": v.summary()["failure_reasons"],
+                })  # fmt: skip
             if args.json:  # partial results survive an interrupted run
                 write_json(args.json, {"command": command_line(), "complete": False, **out})
         for k in checkpoints:

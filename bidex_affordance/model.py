@@ -73,7 +73,9 @@ class AffordanceConfig:
     sa_nsamples: tuple[int, ...] = (32, 32)  # 64 in SA2 doubles the train step on CPU
     sa_mlps: tuple[tuple[int, ...], ...] = ((64, 64, 128), (128, 128, 256))
     global_mlp: tuple[int, ...] = (256, 512, 512)  # SA3 group-all
-    fp_mlps: tuple[tuple[int, ...], ...] = ((256, 256), (256, 128), (128, 128))  # coarse -> fine
+    # feature propagation, coarse -> fine; the last layer's MLP ends with feature_dim channels
+    fp_mlps: tuple[tuple[int, ...], ...] = ((256, 256), (256, 128), (128,))
+    feature_dim: int = 128  # C of the per-point features f_i
     head_hidden: int = 128
     second_head_layers: int = 2  # hidden layers of g_second (it has to reason about phi)
     second_first_feature: bool = False  # also feed f_first (the feature at the first keypoint)
@@ -96,15 +98,19 @@ class AffordanceConfig:
             raise ValueError(f"fp_mlps needs {n + 1} entries (one per SA level incl. global)")
         if self.train_points < 1 or min(self.sa_npoints) < 1 or min(self.sa_nsamples) < 1:
             raise ValueError("train_points, sa_npoints and sa_nsamples must be positive")
+        if self.feature_dim < 1 or any(len(m) == 0 for m in self.fp_mlps[:-1]):
+            raise ValueError("feature_dim must be positive and fp_mlps[:-1] non-empty")
+        if not self.global_mlp or any(len(m) == 0 for m in self.sa_mlps):
+            raise ValueError("global_mlp and every sa_mlps entry need at least one layer")
         if min(self.sa_radii) <= 0:
             raise ValueError("sa_radii must be positive")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError("dropout must be in [0, 1)")
 
-    @property
-    def feature_dim(self) -> int:
-        """Channels C of the per-point features f_i (last feature-propagation layer)."""
-        return self.fp_mlps[-1][-1]
+    def fp_widths(self, i: int) -> tuple[int, ...]:
+        """MLP widths of feature-propagation layer i (the last one ends with feature_dim)."""
+        w = tuple(self.fp_mlps[i])
+        return w + (self.feature_dim,) if i == len(self.fp_mlps) - 1 else w
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -345,7 +351,8 @@ class AffordanceNet(nn.Module):
         skip_chans = [c_xyz + c0] + [m[-1] for m in cfg.sa_mlps]  # level 0: xyz (+ normals)
         self.fp = nn.ModuleList()
         c = cfg.global_mlp[-1]
-        for i, widths in enumerate(cfg.fp_mlps):
+        for i in range(len(cfg.fp_mlps)):
+            widths = cfg.fp_widths(i)
             level = len(cfg.sa_mlps) - i  # skip level
             self.fp.append(FeaturePropagation(c + skip_chans[level], widths, cfg.norm))
             c = widths[-1]

@@ -3,8 +3,8 @@
 Samples are dicts of numpy arrays: ``points`` [N, 3] (metres), ``normals`` [N, 3],
 ``first_heatmap`` [N] (multi-centre target in [0, 1]), ``first_index`` (a first-hand keypoint,
 an index into the points), ``second_heatmap`` [N] (the compatible second-hand map for that first
-keypoint) and optionally ``object_id`` (samples of one object share it; evaluation then scores
-each object's first map once).
+keypoint) and optionally ``object_id`` (samples of one object share it and its cloud;
+evaluation then encodes each object once and scores its first map once).
 
 Training, per step: ``batch_size`` samples (epoch-wise shuffled), each subsampled to
 ``train_points`` random points that always keep the first keypoint (its coordinate is the
