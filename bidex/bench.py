@@ -234,7 +234,9 @@ def run(args: argparse.Namespace) -> int:
         merge_synth(args.merge, args.json or "results/bench_synth.json",
                     args.png or "results/bench_synth.png")  # fmt: skip
         return 0
-    fn = {"validate": bench_validate, "synth": bench_synth}[args.what]
+    from bidex.affordance_cmds import bench_predict
+
+    fn = {"validate": bench_validate, "synth": bench_synth, "predict": bench_predict}[args.what]
     t0 = time.perf_counter()
     result = fn(args)
     payload = {"command": command_line(), "complete": True, "machine": _machine(),

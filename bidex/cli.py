@@ -237,8 +237,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="PATH")
     p.set_defaults(func=cmd_datagen)
 
+    from bidex import affordance_cmds as aff
+
+    p = sub.add_parser("train", help="train the affordance model on datagen output")
+    p.add_argument("--data", default="data/affordance")
+    p.add_argument("--out", default="out/affordance_train")
+    p.add_argument("--mode", choices=["sequential", "joint"], default="sequential")
+    p.add_argument("--steps", type=int, default=4000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--fresh", action="store_true", help="ignore an existing last.pt")
+    p.set_defaults(func=aff.cmd_train)
+
+    p = sub.add_parser("predict", help="affordance heatmaps + keypoints for one object")
+    p.add_argument("--object", required=True)
+    p.add_argument("--extent", type=float)
+    p.add_argument("--checkpoint", help=f"default {aff.DEFAULT_CHECKPOINT}")
+    p.add_argument("--selection", choices=["argmax", "sample"], default="argmax")
+    p.add_argument("--png", metavar="PATH")
+    p.add_argument("--json", metavar="PATH")
+    p.set_defaults(func=aff.cmd_predict)
+
+    p = sub.add_parser("eval", help="reproduce the paper's tables")
+    p.add_argument("table", choices=["table2"])
+    p.add_argument("--data", default="data/affordance")
+    p.add_argument("--checkpoint")
+    p.add_argument("--json", metavar="PATH")
+    p.add_argument("--quick", action="store_true")
+    p.set_defaults(func=aff.cmd_eval_table2)
+
     p = sub.add_parser("bench", help="performance benchmarks (prints and writes JSON)")
-    p.add_argument("what", choices=["validate", "synth"])
+    p.add_argument("what", choices=["validate", "synth", "predict"])
     p.add_argument("--json", metavar="PATH")
     p.add_argument("--png", metavar="PATH", help="plot path (bench synth)")
     p.add_argument("--batch", type=int, default=16, help="candidates per object (bench synth)")

@@ -1,0 +1,164 @@
+"""``bidex train``, ``bidex predict``, ``bidex eval table2`` and ``bidex bench predict``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+# The checkpoint that predict and the ROS graph load by default (trained by `bidex train`).
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "models" / "affordance.pt"
+PAPER_TABLE2 = {"first": (0.71, 0.59, 0.62), "second_gt": (0.63, 0.64, 0.69),
+                "second_pred": (0.48, 0.52, 0.61)}  # fmt: skip
+
+
+def _split_ids(split: str) -> list[str]:
+    from bidex_common.objects import list_objects
+
+    return [o.id for o in list_objects(split)]
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import torch
+
+    from bidex.cli import command_line
+    from bidex_affordance.datagen import load_samples
+    from bidex_affordance.model import AffordanceConfig, AffordanceNet
+    from bidex_affordance.train import TrainConfig, train
+
+    torch.set_num_threads(args.threads)
+    samples = load_samples(args.data, _split_ids("seen"))
+    if not samples:
+        raise SystemExit(f"error: no training samples under {args.data} (run bidex datagen)")
+    print(f"training the {args.mode} model on {len(samples)} samples from "
+          f"{len({s['object_id'] for s in samples})} seen objects")  # fmt: skip
+    model = AffordanceNet(AffordanceConfig(mode=args.mode))
+    result = train(model, samples, TrainConfig(steps=args.steps, seed=args.seed), args.out,
+                   resume=not args.fresh, command=command_line())  # fmt: skip
+    print({k: v for k, v in result.items() if not isinstance(v, list)})
+    return 0
+
+
+def _load_model(path: str | None):
+    from bidex_affordance.checkpoint import load_checkpoint
+
+    ckpt = Path(path) if path else DEFAULT_CHECKPOINT
+    if not ckpt.exists():
+        raise SystemExit(
+            f"error: no affordance checkpoint at {ckpt}. Train one with `bidex datagen` then "
+            "`bidex train`, and pass --checkpoint PATH (no trained model is shipped yet)."
+        )
+    model, config, extra = load_checkpoint(ckpt)
+    model.eval()
+    return model, ckpt
+
+
+def cmd_predict(args: argparse.Namespace) -> int:
+    from bidex.cli import _load_asset, write_json
+
+    model, ckpt = _load_model(args.checkpoint)
+    asset = _load_asset(args.object, args.extent)
+    out = model.predict(asset.points, asset.normals, selection=args.selection)
+    fp, sp = asset.points[out["first_index"]], asset.points[out["second_index"]]
+    print(f"{asset.id}: first keypoint #{out['first_index']} at {np.round(fp, 3)}, second "
+          f"#{out['second_index']} at {np.round(sp, 3)} ({1e3 * out['seconds']:.0f} ms, {ckpt})")
+    if args.png:
+        render_prediction(asset, out, args.png)
+        print(f"rendered {args.png}")
+    write_json(args.json, {"object": asset.id, "checkpoint": str(ckpt),
+                           "first_index": out["first_index"], "second_index": out["second_index"],
+                           "first_point": fp, "second_point": sp, "seconds": out["seconds"]})
+    return 0
+
+
+def render_prediction(asset, out: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pts = np.asarray(asset.points)
+    show = np.random.default_rng(0).choice(len(pts), size=min(4000, len(pts)), replace=False)
+    fig = plt.figure(figsize=(9, 4.5))
+    for k, (key, idx, title) in enumerate((
+        ("first_heatmap", out["first_index"], "first hand"),
+        ("second_heatmap", out["second_index"], "second hand | first"),
+    )):  # fmt: skip
+        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
+        ax.scatter(*pts[show].T, c=out[key][show], cmap="inferno", s=2, vmin=0, vmax=1)
+        ax.scatter(*pts[[idx]].T, c="cyan", s=60, edgecolors="k")
+        if k == 1:
+            ax.scatter(*pts[[out["first_index"]]].T, c="lime", s=60, marker="^", edgecolors="k")
+        ax.set_box_aspect(np.ptp(pts, axis=0))
+        ax.set_axis_off()
+        ax.set_title(title)
+    fig.suptitle(f"{asset.id}: predicted affordances")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def cmd_eval_table2(args: argparse.Namespace) -> int:
+    from bidex.cli import command_line, write_json
+    from bidex_affordance.datagen import load_samples
+    from bidex_affordance.train import evaluate
+
+    model, ckpt = _load_model(args.checkpoint)
+    rows = []
+    for split in ("unseen", "novel"):
+        samples = load_samples(args.data, _split_ids(split))
+        if not samples:
+            print(f"no labelled {split} objects under {args.data}; skipping")
+            continue
+        gt = evaluate(model, samples, "gt")
+        pred = evaluate(model, samples, "pred")
+        for setting, res in (("first", gt["first"]), ("second_gt", gt["second"]),
+                             ("second_pred", pred["second"])):  # fmt: skip
+            rows.append({"setting": setting, "split": split, "ap": res["ap"],
+                         "iou1": res["iou1"], "iou5": res["iou5"], "auc": res.get("auc"),
+                         "aiou": res.get("aiou"), "mse": res.get("mse")})  # fmt: skip
+    out = Path(args.json or ("out/table2.json" if args.quick else "results/table2.json"))
+    write_json(str(out), {"command": command_line(), "checkpoint": str(ckpt), "rows": rows})
+    lines = ["| setting | split | AP | IoU@1% | IoU@5% | paper AP / IoU@1% / IoU@5% |",
+             "|---|---|---|---|---|---|"]  # fmt: skip
+    for r in rows:
+        paper = " / ".join(f"{v:.2f}" for v in PAPER_TABLE2[r["setting"]])
+        lines.append(f"| {r['setting']} | {r['split']} | {r['ap']:.2f} | {r['iou1']:.2f} | "
+                     f"{r['iou5']:.2f} | {paper} |")  # fmt: skip
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+def bench_predict(args: argparse.Namespace) -> dict:
+    """Latency of one 8192-point inference including FPS (weights do not change the cost:
+    an untrained model of the shipped architecture is used when no checkpoint exists)."""
+    import torch
+
+    from bidex_affordance.model import AffordanceConfig, AffordanceNet
+    from bidex_common.objects import load_object
+
+    if DEFAULT_CHECKPOINT.exists():
+        model, _ = _load_model(None)
+    else:
+        model = AffordanceNet(AffordanceConfig())
+    model.eval()
+    asset = load_object("pot/003")
+    times = []
+    for _ in range(3 if args.quick else 10):
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            model.predict(asset.points, asset.normals)
+        times.append(time.perf_counter() - t0)
+    ms = sorted(1e3 * t for t in times)
+    result = {"points": len(asset.points), "median_ms": round(ms[len(ms) // 2], 1),
+              "min_ms": round(ms[0], 1), "threads": torch.get_num_threads(),
+              "trained_weights": DEFAULT_CHECKPOINT.exists()}  # fmt: skip
+    print(f"affordance inference, 8192 points incl. FPS: median {result['median_ms']} ms")
+    return result
+
+
+__all__ = ["cmd_train", "cmd_predict", "cmd_eval_table2", "bench_predict", "json"]

@@ -1,0 +1,58 @@
+"""train -> predict -> eval table2 through the CLI on a tiny hand-labelled dataset."""
+
+import json
+
+import pytest
+
+from bidex.cli import main
+from bidex_affordance.datagen import DatagenConfig, write_shard
+from bidex_common.objects import load_object
+from bidex_sim_bridge.fixtures import palm_clamp
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    """Palm-clamp grasps (labelled as if valid) on one seen and one unseen library box."""
+    root = tmp_path_factory.mktemp("data")
+    for oid in ("box/000", "box/010"):
+        asset = load_object(oid)
+        size = tuple(asset.mesh.extents)
+        write_shard(root, asset, DatagenConfig(steps=0, candidates=2),
+                    palm_clamp(n=2, size=size), 2, {"success": 2}, 0.0)  # fmt: skip
+    return root
+
+
+def test_train_predict_eval_round_trip(tiny_dataset, tmp_path):
+    out = tmp_path / "train"
+    assert main(["train", "--data", str(tiny_dataset), "--out", str(out), "--steps", "3",
+                 "--threads", "1"]) == 0  # fmt: skip
+    ckpt = out / "last.pt"
+    assert ckpt.exists()
+    js = tmp_path / "p.json"
+    png = tmp_path / "p.png"
+    assert main(["predict", "--object", "box/000", "--checkpoint", str(ckpt), "--json", str(js),
+                 "--png", str(png)]) == 0  # fmt: skip
+    pred = json.loads(js.read_text())
+    assert 0 <= pred["first_index"] < 8192 and png.stat().st_size > 5000
+    t2 = tmp_path / "t2.json"
+    assert main(["eval", "table2", "--data", str(tiny_dataset), "--checkpoint", str(ckpt),
+                 "--json", str(t2)]) == 0  # fmt: skip
+    rows = json.loads(t2.read_text())["rows"]
+    assert {r["setting"] for r in rows} == {"first", "second_gt", "second_pred"}
+    assert {r["split"] for r in rows} == {"unseen"}
+    assert all(0.0 <= r["ap"] <= 1.0 for r in rows)
+    assert t2.with_suffix(".md").exists()
+
+
+def test_predict_without_a_checkpoint_or_with_a_corrupt_one(tmp_path):
+    with pytest.raises(SystemExit, match="no affordance checkpoint"):
+        main(["predict", "--object", "box/000", "--checkpoint", str(tmp_path / "none.pt")])
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"\x00" * 100)
+    with pytest.raises(ValueError, match="bad.pt"):
+        main(["predict", "--object", "box/000", "--checkpoint", str(bad)])
+
+
+def test_train_without_data_is_a_clear_error(tmp_path):
+    with pytest.raises(SystemExit, match="no training samples"):
+        main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "o"), "--steps", "1"])
