@@ -32,7 +32,10 @@ class ContactParams:
     # Rigid (mocap) palms let MuJoCo's solver invent squeeze forces between opposing contacts
     # (internal forces cost almost nothing there), which "holds" a 3 kg box between two palms
     # that merely touch it. A compliant wrist makes squeeze come from real penetration.
-    wrist_solref: tuple[float, float] = (0.02, 1.0)
+    # Stiff enough to carry a 3 kg object like a robot arm would (~1e4 N/m; 0.02 let the
+    # object's weight drag the hand 1.7 cm, failing the 2 cm test regardless of the grasp);
+    # 0.008 s is MuJoCo's stability floor (2 x timestep).
+    wrist_solref: tuple[float, float] = (0.008, 1.0)
     timestep: float = 0.004  # implicitfast is stable here; 2.5x cheaper than 0.002 (bench)
 
 

@@ -56,6 +56,12 @@ def test_hands_in_each_other_fail_as_hand_collision():
     assert res.reason == ["hand_collision"]
 
 
+def test_wrists_carry_a_heavy_object_without_sagging():
+    """A clamp that holds 3 kg must not let the object's weight drag the hands along."""
+    res = GraspValidator(box_asset(mass=3.0)).validate(clamp(depth=0.0005))
+    assert res.reason == [""] and np.nanmax(res.translation_m) < 0.002
+
+
 def test_heavy_object_slips_out_of_a_light_clamp():
     """Touching palms without squeeze cannot carry 3 kg: friction needs normal force."""
     res = GraspValidator(box_asset(mass=3.0)).validate(clamp(depth=0.0))
