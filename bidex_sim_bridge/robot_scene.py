@@ -22,6 +22,8 @@ table, floor  8          object, hands, arms
 arms          16         object, table/floor (not each other, not the hands)
 ============  =========  ===========================================
 
+The arms' gravity compensation (see :mod:`bidex_common.arm`) extends to the hands, as a UR
+controller compensates its configured payload; a grasped object's weight is not compensated.
 Arm-arm and arm-hand contacts are left to the IK filter's capsule checks (an arm's own links
 overlap by construction at the wrist, as on the real robot's housings).
 
@@ -89,8 +91,9 @@ class CameraConfig:
 class BoardConfig:
     """A flat checkerboard lying on the table (calibration marker), visual only.
 
-    ``pos`` is the board frame origin (pattern centre, on the board's top surface) in the base
-    frame; ``z`` None puts the board on the table top. ``yaw_deg`` turns it about base z.
+    ``pos`` is the (x, y) of the board frame origin (pattern centre, on the board's top
+    surface, ``thickness_m`` above the table top) in the base frame; ``yaw_deg`` turns the board
+    about base z. ``squares[0] + squares[1]`` must be odd for an unambiguous orientation.
     """
 
     squares: tuple[int, int] = (9, 6)
@@ -99,6 +102,9 @@ class BoardConfig:
     yaw_deg: float = 0.0
     margin_squares: float = 1.0  # white quiet zone around the pattern
     thickness_m: float = 0.003
+
+
+DEFAULT_CAMERA = CameraConfig()
 
 
 @dataclass
@@ -161,8 +167,9 @@ def look_at_quat(pos, target) -> np.ndarray:
     return quat
 
 
-def resting_pose(asset, xy=(0.55, 0.0), yaw: float = 0.0,
-                 layout: DualArmLayout = DEFAULT_LAYOUT) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def resting_pose(
+    asset, xy=(0.55, 0.0), yaw: float = 0.0, layout: DualArmLayout = DEFAULT_LAYOUT
+) -> tuple[np.ndarray, np.ndarray]:
     """Object pose (pos, quat w x y z) standing upright on the table at ``xy``, turned ``yaw``
     [rad] about z: its lowest vertex touches the table top."""
     quat = np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
@@ -177,13 +184,13 @@ def _add_board(spec: mujoco.MjSpec, board: BoardConfig, layout: DualArmLayout) -
     yaw = math.radians(board.yaw_deg)
     top = layout.table_top_z + board.thickness_m
     T = pose_to_matrix([board.pos[0], board.pos[1], top],
-                       [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])  # fmt: skip
+                       [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
     spec.add_material(name="board_white", rgba=[0.95, 0.95, 0.95, 1], specular=0.0,
                       shininess=0.0, reflectance=0.0)  # fmt: skip
     spec.add_material(name="board_black", rgba=[0.04, 0.04, 0.04, 1], specular=0.0,
                       shininess=0.0, reflectance=0.0)  # fmt: skip
-    body = spec.worldbody.add_body(name="calib_board", pos=list(T[:3, 3]),
-                                   quat=[math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])  # fmt: skip
+    quat = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+    body = spec.worldbody.add_body(name="calib_board", pos=list(T[:3, 3]), quat=quat)
     half = [(nx / 2 + board.margin_squares) * s, (ny / 2 + board.margin_squares) * s]
     black_h = 0.0005
     plate_h = board.thickness_m - black_h
@@ -204,7 +211,7 @@ def build_robot_scene(
     asset=None,
     object_pose: tuple | None = None,
     layout: DualArmLayout = DEFAULT_LAYOUT,
-    camera: CameraConfig = CameraConfig(),
+    camera: CameraConfig = DEFAULT_CAMERA,
     contact: ContactParams = ContactParams(),
     actuation: HandActuation = HandActuation(),
     timestep: float = 0.002,
@@ -235,13 +242,16 @@ def build_robot_scene(
 
     friction = [contact.friction, 0.005, 0.0001]
     world = spec.worldbody
-    world.add_light(name="key", pos=[0.6, 0.0, 2.5], dir=[0.0, 0.0, -1.0], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
-                    diffuse=[0.55, 0.55, 0.55], specular=[0.1, 0.1, 0.1], castshadow=False)  # fmt: skip
-    world.add_light(name="fill", pos=[1.8, 1.0, 1.5], dir=[-1.0, -0.6, -0.8], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
-                    diffuse=[0.2, 0.2, 0.2], specular=[0.0, 0.0, 0.0], castshadow=False)  # fmt: skip
-    env = dict(contype=TABLE_BITS,
-               conaffinity=OBJECT_BITS | HAND_BITS["right"] | HAND_BITS["left"] | ARM_BITS,
-               friction=friction, solref=list(contact.solref), solimp=list(contact.solimp))  # fmt: skip
+    directional = mujoco.mjtLightType.mjLIGHT_DIRECTIONAL
+    world.add_light(name="key", pos=[0.6, 0.0, 2.5], dir=[0.0, 0.0, -1.0], type=directional,
+                    diffuse=[0.55] * 3, specular=[0.1] * 3, castshadow=False)  # fmt: skip
+    world.add_light(name="fill", pos=[1.8, 1.0, 1.5], dir=[-1.0, -0.6, -0.8], type=directional,
+                    diffuse=[0.2] * 3, specular=[0.0] * 3, castshadow=False)  # fmt: skip
+    env = dict(
+        contype=TABLE_BITS,
+        conaffinity=OBJECT_BITS | HAND_BITS["right"] | HAND_BITS["left"] | ARM_BITS,
+        friction=friction, solref=list(contact.solref), solimp=list(contact.solimp),
+    )  # fmt: skip
     floor_z = layout.table_top_z - layout.table_height
     world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3.0, 3.0, 0.05],
                    pos=[0.0, 0.0, floor_z], rgba=[0.42, 0.44, 0.46, 1], **env)  # fmt: skip
@@ -261,6 +271,11 @@ def build_robot_scene(
         mpos, mquat = layout.hand_mount(side)
         attach_hand(spec, side, flange, contact, actuation, floating=False,
                     pos=mpos, quat=mquat)  # fmt: skip
+    for body in spec.bodies:
+        # The arm controller compensates the hand's weight (a UR with its payload configured);
+        # a grasped object is not compensated.
+        if body.name.startswith(tuple(HAND_PREFIX.values())):
+            body.gravcomp = 1.0
     for geom in spec.geoms:
         if geom.name.startswith(tuple(ARM_PREFIX.values())) and geom.contype:
             geom.contype = ARM_BITS

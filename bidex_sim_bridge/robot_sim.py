@@ -33,7 +33,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import math  # noqa: E402
 import time  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
@@ -41,6 +40,7 @@ import numpy as np  # noqa: E402
 from bidex_common.arm import DEFAULT_LAYOUT, SIDES, DualArmLayout  # noqa: E402
 from bidex_common.hand import HandActuation  # noqa: E402
 from bidex_sim_bridge.robot_scene import (  # noqa: E402
+    DEFAULT_CAMERA,
     BoardConfig,
     CameraConfig,
     RobotScene,
@@ -90,20 +90,11 @@ def perturbation(rot_deg: float, trans_m: float, rng: np.random.Generator) -> np
     return delta
 
 
-@dataclass(frozen=True)
-class JointState:
-    names: tuple[str, ...]
-    positions: np.ndarray
-    velocities: np.ndarray
-
-    def __getitem__(self, key: str):  # dict-style access: state["positions"]
-        return getattr(self, key)
-
-
 class RobotSim:
     """Two arms + hands, a table, one object and an RGB-D camera, stepped by MuJoCo.
 
-    ``obj``: an ObjectAsset, a library id / mesh path (``load_object``), or None (empty table).
+    ``obj``: an ObjectAsset, a library id, a mesh path (with ``extent`` [m], see
+    ``bidex_common.objects.load_object``), or None (an empty table).
     """
 
     def __init__(
@@ -112,7 +103,7 @@ class RobotSim:
         object_pose: tuple | None = None,
         *,
         layout: DualArmLayout = DEFAULT_LAYOUT,
-        camera: CameraConfig = CameraConfig(),
+        camera: CameraConfig = DEFAULT_CAMERA,
         contact: ContactParams = ContactParams(),
         actuation: HandActuation = HandActuation(),
         timestep: float = 0.002,
@@ -121,6 +112,7 @@ class RobotSim:
         extrinsic_error: tuple[float, float] = (0.0, 0.0),
         realtime_factor: float | None = None,
         seed: int | None = None,
+        extent: float | None = None,
     ) -> None:
         self._build_args = dict(layout=layout, camera=camera, contact=contact,
                                 actuation=actuation, timestep=timestep, board=board)  # fmt: skip
@@ -130,19 +122,18 @@ class RobotSim:
         self._renderer: mujoco.Renderer | None = None
         self.asset = None
         self.scene: RobotScene
-        self._build(obj, object_pose)
+        self._build(obj, object_pose, extent)
         self.reset(seed=seed)
 
     # ------------------------------------------------------------------ world
-    def _build(self, obj, object_pose) -> None:
+    def _build(self, obj, object_pose, extent: float | None = None) -> None:
         if isinstance(obj, str | os.PathLike):
             from bidex_common.objects import load_object
 
-            obj = load_object(str(obj))
-        self.asset = obj
+            obj = load_object(str(obj), extent)
+        scene = build_robot_scene(obj, object_pose, **self._build_args)  # old world kept on error
         self.close()
-        self.scene = build_robot_scene(obj, object_pose, **self._build_args)
-        self.model = self.scene.model
+        self.asset, self.scene, self.model = obj, scene, scene.model
         self.data = mujoco.MjData(self.model)
 
     def reset(self, seed: int | None = None, object_pose: tuple | None = None) -> None:
@@ -164,10 +155,11 @@ class RobotSim:
         self._z0 = float(d.qpos[sc.object_qpos][2]) if sc.object_qpos is not None else None
         self._clock = (time.perf_counter(), float(d.time))
 
-    def spawn(self, obj, pose: tuple | None = None) -> None:
-        """Rebuild the world with a new object (asset, id or mesh path; None: empty table)
-        at ``pose`` (default: resting at the table centre) and reset."""
-        self._build(obj, pose)
+    def spawn(self, obj, pose: tuple | None = None, extent: float | None = None) -> None:
+        """Rebuild the world with a new object (asset, library id, or mesh path with its
+        ``extent`` in metres; None: empty table) at ``pose`` (default: resting at the table
+        centre, see :func:`~bidex_sim_bridge.robot_scene.resting_pose`) and reset."""
+        self._build(obj, pose, extent)
         self.reset()
 
     # ------------------------------------------------------------------ stepping
@@ -205,8 +197,10 @@ class RobotSim:
         rng = self.model.actuator_ctrlrange[idx]
         return np.clip(q, rng[:, 0], rng[:, 1])
 
-    def move(self, arm_targets: dict | None = None, hand_targets: dict | None = None,
-             duration_s: float = 1.0, settle_s: float = 0.5, tol: float = 1e-3) -> float:  # fmt: skip
+    def move(
+        self, arm_targets: dict | None = None, hand_targets: dict | None = None,
+        duration_s: float = 1.0, settle_s: float = 0.5, tol: float = 1e-3,
+    ) -> float:  # fmt: skip
         """Interpolate servo targets linearly in joint space from the current targets to the
         given ones over ``duration_s`` while stepping, then step until every commanded joint is
         within ``tol`` [rad] of its target (and nearly still) or ``settle_s`` has passed.
@@ -249,15 +243,17 @@ class RobotSim:
         return self.move(hand_targets=targets, duration_s=duration_s, **kw)
 
     # ------------------------------------------------------------------ state
-    def joint_state(self) -> JointState:
-        """Arm joints (right, left) then finger joints (right, left), scene names."""
+    def joint_state(self) -> dict:
+        """``{"names", "positions", "velocities"}`` (56 each, as a JointState message): arm
+        joints (right, left), then finger joints (right, left), with the scene's names."""
         sc, d = self.scene, self.data
         names = sum((sc.arm_joint_names[s] for s in SIDES), ()) + sum(
             (sc.hand_joint_names[s] for s in SIDES), ()
         )
         q = np.concatenate([sc.arm_qpos[s] for s in SIDES] + [sc.hand_qpos[s] for s in SIDES])
         v = np.concatenate([sc.arm_dof[s] for s in SIDES] + [sc.hand_dof[s] for s in SIDES])
-        return JointState(names, d.qpos[q].copy(), d.qvel[v].copy())
+        return {"names": list(names), "positions": d.qpos[q].copy(),
+                "velocities": d.qvel[v].copy()}  # fmt: skip
 
     def arm_q(self, side: str) -> np.ndarray:
         return self.data.qpos[self.scene.arm_qpos[_side(side)]].copy()
