@@ -28,7 +28,9 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     asset = _load_asset(args.object, None)
-    steps, batch = (200, 16) if args.quick else (1500, 48)
+    # The BimanGrasp annealer needs thousands of steps from a random start (bidex bench synth:
+    # ~0% valid at 1K steps, ~20% at 10K); by 6K steps its temperature has all but vanished.
+    steps, batch = (200, 16) if args.quick else (6000, 24)
     method = get_method("bimangrasp")
     print(f"[demo] {asset.id} ({asset.category}, {asset.extent_m:.2f} m, {asset.mass:.2f} kg): "
           f"{batch} candidate pairs x {steps} optimiser steps, then MuJoCo validation")  # fmt: skip
