@@ -21,6 +21,53 @@ def _split_ids(split: str) -> list[str]:
     return [o.id for o in list_objects(split)]
 
 
+DEFAULT_DDPM_CHECKPOINT = "out/ddpm_train/last.pt"
+
+
+def cmd_train_ddpm(args: argparse.Namespace) -> int:
+    import torch
+
+    from bidex.cli import command_line
+    from bidex_affordance.ddpm import (
+        DDPMConfig,
+        DDPMTrainConfig,
+        GraspDiffusion,
+        load_grasp_dataset,
+        train_ddpm,
+    )
+
+    torch.set_num_threads(args.threads)
+    dataset = load_grasp_dataset(args.data, _split_ids("seen"))
+    if not dataset:
+        raise SystemExit(f"error: no valid grasps under {args.data} (run bidex datagen)")
+    n = sum(len(e["poses"]) for e in dataset)
+    print(f"training the grasp DDPM on {n} valid grasps of {len(dataset)} seen objects")
+    steps = DDPMTrainConfig().steps if args.steps is None else args.steps
+    out = args.out if args.out is not None else "out/ddpm_train"
+    try:
+        result = train_ddpm(GraspDiffusion(DDPMConfig()), dataset,
+                            DDPMTrainConfig(steps=steps, seed=args.seed), out,
+                            resume=not args.fresh, command=command_line())  # fmt: skip
+    except ValueError as exc:  # corrupt or mismatched last.pt
+        raise SystemExit(f"error: {exc}") from None
+    print({k: v for k, v in result.items() if not isinstance(v, list)})
+    return 0
+
+
+def ddpm_init_poses(checkpoint: str | None, asset, batch: int, seed: int):
+    from bidex_affordance.ddpm import load_ddpm, sample_grasps
+
+    path = Path(checkpoint or DEFAULT_DDPM_CHECKPOINT)
+    if not path.exists():
+        raise SystemExit(f"error: no DDPM checkpoint at {path}; train one with "
+                         "`bidex train --model ddpm` and pass --checkpoint PATH")  # fmt: skip
+    try:
+        model, _, _ = load_ddpm(path)
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    return sample_grasps(model, asset, batch, seed)
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     import torch
 
@@ -29,6 +76,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     from bidex_affordance.model import AffordanceConfig, AffordanceNet
     from bidex_affordance.train import TrainConfig, train
 
+    if args.model == "ddpm":
+        return cmd_train_ddpm(args)
     torch.set_num_threads(args.threads)
     samples = load_samples(args.data, _split_ids("seen"))
     if not samples:
@@ -36,7 +85,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"training the {args.mode} model on {len(samples)} samples from "
           f"{len({s['object_id'] for s in samples})} seen objects")  # fmt: skip
     model = AffordanceNet(AffordanceConfig(mode=args.mode))
-    result = train(model, samples, TrainConfig(steps=args.steps, seed=args.seed), args.out,
+    steps = 4000 if args.steps is None else args.steps
+    out = args.out or "out/affordance_train"
+    result = train(model, samples, TrainConfig(steps=steps, seed=args.seed), out,
                    resume=not args.fresh, command=command_line())  # fmt: skip
     print({k: v for k, v in result.items() if not isinstance(v, list)})
     return 0

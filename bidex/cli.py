@@ -118,11 +118,16 @@ def cmd_synth(args: argparse.Namespace) -> int:
             )
         keypoints = np.load(args.keypoints)
     asset = _load_asset(args.object, args.extent)
+    init_poses = None
+    if method.init == "poses":
+        from bidex.affordance_cmds import ddpm_init_poses
+
+        init_poses = ddpm_init_poses(args.checkpoint, asset, args.batch, args.seed)
     print(f"synthesizing {args.batch} candidates for {asset.id} with {method.name}, "
           f"{steps} steps ({method.description})")  # fmt: skip
     try:
         res = synthesize(asset, method, steps, args.batch, args.seed, keypoints=keypoints,
-                         validation=ValidationConfig(threads=args.threads),
+                         init_poses=init_poses, validation=ValidationConfig(threads=args.threads),
                          energy_filter=EnergyFilter(enabled=not args.no_filter))  # fmt: skip
     except ValueError as exc:
         raise SystemExit(f"error: {exc}") from None
@@ -209,7 +214,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--object", required=True, help="library id (see bidex objects) or mesh path")
     p.add_argument("--extent", type=float, help="largest extent in metres for a mesh path")
     p.add_argument("--method", default="bimangrasp",
-                   help="bimangrasp | uni2bim | ours | ours-uni | ours-joint | oracle")
+                   help="bimangrasp | uni2bim | ddpm | ours | ours-uni | ours-joint | oracle")
+    p.add_argument("--checkpoint", help="DDPM checkpoint for --method ddpm")
     p.add_argument("--steps", type=int, default=None, help="optimiser iterations (method default)")
     p.add_argument("--batch", type=int, default=64, help="number of candidate pairs")
     p.add_argument("--seed", type=int, default=0)
@@ -239,11 +245,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     from bidex import affordance_cmds as aff
 
-    p = sub.add_parser("train", help="train the affordance model on datagen output")
+    p = sub.add_parser("train", help="train the affordance model (or the DDPM baseline)")
+    p.add_argument("--model", choices=["affordance", "ddpm"], default="affordance")
     p.add_argument("--data", default="data/affordance")
-    p.add_argument("--out", default="out/affordance_train")
+    p.add_argument("--out", default=None, help="default out/affordance_train or out/ddpm_train")
     p.add_argument("--mode", choices=["sequential", "joint"], default="sequential")
-    p.add_argument("--steps", type=int, default=4000)
+    p.add_argument("--steps", type=int, default=None, help="default 4000 (affordance)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--fresh", action="store_true", help="ignore an existing last.pt")

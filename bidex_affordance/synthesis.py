@@ -119,7 +119,9 @@ def synthesize(asset, method: MethodConfig, steps: int, batch: int, seed: int = 
                validation: ValidationConfig = ValidationConfig(),
                energy_filter: EnergyFilter = EnergyFilter(), progress: bool = True,
                object_model: ObjectModel | None = None,
-               validator: GraspValidator | None = None) -> SynthResult:  # fmt: skip
+               validator: GraspValidator | None = None,
+               init_poses: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+               ) -> SynthResult:  # fmt: skip
     """Initialise ``batch`` pairs, optimise ``steps`` iterations, filter, validate."""
     if batch <= 0:
         raise ValueError(f"--batch must be positive, got {batch}")
@@ -140,6 +142,16 @@ def synthesize(asset, method: MethodConfig, steps: int, batch: int, seed: int = 
         if keypoints.shape[0] != batch:
             raise ValueError(f"got {keypoints.shape[0]} keypoint pairs for batch {batch}")
         pos, rot, q = keypoint_init(asset, keypoints, seed, method.init_config)
+    elif method.init == "poses":
+        if init_poses is None:
+            raise ValueError(
+                f"method {method.name!r} refines given poses; pass init_poses (wrist_pos "
+                "[B,2,3], wrist_rot [B,2,3,3], joints [B,2,22]), e.g. from "
+                "bidex_affordance.ddpm.sample_grasps"
+            )
+        pos, rot, q = (np.asarray(a, dtype=float) for a in init_poses)
+        if not (len(pos) == len(rot) == len(q) == batch):
+            raise ValueError(f"got {len(pos)} initial poses for batch {batch}")
     else:
         raise ValueError(f"unknown init {method.init!r}")
     pose, idx = initial_state(hands, pos, rot, q, seed)

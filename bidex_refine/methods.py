@@ -8,13 +8,13 @@ from bidex_refine.energy import EnergyConfig
 from bidex_refine.initializations import InitConfig
 from bidex_refine.optimizer import AnnealingConfig
 
-INITS = ("random", "keypoints")
+INITS = ("random", "keypoints", "poses")
 
 
 @dataclass(frozen=True)
 class MethodConfig:
     name: str
-    init: str  # "random" (inflated hull) or "keypoints" (affordance / label keypoints)
+    init: str  # "random" (inflated hull), "keypoints" (affordance/labels), "poses" (a prior)
     keypoint_source: str = ""  # for keypoint inits: "model", "joint-model", "labels"
     default_steps: int = 10_000
     energy: EnergyConfig = field(default_factory=EnergyConfig)
@@ -47,6 +47,11 @@ METHODS: dict[str, MethodConfig] = {
     "ours-joint": MethodConfig(
         "ours-joint", "keypoints", keypoint_source="joint-model", default_steps=1000,
         description="keypoints from the joint (non-sequential) affordance ablation",
+    ),
+    "ddpm": MethodConfig(
+        "ddpm", "poses", default_steps=1000,
+        description="DDPM+Opt: samples of the object-conditioned grasp diffusion prior "
+                    "(bidex train --model ddpm), bimanual refinement",
     ),
     "oracle": MethodConfig(
         "oracle", "keypoints", keypoint_source="labels", default_steps=1000,

@@ -56,3 +56,18 @@ def test_predict_without_a_checkpoint_or_with_a_corrupt_one(tmp_path):
 def test_train_without_data_is_a_clear_error(tmp_path):
     with pytest.raises(SystemExit, match="no training samples"):
         main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "o"), "--steps", "1"])
+
+
+def test_ddpm_baseline_trains_samples_and_refines(tiny_dataset, tmp_path):
+    out = tmp_path / "ddpm"
+    assert main(["train", "--model", "ddpm", "--data", str(tiny_dataset), "--out", str(out),
+                 "--steps", "2", "--threads", "1"]) == 0  # fmt: skip
+    js = tmp_path / "s.json"
+    assert main(["synth", "--object", "box/000", "--method", "ddpm", "--checkpoint",
+                 str(out / "last.pt"), "--steps", "5", "--batch", "3", "--out", str(tmp_path),
+                 "--json", str(js)]) == 0  # fmt: skip
+    report = json.loads(js.read_text())
+    assert report["method"] == "ddpm" and report["n_candidates"] == 3
+    with pytest.raises(SystemExit, match="no DDPM checkpoint"):
+        main(["synth", "--object", "box/000", "--method", "ddpm", "--checkpoint",
+              str(tmp_path / "missing.pt"), "--steps", "1", "--out", str(tmp_path)])  # fmt: skip
