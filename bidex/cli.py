@@ -190,6 +190,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return demo.run(args)
 
 
+# --- launch ----------------------------------------------------------------------------------
+def cmd_launch(args: argparse.Namespace) -> int:
+    from bidex import launcher
+
+    return launcher.run(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="bidex", description="Bimanual dexterous grasping with collaborative affordances."
@@ -292,6 +299,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="PATH")
     p.add_argument("--quick", action="store_true")
     p.set_defaults(func=cmd_demo)
+
+    from bidex import launcher
+
+    p = sub.add_parser("launch", help="start the ROS 2 graph (sim, perception) until Ctrl-C")
+    launcher.add_arguments(p)  # --nodes, --domain-id, --config, --respawn, --ready-timeout
+    p.set_defaults(func=cmd_launch)
     return parser
 
 

@@ -1,0 +1,426 @@
+"""A small client façade of the BiDex ROS 2 graph (in the spirit of nav2's simple commander).
+
+>>> from bidex.client import BidexClient                  # doctest: +SKIP
+>>> with BidexClient() as bx:                             # doctest: +SKIP
+...     bx.wait_for_graph(timeout=60)
+...     points, normals, frame = bx.get_object_cloud(timeout=30)
+...     bx.spawn_object("crate/010")                      # -> ServiceResult(success, reason)
+
+The calling process needs the ROS environment of :func:`bidex.ros_env.ros_env` (the interface
+install tree on the paths, ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, the graph's
+``ROS_DOMAIN_ID``); ``python -m bidex.client ...`` in such an environment is a small CLI
+(``graph``, ``cloud``, ``pose``, ``rate TOPIC``, ``spawn ID [x y z]``, ``reset``), printing JSON.
+
+Every call has a timeout and returns a typed result; the client spins its own executor in the
+calling thread only while a call runs (no background threads), on a private rclpy context, so
+it does not disturb other rclpy use in the same process. Planned: ``request_grasp(...)``
+(the executor's grasp service) once that node exists.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+import sys
+import time
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.signals import SignalHandlerOptions
+
+from bidex_common.pointcloud import NORMALS, XYZ, PointCloudError, unpack_msg
+
+#: node -> topics it publishes, with their types
+PUBLISHED: dict[str, dict[str, str]] = {
+    "sim": {
+        "/camera/color/image_raw": "sensor_msgs/msg/Image",
+        "/camera/depth/image_raw": "sensor_msgs/msg/Image",
+        "/camera/color/camera_info": "sensor_msgs/msg/CameraInfo",
+        "/camera/extrinsic": "geometry_msgs/msg/TransformStamped",
+        "/joint_states": "sensor_msgs/msg/JointState",
+        "/object/pose_gt": "geometry_msgs/msg/PoseStamped",
+    },
+    "perception": {"/object/cloud": "sensor_msgs/msg/PointCloud2"},
+}
+#: node -> services it offers, with their types
+SERVICES: dict[str, dict[str, str]] = {
+    "sim": {"/sim/spawn_object": "bidex_interfaces/srv/SpawnObject",
+            "/sim/reset": "std_srvs/srv/Trigger"},
+}  # fmt: skip
+SENSOR_TOPICS = {"/camera/color/image_raw", "/camera/depth/image_raw",
+                 "/camera/color/camera_info", "/object/cloud"}  # fmt: skip
+RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+
+
+class GraphTimeout(TimeoutError):
+    """The graph (or a message) did not show up in time (the message says what is missing)."""
+
+
+@dataclass(frozen=True)
+class GraphInfo:
+    nodes: list[str]
+    topics: dict[str, list[str]]
+    services: dict[str, list[str]]
+    waited_s: float
+
+
+@dataclass(frozen=True)
+class ObjectCloud:
+    """The object's cloud. Unpacks as ``points, normals, frame_id = cloud``."""
+
+    points: np.ndarray  # (N, 3) float32
+    normals: np.ndarray | None  # (N, 3) float32
+    frame_id: str
+    stamp_s: float  # header stamp (the RGB-D frame it came from) [s, ROS time]
+    received_s: float  # ROS time when it arrived [s]
+    fields: tuple[str, ...] = ()
+
+    def __iter__(self) -> Iterator:
+        return iter((self.points, self.normals, self.frame_id))
+
+    @property
+    def latency_s(self) -> float:
+        """From the camera frame's stamp to arrival here."""
+        return self.received_s - self.stamp_s
+
+
+@dataclass(frozen=True)
+class ObjectPose:
+    position: np.ndarray  # (3,)
+    quat_wxyz: np.ndarray  # (4,)
+    frame_id: str
+    stamp_s: float
+
+
+@dataclass(frozen=True)
+class ServiceResult:
+    success: bool
+    reason: str
+    seconds: float = 0.0
+
+
+@dataclass(frozen=True)
+class RateSample:
+    topic: str
+    count: int
+    duration_s: float
+    stamps_s: list[float] = field(default_factory=list, repr=False)
+
+    @property
+    def hz(self) -> float:
+        """Mean rate from the first to the last message's arrival (0 with < 2 messages)."""
+        if len(self.stamps_s) < 2:
+            return 0.0
+        return (len(self.stamps_s) - 1) / max(self.stamps_s[-1] - self.stamps_s[0], 1e-9)
+
+
+def message_class(type_name: str):
+    """``"sensor_msgs/msg/Image"`` -> the class."""
+    try:
+        pkg, kind, name = type_name.split("/")
+        return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+    except (ValueError, ImportError, AttributeError) as exc:
+        raise ValueError(f"cannot import message type {type_name!r}: {exc}") from exc
+
+
+def _stamp_s(stamp) -> float:
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+class BidexClient:
+    """One ROS node in the calling process; see the module docstring."""
+
+    def __init__(self, node_name: str = "bidex_client", domain_id: int | None = None) -> None:
+        self._ctx = Context()
+        rclpy.init(args=[], context=self._ctx, domain_id=domain_id,
+                   signal_handler_options=SignalHandlerOptions.NO)  # fmt: skip
+        self.node = Node(node_name, context=self._ctx)
+        self._executor = SingleThreadedExecutor(context=self._ctx)
+        self._executor.add_node(self.node)
+        self._subs: dict[str, tuple[object, list, list]] = {}
+        self._clients: dict[str, object] = {}
+        self._cmd_pub = None
+
+    # ------------------------------------------------------------------ plumbing
+    def close(self) -> None:
+        if self._ctx.ok():
+            self._executor.shutdown(timeout_sec=1.0)
+            self.node.destroy_node()
+            self._ctx.try_shutdown()
+
+    def __enter__(self) -> BidexClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def now_s(self) -> float:
+        return self.node.get_clock().now().nanoseconds * 1e-9
+
+    def _spin_until(self, done: Callable[[], bool], timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while not done():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            self._executor.spin_once(timeout_sec=min(0.05, left))
+        return True
+
+    def _inbox(self, topic: str, msg_cls, qos) -> list:
+        """A persistent subscription's last 20 (received_monotonic, received_ros_s, msg)."""
+        if topic not in self._subs:
+            inbox: list = []
+            arrivals: list = []
+
+            def cb(msg, inbox=inbox, arrivals=arrivals):
+                now = time.monotonic()
+                inbox.append((now, self.now_s(), msg))
+                del inbox[:-20]
+                arrivals.append(now)
+                del arrivals[:-100000]
+
+            sub = self.node.create_subscription(msg_cls, topic, cb, qos)
+            self._subs[topic] = (sub, inbox, arrivals)
+        return self._subs[topic][1]
+
+    def wait_for_message(self, topic: str, msg_cls=None, timeout: float = 10.0, qos=None,
+                         accept: Callable | None = None):  # fmt: skip
+        """The next message on ``topic`` that arrives after this call started (and passes
+        ``accept(msg)``): ``(received_ros_s, msg)``. Raises :class:`GraphTimeout`."""
+        msg_cls = msg_cls or self._topic_class(topic)
+        qos = qos or (qos_profile_sensor_data if topic in SENSOR_TOPICS else RELIABLE)
+        inbox = self._inbox(topic, msg_cls, qos)
+        t0 = time.monotonic()
+        found: list = []
+
+        def done() -> bool:
+            for t, ros_t, msg in inbox:
+                if t >= t0 and (accept is None or accept(msg)):
+                    found.append((ros_t, msg))
+                    return True
+            return False
+
+        if not self._spin_until(done, timeout):
+            raise GraphTimeout(f"no message on {topic} within {timeout:.0f} s")
+        return found[0]
+
+    def _topic_class(self, topic: str):
+        for topics in PUBLISHED.values():
+            if topic in topics:
+                return message_class(topics[topic])
+        types = dict(self.node.get_topic_names_and_types()).get(topic)
+        if not types:
+            raise ValueError(f"unknown topic {topic} (not advertised)")
+        return message_class(types[0])
+
+    # ------------------------------------------------------------------ graph
+    def graph(self) -> GraphInfo:
+        """What the graph looks like now (nodes, topics and services with their types)."""
+        nodes = sorted(n for n, _ in self.node.get_node_names_and_namespaces())
+        topics = {t: list(ts) for t, ts in self.node.get_topic_names_and_types()}
+        services = {s: list(ts) for s, ts in self.node.get_service_names_and_types()}
+        return GraphInfo(nodes, topics, services, 0.0)
+
+    def wait_for_graph(self, timeout: float = 60.0,
+                       nodes: Iterable[str] = ("sim", "perception")) -> GraphInfo:  # fmt: skip
+        """Wait until ``nodes`` are up with their topics (right types, with a publisher) and
+        services; raises :class:`GraphTimeout` listing what is still missing."""
+        nodes = list(nodes)
+        t0 = time.monotonic()
+        missing: list[str] = []
+        info = self.graph()
+
+        def ready() -> bool:
+            nonlocal info, missing
+            info = self.graph()
+            missing = [f"node {n}" for n in nodes if n not in info.nodes]
+            for n in nodes:
+                for topic, typ in PUBLISHED.get(n, {}).items():
+                    if typ not in info.topics.get(topic, []):
+                        missing.append(f"topic {topic} [{typ}]")
+                    elif self.node.count_publishers(topic) == 0:
+                        missing.append(f"publisher of {topic}")
+                for srv, typ in SERVICES.get(n, {}).items():
+                    if typ not in info.services.get(srv, []):
+                        missing.append(f"service {srv} [{typ}]")
+            return not missing
+
+        deadline = time.monotonic() + timeout
+        while not ready():
+            if time.monotonic() >= deadline:
+                raise GraphTimeout(f"graph not up after {timeout:.0f} s; missing: "
+                                   + ", ".join(missing))  # fmt: skip
+            self._executor.spin_once(timeout_sec=0.2)
+        return GraphInfo(info.nodes, info.topics, info.services, time.monotonic() - t0)
+
+    def topic_rate(self, topic: str, duration: float = 3.0, msg_cls=None) -> RateSample:
+        """Count the messages on ``topic`` arriving over ``duration`` seconds."""
+        msg_cls = msg_cls or self._topic_class(topic)
+        qos = qos_profile_sensor_data if topic in SENSOR_TOPICS else RELIABLE
+        self._inbox(topic, msg_cls, qos)
+        arrivals = self._subs[topic][2]
+        t0 = time.monotonic()
+        self._spin_until(lambda: False, duration)
+        stamps = [t for t in arrivals if t >= t0]
+        return RateSample(topic, len(stamps), duration, stamps)
+
+    # ------------------------------------------------------------------ perception
+    def get_object_cloud(self, timeout: float = 30.0, newer_than: float | None = None,
+                         require_normals: bool = True) -> ObjectCloud:  # fmt: skip
+        """The next ``/object/cloud`` (arriving after the call; with ``newer_than`` [s, ROS
+        time] also stamped after it), decoded and checked (x y z [+ normals], finite)."""
+        from sensor_msgs.msg import PointCloud2
+
+        def fresh(msg) -> bool:
+            return newer_than is None or _stamp_s(msg.header.stamp) > newer_than
+
+        received, msg = self.wait_for_message("/object/cloud", PointCloud2, timeout,
+                                              qos_profile_sensor_data, accept=fresh)  # fmt: skip
+        require = XYZ + (NORMALS if require_normals else ())
+        try:
+            cloud = unpack_msg(msg, require=require)
+        except PointCloudError as exc:
+            raise PointCloudError(f"/object/cloud: {exc}") from exc
+        return ObjectCloud(cloud.points, cloud.normals, msg.header.frame_id,
+                           _stamp_s(msg.header.stamp), received,
+                           tuple(f.name for f in msg.fields))  # fmt: skip
+
+    def get_object_pose(self, timeout: float = 10.0) -> ObjectPose:
+        """The next ground-truth object pose from the sim (``/object/pose_gt``)."""
+        from geometry_msgs.msg import PoseStamped
+
+        _, msg = self.wait_for_message("/object/pose_gt", PoseStamped, timeout, RELIABLE)
+        p, o = msg.pose.position, msg.pose.orientation
+        return ObjectPose(np.array([p.x, p.y, p.z]), np.array([o.w, o.x, o.y, o.z]),
+                          msg.header.frame_id, _stamp_s(msg.header.stamp))  # fmt: skip
+
+    # ------------------------------------------------------------------ sim
+    def _call(self, name: str, srv_cls, request, timeout: float) -> tuple[object | None, str]:
+        if name not in self._clients:
+            self._clients[name] = self.node.create_client(srv_cls, name)
+        cli = self._clients[name]
+        t0 = time.monotonic()
+        if not self._spin_until(cli.service_is_ready, timeout):
+            return None, f"service {name} not available within {timeout:.0f} s"
+        fut = cli.call_async(request)
+        left = max(0.1, timeout - (time.monotonic() - t0))
+        if not self._spin_until(fut.done, left):
+            cli.remove_pending_request(fut)
+            return None, f"no answer from {name} within {timeout:.0f} s"
+        if fut.exception() is not None:
+            return None, f"{name} failed: {fut.exception()}"
+        return fut.result(), ""
+
+    def spawn_object(self, object_id: str, pose=None, timeout: float = 60.0) -> ServiceResult:
+        """Rebuild the sim's world with ``object_id`` (library id or mesh path; "" = empty
+        table). ``pose``: None (resting at the table centre), ``(x, y)`` (resting there),
+        ``(x, y, yaw)``, or ``(position (3,), quat_wxyz (4,))`` (that exact pose)."""
+        try:
+            from bidex_interfaces.srv import SpawnObject
+        except ImportError as exc:
+            raise ImportError(
+                "bidex_interfaces is not importable: run this process in the ROS environment "
+                "(`eval \"$(python -m bidex.ros_env)\"`, see bidex/ros_env.py)") from exc
+
+        req = SpawnObject.Request(object_id=str(object_id))
+        if pose is not None:
+            pos, quat = _pose_args(pose)
+            req.pose.position.x, req.pose.position.y, req.pose.position.z = pos
+            o = req.pose.orientation
+            o.w, o.x, o.y, o.z = quat
+        t0 = time.monotonic()
+        resp, why = self._call("/sim/spawn_object", SpawnObject, req, timeout)
+        dt = time.monotonic() - t0
+        if resp is None:
+            return ServiceResult(False, why, dt)
+        return ServiceResult(bool(resp.success), str(resp.reason), dt)
+
+    def reset(self, timeout: float = 30.0) -> ServiceResult:
+        """Arms home, hands open, the object back at its spawn pose."""
+        from std_srvs.srv import Trigger
+
+        t0 = time.monotonic()
+        resp, why = self._call("/sim/reset", Trigger, Trigger.Request(), timeout)
+        dt = time.monotonic() - t0
+        if resp is None:
+            return ServiceResult(False, why, dt)
+        return ServiceResult(bool(resp.success), str(resp.message), dt)
+
+    def send_joint_command(self, joint_names: Sequence[str], positions: Sequence[float],
+                           duration_s: float = 0.0) -> None:  # fmt: skip
+        """Publish servo targets on ``/arm_hand/command`` (ramped over ``duration_s``)."""
+        from builtin_interfaces.msg import Duration
+        from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+        if self._cmd_pub is None:
+            self._cmd_pub = self.node.create_publisher(JointTrajectory, "/arm_hand/command",
+                                                       RELIABLE)  # fmt: skip
+        sec = int(math.floor(duration_s))
+        point = JointTrajectoryPoint(positions=[float(v) for v in positions],
+                                     time_from_start=Duration(
+                                         sec=sec, nanosec=int((duration_s - sec) * 1e9)))
+        self._cmd_pub.publish(JointTrajectory(joint_names=list(joint_names), points=[point]))
+
+
+def _pose_args(pose) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
+    if len(pose) == 2 and np.ndim(pose[0]) == 1:
+        pos = np.asarray(pose[0], dtype=float)
+        quat = np.asarray(pose[1], dtype=float)
+        if pos.shape != (3,) or quat.shape != (4,):
+            raise ValueError("pose must be (position (3,), quat_wxyz (4,))")
+        return tuple(pos), tuple(quat)
+    vals = [float(v) for v in pose]
+    if len(vals) == 2:
+        vals.append(0.0)
+    if len(vals) != 3:
+        raise ValueError("pose must be (x, y), (x, y, yaw) or (position, quat_wxyz)")
+    x, y, yaw = vals
+    return (x, y, 0.0), (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+
+
+def _main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    if not args:
+        print(__doc__)
+        return 2
+    cmd, rest = args[0], args[1:]
+    with BidexClient("bidex_client_cli") as bx:
+        if cmd == "graph":
+            info = bx.wait_for_graph(timeout=float(rest[0]) if rest else 60.0)
+            out = {"nodes": info.nodes, "waited_s": round(info.waited_s, 2),
+                   "topics": info.topics, "services": info.services}  # fmt: skip
+        elif cmd == "cloud":
+            c = bx.get_object_cloud()
+            out = {"n_points": len(c.points), "frame_id": c.frame_id, "fields": c.fields,
+                   "centroid": c.points.mean(0).round(4).tolist(),
+                   "latency_s": round(c.latency_s, 3)}  # fmt: skip
+        elif cmd == "pose":
+            p = bx.get_object_pose()
+            out = {"position": p.position.tolist(), "quat_wxyz": p.quat_wxyz.tolist(),
+                   "frame_id": p.frame_id}  # fmt: skip
+        elif cmd == "rate" and rest:
+            r = bx.topic_rate(rest[0], float(rest[1]) if len(rest) > 1 else 3.0)
+            out = {"topic": r.topic, "count": r.count, "hz": round(r.hz, 2)}
+        elif cmd == "spawn" and rest:
+            pose = [float(v) for v in rest[1:]] or None
+            r = bx.spawn_object(rest[0], pose)
+            out = {"success": r.success, "reason": r.reason}
+        elif cmd == "reset":
+            r = bx.reset()
+            out = {"success": r.success, "reason": r.reason}
+        else:
+            print(__doc__)
+            return 2
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main())

@@ -1,0 +1,459 @@
+"""The Python launcher of the ROS 2 graph (launch / launch_ros are not available as wheels).
+
+>>> from bidex.launcher import launch                          # doctest: +SKIP
+>>> with launch(["sim", "perception"], domain_id=42) as graph:  # doctest: +SKIP
+...     graph.wait_ready(60)
+...     ...                                 # talk to it, e.g. with bidex.client
+
+Every node runs as its own process, ``python -m <module> --ros-args -r __node:=<name>
+--params-file <config> [-p name:=value ...]``, in the environment of :func:`bidex.ros_env.ros_env`
+(the interface install tree, ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, the domain id), in
+its own process group, with stdout and stderr merged and every line prefixed ``[name]``.
+
+- :meth:`Graph.wait_ready` waits until every node printed its ``BIDEX_READY <name>`` line
+  (printed once its publishers, subscriptions and services exist and it is warmed up).
+- ``respawn=True`` restarts a node that exits (after ``respawn_delay`` seconds, doubling up to
+  30 s while it keeps dying within 10 s of its start).
+- :meth:`Graph.shutdown` sends SIGINT to every node, then SIGTERM, then SIGKILL to whatever is
+  left of each process group, so nothing is orphaned; it also runs at interpreter exit
+  (atexit), and each child gets SIGTERM from the kernel if the launcher dies abruptly
+  (``PR_SET_PDEATHSIG``; every child is started from the graph's supervisor thread, which
+  lives until shutdown).
+
+``bidex launch`` is :func:`main`: it launches, waits for readiness, and runs until Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+import atexit
+import collections
+import ctypes
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from bidex.ros_env import ROOT, ros_env
+
+#: node name -> Python module run with ``python -m``
+NODE_MODULES: dict[str, str] = {
+    "sim": "bidex_sim_bridge.node",
+    "perception": "bidex_perception.node",
+}
+DEFAULT_NODES = ("sim", "perception")
+DEFAULT_CONFIG = "config/graph.yaml"
+READY_PREFIX = "BIDEX_READY"
+
+
+class LaunchError(RuntimeError):
+    """A node could not be started or did not become ready (the message says why)."""
+
+
+def _pdeathsig() -> None:  # runs in the child between fork and exec
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+def _param_arg(name: str, value) -> str:
+    if isinstance(value, bool):
+        text = "true" if value else "false"
+    elif isinstance(value, str):
+        text = value if value else '""'
+    else:
+        text = repr(value) if isinstance(value, float) else str(value)
+    return f"{name}:={text}"
+
+
+@dataclass
+class NodeProcess:
+    """One node and its current process (a respawn replaces ``proc``)."""
+
+    name: str
+    module: str
+    argv: list[str]
+    proc: subprocess.Popen | None = None
+    generation: int = 0  # how many times it was started
+    ready: bool = False
+    started_at: float = 0.0
+    ready_at: float | None = None
+    exits: list[int] = field(default_factory=list)  # return codes of earlier processes
+    lines: collections.deque = field(default_factory=lambda: collections.deque(maxlen=200))
+    next_start: float | None = None
+    delay: float = 1.0
+
+    @property
+    def pid(self) -> int | None:
+        return self.proc.pid if self.proc is not None else None
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+
+class Graph:
+    """Handle of a launched graph; see the module docstring."""
+
+    def __init__(self, nodes: list[NodeProcess], env: dict[str, str], domain_id: int,
+                 respawn: bool, respawn_delay: float, log_prefix: bool,
+                 sink: Callable[[str], None], cwd: Path) -> None:  # fmt: skip
+        self.nodes = {n.name: n for n in nodes}
+        self.env, self.domain_id = env, domain_id
+        self.respawn, self.respawn_delay = respawn, float(respawn_delay)
+        self.log_prefix, self._sink, self.cwd = log_prefix, sink, cwd
+        self._lock = threading.RLock()
+        self._changed = threading.Condition(self._lock)
+        self._stopping = threading.Event()
+        self._started = threading.Event()
+        self._start_error: BaseException | None = None
+        self._readers: list[threading.Thread] = []
+        self._codes: dict[str, int | None] | None = None
+        self._shutdown_timeout = 10.0
+        self.launched_at = time.monotonic()
+        self._supervisor = threading.Thread(target=self._supervise, name="bidex-launcher",
+                                            daemon=True)  # fmt: skip
+        self._supervisor.start()
+        self._started.wait()
+        if self._start_error is not None:
+            self.shutdown()
+            raise LaunchError(f"cannot start the graph: {self._start_error}")
+        atexit.register(self.shutdown)
+
+    # ------------------------------------------------------------------ processes
+    def _log(self, name: str, line: str) -> None:
+        text = f"[{name}] {line}" if self.log_prefix else line
+        try:
+            self._sink(text)
+        except Exception:  # noqa: BLE001 - a closed sink must not kill the reader thread
+            pass
+
+    def _spawn(self, node: NodeProcess) -> None:
+        node.generation += 1
+        node.ready, node.ready_at, node.next_start = False, None, None
+        node.started_at = time.monotonic()
+        node.proc = subprocess.Popen(
+            node.argv, env=self.env, cwd=self.cwd, stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
+            errors="replace", start_new_session=True, preexec_fn=_pdeathsig,
+        )  # fmt: skip
+        self._log("launcher", f"started {node.name} (pid {node.proc.pid}, "
+                              f"start {node.generation})")  # fmt: skip
+        t = threading.Thread(target=self._read, args=(node, node.proc, node.generation),
+                             name=f"bidex-log-{node.name}", daemon=True)  # fmt: skip
+        t.start()
+        self._readers.append(t)
+
+    def _read(self, node: NodeProcess, proc: subprocess.Popen, generation: int) -> None:
+        ready_line = f"{READY_PREFIX} {node.name}"
+        for raw in proc.stdout:
+            line = raw.rstrip("\n")
+            with self._lock:
+                node.lines.append(line)
+                if line.strip() == ready_line and node.generation == generation:
+                    node.ready, node.ready_at = True, time.monotonic()
+                    self._changed.notify_all()
+            self._log(node.name, line)
+        proc.stdout.close()
+
+    def _supervise(self) -> None:
+        try:
+            with self._lock:
+                for node in self.nodes.values():
+                    self._spawn(node)
+        except BaseException as exc:  # noqa: BLE001 - reported by __init__
+            self._start_error = exc
+            self._started.set()
+            return
+        self._started.set()
+        try:
+            while not self._stopping.wait(0.1):
+                with self._lock:
+                    for node in self.nodes.values():
+                        self._check(node, time.monotonic())
+        finally:
+            # The children die with this thread (PR_SET_PDEATHSIG): stop them in order here.
+            self._codes = self._terminate(self._shutdown_timeout)
+
+    def _check(self, node: NodeProcess, now: float) -> None:
+        """Notice an exit; respawn when due (called with the lock held)."""
+        if node.proc is not None and node.next_start is None:
+            rc = node.proc.poll()
+            if rc is None:
+                return
+            node.exits.append(rc)
+            node.ready = False
+            self._changed.notify_all()
+            if not self.respawn:
+                self._log("launcher", f"{node.name} exited with code {rc}")
+                node.next_start = float("inf")
+                return
+            crash_loop = now - node.started_at < 10.0 and node.generation > 1
+            node.delay = min(30.0, node.delay * 2) if crash_loop else self.respawn_delay
+            node.next_start = now + node.delay
+            self._log("launcher", f"{node.name} exited with code {rc}; respawning in "
+                                  f"{node.delay:.1f} s")  # fmt: skip
+        elif node.next_start is not None and now >= node.next_start:
+            try:
+                self._spawn(node)
+            except OSError as exc:
+                self._log("launcher", f"cannot respawn {node.name}: {exc}")
+                node.next_start = now + 5.0
+
+    # ------------------------------------------------------------------ queries
+    def pid(self, name: str) -> int | None:
+        """The pid of ``name``'s current process (None before it started)."""
+        return self.nodes[name].pid
+
+    def pids(self) -> dict[str, int | None]:
+        return {n: node.pid for n, node in self.nodes.items()}
+
+    def is_alive(self, name: str) -> bool:
+        return self.nodes[name].alive()
+
+    def starts(self, name: str) -> int:
+        """How many times ``name`` was started (1 + respawns)."""
+        return self.nodes[name].generation
+
+    def output(self, name: str) -> list[str]:
+        """The last 200 output lines of ``name`` (all its processes)."""
+        with self._lock:
+            return list(self.nodes[name].lines)
+
+    def is_ready(self, names: Iterable[str] | None = None) -> bool:
+        with self._lock:
+            return all(self.nodes[n].ready and self.nodes[n].alive()
+                       for n in (names or self.nodes))  # fmt: skip
+
+    def wait_ready(self, timeout: float = 60.0, names: Iterable[str] | None = None) -> float:
+        """Block until every node (or ``names``) printed its ready line; returns the seconds
+        since launch. Raises :class:`LaunchError` on timeout, or when a node died and will
+        not be respawned, with the node's last output lines."""
+        names = list(names or self.nodes)
+        deadline = time.monotonic() + timeout
+        with self._changed:
+            while True:
+                if self.is_ready(names):
+                    return time.monotonic() - self.launched_at
+                dead = [n for n in names if self.nodes[n].next_start == float("inf")]
+                if dead:
+                    raise LaunchError(self._why(dead, "exited before it was ready"))
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    late = [n for n in names if not self.nodes[n].ready]
+                    raise LaunchError(self._why(late, f"not ready after {timeout:.0f} s"))
+                self._changed.wait(min(left, 0.5))
+
+    def _why(self, names: list[str], what: str) -> str:
+        parts = []
+        for n in names:
+            tail = "\n    ".join(list(self.nodes[n].lines)[-15:]) or "(no output)"
+            parts.append(f"{n} {what}; last output:\n    {tail}")
+        return "\n".join(parts)
+
+    # ------------------------------------------------------------------ shutdown
+    def shutdown(self, timeout: float = 10.0) -> dict[str, int | None]:
+        """Stop every node: SIGINT, then SIGTERM after ``timeout / 2`` s, then SIGKILL of the
+        whole process group. Idempotent. Returns each node's last return code."""
+        self._shutdown_timeout = float(timeout)
+        self._stopping.set()
+        if threading.current_thread() is not self._supervisor:
+            self._supervisor.join(timeout=timeout + 10.0)
+        if self._codes is None:  # the supervisor did not get to it (or never started)
+            self._codes = self._terminate(timeout)
+        for t in self._readers:
+            t.join(timeout=2.0)
+        try:
+            atexit.unregister(self.shutdown)
+        except Exception:  # noqa: BLE001
+            pass
+        return dict(self._codes)
+
+    def _terminate(self, timeout: float) -> dict[str, int | None]:
+        with self._lock:
+            procs = [(n.name, n.proc) for n in self.nodes.values() if n.proc is not None]
+        for sig, wait in ((signal.SIGINT, timeout / 2), (signal.SIGTERM, timeout / 2),
+                          (signal.SIGKILL, 5.0)):  # fmt: skip
+            live = [p for _, p in procs if p.poll() is None]
+            if not live:
+                break
+            if sig != signal.SIGINT:
+                self._log("launcher", f"{signal.Signals(sig).name} to pids "
+                                      f"{[p.pid for p in live]}")  # fmt: skip
+            for p in live:
+                _signal_group(p.pid, sig)
+            deadline = time.monotonic() + wait
+            for p in live:
+                try:
+                    p.wait(timeout=max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    pass
+        for _, p in procs:  # anything the nodes started themselves
+            _signal_group(p.pid, signal.SIGKILL)
+        return {name: p.returncode for name, p in procs}
+
+    def __enter__(self) -> Graph:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.shutdown()
+
+
+def _signal_group(pgid: int, sig: int) -> None:
+    try:
+        os.killpg(pgid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def node_argv(name: str, config: str | Path | None, parameters: Mapping | None = None,
+              python: str = sys.executable) -> list[str]:  # fmt: skip
+    """The command line of node ``name``."""
+    if name not in NODE_MODULES:
+        raise LaunchError(f"unknown node {name!r}; known: {', '.join(NODE_MODULES)}")
+    argv = [python, "-m", NODE_MODULES[name], "--ros-args", "-r", f"__node:={name}"]
+    if config:
+        argv += ["--params-file", str(config)]
+    for k, v in (parameters or {}).items():
+        argv += ["-p", _param_arg(k, v)]
+    return argv
+
+
+def _resolve_config(config: str | Path | None) -> Path | None:
+    if not config:
+        return None
+    p = Path(config).expanduser()
+    if not p.is_absolute() and not p.exists():
+        p = ROOT / p
+    if not p.is_file():
+        raise LaunchError(f"config file {config} not found")
+    import yaml
+
+    try:
+        data = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as exc:
+        raise LaunchError(f"{p}: not valid YAML ({exc})") from exc
+    if not isinstance(data, dict):
+        raise LaunchError(f"{p}: expected `node: {{ros__parameters: {{...}}}}` sections")
+    return p.resolve()
+
+
+def launch(
+    nodes: Iterable[str] = DEFAULT_NODES,
+    domain_id: int | None = None,
+    config: str | Path | None = DEFAULT_CONFIG,
+    respawn: bool = False,
+    log_prefix: bool = True,
+    *,
+    parameters: Mapping[str, Mapping] | None = None,
+    respawn_delay: float = 1.0,
+    log: Callable[[str], None] | None = None,
+    env: Mapping[str, str] | None = None,
+    cwd: str | Path = ROOT,
+) -> Graph:
+    """Start ``nodes`` (names of :data:`NODE_MODULES`), each as its own process.
+
+    ``domain_id``: ROS_DOMAIN_ID of the graph (default: the inherited one, else 0).
+    ``config``: ROS parameter file passed to every node (None: the nodes' defaults).
+    ``parameters``: per-node overrides, ``{"sim": {"camera_rate_hz": 2.0}}``.
+    ``log``: where the (prefixed) output lines go (default: print to stdout).
+    ``env``: the base environment (default ``os.environ``); see :func:`bidex.ros_env.ros_env`.
+    """
+    names = [str(n).strip() for n in nodes if str(n).strip()]
+    if not names:
+        raise LaunchError("no nodes to launch")
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise LaunchError(f"nodes listed twice: {dup}")
+    unknown = [n for n in names if n not in NODE_MODULES]
+    if unknown:
+        raise LaunchError(f"unknown nodes {unknown}; known: {', '.join(NODE_MODULES)}")
+    extra = set(parameters or {}) - set(names)
+    if extra:
+        raise LaunchError(f"parameters for nodes that are not launched: {sorted(extra)}")
+    cfg = _resolve_config(config)
+    child_env = ros_env(domain_id, base_env=env)
+    procs = [NodeProcess(n, NODE_MODULES[n], node_argv(n, cfg, (parameters or {}).get(n)),
+                         delay=respawn_delay) for n in names]  # fmt: skip
+    sink = log or _print_line
+    return Graph(procs, child_env, int(child_env["ROS_DOMAIN_ID"]), respawn, respawn_delay,
+                 log_prefix, sink, Path(cwd))  # fmt: skip
+
+
+_print_lock = threading.Lock()
+
+
+def _print_line(text: str) -> None:
+    with _print_lock:
+        sys.stdout.write(text + "\n")
+        sys.stdout.flush()
+
+
+# ---------------------------------------------------------------------------------- CLI
+
+
+def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The ``bidex launch`` options (shared by :func:`main` and bidex/cli.py)."""
+    p.add_argument("--nodes", default=",".join(DEFAULT_NODES),
+                   help=f"comma-separated nodes to start (known: {', '.join(NODE_MODULES)})")
+    p.add_argument("--domain-id", type=int, default=None,
+                   help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID, else 0)")
+    p.add_argument("--config", default=DEFAULT_CONFIG, help="ROS parameter file for the nodes")
+    p.add_argument("--respawn", action="store_true", help="restart nodes that exit")
+    p.add_argument("--ready-timeout", type=float, default=120.0,
+                   help="seconds to wait for every node to report ready")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    """Launch, wait until ready, run until Ctrl-C (or SIGTERM, or every node exited)."""
+    stop = threading.Event()
+
+    def _on_signal(signum, frame):
+        stop.set()
+
+    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    graph = None
+    try:
+        graph = launch([n for n in args.nodes.split(",") if n.strip()], args.domain_id,
+                       args.config, args.respawn)  # fmt: skip
+        t0 = time.monotonic()
+        while not graph.is_ready():
+            if stop.wait(0.2):
+                return 130
+            dead = [n for n, node in graph.nodes.items() if node.next_start == float("inf")]
+            if dead or time.monotonic() - t0 > args.ready_timeout:
+                graph.wait_ready(0.0)  # raises with the late or dead nodes' output
+        _print_line(f"[launcher] graph ready in {time.monotonic() - graph.launched_at:.1f} s "
+                    f"(ROS_DOMAIN_ID={graph.domain_id}, pids {graph.pids()}); Ctrl-C to stop")
+        while not stop.wait(0.5):
+            if not args.respawn and not any(n.alive() for n in graph.nodes.values()):
+                _print_line("[launcher] every node exited")
+                return 1
+        return 0
+    except LaunchError as exc:
+        _print_line(f"[launcher] error: {exc}")
+        return 1
+    finally:
+        if graph is not None:
+            _print_line("[launcher] shutting down")
+            codes = graph.shutdown()
+            _print_line(f"[launcher] stopped: {codes}")
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``bidex launch [--nodes sim,perception] [--domain-id N] [--config FILE] [--respawn]``."""
+    parser = add_arguments(argparse.ArgumentParser(prog="bidex launch",
+                                                   description=__doc__.split("\n")[0]))
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,200 @@
+"""The environment of a ROS process of this project (no ROS import here).
+
+The custom interfaces (``bidex_interfaces``) are built into ``ros_ws/install`` by
+``scripts/setup_ros.sh``, which also writes ``ros_ws/install/env.json``::
+
+    {"prepend": {"PYTHONPATH": "...", "LD_LIBRARY_PATH": "..."},
+     "set": {"AMENT_PREFIX_PATH": "...", "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}}
+
+:func:`ros_env` turns that into the environment of a child process: the ``prepend`` paths go
+in front of the inherited ones, the ``set`` values replace them, and on top of that
+
+- ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` always (nothing in this project may send traffic
+  off the loopback interface; DESIGN.md section 6) and ``ROS_STATIC_PEERS`` removed;
+- ``ROS_DOMAIN_ID`` = the given domain id (default: the inherited one, else 0);
+- the repository root on ``PYTHONPATH`` (``python -m bidex_sim_bridge.node`` from any cwd),
+  ``PYTHONUNBUFFERED=1`` (prefixed logs line by line) and ``MUJOCO_GL=egl`` unless set;
+- ``FASTRTPS_DEFAULT_PROFILES_FILE`` = :data:`FASTDDS_PROFILE` (unless already set): a Fast DDS
+  shared-memory transport with a 16 MiB segment. rmw_fastrtps with the LOCALHOST range gives
+  each process a 512 KiB SHM segment, too small for the 1.2 MB depth images: on a loaded
+  machine 40-90 % of the best-effort (sensor-data QoS) images were lost; with the bigger
+  segment none were (measured here). The profile adds no network transport; rmw_fastrtps
+  still adds its own localhost-peer discovery and transports on top of it;
+- ``_ROS_WHEELS_BOOTSTRAP_COMPLETE`` removed, so the child runs the ROS wheels' bootstrapper
+  itself: it re-executes the interpreter once (same pid) with the wheels' library folders on
+  ``LD_LIBRARY_PATH`` (FACTS.md section F).
+
+Without ``env.json`` (an install tree built by hand) the same values are derived from the
+install tree's layout, as ``ros_ws/install/env.sh`` does.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+INSTALL = ROOT / "ros_ws" / "install"
+#: DDS domain ids that are safe on Linux with Fast DDS's port mapping (ROS 2 docs: 0-101;
+#: 215-232 are also usable but collide with nothing here either way).
+MAX_DOMAIN_ID = 232
+SHM_SEGMENT_BYTES = 16 * 1024 * 1024
+FASTDDS_PROFILE = f"""<?xml version="1.0" encoding="UTF-8" ?>
+<!-- BiDex (bidex/ros_env.py): a large shared-memory segment for the camera images. -->
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>bidex_shm</transport_id>
+      <type>SHM</type>
+      <segment_size>{SHM_SEGMENT_BYTES}</segment_size>
+    </transport_descriptor>
+  </transport_descriptors>
+  <participant profile_name="bidex_default" is_default_profile="true">
+    <rtps>
+      <userTransports>
+        <transport_id>bidex_shm</transport_id>
+      </userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>
+    </rtps>
+  </participant>
+</profiles>
+"""
+
+
+class RosEnvError(RuntimeError):
+    """The ROS install tree is missing or unreadable (the message says what to run)."""
+
+
+def install_available(install: str | Path = INSTALL) -> bool:
+    """True when the interface install tree exists (the ROS set-up has been run)."""
+    return Path(install).is_dir()
+
+
+def check_domain_id(domain_id: int) -> int:
+    d = int(domain_id)
+    if not 0 <= d <= MAX_DOMAIN_ID:
+        raise ValueError(f"ROS_DOMAIN_ID must be in [0, {MAX_DOMAIN_ID}], got {domain_id}")
+    return d
+
+
+def default_domain_id(base_env: Mapping[str, str] | None = None) -> int:
+    """The inherited ``ROS_DOMAIN_ID`` if set (and valid), else 0 (ROS's default)."""
+    env = os.environ if base_env is None else base_env
+    value = env.get("ROS_DOMAIN_ID", "").strip()
+    return check_domain_id(int(value)) if value else 0
+
+
+def env_spec(install: str | Path = INSTALL) -> dict[str, dict[str, str]]:
+    """``{"prepend": {...}, "set": {...}}`` from ``env.json`` (or derived from the tree)."""
+    install = Path(install)
+    if not install.is_dir():
+        raise RosEnvError(
+            f"{install} does not exist: build the ROS interfaces first "
+            "(`bash scripts/setup_ros.sh .venv`, part of `make setup`)"
+        )
+    path = install / "env.json"
+    if path.is_file():
+        try:
+            spec = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise RosEnvError(f"{path}: cannot read ({exc})") from exc
+        if not isinstance(spec, dict):
+            raise RosEnvError(f"{path}: expected a JSON object")
+        return {
+            "prepend": {str(k): str(v) for k, v in (spec.get("prepend") or {}).items()},
+            "set": {str(k): str(v) for k, v in (spec.get("set") or {}).items()},
+        }
+    return _derive_spec(install)
+
+
+def _derive_spec(install: Path) -> dict[str, dict[str, str]]:
+    pyver = f"python{sys.version_info[0]}.{sys.version_info[1]}"
+    pp, ld, ament = [], [], []
+    for pkg in sorted(p for p in install.iterdir() if p.is_dir()):
+        marker = pkg / "share" / "ament_index" / "resource_index" / "packages" / pkg.name
+        if not marker.exists():
+            continue
+        site = pkg / "lib" / pyver / "site-packages"
+        if site.is_dir():
+            pp.append(str(site))
+        if (pkg / "lib").is_dir():
+            ld.append(str(pkg / "lib"))
+        ament.append(str(pkg))
+    prefix = sys.prefix
+    return {
+        "prepend": {"PYTHONPATH": os.pathsep.join(pp),
+                    "LD_LIBRARY_PATH": os.pathsep.join(ld + [f"{prefix}/lib"])},
+        "set": {"AMENT_PREFIX_PATH": os.pathsep.join(ament + [prefix])},
+    }  # fmt: skip
+
+
+def fastdds_profile_path() -> Path:
+    """:data:`FASTDDS_PROFILE` written (once, atomically) to a content-named temp file."""
+    digest = hashlib.sha1(FASTDDS_PROFILE.encode()).hexdigest()[:10]
+    path = Path(tempfile.gettempdir()) / f"bidex_fastdds_{digest}.xml"
+    if not path.is_file() or path.read_text() != FASTDDS_PROFILE:
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(FASTDDS_PROFILE)
+        tmp.replace(path)
+    return path
+
+
+def _prepend(value: str, old: str | None) -> str:
+    parts = [p for p in value.split(os.pathsep) if p]
+    rest = [p for p in (old or "").split(os.pathsep) if p and p not in parts]
+    return os.pathsep.join(parts + rest)
+
+
+def ros_env(
+    domain_id: int | None = None,
+    base_env: Mapping[str, str] | None = None,
+    install: str | Path = INSTALL,
+) -> dict[str, str]:
+    """The environment for a ROS child process (see the module docstring)."""
+    env = dict(os.environ if base_env is None else base_env)
+    spec = env_spec(install)
+    for key, value in spec["prepend"].items():
+        env[key] = _prepend(value, env.get(key))
+    env.update(spec["set"])
+    env["PYTHONPATH"] = _prepend(str(ROOT), env.get("PYTHONPATH"))
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env.pop("ROS_STATIC_PEERS", None)
+    env.pop("ROS_LOCALHOST_ONLY", None)  # deprecated in Jazzy; the range above replaces it
+    env["ROS_DOMAIN_ID"] = str(
+        default_domain_id(env) if domain_id is None else check_domain_id(domain_id)
+    )
+    if not env.get("FASTRTPS_DEFAULT_PROFILES_FILE"):
+        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(fastdds_profile_path())
+    env["PYTHONUNBUFFERED"] = "1"
+    env.setdefault("MUJOCO_GL", "egl")
+    env.pop("_ROS_WHEELS_BOOTSTRAP_COMPLETE", None)
+    return env
+
+
+def python_executable() -> str:
+    """The interpreter that runs the nodes: this one (the project venv)."""
+    return sys.executable
+
+
+def _main(argv: list[str] | None = None) -> int:
+    """``python -m bidex.ros_env [DOMAIN]``: print ``export`` lines for a shell."""
+    import shlex
+
+    args = sys.argv[1:] if argv is None else argv
+    env = ros_env(int(args[0]) if args else None)
+    keys = ("PYTHONPATH", "LD_LIBRARY_PATH", "AMENT_PREFIX_PATH",
+            "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID",
+            "FASTRTPS_DEFAULT_PROFILES_FILE")  # fmt: skip
+    for k in keys:
+        print(f"export {k}={shlex.quote(env[k])}")
+    print("unset ROS_STATIC_PEERS ROS_LOCALHOST_ONLY _ROS_WHEELS_BOOTSTRAP_COMPLETE")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main())

@@ -1,0 +1,493 @@
+"""The ``sim`` node: :class:`~bidex_sim_bridge.robot_sim.RobotSim` behind ROS 2 topics.
+
+Run: ``python -m bidex_sim_bridge.node [--ros-args --params-file config/graph.yaml]``
+(``bidex launch`` does this with the right environment, see :mod:`bidex.ros_env`).
+
+A thin adapter: physics, rendering and spawning are the library's; this file only converts.
+
+Publishes (frames in every header):
+
+=============================  ==============================  =============  ===========
+topic                          type                            frame          QoS
+=============================  ==============================  =============  ===========
+``/camera/color/image_raw``    sensor_msgs/Image ``rgb8``      ``camera``     sensor data
+``/camera/depth/image_raw``    sensor_msgs/Image ``32FC1`` m   ``camera``     sensor data
+``/camera/color/camera_info``  sensor_msgs/CameraInfo (K, P)   ``camera``     sensor data
+``/camera/extrinsic``          geometry_msgs/TransformStamped  ``base``       reliable,
+                               base <- camera as *reported*                   transient
+                               (with ``extrinsic_error_*``)                   local
+``/joint_states``              sensor_msgs/JointState (56)     ``base``       reliable
+``/object/pose_gt``            geometry_msgs/PoseStamped       ``base``       reliable
+=============================  ==============================  =============  ===========
+
+The colour image, the depth image and the camera info of one render carry the same stamp
+(wall-clock ROS time of the render), which is what the perception node pairs them by. The
+camera frame is the OpenCV optical frame (x right, y down, z forward); depth is z in metres,
+0 = no return. Joint states list the arm joints (right, left) then the finger joints
+(right, left), as :meth:`RobotSim.joint_state`.
+
+Subscribes ``/arm_hand/command`` (trajectory_msgs/JointTrajectory, reliable): any subset of
+the 56 joint names; the *last* point's positions become the servo targets (clipped to the
+limits). If that point's ``time_from_start`` is positive the targets are ramped linearly
+from the current ones over that much simulated time (``interpolate_commands``), else they
+jump. Unknown names, a length mismatch or NaN reject the whole message (logged).
+
+Services (reliable):
+
+- ``~/spawn_object`` (bidex_interfaces/SpawnObject): rebuild the world with ``object_id`` (a
+  library id, or a mesh path scaled to ``object_extent``; empty = an empty table) at
+  ``pose``: position all zero = resting at the table centre (0.55, 0); z == 0 = resting on
+  the table at (x, y) turned by the quaternion's yaw; else that exact pose. An unknown id or
+  a bad mesh answers ``success: false`` with the reason and keeps the old world.
+- ``~/reset`` (std_srvs/Trigger): arms home, hands open, the object back at its spawn pose.
+
+Parameters (all declared with descriptions; see ``config/graph.yaml``): ``object_id``,
+``object_extent``, ``seed``, ``physics_rate_hz``, ``realtime_factor``, ``camera_rate_hz``,
+``joint_state_rate_hz``, ``pose_rate_hz``, ``depth_noise_std_m``, ``extrinsic_error_deg``,
+``extrinsic_error_m``, ``interpolate_commands``, ``base_frame``, ``camera_frame``,
+``status_period_s``.
+
+Prints ``BIDEX_READY sim`` on stdout once everything is advertised and the first frame is
+out (the launcher waits for it).
+"""
+
+from __future__ import annotations
+
+import array
+import math
+import os
+import queue
+import sys
+import threading
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+import rclpy  # noqa: E402
+from geometry_msgs.msg import PoseStamped, TransformStamped  # noqa: E402
+from rcl_interfaces.msg import ParameterDescriptor  # noqa: E402
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from rclpy.qos import (  # noqa: E402
+    DurabilityPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_profile_sensor_data,
+)
+from sensor_msgs.msg import CameraInfo, Image, JointState  # noqa: E402
+from std_msgs.msg import Header  # noqa: E402
+from std_srvs.srv import Trigger  # noqa: E402
+from trajectory_msgs.msg import JointTrajectory  # noqa: E402
+
+from bidex_common.arm import SIDES  # noqa: E402
+from bidex_common.objects import ObjectError, UnknownObjectError, load_object  # noqa: E402
+from bidex_sim_bridge.robot_scene import resting_pose  # noqa: E402
+from bidex_sim_bridge.robot_sim import RobotSim  # noqa: E402
+
+NODE_NAME = "sim"
+READY_LINE = f"BIDEX_READY {NODE_NAME}"
+
+#: name -> (default, description)
+PARAMETERS: dict[str, tuple[object, str]] = {
+    "object_id": ("pot/003", "object at start: library id (bidex objects) or mesh path; "
+                  "empty = an empty table"),
+    "object_extent": (0.0, "largest extent [m] a mesh path is scaled to (0 = the library's)"),
+    "seed": (0, "seed of the depth noise and the extrinsic error draw"),
+    "physics_rate_hz": (100.0, "physics timer rate; each tick steps as many 2 ms steps as the "
+                        "realtime factor asks"),
+    "realtime_factor": (1.0, "simulated seconds per wall second (>1 faster than real time); "
+                        "0 = as fast as the CPU allows"),
+    "camera_rate_hz": (5.0, "RGB-D render + publish rate (0 = no camera)"),
+    "joint_state_rate_hz": (50.0, "/joint_states rate (0 = off)"),
+    "pose_rate_hz": (10.0, "/object/pose_gt rate (0 = off)"),
+    "depth_noise_std_m": (0.0, "Gaussian depth noise per valid pixel [m]"),
+    "extrinsic_error_deg": (0.0, "rotation error of the reported extrinsic [deg]"),
+    "extrinsic_error_m": (0.0, "translation error of the reported extrinsic [m]"),
+    "interpolate_commands": (True, "ramp command targets over the last point's "
+                             "time_from_start (else jump)"),
+    "base_frame": ("base", "frame of poses and joint states"),
+    "camera_frame": ("camera", "optical frame of the images"),
+    "status_period_s": (60.0, "log simulated vs wall time and render cost this often (0 = off)"),
+}  # fmt: skip
+
+RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)  # fmt: skip
+
+
+def _quat_xyzw(q_wxyz) -> tuple[float, float, float, float]:
+    w, x, y, z = (float(v) for v in q_wxyz)
+    return x, y, z, w
+
+
+def _rot_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
+    import mujoco
+
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.asarray(R, dtype=float).ravel())
+    return q if q[0] >= 0 else -q
+
+
+def image_msg(arr: np.ndarray, encoding: str, header) -> Image:
+    """sensor_msgs/Image of an (H, W, 3) uint8 ``rgb8`` or (H, W) float32 ``32FC1`` array."""
+    arr = np.ascontiguousarray(arr)
+    msg = Image(header=header, height=arr.shape[0], width=arr.shape[1], encoding=encoding)
+    msg.is_bigendian = 0
+    msg.step = arr.strides[0]
+    msg.data = array.array("B", arr.tobytes())
+    return msg
+
+
+class SimNode(Node):
+    def __init__(self) -> None:
+        super().__init__(NODE_NAME)
+        for name, (default, text) in PARAMETERS.items():
+            self.declare_parameter(name, default, ParameterDescriptor(description=text))
+        p = {name: self.get_parameter(name).value for name in PARAMETERS}
+        self.p = p
+        self.base_frame, self.camera_frame = str(p["base_frame"]), str(p["camera_frame"])
+        self.extent = float(p["object_extent"]) or None
+        t0 = time.perf_counter()
+        obj = str(p["object_id"]).strip() or None
+        self.sim = RobotSim(obj, depth_noise_std_m=float(p["depth_noise_std_m"]),
+                            extrinsic_error=(float(p["extrinsic_error_deg"]),
+                                             float(p["extrinsic_error_m"])),
+                            seed=int(p["seed"]), extent=self.extent)  # fmt: skip
+        self.get_logger().info(f"world with {obj or 'an empty table'} built in "
+                               f"{time.perf_counter() - t0:.2f} s")  # fmt: skip
+        self._index_joints()
+        self._clear_ramps()
+        self._anchor()
+        # Threads. The "render" thread owns the renderer (MuJoCo's GL context stays with the
+        # thread that made it): it renders and publishes the camera frames at their rate and
+        # runs the world changes (spawn, reset, close) between frames, while the executor
+        # thread waits for them; so physics never steps during a spawn or a reset. Physics may
+        # step while a frame's scene is being read (MuJoCo releases the GIL while it renders,
+        # which keeps joint states flowing): such a frame mixes two 2 ms steps at most
+        # (sub-millimetre), as a rolling-shutter camera would.
+        self.stopping = False
+        self.first_frame = threading.Event()
+        self.render_error: BaseException | None = None
+        self._jobs: queue.Queue = queue.Queue()
+
+        self.pub_rgb = self.create_publisher(Image, "/camera/color/image_raw",
+                                             qos_profile_sensor_data)  # fmt: skip
+        self.pub_depth = self.create_publisher(Image, "/camera/depth/image_raw",
+                                               qos_profile_sensor_data)  # fmt: skip
+        self.pub_info = self.create_publisher(CameraInfo, "/camera/color/camera_info",
+                                              qos_profile_sensor_data)  # fmt: skip
+        self.pub_extr = self.create_publisher(TransformStamped, "/camera/extrinsic", LATCHED)
+        self.pub_joints = self.create_publisher(JointState, "/joint_states", RELIABLE)
+        self.pub_pose = self.create_publisher(PoseStamped, "/object/pose_gt", RELIABLE)
+        self.create_subscription(JointTrajectory, "/arm_hand/command", self._on_command,
+                                 RELIABLE)  # fmt: skip
+        from bidex_interfaces.srv import SpawnObject
+
+        self.create_service(SpawnObject, "~/spawn_object", self._on_spawn)
+        self.create_service(Trigger, "~/reset", self._on_reset)
+
+        self.create_timer(1.0 / max(float(p["physics_rate_hz"]), 1.0), self._physics_tick)
+        for rate, cb in ((p["joint_state_rate_hz"], self._joint_tick),
+                         (p["pose_rate_hz"], self._pose_tick)):  # fmt: skip
+            if float(rate) > 0:
+                self.create_timer(1.0 / float(rate), cb)
+        if float(p["status_period_s"]) > 0:
+            self.create_timer(float(p["status_period_s"]), self._status)
+        self._started = (time.perf_counter(), self.sim.time)
+        self.frames = 0
+        self.render_s = 0.0
+        self._publish_extrinsic()
+        self._render_thread = threading.Thread(target=self._render_loop, name="render",
+                                               daemon=True)  # fmt: skip
+        self._render_thread.start()
+
+    # ------------------------------------------------------------------ time
+    def _anchor(self) -> None:
+        """Tie simulated time to wall time now (after start, spawn, reset, or a stall)."""
+        self._wall0, self._sim0 = time.perf_counter(), self.sim.time
+
+    def _physics_tick(self) -> None:
+        sim, factor = self.sim, float(self.p["realtime_factor"])
+        now = time.perf_counter()
+        if factor > 0:
+            n = int((self._sim0 + (now - self._wall0) * factor - sim.time) / sim.dt)
+            cap = int(math.ceil(0.25 * factor / sim.dt))  # at most 0.25 s of wall time behind
+            if n > cap:  # stalled (a render, a spawn, a loaded CPU): drop the backlog
+                n = cap
+                self._wall0 = now - (sim.time + n * sim.dt - self._sim0) / factor
+        else:  # as fast as possible: ~80% of the tick period
+            budget = 0.8 / max(float(self.p["physics_rate_hz"]), 1.0)
+            while time.perf_counter() - now < budget:
+                self._step(20)
+            return
+        self._step(n)
+
+    def _step(self, n: int) -> None:
+        """``n`` physics steps, moving ramped servo targets (per actuator) as they go."""
+        r, sim = self._ramps, self.sim
+        for k in range(max(0, n)):
+            active = np.flatnonzero(r["active"])
+            if active.size == 0:
+                sim.step(n - k)
+                return
+            s = np.clip((sim.time - r["t0"][active]) / r["duration"][active], 0.0, 1.0)
+            sim.data.ctrl[active] = r["start"][active] + s * (r["goal"][active]
+                                                               - r["start"][active])
+            r["active"][active[s >= 1.0]] = False
+            sim.step(1)
+
+    def _status(self) -> None:
+        wall = time.perf_counter() - self._started[0]
+        ms = 1e3 * self.render_s / max(self.frames, 1)
+        self.get_logger().info(f"sim time {self.sim.time:.1f} s (since the last spawn/reset), "
+                               f"up {wall:.0f} s, {self.frames} frames, {ms:.0f} ms per render")
+
+    # ------------------------------------------------------------------ publishing
+    def _header(self, frame: str, stamp=None) -> Header:
+        return Header(frame_id=frame, stamp=stamp or self.get_clock().now().to_msg())
+
+    def _render_loop(self) -> None:
+        rate = float(self.p["camera_rate_hz"])
+        period = 1.0 / rate if rate > 0 else None
+        if period is None:
+            self.first_frame.set()
+        due = time.monotonic()
+        try:
+            while True:
+                wait = None if period is None else max(0.0, due - time.monotonic())
+                try:
+                    job = self._jobs.get(timeout=wait)
+                except queue.Empty:
+                    job = None
+                if job is not None:
+                    fn, box, done = job
+                    if fn is None:
+                        break
+                    try:
+                        box.append((True, fn()))
+                    except BaseException as exc:  # noqa: BLE001 - re-raised by the caller
+                        box.append((False, exc))
+                    done.set()
+                    continue
+                self._camera_tick()
+                self.first_frame.set()
+                due += period
+                if due < time.monotonic():  # late (a slow render, a loaded CPU): no burst
+                    due = time.monotonic()
+        except Exception as exc:  # noqa: BLE001 - reported; the node then exits with 1
+            if self.stopping or not self.context.ok():
+                return  # Ctrl-C / SIGTERM mid-frame: the context went down under the publish
+            self.render_error = exc
+            self.get_logger().error(f"render thread failed: {type(exc).__name__}: {exc}")
+            self.first_frame.set()
+        finally:
+            self.sim.close()
+
+    def _in_render_thread(self, fn, timeout: float = 300.0):
+        """Run ``fn()`` in the render thread between two frames; its result or exception."""
+        if not self._render_thread.is_alive():
+            raise RuntimeError("the render thread is not running")
+        box: list = []
+        done = threading.Event()
+        self._jobs.put((fn, box, done))
+        deadline = time.monotonic() + timeout
+        while not done.wait(0.5):
+            if not self._render_thread.is_alive():
+                raise RuntimeError("the render thread stopped")
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"the render thread did not run the job in {timeout:.0f} s")
+        ok, value = box[0]
+        if not ok:
+            raise value
+        return value
+
+    def stop_render_thread(self, timeout: float = 5.0) -> None:
+        self.stopping = True
+        self._jobs.put((None, None, None))
+        self._render_thread.join(timeout=timeout)
+
+    def _camera_tick(self) -> None:
+        t = time.perf_counter()
+        hdr = self._header(self.camera_frame)
+        rgb, depth = self.sim.render_rgbd()
+        info = self.sim.camera_info()
+        self.render_s += time.perf_counter() - t
+        msg = CameraInfo(header=hdr, width=int(info["width"]), height=int(info["height"]),
+                         distortion_model="plumb_bob")  # fmt: skip
+        fx, fy, cx, cy = info["fx"], info["fy"], info["cx"], info["cy"]
+        msg.k = [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]
+        msg.p = [fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0]
+        msg.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+        msg.d = [0.0] * 5
+        self.pub_rgb.publish(image_msg(rgb, "rgb8", hdr))
+        self.pub_depth.publish(image_msg(depth.astype(np.float32), "32FC1", hdr))
+        self.pub_info.publish(msg)
+        self.frames += 1
+
+    def _joint_tick(self) -> None:
+        js = self.sim.joint_state()
+        msg = JointState(header=self._header(self.base_frame), name=js["names"])
+        msg.position = array.array("d", np.asarray(js["positions"], dtype=float).tobytes())
+        msg.velocity = array.array("d", np.asarray(js["velocities"], dtype=float).tobytes())
+        self.pub_joints.publish(msg)
+
+    def _pose_tick(self) -> None:
+        if self.sim.scene.object_qpos is None:
+            return
+        pos, quat = self.sim.object_pose()
+        msg = PoseStamped(header=self._header(self.base_frame))
+        msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in pos)
+        o = msg.pose.orientation
+        o.x, o.y, o.z, o.w = _quat_xyzw(quat)
+        self.pub_pose.publish(msg)
+
+    def _publish_extrinsic(self) -> None:
+        T = self.sim.camera_extrinsic()
+        msg = TransformStamped(header=self._header(self.base_frame))
+        msg.child_frame_id = self.camera_frame
+        tr = msg.transform.translation
+        tr.x, tr.y, tr.z = (float(v) for v in T[:3, 3])
+        r = msg.transform.rotation
+        r.x, r.y, r.z, r.w = _quat_xyzw(_rot_to_quat_wxyz(T[:3, :3]))
+        self.pub_extr.publish(msg)
+
+    # ------------------------------------------------------------------ commands
+    def _index_joints(self) -> None:
+        sc = self.sim.scene
+        self._joint_index: dict[str, tuple[str, str, int]] = {}
+        for side in SIDES:
+            for i, n in enumerate(sc.arm_joint_names[side]):
+                self._joint_index[n] = ("arm", side, i)
+            for i, n in enumerate(sc.hand_joint_names[side]):
+                self._joint_index[n] = ("hand", side, i)
+
+    def _on_command(self, msg: JointTrajectory) -> None:
+        log = self.get_logger()
+        if not msg.points:
+            log.warning("command rejected: the trajectory has no points")
+            return
+        last = msg.points[-1]
+        names, q = list(msg.joint_names), np.asarray(last.positions, dtype=float)
+        unknown = [n for n in names if n not in self._joint_index]
+        if unknown or len(names) != len(q) or not len(q) or not np.isfinite(q).all():
+            why = (f"unknown joints {unknown[:4]}" if unknown else
+                   f"{len(names)} names but {len(q)} positions" if len(names) != len(q) else
+                   "no joints" if not len(q) else "NaN or inf positions")  # fmt: skip
+            log.warning(f"command rejected: {why}")
+            return
+        sc, ctrl = self.sim.scene, self.sim.data.ctrl
+        start = ctrl.copy()
+        targets: dict[tuple[str, str], np.ndarray] = {}
+        commanded = set()
+        for n, v in zip(names, q, strict=True):
+            kind, side, i = self._joint_index[n]
+            idx = (sc.arm_ctrl if kind == "arm" else sc.hand_ctrl)[side]
+            if (kind, side) not in targets:
+                targets[(kind, side)] = ctrl[idx].copy()
+            targets[(kind, side)][i] = v
+            commanded.add(int(idx[i]))
+        for (kind, side), vec in targets.items():  # the library clips to the limits
+            (self.sim.set_arm_targets if kind == "arm" else self.sim.set_hand_targets)(side, vec)
+        idx = np.array(sorted(commanded))
+        goal = ctrl[idx].copy()
+        ctrl[:] = start  # the other joints keep their targets (and their ramps)
+        duration = last.time_from_start.sec + last.time_from_start.nanosec * 1e-9
+        if self.p["interpolate_commands"] and duration > 0:
+            r = self._ramps
+            r["start"][idx], r["goal"][idx] = start[idx], goal
+            r["t0"][idx], r["duration"][idx] = self.sim.time, duration
+            r["active"][idx] = True
+        else:
+            ctrl[idx] = goal
+            self._ramps["active"][idx] = False
+
+    def _clear_ramps(self) -> None:
+        nu = self.sim.model.nu
+        self._ramps = {"start": np.zeros(nu), "goal": np.zeros(nu), "t0": np.zeros(nu),
+                       "duration": np.ones(nu), "active": np.zeros(nu, dtype=bool)}  # fmt: skip
+
+    # ------------------------------------------------------------------ services
+    def _pose_request(self, asset, pose) -> tuple | None:
+        p, o = pose.position, pose.orientation
+        pos = np.array([p.x, p.y, p.z], dtype=float)
+        quat = np.array([o.w, o.x, o.y, o.z], dtype=float)
+        if not (np.isfinite(pos).all() and np.isfinite(quat).all()):
+            raise ValueError("pose holds NaN or inf")
+        if asset is None:
+            return None
+        if not pos.any():
+            return None  # the library default: resting at the table centre
+        norm = float(np.linalg.norm(quat))
+        if norm < 1e-9:
+            raise ValueError("pose orientation is a zero quaternion")
+        quat /= norm
+        if p.z == 0.0:  # resting on the table at (x, y), turned by the quaternion's yaw
+            w, x, y, z = quat
+            yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+            return resting_pose(asset, (float(pos[0]), float(pos[1])), yaw,
+                                layout=self.sim.scene.layout)  # fmt: skip
+        return pos, quat
+
+    def _on_spawn(self, req, resp):
+        oid = req.object_id.strip()
+        t0 = time.perf_counter()
+        try:
+            asset = load_object(oid, self.extent) if oid else None
+            pose = self._pose_request(asset, req.pose)
+            self._in_render_thread(lambda: self.sim.spawn(asset, pose))
+        except (UnknownObjectError, ObjectError, ValueError, KeyError, OSError) as exc:
+            resp.success, resp.reason = False, f"cannot spawn {oid!r}: {exc}"
+            self.get_logger().warning(resp.reason)
+            return resp
+        except Exception as exc:  # noqa: BLE001 - the node must survive any bad request
+            resp.success = False
+            resp.reason = f"cannot spawn {oid!r}: {type(exc).__name__}: {exc}"
+            self.get_logger().error(resp.reason)
+            return resp
+        self._index_joints()
+        self._clear_ramps()
+        self._anchor()
+        self._publish_extrinsic()
+        where = "" if asset is None else " at " + np.array2string(
+            self.sim.object_pose()[0], precision=3)
+        resp.success = True
+        resp.reason = (f"spawned {oid or 'an empty table'}{where} in "
+                       f"{time.perf_counter() - t0:.2f} s")  # fmt: skip
+        self.get_logger().info(resp.reason)
+        return resp
+
+    def _on_reset(self, req, resp):
+        self._in_render_thread(self.sim.reset)
+        self._clear_ramps()
+        self._anchor()
+        resp.success, resp.message = True, "reset: arms home, hands open, object at its pose"
+        return resp
+
+
+def main(argv: list[str] | None = None) -> int:
+    rclpy.init(args=sys.argv if argv is None else argv)
+    node = None
+    try:
+        node = SimNode()
+        deadline = time.monotonic() + 300.0  # the renderer is up and the first frame is out
+        while not node.first_frame.wait(0.5) and rclpy.ok() and time.monotonic() < deadline:
+            pass
+        if node.first_frame.is_set() and node.render_error is None:
+            print(READY_LINE, flush=True)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while rclpy.ok() and node.render_error is None:
+            executor.spin_once(timeout_sec=0.5)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.stop_render_thread()  # a frame in progress finishes; the renderer closes
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 1 if node is not None and node.render_error is not None else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

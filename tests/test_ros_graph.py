@@ -1,0 +1,295 @@
+"""The ROS 2 graph end to end: ``sim`` + ``perception`` started by bidex.launcher as real
+processes over real Fast DDS (loopback only, a domain of their own), checked from a probe
+process that runs bidex.client (this test process need not have the ROS environment).
+
+Skipped only when ros_ws/install does not exist (the ROS set-up has not been run). The tests
+share one graph and run in file order; the last one shuts it down.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import tempfile
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+INSTALL = ROOT / "ros_ws" / "install"
+DOMAIN = 150 + os.getpid() % 50
+OBJECT = "pot/003"  # config/graph.yaml's default object
+
+pytestmark = pytest.mark.skipif(
+    not INSTALL.is_dir(),
+    reason="ros_ws/install does not exist: run `bash scripts/setup_ros.sh .venv` first",
+)
+
+PROBE = """
+    import json, sys, time
+    import numpy as np
+    from bidex.client import BidexClient
+
+    bx = BidexClient("bidex_test_probe")
+
+    def cloud(a):
+        c = bx.get_object_cloud(timeout=a.get("timeout", 30.0), newer_than=a.get("newer_than"))
+        p = bx.get_object_pose(timeout=10.0)
+        d = np.linalg.norm(c.points.astype(np.float64) - p.position, axis=1)
+        n = np.linalg.norm(c.normals, axis=1)
+        return {"n": len(c.points), "frame": c.frame_id, "fields": list(c.fields),
+                "dtype": str(c.points.dtype), "finite": bool(np.isfinite(c.points).all()),
+                "normal_norm": [float(n.min()), float(n.max())], "stamp": c.stamp_s,
+                "latency_s": c.latency_s, "distinct": int(len(np.unique(c.points, axis=0))),
+                "dist_max": float(d.max()), "dist_median": float(np.median(d)),
+                "centroid": c.points.mean(0).tolist(), "pose": p.position.tolist(),
+                "pose_frame": p.frame_id}
+
+    def handle(a):
+        cmd = a["cmd"]
+        if cmd == "graph":
+            g = bx.wait_for_graph(timeout=a["timeout"])
+            return {"waited_s": g.waited_s, "nodes": g.nodes, "topics": g.topics,
+                    "services": g.services}
+        if cmd == "rate":
+            r = bx.topic_rate(a["topic"], a["duration"])
+            return {"count": r.count, "hz": r.hz}
+        if cmd == "cloud":
+            return cloud(a)
+        if cmd == "spawn":
+            r = bx.spawn_object(a["object_id"], timeout=a.get("timeout", 60.0))
+            return {"success": r.success, "reason": r.reason, "seconds": r.seconds}
+        if cmd == "now":
+            return {"now": bx.now_s()}
+        raise ValueError(f"unknown command {cmd!r}")
+
+    print("REPLY " + json.dumps({"ok": True, "ready": True}), flush=True)
+    for line in sys.stdin:
+        try:
+            out = {"ok": True, **handle(json.loads(line))}
+        except Exception as exc:
+            out = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+        print("REPLY " + json.dumps(out), flush=True)
+    bx.close()
+"""
+
+
+class Probe:
+    """A client process speaking JSON lines: one request in, one ``REPLY {...}`` line out."""
+
+    def __init__(self, env: dict[str, str]) -> None:
+        self.err = tempfile.TemporaryFile(mode="w+")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", textwrap.dedent(PROBE)], env=env, cwd=ROOT, text=True,
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.err, bufsize=1,
+        )  # fmt: skip
+        self.replies: queue.Queue = queue.Queue()
+        threading.Thread(target=self._read, daemon=True).start()
+        self._get(60.0)  # ready
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            if line.startswith("REPLY "):
+                self.replies.put(json.loads(line[len("REPLY "):]))
+        self.replies.put(None)
+
+    def _get(self, timeout: float) -> dict:
+        try:
+            reply = self.replies.get(timeout=timeout)
+        except queue.Empty:
+            msg = f"probe gave no answer within {timeout} s{self.stderr()}"
+            raise AssertionError(msg) from None
+        if reply is None:
+            raise AssertionError(f"probe exited ({self.proc.poll()}){self.stderr()}")
+        return reply
+
+    def stderr(self) -> str:
+        self.err.seek(0)
+        tail = self.err.read()[-3000:]
+        return f"; probe stderr:\n{tail}" if tail else ""
+
+    def __call__(self, cmd: str, timeout: float = 60.0, **args) -> dict:
+        self.proc.stdin.write(json.dumps({"cmd": cmd, "timeout": timeout, **args}) + "\n")
+        self.proc.stdin.flush()
+        reply = self._get(timeout + 30.0)
+        assert reply["ok"], reply["error"]
+        return reply
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.stdin.close()
+            try:
+                self.proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5)
+        self.err.close()
+
+
+def _rss_mb(pid: int | None) -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except (OSError, ValueError):
+        return None
+    return None
+
+
+def _processes_in_domain(domain: int) -> list[int]:
+    """Pids of live processes whose environment has ROS_DOMAIN_ID=domain."""
+    needle = f"ROS_DOMAIN_ID={domain}".encode()
+    found = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit() or int(d.name) == os.getpid():
+            continue
+        try:
+            if (d / "stat").read_text().split(") ")[-1].startswith("Z"):
+                continue  # a zombie is not running
+            if needle in (d / "environ").read_bytes().split(b"\0"):
+                found.append(int(d.name))
+        except OSError:
+            continue
+    return found
+
+
+@pytest.fixture(scope="module")
+def stats():
+    out: dict = {}
+    yield out
+    print("\nROS graph measurements: " + json.dumps(out, indent=1, default=str))
+
+
+@pytest.fixture(scope="module")
+def graph(stats):
+    from bidex.launcher import launch
+
+    lines: list[str] = []
+    t0 = time.monotonic()
+    g = launch(["sim", "perception"], domain_id=DOMAIN, respawn=True, log=lines.append)
+    g.test_lines = lines
+    try:
+        stats["ready_s"] = round(g.wait_ready(timeout=120.0), 2)
+        stats["launch_to_ready_s"] = round(time.monotonic() - t0, 2)
+        yield g
+    finally:
+        g.shutdown()
+
+
+@pytest.fixture(scope="module")
+def probe(graph):
+    from bidex.ros_env import ros_env
+
+    p = Probe(ros_env(DOMAIN))
+    yield p
+    p.close()
+
+
+EXPECTED_TOPICS = {
+    "/camera/color/image_raw": "sensor_msgs/msg/Image",
+    "/camera/depth/image_raw": "sensor_msgs/msg/Image",
+    "/camera/color/camera_info": "sensor_msgs/msg/CameraInfo",
+    "/camera/extrinsic": "geometry_msgs/msg/TransformStamped",
+    "/joint_states": "sensor_msgs/msg/JointState",
+    "/object/pose_gt": "geometry_msgs/msg/PoseStamped",
+    "/object/cloud": "sensor_msgs/msg/PointCloud2",
+    "/arm_hand/command": "trajectory_msgs/msg/JointTrajectory",
+}
+EXPECTED_SERVICES = {
+    "/sim/spawn_object": "bidex_interfaces/srv/SpawnObject",
+    "/sim/reset": "std_srvs/srv/Trigger",
+}
+
+
+def test_graph_is_up_with_typed_topics_and_services(graph, probe, stats):
+    g = probe("graph", timeout=60.0)
+    stats["client_graph_wait_s"] = round(g["waited_s"], 2)
+    assert {"sim", "perception"} <= set(g["nodes"])
+    for topic, typ in EXPECTED_TOPICS.items():
+        assert g["topics"].get(topic) == [typ], (topic, g["topics"].get(topic))
+    for srv, typ in EXPECTED_SERVICES.items():
+        assert g["services"].get(srv) == [typ], (srv, g["services"].get(srv))
+    stats["rss_mb"] = {n: _rss_mb(graph.pid(n)) for n in graph.nodes}
+
+
+def test_camera_and_joint_states_publish_at_sane_rates(probe, stats):
+    cam = probe("rate", topic="/camera/color/image_raw", duration=3.0)
+    joints = probe("rate", topic="/joint_states", duration=2.0)
+    stats["camera_hz"], stats["joint_states_hz"] = round(cam["hz"], 2), round(joints["hz"], 2)
+    assert cam["count"] >= 3 and cam["hz"] > 1.0, cam
+    assert joints["hz"] > 5.0, joints
+
+
+def test_cloud_is_the_object_in_the_base_frame(probe, stats):
+    from bidex_common.objects import load_object
+
+    c = probe("cloud", timeout=30.0)
+    stats["cloud_latency_s"] = round(c["latency_s"], 3)
+    assert c["n"] == 8192 and c["frame"] == "base" and c["pose_frame"] == "base"
+    assert c["fields"] == ["x", "y", "z", "normal_x", "normal_y", "normal_z"]
+    assert c["dtype"] == "float32" and c["finite"]
+    assert c["normal_norm"][0] > 0.999 and c["normal_norm"][1] < 1.001
+    assert c["distinct"] > 1000  # a real view of the object, not one point repeated
+    # every point lies on the object: within its radius about the true pose (+ 1.5 cm for
+    # calibration error, depth edges and the object settling)
+    radius = float(np.linalg.norm(np.asarray(load_object(OBJECT).mesh.vertices), axis=1).max())
+    assert c["dist_max"] < radius + 0.015, (c["dist_max"], radius, c["pose"])
+    assert np.linalg.norm(np.subtract(c["centroid"], c["pose"])) < radius
+    cloud_rate = probe("rate", topic="/object/cloud", duration=3.0)
+    stats["cloud_hz"] = round(cloud_rate["hz"], 2)
+    assert cloud_rate["count"] >= 1
+
+
+def test_unknown_object_fails_with_a_reason_and_the_graph_keeps_publishing(probe):
+    now = probe("now")["now"]
+    r = probe("spawn", object_id="pot/999", timeout=30.0)
+    assert r["success"] is False
+    assert "pot/999" in r["reason"] and "unknown" in r["reason"], r["reason"]
+    c = probe("cloud", timeout=30.0, newer_than=now)  # the same world, still perceived
+    assert c["n"] == 8192 and c["stamp"] > now and c["dist_max"] < 0.2
+
+
+def test_killed_perception_is_respawned_and_the_cloud_resumes(graph, probe, stats):
+    old = graph.pid("perception")
+    assert graph.starts("perception") == 1
+    now = probe("now")["now"]
+    t0 = time.monotonic()
+    os.kill(old, signal.SIGKILL)
+    deadline = time.monotonic() + 90.0
+    while graph.starts("perception") < 2 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert graph.starts("perception") == 2, graph.output("perception")[-20:]
+    graph.wait_ready(timeout=max(1.0, deadline - time.monotonic()), names=["perception"])
+    new = graph.pid("perception")
+    assert new != old and graph.is_alive("perception") and graph.is_alive("sim")
+    assert not Path(f"/proc/{old}").exists()
+    c = probe("cloud", timeout=60.0, newer_than=now)
+    stats["respawn_to_cloud_s"] = round(time.monotonic() - t0, 2)
+    assert c["n"] == 8192 and c["frame"] == "base" and c["stamp"] > now
+    assert any("respawning" in ln for ln in graph.test_lines)
+    assert all(ln.startswith("[") for ln in graph.test_lines)  # every line is prefixed
+
+
+def test_shutdown_leaves_no_processes(graph, probe, stats):
+    probe.close()
+    pids = [p for p in graph.pids().values() if p]
+    t0 = time.monotonic()
+    codes = graph.shutdown()
+    stats["shutdown_s"] = round(time.monotonic() - t0, 2)
+    stats["exit_codes"] = codes
+    assert set(codes) == {"sim", "perception"}
+    assert all(c in (0, -signal.SIGINT, 130) for c in codes.values()), codes  # SIGINT sufficed
+    for pid in pids:
+        assert not Path(f"/proc/{pid}").exists(), f"pid {pid} still exists"
+        with pytest.raises(ProcessLookupError):
+            os.killpg(pid, 0)  # nothing left in the node's process group
+    assert _processes_in_domain(DOMAIN) == []
+    assert graph.shutdown() == codes  # idempotent
