@@ -118,6 +118,8 @@ def bench_synth(args: argparse.Namespace) -> dict:
         out["step_time"].append({"batch": b, "ms_per_step": round(ms, 1)})
         print(f"optimizer step B={b}: {ms:.1f} ms")
 
+    if args.only_step_time:
+        return out
     infos = list_objects()
     cats = sorted({i.category for i in infos if i.split == "seen"})
     subset = []

@@ -288,6 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", default="bimangrasp,uni2bim", help="bench synth methods")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--skip-step-time", action="store_true", help="bench synth: no step timing")
+    p.add_argument("--only-step-time", action="store_true", help="bench synth: step timing only")
     p.add_argument("--merge", nargs="+", metavar="JSON", help="bench synth: merge result files")
     p.add_argument("--quick", action="store_true", help="small sizes (smoke test)")
     p.set_defaults(func=cmd_bench)
