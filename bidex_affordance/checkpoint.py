@@ -76,6 +76,11 @@ def save_checkpoint(path: str | os.PathLike, model: AffordanceNet,
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "extra": _plain(dict(extra or {})),
     }
+    return atomic_torch_save(payload, path)
+
+
+def atomic_torch_save(payload: dict, path: Path) -> Path:
+    """torch.save to a temp file in the same folder, fsync, rename: never a half file."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:

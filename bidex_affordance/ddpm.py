@@ -56,7 +56,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, fields
@@ -66,7 +65,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from bidex_affordance.checkpoint import CheckpointError
+from bidex_affordance.checkpoint import CheckpointError, atomic_torch_save
 from bidex_affordance.model import farthest_point_sample
 from bidex_common.hand import SIDES, finger_joint_limits
 
@@ -520,18 +519,7 @@ def save_ddpm(path: str | os.PathLike, model: GraspDiffusion, extra: dict | None
         "stats": {k: torch.from_numpy(v) for k, v in model.stats().items()},
         "extra": dict(extra or {}),
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_torch_save(payload, path)
 
 
 def read_ddpm_checkpoint(path: str | os.PathLike) -> dict:
