@@ -237,8 +237,10 @@ def run(args: argparse.Namespace) -> int:
                     args.png or "results/bench_synth.png")  # fmt: skip
         return 0
     from bidex.affordance_cmds import bench_predict
+    from bidex.graph_cmds import bench_graph
 
-    fn = {"validate": bench_validate, "synth": bench_synth, "predict": bench_predict}[args.what]
+    fn = {"validate": bench_validate, "synth": bench_synth, "predict": bench_predict,
+          "graph": bench_graph}[args.what]  # fmt: skip
     t0 = time.perf_counter()
     result = fn(args)
     payload = {"command": command_line(), "complete": True, "machine": _machine(),

@@ -281,7 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=aff.cmd_eval_table2)
 
     p = sub.add_parser("bench", help="performance benchmarks (prints and writes JSON)")
-    p.add_argument("what", choices=["validate", "synth", "predict"])
+    p.add_argument("what", choices=["validate", "synth", "predict", "graph"])
     p.add_argument("--json", metavar="PATH")
     p.add_argument("--png", metavar="PATH", help="plot path (bench synth)")
     p.add_argument("--batch", type=int, default=16, help="candidates per object (bench synth)")
@@ -293,13 +293,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="small sizes (smoke test)")
     p.set_defaults(func=cmd_bench)
 
+    from bidex import demo, graph_cmds
+
     p = sub.add_parser("demo", help="the main job on built-in defaults")
-    p.add_argument("--object", default="box/000")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default="out/demo", help="output folder")
-    p.add_argument("--json", metavar="PATH")
-    p.add_argument("--quick", action="store_true")
+    demo.add_arguments(p)
     p.set_defaults(func=cmd_demo)
+    graph_cmds.add_parsers(sub)  # trials (sim trial protocol)
 
     from bidex import launcher
 

@@ -15,6 +15,14 @@ from pathlib import Path
 import numpy as np
 
 
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--object", default="box/000")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="out/demo", help="output folder")
+    parser.add_argument("--json", metavar="PATH")
+    parser.add_argument("--quick", action="store_true")
+
+
 def run(args: argparse.Namespace) -> int:
     import torch
 
