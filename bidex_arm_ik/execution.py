@@ -1,0 +1,597 @@
+"""Grasp execution: pre-grasp -> approach -> close -> lift -> hold, as data and as a runner.
+
+Library code (no ROS, no simulator import). :func:`build_plan` turns one bimanual grasp in the
+robot ``base`` frame and its reachability solutions (:mod:`bidex_arm_ik.reachability`: arm
+joints per side for ``pregrasp``, ``grasp``, ``lift``) into an :class:`ExecutionPlan`: per phase
+a list of waypoints, each with arm and/or hand joint targets and a duration.
+
+============  ================================================================================
+phase         what moves
+============  ================================================================================
+pre-grasp     both arms from where they are to the pre-grasp solution (the palm backed off
+              along its normal); the hands pre-shape: grasp joints opened by ``open_rad`` on
+              every flexion joint
+approach      arms to the grasp solution (the palm moves in along its normal), hands still
+              pre-shaped
+close         fingers to the grasp joints plus ``squeeze_rad`` on every flexion joint (the
+              validator's pre-squeeze, :mod:`bidex_sim_bridge.validator`); optionally both palms
+              pressed ``palm_squeeze_m`` further along their normals (arm IK)
+lift          ``lift_waypoints`` arm IK solutions with both palms raised by equal steps up to
+              ``lift_height_m`` (a straight vertical line in Cartesian space, not a joint-space
+              chord), each seeded from the previous one
+hold          nothing moves for ``hold_s``
+============  ================================================================================
+
+:func:`run_plan` executes a plan on a :class:`Robot` -- :class:`SimRobot` wraps an in-process
+:class:`bidex_sim_bridge.robot_sim.RobotSim` (duck-typed: this package does not import the
+simulator); the ``executor`` node implements the same protocol over ROS topics. It watches the
+ground-truth object position and the palm positions and stops at the first failed check, with a
+reason naming the phase:
+
+- pre-grasp / approach: an arm that stops short of its target (blocked), or an object moved
+  more than ``max_push_m`` before the fingers close (a hand or arm ran into it);
+- lift: the object must rise at least ``success_lift_m`` (default 10 cm) above where it stood
+  when execution started;
+- hold: at the end of the hold the object must still be ``success_lift_m`` up and must not have
+  slid more than ``max_slip_m`` relative to the two palms during the hold.
+
+Success = every check passed (object lifted >= 10 cm and still held at the end of the hold).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from bidex_arm_ik.ik import homogeneous
+from bidex_common.arm import ARM_HOME_Q, DEFAULT_LAYOUT, SIDES, DualArmLayout
+from bidex_common.grasp import BimanualGrasp
+from bidex_common.hand import finger_joint_limits
+
+PHASES: tuple[str, ...] = ("pre-grasp", "approach", "close", "lift", "hold")
+SOLUTION_PHASES: tuple[str, ...] = ("pregrasp", "grasp", "lift")
+
+
+class PlanError(ValueError):
+    """The grasp or its arm solutions cannot be turned into an execution plan (says why)."""
+
+
+@dataclass(frozen=True)
+class ExecutionConfig:
+    """Durations [s], offsets [m, rad] and the success thresholds of grasp execution."""
+
+    pregrasp_s: float = 2.5
+    approach_s: float = 1.5
+    close_s: float = 1.0
+    lift_s: float = 2.0
+    hold_s: float = 2.0
+    settle_s: float = 0.3  # extra time after each waypoint for the servos to arrive
+    lift_height_m: float = 0.15
+    lift_waypoints: int = 6
+    # pre-grasp goes through a via point this far above the pre-grasp palm poses (0 = straight
+    # there in joint space, which can sweep a hand through the object)
+    via_height_m: float = 0.12
+    # ... reached from the start pose on straight Cartesian lines of the palms (rotation
+    # slerped; False = one joint-space move to the via point)
+    transfer_waypoints: bool = True
+    line_step_m: float = 0.04  # Cartesian lines: at most this far per IK waypoint ...
+    line_step_rad: float = 0.25  # ... and this much palm rotation
+    max_step_jump_rad: float = 0.6  # a larger joint change between waypoints = IK branch change
+    open_rad: float = 0.3  # pre-shape: every flexion joint this much more open than the grasp
+    squeeze_rad: float = 0.05  # close: flexion joints this much past the grasp (validator's)
+    palm_squeeze_m: float = 0.0  # close: palms this much further along their normals
+    success_lift_m: float = 0.10
+    max_slip_m: float = 0.03  # object motion relative to the palms during the hold
+    max_push_m: float = 0.03  # object motion before the fingers close
+    max_arm_error_rad: float = 0.08  # an arm further than this from its target is blocked
+
+    def __post_init__(self) -> None:
+        for name in ("pregrasp_s", "approach_s", "close_s", "lift_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"ExecutionConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("hold_s", "settle_s", "open_rad", "squeeze_rad", "palm_squeeze_m",
+                     "via_height_m"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"ExecutionConfig.{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("line_step_m", "line_step_rad", "max_step_jump_rad"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"ExecutionConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.lift_waypoints < 1:
+            raise ValueError(f"ExecutionConfig.lift_waypoints must be >= 1, got "
+                             f"{self.lift_waypoints}")  # fmt: skip
+        if not 0 < self.success_lift_m <= self.lift_height_m:
+            raise ValueError(
+                f"ExecutionConfig: need 0 < success_lift_m ({self.success_lift_m}) <= "
+                f"lift_height_m ({self.lift_height_m})"
+            )
+
+
+@dataclass
+class Waypoint:
+    """Servo targets reached linearly in joint space over ``duration_s`` (None: unchanged)."""
+
+    duration_s: float
+    arms: dict[str, np.ndarray] | None = None  # side -> (6,)
+    hands: dict[str, np.ndarray] | None = None  # side -> (22,) ShadowHand order
+
+    def to_dict(self) -> dict:
+        def lists(d):
+            return None if d is None else {s: np.asarray(v).round(6).tolist() for s, v in d.items()}
+
+        return {"duration_s": self.duration_s, "arms": lists(self.arms),
+                "hands": lists(self.hands)}  # fmt: skip
+
+
+@dataclass
+class Phase:
+    name: str
+    waypoints: list[Waypoint]
+
+    @property
+    def duration_s(self) -> float:
+        return float(sum(w.duration_s for w in self.waypoints))
+
+
+@dataclass
+class ExecutionPlan:
+    """Phases in order; palm poses (4x4, base frame) of the grasp for reference."""
+
+    phases: list[Phase]
+    palm_poses: dict[str, np.ndarray]
+    lift_height_m: float
+    hold_s: float
+    notes: list[str] = field(default_factory=list)
+
+    def phase(self, name: str) -> Phase:
+        for p in self.phases:
+            if p.name == name:
+                return p
+        raise KeyError(f"no phase {name!r} in the plan (phases: {[p.name for p in self.phases]})")
+
+    @property
+    def duration_s(self) -> float:
+        return float(sum(p.duration_s for p in self.phases))
+
+    def to_dict(self) -> dict:
+        return {
+            "phases": [{"name": p.name, "duration_s": p.duration_s,
+                        "waypoints": [w.to_dict() for w in p.waypoints]} for p in self.phases],
+            "palm_poses": {s: np.asarray(T).round(6).tolist() for s, T in self.palm_poses.items()},
+            "lift_height_m": self.lift_height_m,
+            "hold_s": self.hold_s,
+            "notes": list(self.notes),
+        }  # fmt: skip
+
+
+# ------------------------------------------------------------------------------- helpers
+
+
+def flexion_direction(side: str) -> np.ndarray:
+    """+1/-1 per finger joint toward its larger-magnitude limit (flexion), 0 on symmetric
+    (abduction) joints: the same rule as the validator's pre-squeeze direction."""
+    lim = finger_joint_limits(side)
+    hi, lo = np.abs(lim[:, 1]), np.abs(lim[:, 0])
+    return np.where(np.isclose(hi, lo), 0.0, np.where(hi > lo, 1.0, -1.0))
+
+
+def _clip_hand(side: str, q: np.ndarray) -> np.ndarray:
+    lim = finger_joint_limits(side)
+    return np.clip(q, lim[:, 0], lim[:, 1])
+
+
+def hand_targets(side: str, grasp_q: np.ndarray, config: ExecutionConfig
+                 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """(pre-shape, closed) finger targets of one hand for grasp joints ``grasp_q`` (22,)."""
+    d = flexion_direction(side)
+    q = np.asarray(grasp_q, dtype=float)
+    return (_clip_hand(side, q - config.open_rad * d),
+            _clip_hand(side, q + config.squeeze_rad * d))  # fmt: skip
+
+
+def transform_grasp(grasp: BimanualGrasp, T_base_object: np.ndarray) -> BimanualGrasp:
+    """An object-frame grasp batch in the base frame, given the 4x4 base <- object pose."""
+    if grasp.frame != "object":
+        raise PlanError(f"transform_grasp needs object-frame grasps, got frame {grasp.frame!r}")
+    T = np.asarray(T_base_object, dtype=float)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise PlanError(f"T_base_object must be a finite 4x4 matrix, got shape {T.shape}")
+    R, t = T[:3, :3], T[:3, 3]
+    return BimanualGrasp(grasp.wrist_pos @ R.T + t, np.einsum("ij,bhjk->bhik", R, grasp.wrist_rot),
+                         grasp.joints.copy(), grasp.first_hand.copy(), "base",
+                         grasp.object_id)  # fmt: skip
+
+
+def palm_poses_of(grasp: BimanualGrasp, index: int = 0) -> dict[str, np.ndarray]:
+    """4x4 palm poses per side of grasp ``index`` (base frame)."""
+    out = {}
+    for h, side in enumerate(SIDES):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = grasp.wrist_rot[index, h], grasp.wrist_pos[index, h]
+        out[side] = T
+    return out
+
+
+def _cached_checker(layout: DualArmLayout, _cache: dict = {}):  # noqa: B006 - a module cache
+    if layout not in _cache:
+        from bidex_arm_ik.reachability import ReachabilityChecker
+
+        _cache[layout] = ReachabilityChecker(layout=layout)
+    return _cache[layout]
+
+
+def _check_solutions(solutions: Mapping) -> dict[str, dict[str, np.ndarray]]:
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for side in SIDES:
+        if side not in solutions:
+            raise PlanError(f"arm solutions lack the {side} arm (need {SIDES})")
+        out[side] = {}
+        for phase in SOLUTION_PHASES:
+            if phase not in solutions[side]:
+                raise PlanError(f"{side} arm solutions lack phase {phase!r} "
+                                f"(need {SOLUTION_PHASES})")  # fmt: skip
+            q = np.asarray(solutions[side][phase], dtype=float).ravel()
+            if q.shape != (6,) or not np.isfinite(q).all():
+                raise PlanError(f"{side} arm {phase} solution must be 6 finite joint angles, "
+                                f"got {q.shape} {q.tolist()[:6]}")  # fmt: skip
+            out[side][phase] = q
+    return out
+
+
+def _slerp_poses(T0: np.ndarray, T1: np.ndarray, fractions: np.ndarray) -> list[np.ndarray]:
+    """Poses on the straight line T0 -> T1 (positions lerped, rotations slerped)."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([T0[:3, :3], T1[:3, :3]])))
+    rots = slerp(np.asarray(fractions, dtype=float)).as_matrix()
+    return [homogeneous((1 - f) * T0[:3, 3] + f * T1[:3, 3], R)
+            for f, R in zip(fractions, rots, strict=True)]  # fmt: skip
+
+
+def _rotation_angle(R: np.ndarray) -> float:
+    return float(math.acos(max(-1.0, min(1.0, 0.5 * (np.trace(R) - 1.0)))))
+
+
+class _Planner:
+    """IK along Cartesian palm lines for both arms (one shared Pinocchio model)."""
+
+    def __init__(self, layout: DualArmLayout, config: ExecutionConfig) -> None:
+        self.checker = _cached_checker(layout)
+        self.config = config
+
+    def palm(self, side: str, q: np.ndarray) -> np.ndarray:
+        """4x4 palm pose (base frame) of ``side``'s arm at joints ``q``."""
+        c = self.checker
+        pos, rot = c.ik.fk(q)
+        return c.base[side] @ homogeneous(pos, rot) @ c.mount[side]
+
+    def solve(self, side: str, palm: np.ndarray, seed: np.ndarray, what: str,
+              max_jump: float = math.pi / 2, local: bool = False) -> np.ndarray:  # fmt: skip
+        """IK of one palm pose seeded from ``seed``; ``local``: no random restarts (stay in the
+        seed's branch or fail)."""
+        c = self.checker
+        T = c.flange_target(side, palm)
+        r = c.ik.solve(T[:3, 3], T[:3, :3], seed, max_restarts=0 if local else None)
+        if not r.success:
+            raise PlanError(f"{side} arm: no IK solution for {what} (pos err {r.pos_err_m:.3f} m, "
+                            f"rot err {math.degrees(r.rot_err_rad):.1f} deg)")  # fmt: skip
+        jump = float(np.abs(r.q - seed).max())
+        if jump > max_jump:
+            raise PlanError(f"{side} arm: {what} needs a joint jump of {jump:.2f} rad")
+        return r.q
+
+    def steps(self, pairs: list[tuple[np.ndarray, np.ndarray]]) -> int:
+        """Waypoints needed so that no palm moves more than the configured step."""
+        cfg, n = self.config, 1
+        for T0, T1 in pairs:
+            dist = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
+            ang = _rotation_angle(T0[:3, :3].T @ T1[:3, :3])
+            n = max(n, math.ceil(dist / cfg.line_step_m), math.ceil(ang / cfg.line_step_rad))
+        return n
+
+    def line(self, start_q: dict[str, np.ndarray], goal: dict[str, np.ndarray], what: str,
+             n: int | None = None) -> list[dict[str, np.ndarray]]:  # fmt: skip
+        """Arm waypoints (both sides, ``n`` of them, the last at ``goal``) moving each palm on a
+        straight line from its pose at ``start_q`` to the palm pose ``goal[side]``, each IK
+        seeded from the previous waypoint (small steps keep one IK branch)."""
+        starts = {s: self.palm(s, start_q[s]) for s in SIDES}
+        n = n or self.steps([(starts[s], goal[s]) for s in SIDES])
+        out: list[dict[str, np.ndarray]] = [{} for _ in range(n)]
+        for side in SIDES:
+            poses = _slerp_poses(starts[side], goal[side], np.arange(1, n + 1) / n)
+            prev = np.asarray(start_q[side], dtype=float)
+            for k, T in enumerate(poses):
+                prev = self.solve(side, T, prev, f"{what} ({k + 1}/{n})",
+                                  self.config.max_step_jump_rad, local=True)  # fmt: skip
+                out[k][side] = prev
+        return out
+
+
+def build_plan(grasp: BimanualGrasp, solutions: Mapping,
+               config: ExecutionConfig = ExecutionConfig(), index: int = 0,
+               layout: DualArmLayout = DEFAULT_LAYOUT,
+               start_q: Mapping[str, np.ndarray] | None = None) -> ExecutionPlan:  # fmt: skip
+    """The execution plan of grasp ``index`` of ``grasp`` (base frame).
+
+    ``solutions``: side -> {"pregrasp", "grasp", "lift"} -> 6 arm joints, e.g.
+    ``BimanualReachability.q``. ``start_q``: where the arms start (default: home).
+
+    Pre-grasp: the palms rise ``via_height_m`` above their pre-grasp poses (the via point) and
+    get there on straight Cartesian lines from the start pose (IK solved backwards from the via
+    point, so the motion ends in the pre-grasp's IK branch), then descend. Lift: straight up in
+    ``lift_waypoints`` steps. The squeezed palm poses (``palm_squeeze_m`` > 0) are solved too.
+    Raises :class:`PlanError` when a lift or squeeze waypoint has no solution; a via point or
+    transfer line without one falls back to a joint-space move (noted in ``plan.notes``)."""
+    if not isinstance(grasp, BimanualGrasp):
+        raise PlanError(f"expected a BimanualGrasp, got {type(grasp).__name__}")
+    if grasp.frame != "base":
+        raise PlanError(f"execution needs a grasp in the base frame, got frame {grasp.frame!r} "
+                        "(transform_grasp moves an object-frame grasp there)")  # fmt: skip
+    if not 0 <= index < len(grasp):
+        raise PlanError(f"grasp index {index} out of range for {len(grasp)} grasp(s)")
+    problem = grasp.problems()[index]
+    if problem:
+        raise PlanError(f"bad grasp: {problem}")
+    q = _check_solutions(solutions)
+    palms = palm_poses_of(grasp, index)
+    planner = _Planner(layout, config)
+    notes: list[str] = []
+    if start_q is None:
+        start = {s: np.asarray(ARM_HOME_Q, dtype=float) for s in SIDES}
+    else:
+        start = _check_start(start_q)
+
+    pre_hand, closed_hand = {}, {}
+    for h, side in enumerate(SIDES):
+        pre_hand[side], closed_hand[side] = hand_targets(side, grasp.joints[index, h], config)
+
+    # pre-grasp: start -> via (straight lines) -> down to the pre-grasp solution
+    pre_q = {s: q[s]["pregrasp"] for s in SIDES}
+    moves = [pre_q]
+    descend = 0
+    if config.via_height_m > 0:
+        try:
+            via_pose = {}
+            for s in SIDES:
+                via_pose[s] = planner.palm(s, pre_q[s])
+                via_pose[s][2, 3] += config.via_height_m
+            up = planner.line(pre_q, via_pose, "the via point above the pre-grasp")
+            moves = up[::-1][1:] + [pre_q]  # via, ..., just above the pre-grasp, pre-grasp
+            descend = len(moves)
+            via_q = up[-1]
+            transfer = [via_q]
+            if config.transfer_waypoints:
+                try:
+                    home_pose = {s: planner.palm(s, start[s]) for s in SIDES}
+                    back = planner.line(via_q, home_pose, "the transfer line")
+                    transfer = back[::-1][1:] + [via_q]  # from next to the start to the via
+                except PlanError as exc:
+                    notes.append(f"no Cartesian transfer ({exc}): joint-space move to the via "
+                                 "point")  # fmt: skip
+            moves = transfer + moves[1:]
+        except PlanError as exc:
+            notes.append(f"no via point ({exc}): straight to the pre-grasp in joint space")
+    n_transfer = len(moves) - descend
+    pre_wps = []
+    for k, arms in enumerate(moves):
+        share = 0.6 / max(n_transfer, 1) if k < n_transfer else 0.4 / max(descend, 1)
+        if not descend:
+            share = 1.0 / len(moves)
+        pre_wps.append(Waypoint(share * config.pregrasp_s, arms=arms,
+                                hands=pre_hand if k == 0 else None))  # fmt: skip
+
+    grasp_q = {s: q[s]["grasp"] for s in SIDES}
+    squeeze_q = dict(grasp_q)
+    if config.palm_squeeze_m > 0:
+        for s in SIDES:
+            T = palms[s].copy()
+            T[:3, 3] -= config.palm_squeeze_m * T[:3, 1]  # the palm normal is -y
+            squeeze_q[s] = planner.solve(s, T, grasp_q[s], "the palm squeeze")
+
+    lift_goal = {}
+    for s in SIDES:
+        lift_goal[s] = planner.palm(s, squeeze_q[s])
+        lift_goal[s][2, 3] += config.lift_height_m
+    lift = planner.line(squeeze_q, lift_goal, "the lift", n=config.lift_waypoints)
+
+    phases = [
+        Phase("pre-grasp", pre_wps),
+        Phase("approach", [Waypoint(config.approach_s, arms=grasp_q)]),
+        Phase("close", [Waypoint(config.close_s, arms=squeeze_q if config.palm_squeeze_m > 0
+                                 else None, hands=closed_hand)]),
+        Phase("lift", [Waypoint(config.lift_s / len(lift), arms=a) for a in lift]),
+        Phase("hold", [Waypoint(config.hold_s)] if config.hold_s > 0 else []),
+    ]  # fmt: skip
+    return ExecutionPlan(phases, palms, config.lift_height_m, config.hold_s, notes)
+
+
+def _check_start(start_q: Mapping) -> dict[str, np.ndarray]:
+    out = {}
+    for s in SIDES:
+        if s not in start_q:
+            raise PlanError(f"start_q lacks the {s} arm")
+        v = np.asarray(start_q[s], dtype=float).ravel()
+        if v.shape != (6,) or not np.isfinite(v).all():
+            raise PlanError(f"start_q[{s!r}] must be 6 finite joint angles, got {v.shape}")
+        out[s] = v
+    return out
+
+
+# ------------------------------------------------------------------------------- running
+
+
+class Robot(Protocol):
+    """What the runner needs from a robot (in-process sim or the ROS graph)."""
+
+    def move(self, arms: dict[str, np.ndarray] | None, hands: dict[str, np.ndarray] | None,
+             duration_s: float, settle_s: float) -> None:  # fmt: skip
+        """Ramp the servo targets over ``duration_s``; return once there (or ``settle_s`` later)."""
+
+    def wait(self, seconds: float) -> None: ...
+
+    def object_position(self) -> np.ndarray: ...
+
+    def palm_positions(self) -> dict[str, np.ndarray]: ...
+
+    def arm_q(self, side: str) -> np.ndarray: ...
+
+
+class SimRobot:
+    """:class:`Robot` over an in-process ``bidex_sim_bridge.robot_sim.RobotSim``."""
+
+    def __init__(self, sim) -> None:
+        self.sim = sim
+
+    def move(self, arms, hands, duration_s: float, settle_s: float) -> None:
+        self.sim.move(arm_targets=arms, hand_targets=hands, duration_s=duration_s,
+                      settle_s=settle_s)  # fmt: skip
+
+    def wait(self, seconds: float) -> None:
+        self.sim.step(int(math.ceil(seconds / self.sim.dt)))
+
+    def object_position(self) -> np.ndarray:
+        return self.sim.object_pose()[0]
+
+    def palm_positions(self) -> dict[str, np.ndarray]:
+        return {s: self.sim.palm_pose(s)[:3, 3].copy() for s in SIDES}
+
+    def arm_q(self, side: str) -> np.ndarray:
+        return self.sim.arm_q(side)
+
+    def sim_time(self) -> float:
+        return self.sim.time
+
+
+@dataclass
+class PhaseReport:
+    phase: str
+    wall_s: float
+    sim_s: float | None  # simulated seconds (when the robot tells)
+    object_displacement_m: float  # from the start of execution, at the end of the phase
+    lift_m: float  # object height above its start, at the end of the phase
+    arm_error_rad: float  # largest |q - target| of the arms at the end of the phase
+
+
+@dataclass
+class ExecutionResult:
+    success: bool
+    reason: str  # "" on success, else "<phase>: why"
+    lift_height_m: float  # object height above its start at the end (after the hold)
+    max_lift_m: float  # highest it got
+    hold_slip_m: float | None  # object motion relative to the palms during the hold
+    phases: list[PhaseReport] = field(default_factory=list)
+    failed_phase: str | None = None
+    wall_s: float = 0.0
+
+    def timings(self) -> dict[str, float]:
+        return {p.phase: p.wall_s for p in self.phases}
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        for k in ("lift_height_m", "max_lift_m", "hold_slip_m", "wall_s"):
+            if d[k] is not None:
+                d[k] = round(float(d[k]), 4)
+        return d
+
+
+def _palm_frame(palms: dict[str, np.ndarray]) -> np.ndarray:
+    return 0.5 * (palms["right"] + palms["left"])
+
+
+def run_plan(robot: Robot, plan: ExecutionPlan, config: ExecutionConfig = ExecutionConfig(),
+             on_progress: Callable[[str, float], None] | None = None,
+             should_stop: Callable[[], bool] | None = None) -> ExecutionResult:  # fmt: skip
+    """Execute ``plan`` on ``robot``; see the module docstring for the checks.
+
+    ``on_progress(phase, fraction)`` is called at the start of each phase (0.0) and after each
+    waypoint; ``should_stop()`` (e.g. a cancelled action goal) aborts between waypoints."""
+    t_start = time.perf_counter()
+    sim_time = getattr(robot, "sim_time", None)
+    start = np.asarray(robot.object_position(), dtype=float).copy()
+    reports: list[PhaseReport] = []
+    max_lift = 0.0
+    hold_slip: float | None = None
+    targets: dict[str, np.ndarray] = {}
+
+    def state() -> tuple[np.ndarray, float, float]:
+        p = np.asarray(robot.object_position(), dtype=float)
+        return p, float(np.linalg.norm(p - start)), float(p[2] - start[2])
+
+    def arm_error() -> tuple[float, str]:
+        worst, who = 0.0, ""
+        for side, qt in targets.items():
+            e = float(np.abs(np.asarray(robot.arm_q(side)) - qt).max())
+            if e > worst:
+                worst, who = e, side
+        return worst, who
+
+    def finish(reason: str, phase: str | None) -> ExecutionResult:
+        p, _, lift = state()
+        return ExecutionResult(not reason, reason, lift, max(max_lift, lift), hold_slip, reports,
+                               phase, time.perf_counter() - t_start)  # fmt: skip
+
+    for phase in plan.phases:
+        t0, s0 = time.perf_counter(), sim_time() if sim_time else None
+        if on_progress:
+            on_progress(phase.name, 0.0)
+        rel0 = None
+        if phase.name == "hold":
+            rel0 = np.asarray(robot.object_position()) - _palm_frame(robot.palm_positions())
+        for k, wp in enumerate(phase.waypoints):
+            if should_stop is not None and should_stop():
+                return finish(f"{phase.name}: cancelled", phase.name)
+            if wp.arms:
+                targets.update({s: np.asarray(v, dtype=float) for s, v in wp.arms.items()})
+            if wp.arms is None and wp.hands is None:
+                robot.wait(wp.duration_s)
+            else:
+                robot.move(wp.arms, wp.hands, wp.duration_s, config.settle_s)
+            max_lift = max(max_lift, state()[2])
+            if on_progress:
+                on_progress(phase.name, (k + 1) / len(phase.waypoints))
+        _, disp, lift = state()
+        err, who = arm_error()
+        reports.append(PhaseReport(phase.name, time.perf_counter() - t0,
+                                   (sim_time() - s0) if sim_time else None, disp, lift, err))
+        if phase.name in ("pre-grasp", "approach"):
+            if disp > config.max_push_m:
+                what = "the hands or arms ran into the object" if phase.name == "pre-grasp" \
+                    else "the hands pushed it before the fingers closed"
+                return finish(f"{phase.name}: the object moved {100 * disp:.1f} cm ({what})",
+                              phase.name)  # fmt: skip
+            if err > config.max_arm_error_rad:
+                return finish(f"{phase.name}: the {who} arm stopped {err:.2f} rad short of its "
+                              f"target (blocked by a collision)", phase.name)  # fmt: skip
+        elif phase.name == "lift" and lift < config.success_lift_m:
+            rose = f"rose only {100 * lift:.1f} cm" if lift >= 0.0005 else "did not rise"
+            return finish(f"lift: the object {rose} (needs {100 * config.success_lift_m:.0f} cm): "
+                          f"not held, it stayed behind or slipped out of the hands",
+                          phase.name)  # fmt: skip
+        elif phase.name == "hold":
+            rel1 = np.asarray(robot.object_position()) - _palm_frame(robot.palm_positions())
+            hold_slip = float(np.linalg.norm(rel1 - rel0))
+            if lift < config.success_lift_m:
+                return finish(f"hold: the object dropped during the {plan.hold_s:.1f} s hold "
+                              f"(now {100 * lift:.1f} cm up, at most {100 * max_lift:.1f} cm)",
+                              phase.name)  # fmt: skip
+            if hold_slip > config.max_slip_m:
+                return finish(f"hold: the object slid {100 * hold_slip:.1f} cm in the hands "
+                              f"(limit {100 * config.max_slip_m:.0f} cm)", phase.name)  # fmt: skip
+    _, _, lift = state()
+    if lift < config.success_lift_m:  # a plan without a lift phase
+        return finish(f"the object is {100 * lift:.1f} cm up at the end, not "
+                      f"{100 * config.success_lift_m:.0f} cm", None)  # fmt: skip
+    return finish("", None)
+
+
+def execute_on_sim(sim, grasp: BimanualGrasp, solutions: Mapping,
+                   config: ExecutionConfig = ExecutionConfig(), index: int = 0,
+                   on_progress: Callable[[str, float], None] | None = None
+                   ) -> tuple[ExecutionPlan, ExecutionResult]:  # fmt: skip
+    """Build the plan of a base-frame grasp and run it on an in-process RobotSim."""
+    plan = build_plan(grasp, solutions, config, index, layout=sim.scene.layout)
+    return plan, run_plan(SimRobot(sim), plan, config, on_progress)

@@ -1,0 +1,252 @@
+"""Grasp execution (bidex_arm_ik.execution) on the in-process robot world, real MuJoCo physics.
+
+Cases with known answers: a two-palm clamp of a box that must lift it; the same clamp 3 cm off
+the faces (hands open, far) that must fail at the lift with a reason; and a grasp synthesized
+by ``bidex datagen`` on box/000 (tests/data/box000_grasp.json) that the validator accepts and
+the arms execute with the box lying on its side.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from bidex_arm_ik.execution import (
+    PHASES,
+    ExecutionConfig,
+    PlanError,
+    build_plan,
+    execute_on_sim,
+    flexion_direction,
+    palm_poses_of,
+    transform_grasp,
+)
+from bidex_arm_ik.reachability import ReachabilityChecker
+from bidex_common.arm import DEFAULT_LAYOUT, SIDES
+from bidex_common.grasp import BimanualGrasp
+from bidex_sim_bridge.fixtures import box_asset, palm_half_thickness
+from bidex_sim_bridge.robot_sim import RobotSim
+from bidex_sim_bridge.validator import squeeze_direction, validate_grasps
+
+DATA = Path(__file__).parent / "data"
+CLAMP_BOX = (0.16, 0.22, 0.20)  # wide in y: the two wrists stay > 2 cm apart
+# Palm frames (fingers +z, palm normal -y) with the fingers pointing away from the robot (+x)
+# and the thumbs up: the right palm on the box's -y face, the left one on its +y face.
+R_RIGHT = np.column_stack([[0, 0, 1.0], [0, -1.0, 0], [1.0, 0, 0]])
+R_LEFT = np.column_stack([[0, 0, -1.0], [0, 1.0, 0], [1.0, 0, 0]])
+
+
+@pytest.fixture(scope="module")
+def checker():
+    return ReachabilityChecker()
+
+
+@pytest.fixture(scope="module")
+def clamp_sim():
+    sim = RobotSim(box_asset(CLAMP_BOX, mass=0.3), seed=0)
+    yield sim
+    sim.close()
+
+
+def clamp_grasp(sim: RobotSim, depth: float) -> BimanualGrasp:
+    """Both palms ``depth`` into the box's +-y faces (negative: that far off them), high on
+    the faces so the thumbs overhang the top edge; fingers open (zero joints)."""
+    pos = sim.object_pose()[0]
+    h = palm_half_thickness()
+    z = pos[2] + CLAMP_BOX[2] / 2 - 0.02
+    x = pos[0] - 0.045
+    wrist = [[x, pos[1] - CLAMP_BOX[1] / 2 - h + depth, z],
+             [x, pos[1] + CLAMP_BOX[1] / 2 + h - depth, z]]  # fmt: skip
+    return BimanualGrasp(np.array([wrist]), np.stack([R_RIGHT, R_LEFT])[None],
+                         np.zeros((1, 2, 22)), frame="base")  # fmt: skip
+
+
+def solutions(checker: ReachabilityChecker, grasp: BimanualGrasp, index: int = 0) -> dict:
+    palms = palm_poses_of(grasp, index)
+    r = checker.check_bimanual(palms["right"], palms["left"])
+    assert r.reachable, r.reason
+    return r.q
+
+
+def test_squeeze_direction_is_the_validators():
+    for side in SIDES:
+        np.testing.assert_array_equal(flexion_direction(side), squeeze_direction(side))
+
+
+def test_plan_phases_targets_and_a_straight_vertical_lift(clamp_sim, checker):
+    clamp_sim.reset()
+    g = clamp_grasp(clamp_sim, 0.003)
+    shape = {s: _limits(s)[0] + 0.4 * (_limits(s)[1] - _limits(s)[0]) for s in SIDES}
+    g.joints[0] = np.stack([shape[s] for s in SIDES])  # a non-trivial hand shape
+    cfg = ExecutionConfig()
+    q = solutions(checker, g)
+    plan = build_plan(g, q, cfg)
+    assert [p.name for p in plan.phases] == list(PHASES)
+    assert plan.notes == []  # via point and Cartesian transfer both solved
+    pre = plan.phase("pre-grasp")
+    for side in SIDES:
+        np.testing.assert_allclose(pre.waypoints[-1].arms[side], q[side]["pregrasp"])
+        np.testing.assert_allclose(plan.phase("approach").waypoints[0].arms[side],
+                                   q[side]["grasp"])  # fmt: skip
+        d = flexion_direction(side)
+        closed = plan.phase("close").waypoints[0].hands[side]
+        np.testing.assert_allclose(closed, np.clip(shape[side] + cfg.squeeze_rad * d,
+                                                   *_limits(side)))  # fmt: skip
+        opened = pre.waypoints[0].hands[side]
+        np.testing.assert_allclose(opened, np.clip(shape[side] - cfg.open_rad * d,
+                                                   *_limits(side)))  # fmt: skip
+        assert (d != 0).sum() >= 15 and (closed - opened)[d != 0].any()
+    assert math.isclose(pre.duration_s, cfg.pregrasp_s)
+    assert math.isclose(plan.phase("lift").duration_s, cfg.lift_s)
+    assert len(plan.phase("lift").waypoints) == cfg.lift_waypoints
+    # every lift waypoint keeps the palm orientation and raises it by equal steps
+    ik = checker.ik
+    for side in SIDES:
+        z0 = plan.palm_poses[side][2, 3]
+        for k, wp in enumerate(plan.phase("lift").waypoints, start=1):
+            pos, rot = ik.fk(wp.arms[side])
+            T = checker.base[side] @ _h(pos, rot) @ checker.mount[side]
+            np.testing.assert_allclose(T[:3, :3], plan.palm_poses[side][:3, :3], atol=2e-3)
+            np.testing.assert_allclose(T[:2, 3], plan.palm_poses[side][:2, 3], atol=2e-3)
+            assert abs(T[2, 3] - z0 - cfg.lift_height_m * k / cfg.lift_waypoints) < 2e-3
+    json.dumps(plan.to_dict())  # plain data
+
+
+def _limits(side):
+    from bidex_common.hand import finger_joint_limits
+
+    lim = finger_joint_limits(side)
+    return lim[:, 0], lim[:, 1]
+
+
+def _h(pos, rot):
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = rot, pos
+    return T
+
+
+def test_bad_plans_fail_with_a_reason(clamp_sim, checker):
+    clamp_sim.reset()
+    g = clamp_grasp(clamp_sim, 0.003)
+    q = solutions(checker, g)
+    obj = BimanualGrasp(g.wrist_pos, g.wrist_rot, g.joints, frame="object")
+    with pytest.raises(PlanError, match="base frame"):
+        build_plan(obj, q)
+    with pytest.raises(PlanError, match="lack phase 'lift'"):
+        build_plan(g, {s: {"pregrasp": q[s]["pregrasp"], "grasp": q[s]["grasp"]} for s in SIDES})
+    bad = {s: dict(v) for s, v in q.items()}
+    bad["left"]["grasp"] = np.full(6, np.nan)
+    with pytest.raises(PlanError, match="left arm grasp solution must be 6 finite"):
+        build_plan(g, bad)
+    with pytest.raises(PlanError, match="out of range"):
+        build_plan(g, q, index=3)
+    nan = BimanualGrasp(g.wrist_pos.copy(), g.wrist_rot, g.joints, frame="base")
+    nan.wrist_pos[0, 1, 0] = np.nan
+    with pytest.raises(PlanError, match="wrist_pos is not finite"):
+        build_plan(nan, q)
+    with pytest.raises(ValueError, match="success_lift_m"):
+        ExecutionConfig(success_lift_m=0.2)
+
+
+def test_palm_clamp_lifts_the_box_and_holds_it(clamp_sim, checker):
+    clamp_sim.reset()
+    g = clamp_grasp(clamp_sim, 0.003)
+    seen: list[tuple[str, float]] = []
+    plan, res = execute_on_sim(clamp_sim, g, solutions(checker, g),
+                               on_progress=lambda p, f: seen.append((p, f)))  # fmt: skip
+    print("\nclamp:", json.dumps(res.to_dict()["phases"], default=str))
+    assert res.success, res.reason
+    assert res.reason == "" and res.failed_phase is None
+    assert res.lift_height_m >= 0.10
+    assert abs(res.lift_height_m - 0.15) < 0.03  # it went up with the hands
+    assert res.hold_slip_m is not None and res.hold_slip_m < 0.01
+    assert [p.phase for p in res.phases] == list(PHASES)
+    assert all(p.sim_s > 0 for p in res.phases)
+    assert abs(res.phases[-1].sim_s - 2.0) < 0.01  # the hold is 2 s of simulated time
+    assert {p for p, _ in seen} == set(PHASES) and seen[-1] == ("hold", 1.0)
+    assert clamp_sim.warnings() == {}
+
+
+def test_hands_off_the_object_fail_at_the_lift_with_a_reason(clamp_sim, checker):
+    clamp_sim.reset()
+    g = clamp_grasp(clamp_sim, -0.03)  # open hands 3 cm off both faces
+    _, res = execute_on_sim(clamp_sim, g, solutions(checker, g))
+    assert not res.success
+    assert res.failed_phase == "lift"
+    assert res.reason.startswith("lift: the object did not rise"), res.reason
+    assert "not held" in res.reason
+    assert res.lift_height_m < 0.01
+    assert [p.phase for p in res.phases] == ["pre-grasp", "approach", "close", "lift"]
+
+
+def test_hands_inside_the_box_push_it_and_fail_before_closing(clamp_sim, checker):
+    clamp_sim.reset()
+    g = clamp_grasp(clamp_sim, 0.0)
+    g.wrist_pos[0, :, 1] += 0.08  # both palms 8 cm toward +y: the right one inside the box
+    _, res = execute_on_sim(clamp_sim, g, solutions(checker, g))
+    assert not res.success
+    assert res.failed_phase in ("pre-grasp", "approach"), res.reason
+    assert "object moved" in res.reason or "short of its target" in res.reason, res.reason
+
+
+def _fixture_grasp() -> tuple[BimanualGrasp, dict]:
+    d = json.loads((DATA / "box000_grasp.json").read_text())
+    g = BimanualGrasp(np.array([d["wrist_pos"]]), np.array([d["wrist_rot"]]),
+                      np.array([d["joints"]]), np.array([d["first_hand"]]), "object",
+                      d["object_id"])  # fmt: skip
+    return g, d["placement"]
+
+
+def _placed(asset, placement) -> tuple[np.ndarray, np.ndarray]:
+    """4x4 base <- object resting on the table turned as ``placement`` says, and its quat."""
+    a, y = math.radians(placement["rot_x_deg"]), math.radians(placement["yaw_deg"])
+    rx = np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
+    rz = np.array([[math.cos(y), -math.sin(y), 0], [math.sin(y), math.cos(y), 0], [0, 0, 1]])
+    R = rz @ rx
+    z = DEFAULT_LAYOUT.table_top_z - (np.asarray(asset.mesh.vertices) @ R.T)[:, 2].min()
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, [*placement["xy"], z]
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, R.ravel())
+    return T, quat
+
+
+def test_a_synthesized_validated_grasp_lifts_box000(checker):
+    from bidex_common.objects import load_object
+
+    g, placement = _fixture_grasp()
+    asset = load_object(g.object_id)
+    v = validate_grasps(asset, g)
+    assert v.success[0], v.reason  # the validator's verdict on the floating hands
+    T, quat = _placed(asset, placement)
+    gb = transform_grasp(g, T)
+    np.testing.assert_allclose(gb.wrist_pos[0, 0], T[:3, :3] @ g.wrist_pos[0, 0] + T[:3, 3])
+    with RobotSim(asset, object_pose=(T[:3, 3], quat), seed=0) as sim:
+        plan, res = execute_on_sim(sim, gb, solutions(checker, gb))
+        print("\nsynthesized:", json.dumps(res.to_dict(), default=str))
+        assert res.success, res.reason
+        assert res.lift_height_m >= 0.10
+        assert res.hold_slip_m < 0.01
+        # the fingers, not only the palms, touch the box at the end of the hold
+        m, d, obj = sim.model, sim.data, sim.scene.object_body
+        touching = set()
+        for c in d.contact[: d.ncon]:
+            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
+            if obj in (b1, b2):
+                touching.add(m.body(b2 if b1 == obj else b1).name)
+        assert any("distal" in b or "middle" in b for b in touching), touching
+        assert "world" not in touching  # off the table
+
+
+def test_transform_grasp_rejects_base_frame_input():
+    g, _ = _fixture_grasp()
+    gb = transform_grasp(g, np.eye(4))
+    with pytest.raises(PlanError, match="object-frame"):
+        transform_grasp(gb, np.eye(4))
+    with pytest.raises(PlanError, match="4x4"):
+        transform_grasp(g, np.eye(3))
