@@ -7,6 +7,10 @@ with force closure computed per hand and no hand-hand term).
 
 Units: distances in metres. Defaults follow FACTS.md section B (BimanGrasp):
 E = E_fc + 100 E_dis + 125 E_pen + 10 E_spen + 10 E_hand_hand + 1 E_joints (+ 0.5 E_vew).
+
+Optional (off by default, ``w_table = 0``): E_table, the hands' penetration below the plane
+z = ``table_height`` of the object's frame, for an object resting on a table (the robot graph
+builds its object model in the base frame, where the table top is a known height).
 """
 
 from __future__ import annotations
@@ -39,6 +43,11 @@ class EnergyConfig:
     coupling: str = "bimanual"
     spen_threshold: float = 0.02  # m, keypoint pairs closer than this are penalised
     pen_margin: float = 0.0005  # m: keep the hand surface this far out (validation: < 1 mm)
+    # Table plane z = table_height in the object model's frame; 0 weight = no table (the
+    # library objects float in the validator, so the default must leave results unchanged).
+    w_table: float = 0.0
+    table_height: float = 0.0
+    table_margin: float = 0.0  # m: keep the hand this far above the table top
 
     def __post_init__(self) -> None:
         if self.fc_form not in FC_FORMS:
@@ -83,6 +92,14 @@ def e_pen(probe_sdf: torch.Tensor, radius: torch.Tensor, margin: float) -> torch
     Probes (hand_kinematics) are capsule-axis points with the capsule radius and palm-surface
     points with radius 0; a probe penetrates by radius + margin - sdf when positive."""
     return torch.relu(radius + margin - probe_sdf).sum(-1)
+
+
+def e_table(probes: torch.Tensor, radius: torch.Tensor, table_height: float,
+            margin: float) -> torch.Tensor:  # fmt: skip
+    """Penetration of the hand probes [B, 2, P, 3] (radius [2, P]) below the table plane
+    z = ``table_height``, summed per hand -> [B, 2]: a probe sphere's bottom must stay
+    ``margin`` above the plane (same probes and radii as :func:`e_pen`)."""
+    return torch.relu(table_height + margin + radius - probes[..., 2]).sum(-1)
 
 
 def e_spen(spen: torch.Tensor, pair_mask: torch.Tensor, threshold: float) -> torch.Tensor:
@@ -141,6 +158,9 @@ class GraspEnergy:
             "spen": e_spen(posed.spen, hands.spen_pair_mask, cfg.spen_threshold),
             "joints": e_joints(pose[..., 9:], hands.lower, hands.upper),
         }
+        if cfg.w_table:  # only when enabled: the default energy keeps its terms and cost
+            out["table"] = e_table(posed.probes, hands.probe_radius, cfg.table_height,
+                                   cfg.table_margin)  # fmt: skip
         if cfg.coupling == "bimanual":
             both_p = posed.contacts.reshape(b, 2 * k, 3)
             both_n = contact_n.reshape(b, 2 * k, 3)

@@ -6,12 +6,19 @@ The grid is sampled once from the exact mesh SDF (open3d RaycastingScene, via
 ``ObjectAsset.signed_distance``), with outward normals from its central differences, and
 cached per geometry hash. Outside the grid the distance to the grid box is added, so the
 field stays continuous and keeps pulling far-away points toward the object.
+
+On a robot only a sensed cloud exists: :meth:`ObjectModel.from_point_cloud` samples the same
+grid from :class:`CloudGeometry`, the signed distance to the nearest cloud point's *surfel* (a
+disk of the cloud's spacing, signed by that point's normal). A cloud seen from one camera
+covers one side of the object: just behind the visible surface the field is negative (inside),
+so the optimiser treats the unseen part as solid, which is the conservative reading.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +30,8 @@ GRID_VERSION = 2
 
 @dataclass
 class ObjectModel:
-    """Torch view of one ObjectAsset (object frame, metres, CPU tensors)."""
+    """Torch view of one ObjectAsset (object frame) or sensed cloud (the cloud's frame, e.g.
+    the robot base): metres, CPU tensors."""
 
     object_id: str
     points: torch.Tensor  # (N, 3) surface samples
@@ -65,6 +73,42 @@ class ObjectModel:
             volume=torch.as_tensor(volume).unsqueeze(0),
         )
 
+    @classmethod
+    def from_point_cloud(cls, points, normals=None, *, object_id: str = "cloud",
+                         resolution: int = 128, pad: float = 0.05,
+                         surfel_radius: float | None = None, normal_radius: float = 0.02,
+                         cache: bool = False, cache_dir: Path | None = None) -> ObjectModel:
+        """The SDF grid of a sensed cloud (its own frame, e.g. the robot base), see
+        :class:`CloudGeometry`. ``normals`` None: estimated (open3d PCA, radius
+        ``normal_radius``, oriented away from the centroid). ``cache``: keep the grid on disk
+        keyed by the cloud's hash, as :meth:`from_asset` does; off by default because every
+        sensor cloud is new and a 128-resolution grid takes tens of MB."""
+        geo = CloudGeometry.build(points, normals, object_id=object_id,
+                                  surfel_radius=surfel_radius, normal_radius=normal_radius)
+        return cls.from_geometry(geo, resolution=resolution, pad=pad, cache=cache,
+                                 cache_dir=cache_dir)
+
+    @classmethod
+    def from_geometry(cls, geo: CloudGeometry, resolution: int = 128, pad: float = 0.05,
+                      cache: bool = False, cache_dir: Path | None = None) -> ObjectModel:
+        """The SDF grid of a :class:`CloudGeometry` (see :meth:`from_point_cloud`)."""
+        if resolution < 2:
+            raise ValueError(f"grid resolution must be >= 2, got {resolution}")
+        lo = geo.bounds[0] - pad
+        hi, _ = grid_box(lo, geo.bounds[1] + pad, resolution)
+        volume = (_cached_grid(geo, lo, hi, resolution, cache_dir) if cache
+                  else _sample_grid(geo, lo, hi, resolution))  # fmt: skip
+        return cls(
+            object_id=geo.id,
+            points=torch.as_tensor(geo.points.astype(np.float32)),
+            normals=torch.as_tensor(geo.normals.astype(np.float32)),
+            centroid=torch.as_tensor(geo.com, dtype=torch.float32),
+            radius=geo.bbox_diagonal / 2,
+            lo=torch.as_tensor(lo, dtype=torch.float32),
+            hi=torch.as_tensor(hi, dtype=torch.float32),
+            volume=torch.as_tensor(volume).unsqueeze(0),
+        )
+
     def _lookup(self, volume: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         flat = x.reshape(-1, 3)
         inside_box = torch.maximum(torch.minimum(flat, self.hi), self.lo)
@@ -88,6 +132,145 @@ class ObjectModel:
         inside_box = torch.maximum(torch.minimum(flat, self.hi), self.lo)
         outside = ((flat - inside_box).square().sum(-1) + 1e-12).sqrt() - 1e-6
         return (_GridSDF.apply(inside_box, self) + outside).view(x.shape[:-1])
+
+
+MIN_CLOUD_POINTS = 16  # fewer cannot describe a graspable surface (nor fit normals)
+
+
+@dataclass
+class CloudGeometry:
+    """An object known only by a point cloud with outward normals: the ``ObjectAsset`` subset
+    that the SDF grid and the initialisations read (``id``, ``points``, ``normals``, ``com``,
+    ``bbox_diagonal``, ``geometry_hash``, ``signed_distance``, ``mesh`` = the convex hull).
+
+    Signed distance at x: take the nearest cloud point p with normal n, split x - p into its
+    normal part s = (x - p).n and tangential part t; the distance is that to a disk of radius
+    ``surfel_radius`` about p in the tangent plane, sqrt(s^2 + max(t - r, 0)^2), signed by s.
+    The plain distance to the nearest point would leave a floor of about half the point
+    spacing on the surface itself (contacts could never reach zero distance) and jump sign
+    there; the disk version is zero on the sampled surface and the point distance far away.
+    The radius defaults to the median nearest-neighbour spacing of the cloud.
+    """
+
+    id: str
+    points: np.ndarray  # (N, 3) float64
+    normals: np.ndarray  # (N, 3) unit, outward
+    surfel_radius: float
+    com: np.ndarray = field(init=False)  # the cloud centroid (a partial view biases it)
+    bounds: np.ndarray = field(init=False)  # (2, 3)
+    geometry_hash: str = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.com = self.points.mean(0)
+        self.bounds = np.stack([self.points.min(0), self.points.max(0)])
+        digest = hashlib.sha256(np.ascontiguousarray(self.points, np.float32).tobytes())
+        digest.update(np.ascontiguousarray(self.normals, np.float32).tobytes())
+        digest.update(f"{self.surfel_radius:.9f}".encode())
+        self.geometry_hash = "cloud-" + digest.hexdigest()[:24]
+
+    @classmethod
+    def build(cls, points, normals=None, object_id: str = "cloud",
+              surfel_radius: float | None = None, normal_radius: float = 0.02) -> CloudGeometry:
+        """Check the cloud (ValueError naming the problem), estimate missing normals."""
+        pts = _check_rows("points", points)
+        if len(pts) < MIN_CLOUD_POINTS:
+            raise ValueError(f"cloud has {len(pts)} points, need at least {MIN_CLOUD_POINTS}")
+        if normals is None:
+            nrm = estimate_normals(pts, normal_radius)
+        else:
+            nrm = _check_rows("normals", normals)
+            if len(nrm) != len(pts):
+                raise ValueError(f"{len(nrm)} normals for {len(pts)} points")
+            length = np.linalg.norm(nrm, axis=1, keepdims=True)
+            if (length < 1e-6).any():
+                raise ValueError(f"normals has {int((length < 1e-6).sum())} zero-length rows")
+            nrm = nrm / length
+        if surfel_radius is None:
+            surfel_radius = median_spacing(pts)
+        if not np.isfinite(surfel_radius) or surfel_radius < 0:
+            raise ValueError(f"surfel_radius must be a finite length >= 0, got {surfel_radius}")
+        return cls(object_id, pts, nrm, float(surfel_radius))
+
+    @property
+    def bbox_diagonal(self) -> float:
+        return float(np.linalg.norm(self.bounds[1] - self.bounds[0]))
+
+    @functools.cached_property
+    def _tree(self):
+        from scipy.spatial import cKDTree
+
+        return cKDTree(self.points)
+
+    def nearest(self, query) -> tuple[np.ndarray, np.ndarray]:
+        """Distance to and index of the nearest cloud point for (M, 3) query points."""
+        d, j = self._tree.query(np.asarray(query, dtype=np.float64).reshape(-1, 3), k=1)
+        return np.asarray(d), np.asarray(j)
+
+    @functools.cached_property
+    def mesh(self):
+        """The cloud's convex hull (trimesh), for the random (inflated-hull) initialisation."""
+        import trimesh
+
+        return trimesh.convex.convex_hull(self.points)
+
+    def signed_distance(self, query: np.ndarray) -> np.ndarray:
+        """Signed distance of (M, 3) points (positive outside), see the class docstring."""
+        q = np.asarray(query, dtype=np.float64)
+        if q.ndim != 2 or q.shape[1] != 3:
+            raise ValueError(f"query must have shape (M, 3), got {q.shape}")
+        if len(q) == 0:
+            return np.zeros(0, dtype=np.float32)
+        _, j = self._tree.query(q, k=1, workers=-1)
+        v = q - self.points[j]
+        s = np.einsum("ij,ij->i", v, self.normals[j])
+        t = np.sqrt(np.maximum(np.einsum("ij,ij->i", v, v) - s * s, 0.0))
+        dist = np.sqrt(s * s + np.maximum(t - self.surfel_radius, 0.0) ** 2)
+        return np.where(s < 0, -dist, dist).astype(np.float32)
+
+
+def _check_rows(name: str, a) -> np.ndarray:
+    try:
+        arr = np.asarray(a, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a numeric (N, 3) array: {exc}") from exc
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name} holds {int((~np.isfinite(arr)).any(1).sum())} rows with NaN "
+                         "or inf")  # fmt: skip
+    return arr
+
+
+def median_spacing(points: np.ndarray) -> float:
+    """Median distance from a point to its nearest neighbour (duplicates ignored)."""
+    from scipy.spatial import cKDTree
+
+    pts = np.unique(np.asarray(points, dtype=np.float64), axis=0)
+    if len(pts) < 2:
+        return 0.0
+    d, _ = cKDTree(pts).query(pts, k=2)
+    return float(np.median(d[:, 1]))
+
+
+def estimate_normals(points: np.ndarray, radius: float = 0.02, max_nn: int = 30) -> np.ndarray:
+    """Unit normals (N, 3) by local PCA (open3d), oriented away from the centroid: the same
+    recipe as ``bidex_perception.cloud.estimate_normals``'s default, which this package may not
+    import (dependencies point down)."""
+    import open3d as o3d
+
+    pts = np.asarray(points, dtype=np.float64)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
+    nrm = np.asarray(pcd.normals, dtype=np.float64)
+    ref = pts - pts.mean(0)
+    if len(nrm) != len(pts):
+        raise ValueError("normal estimation failed")
+    nrm[np.einsum("ij,ij->i", nrm, ref) < 0] *= -1
+    length = np.linalg.norm(nrm, axis=1, keepdims=True)
+    bad = length[:, 0] < 1e-9  # isolated points: point away from the centroid
+    nrm[bad] = ref[bad] / np.maximum(np.linalg.norm(ref[bad], axis=1, keepdims=True), 1e-12)
+    nrm[~bad] /= length[~bad]
+    return nrm
 
 
 def _cache_root(cache_dir: Path | None) -> Path:
