@@ -1,0 +1,217 @@
+"""Refine a sensed object cloud into ranked bimanual grasps (library code, no ROS).
+
+This is what the ``refine`` node serves and what an in-process trial runner calls directly:
+
+>>> res = refine_cloud(points, normals, first_kp, second_kp,              # doctest: +SKIP
+...                    RefineConfig(method="ours", steps=1000, n_candidates=16))
+>>> res.grasps.frame, res.energy[:3]                                    # doctest: +SKIP
+('base', array([...]))                                  # best first, BimanualGrasp batch
+
+Frames: the object model is built from the cloud in the cloud's own frame (the robot
+``base``), so the optimiser works in that frame directly and the grasps come back in it; no
+object frame is guessed from a partial view. The table top z = ``table_height`` in that frame
+enters the energy as the table penetration term (``EnergyConfig.w_table``).
+
+Keypoints and hands: the affordance model predicts a *first* and a *second* keypoint, not
+which physical hand takes which. ``hand_assignment`` decides per pair: ``nearest_arm``
+(default) gives each keypoint to the arm whose base is nearer (the assignment with the smaller
+summed base-keypoint distance; needs the base frame), ``first_right`` / ``first_left`` fix it.
+``first_hand`` of each grasp records the choice. Fewer keypoint pairs than ``n_candidates``
+are cycled (the initialisation's random twist and joints still differ per candidate).
+
+Ranking: by the optimiser's pair energy, lowest first; ``score`` = 1 / (1 + energy), in (0, 1],
+higher is better (every energy term is >= 0). Candidates with a non-finite energy are dropped.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import torch
+
+from bidex_common.arm import DEFAULT_LAYOUT, DualArmLayout
+from bidex_common.grasp import FRAMES, BimanualGrasp
+from bidex_common.hand import SIDES
+from bidex_refine.energy import GraspEnergy
+from bidex_refine.hand_pair import HandPair
+from bidex_refine.initializations import initial_state, keypoint_init, random_init
+from bidex_refine.methods import METHODS, get_method
+from bidex_refine.object_model import CloudGeometry, ObjectModel
+from bidex_refine.optimizer import optimize
+
+HAND_ASSIGNMENTS = ("nearest_arm", "first_right", "first_left")
+
+
+class RefineError(ValueError):
+    """A refine request that cannot be served (the message says why)."""
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """One refine request's settings (the node's parameters fill the defaults)."""
+
+    method: str = "ours"  # bidex_refine.methods: keypoint methods or random-init baselines
+    steps: int = 1000
+    n_candidates: int = 16
+    seed: int = 0
+    table_height: float | None = 0.0  # table top z in the cloud's frame; None = no table
+    w_table: float = 125.0  # the table is an obstacle like the object: w_pen's weight
+    grid_resolution: int = 128  # SDF grid samples along the longest side
+    grid_pad: float = 0.05  # m around the cloud
+    surfel_radius: float | None = None  # None: the cloud's median point spacing
+    normal_radius: float = 0.02  # m, for clouds without normals
+    hand_assignment: str = "nearest_arm"
+    max_keypoint_distance: float = 0.05  # m, a keypoint farther from the cloud is rejected
+    max_grasps: int = 0  # return at most this many (0 = every candidate)
+
+    def __post_init__(self) -> None:
+        if self.hand_assignment not in HAND_ASSIGNMENTS:
+            raise RefineError(f"hand_assignment must be one of {HAND_ASSIGNMENTS}, "
+                              f"got {self.hand_assignment!r}")  # fmt: skip
+        if self.steps < 0:
+            raise RefineError(f"steps must be >= 0, got {self.steps}")
+        if self.n_candidates < 1:
+            raise RefineError(f"n_candidates must be >= 1, got {self.n_candidates}")
+        if self.max_grasps < 0:
+            raise RefineError(f"max_grasps must be >= 0, got {self.max_grasps}")
+
+
+@dataclass
+class RefineResult:
+    """Ranked grasps (best first) with their energies, in the cloud's frame."""
+
+    grasps: BimanualGrasp  # [B], frame = the cloud's frame
+    energy: np.ndarray  # [B] pair energy (lower is better)
+    score: np.ndarray  # [B] 1 / (1 + energy)
+    terms: dict[str, np.ndarray]  # unweighted terms, [B, 2] each
+    method: str
+    steps: int
+    n_candidates: int  # optimised (before dropping non-finite ones and max_grasps)
+    accept_rate: float
+    timings: dict[str, float] = field(default_factory=dict)  # grid_s, optimize_s, total_s
+
+    def __len__(self) -> int:
+        return len(self.grasps)
+
+
+def _keypoint_array(name: str, a) -> np.ndarray:
+    try:
+        arr = np.asarray(a, dtype=np.float64).reshape(-1, 3)
+    except (TypeError, ValueError) as exc:
+        raise RefineError(f"{name} must be (K, 3) points: {exc}") from exc
+    if not np.isfinite(arr).all():
+        raise RefineError(f"{name} hold NaN or inf")
+    return arr
+
+
+def assign_hands(
+    first: np.ndarray, second: np.ndarray, mode: str = "nearest_arm",
+    layout: DualArmLayout = DEFAULT_LAYOUT,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """First/second keypoints [K, 3] -> (keypoints [K, 2, 3] in hand order (right, left),
+    first_hand [K]: 0 when the right hand takes the first keypoint, 1 when the left does)."""
+    if mode == "first_right":
+        first_hand = np.zeros(len(first), dtype=np.int64)
+    elif mode == "first_left":
+        first_hand = np.ones(len(first), dtype=np.int64)
+    elif mode == "nearest_arm":
+        base = {s: layout.base_pose(s)[0] for s in SIDES}
+        keep = (np.linalg.norm(first - base["right"], axis=1)
+                + np.linalg.norm(second - base["left"], axis=1))  # fmt: skip
+        swap = (np.linalg.norm(first - base["left"], axis=1)
+                + np.linalg.norm(second - base["right"], axis=1))  # fmt: skip
+        first_hand = (swap < keep).astype(np.int64)
+    else:
+        raise RefineError(f"hand_assignment must be one of {HAND_ASSIGNMENTS}, got {mode!r}")
+    right = np.where(first_hand[:, None] == 0, first, second)
+    left = np.where(first_hand[:, None] == 0, second, first)
+    return np.stack([right, left], axis=1), first_hand
+
+
+def refine_cloud(points, normals, first_keypoints=(), second_keypoints=(),
+                 config: RefineConfig = RefineConfig(), frame: str = "base",
+                 object_id: str = "cloud", object_model: ObjectModel | None = None,
+                 geometry: CloudGeometry | None = None,
+                 layout: DualArmLayout = DEFAULT_LAYOUT) -> RefineResult:  # fmt: skip
+    """Optimise ``config.n_candidates`` hand pairs on the cloud; ranked grasps in ``frame``.
+
+    ``points`` (N, 3) and ``normals`` (N, 3) or None (estimated) are the object's cloud in
+    ``frame``; keypoint methods need ``first_keypoints`` / ``second_keypoints`` (K, 3) in the
+    same frame, random-init methods ignore them. ``object_model`` / ``geometry`` reuse an
+    already built grid / cloud geometry (e.g. several requests on one cloud). Raises
+    :class:`RefineError` (a ValueError) for input that cannot be refined."""
+    t0 = time.perf_counter()
+    try:
+        method = get_method(config.method)
+    except KeyError as exc:
+        raise RefineError(f"unknown method {config.method!r}; known: "
+                          f"{', '.join(sorted(METHODS))}") from exc  # fmt: skip
+    if method.init == "poses":
+        raise RefineError(f"method {method.name!r} refines samples of a learned grasp prior, "
+                          "which the cloud refiner does not serve; use a keypoint method "
+                          "(e.g. 'ours') or a random-init one (e.g. 'bimangrasp')")  # fmt: skip
+    if frame not in FRAMES:
+        raise RefineError(f"frame must be one of {FRAMES}, got {frame!r}")
+    if config.hand_assignment == "nearest_arm" and frame != "base":
+        raise RefineError(f"hand_assignment 'nearest_arm' needs clouds in the base frame, got "
+                          f"{frame!r}")  # fmt: skip
+    try:
+        geo = geometry or CloudGeometry.build(points, normals, object_id=object_id,
+                                              surfel_radius=config.surfel_radius,
+                                              normal_radius=config.normal_radius)
+    except ValueError as exc:
+        raise RefineError(f"bad cloud: {exc}") from exc
+    n = config.n_candidates
+    first_hand = np.zeros(n, dtype=np.int64)
+    if method.init == "keypoints":
+        first = _keypoint_array("first keypoints", first_keypoints)
+        second = _keypoint_array("second keypoints", second_keypoints)
+        if len(first) == 0 or len(first) != len(second):
+            raise RefineError(f"method {method.name!r} needs matching first and second "
+                              f"keypoints, got {len(first)} and {len(second)}")  # fmt: skip
+        for name, kp in (("first", first), ("second", second)):
+            gap, _ = geo.nearest(kp)
+            if (gap > config.max_keypoint_distance).any():
+                k = int(np.argmax(gap))
+                raise RefineError(f"{name} keypoint {k} is {gap[k]:.3f} m from the cloud "
+                                  f"(> {config.max_keypoint_distance} m): not on this "
+                                  "object")  # fmt: skip
+        pairs, pair_first = assign_hands(first, second, config.hand_assignment, layout)
+        take = np.arange(n) % len(pairs)
+        keypoints, first_hand = pairs[take], pair_first[take]
+    t_grid = time.perf_counter()
+    obj = object_model or ObjectModel.from_geometry(geo, config.grid_resolution, config.grid_pad)
+    grid_s = time.perf_counter() - t_grid
+    try:
+        if method.init == "keypoints":
+            pos, rot, q = keypoint_init(geo, keypoints, config.seed, method.init_config)
+        else:
+            pos, rot, q = random_init(geo, n, config.seed, method.init_config)
+    except ValueError as exc:
+        raise RefineError(f"cannot initialise the hands: {exc}") from exc
+    energy_config = method.energy
+    if config.table_height is not None and config.w_table > 0:
+        energy_config = replace(energy_config, w_table=float(config.w_table),
+                                table_height=float(config.table_height))  # fmt: skip
+    hands = HandPair()
+    pose, idx = initial_state(hands, pos, rot, q, config.seed)
+    t_opt = time.perf_counter()
+    opt = optimize(GraspEnergy(obj, energy_config, hands), pose, idx, config.steps,
+                   method.annealing, seed=config.seed)  # fmt: skip
+    optimize_s = time.perf_counter() - t_opt
+    energy = opt.energy.sum(-1).numpy().astype(np.float64)
+    order = np.argsort(np.where(np.isfinite(energy), energy, np.inf), kind="stable")
+    order = order[np.isfinite(energy[order])]
+    if config.max_grasps:
+        order = order[: config.max_grasps]
+    if len(order) == 0:
+        raise RefineError(f"every one of {n} candidates ended with a non-finite energy")
+    grasps = replace(hands.to_grasp(opt.pose, first_hand, geo.id), frame=frame)[order]
+    with torch.no_grad():
+        terms = {k: v.numpy()[order] for k, v in opt.terms.items()}
+    return RefineResult(grasps, energy[order], 1.0 / (1.0 + energy[order]), terms, method.name,
+                        config.steps, n, opt.accept_rate,
+                        {"grid_s": grid_s, "optimize_s": optimize_s,
+                         "total_s": time.perf_counter() - t0})  # fmt: skip
