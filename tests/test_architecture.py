@@ -8,7 +8,17 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ["bidex_common", "bidex_refine", "bidex_sim_bridge", "bidex_perception",
             "bidex_arm_ik", "bidex_affordance", "bidex"]  # fmt: skip
-# what each library may import from the project (node.py adapters are exempt)
+# ROS node adapters: ``node.py``, or ``<name>_node.py`` where a package runs several nodes
+# (bidex_arm_ik: ik_filter, executor). They may import anything, ROS included.
+NODE_SUFFIX = "_node.py"
+# The ROS message conversions the node adapters share (one copy instead of one per node). It
+# imports ROS messages, so it is exempt from the ROS-free rule; in exchange no library module
+# may import it (see test_ros_adapters_are_imported_only_by_nodes).
+ROS_ADAPTERS = {"bidex_common/ros_msgs.py"}
+ROS_MODULES = {"rclpy", "rosidl_runtime_py", "builtin_interfaces", "std_msgs", "sensor_msgs",
+               "geometry_msgs", "trajectory_msgs", "rcl_interfaces", "std_srvs",
+               "bidex_interfaces"}  # fmt: skip
+# what each library may import from the project (node adapters are exempt)
 ALLOWED = {
     "bidex_common": set(),
     "bidex_refine": {"bidex_common"},
@@ -20,24 +30,47 @@ ALLOWED = {
 }
 
 
-def _imports(path: Path) -> set[str]:
+def _modules(path: Path) -> set[str]:
+    """Every module ``path`` imports, dotted (``a.b`` for ``from a.b import c``)."""
     tree = ast.parse(path.read_text())
     names = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            names |= {a.name.split(".")[0] for a in node.names}
+            names |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module.split(".")[0])
+            names.add(node.module)
+            names |= {f"{node.module}.{a.name}" for a in node.names}
     return names
+
+
+def _imports(path: Path) -> set[str]:
+    return {m.split(".")[0] for m in _modules(path)}
+
+
+def _is_node(path: Path) -> bool:
+    return path.name == "node.py" or path.name.endswith(NODE_SUFFIX)
 
 
 @pytest.mark.parametrize("package", PACKAGES)
 def test_package_imports_only_what_it_stands_on(package):
     for path in (ROOT / package).rglob("*.py"):
-        if path.name == "node.py":
+        if _is_node(path):
             continue
+        rel = path.relative_to(ROOT).as_posix()
         project = {n for n in _imports(path) if n in PACKAGES} - {package}
-        assert project <= ALLOWED[package], f"{path.relative_to(ROOT)} imports {project}"
-        assert not ({"rclpy", "rosidl_runtime_py"} & _imports(path)) or package == "bidex", (
-            f"{path.relative_to(ROOT)}: library code must be ROS-free (use node.py)"
+        assert project <= ALLOWED[package], f"{rel} imports {project}"
+        if package == "bidex" or rel in ROS_ADAPTERS:
+            continue
+        assert not (ROS_MODULES & _imports(path)), (
+            f"{rel}: library code must be ROS-free (use a node adapter)"
         )
+
+
+def test_ros_adapters_are_imported_only_by_nodes():
+    adapters = {a.removesuffix(".py").replace("/", ".") for a in ROS_ADAPTERS}
+    for package in PACKAGES:
+        for path in (ROOT / package).rglob("*.py"):
+            if _is_node(path) or package == "bidex":
+                continue
+            used = _modules(path) & adapters
+            assert not used, f"{path.relative_to(ROOT)} imports {used}: node adapters only"

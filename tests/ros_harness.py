@@ -1,0 +1,213 @@
+"""Real-process ROS test harness for single nodes (not a test module; imported by the
+test_*_node.py files).
+
+- :class:`NodeUnderTest` starts ``python -m <module> --ros-args ...`` in the environment of
+  :func:`bidex.ros_env.ros_env` (loopback only, the test module's own domain), collects its
+  output and waits for its ``BIDEX_READY <name>`` line, and stops it with SIGINT (then
+  SIGKILL) so nothing outlives the test module.
+- :class:`Probe` is a client process speaking JSON lines (one request in, one ``REPLY {...}``
+  line out) whose handlers come from the test module; :data:`PROBE_PRELUDE` gives them an
+  rclpy node (``node``), ``call(srv_type, name, request, timeout)`` (spins until the answer
+  or the timeout; returns (response or None, seconds)) and ``collect(msg_type, topic, qos)``
+  (a list that fills with received messages while the probe spins).
+
+The test process itself need not have the ROS environment.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import tempfile
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+INSTALL = ROOT / "ros_ws" / "install"
+
+PROBE_PRELUDE = """
+    import json, sys, time
+    import numpy as np
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+
+    rclpy.init()
+    node = rclpy.create_node("bidex_test_probe")
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    _clients = {}
+
+    def spin_until(done, timeout):
+        deadline = time.monotonic() + timeout
+        while not done() and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        return done()
+
+    def call(srv_type, name, request, timeout=30.0):
+        if name not in _clients:
+            _clients[name] = node.create_client(srv_type, name)
+        cli = _clients[name]
+        t0 = time.monotonic()
+        if not spin_until(cli.service_is_ready, timeout):
+            return None, time.monotonic() - t0
+        fut = cli.call_async(request)
+        spin_until(fut.done, max(0.1, timeout - (time.monotonic() - t0)))
+        if not fut.done():
+            cli.remove_pending_request(fut)
+            return None, time.monotonic() - t0
+        return fut.result(), time.monotonic() - t0
+
+    def collect(msg_type, topic, qos):
+        inbox = []
+        node.create_subscription(msg_type, topic, inbox.append, qos)
+        return inbox
+"""
+
+PROBE_LOOP = """
+    print("REPLY " + json.dumps({"ok": True, "ready": True}), flush=True)
+    for line in sys.stdin:
+        try:
+            a = json.loads(line)
+            out = {"ok": True, **HANDLERS[a["cmd"]](a)}
+        except Exception as exc:
+            import traceback
+            out = {"ok": False, "error": f"{type(exc).__name__}: {exc}",
+                   "trace": traceback.format_exc()[-2000:]}
+        print("REPLY " + json.dumps(out), flush=True)
+    node.destroy_node()
+    rclpy.try_shutdown()
+"""
+
+
+def param_arg(name: str, value) -> str:
+    """``name:=value`` in ROS parameter syntax (bools lower-case, floats with a point)."""
+    if isinstance(value, bool):
+        text = "true" if value else "false"
+    elif isinstance(value, float):
+        text = repr(value)
+    else:
+        text = str(value) if value != "" else '""'
+    return f"{name}:={text}"
+
+
+def domain_id(offset: int) -> int:
+    """A domain of the test module's own: ``offset`` + pid % 30 (offsets 10, 40, 70, ... keep
+    the modules of one pytest process apart; test_ros_graph and test_ros_interfaces use
+    100-199)."""
+    return offset + os.getpid() % 30
+
+
+def ros_test_env(domain: int) -> dict[str, str]:
+    from bidex.ros_env import ros_env
+
+    return ros_env(domain)
+
+
+class NodeUnderTest:
+    """One node process; see the module docstring."""
+
+    def __init__(self, module: str, name: str, env: dict[str, str],
+                 params: dict[str, object] | None = None) -> None:  # fmt: skip
+        argv = [sys.executable, "-m", module, "--ros-args", "-r", f"__node:={name}"]
+        for k, v in (params or {}).items():
+            argv += ["-p", param_arg(k, v)]
+        self.name = name
+        self.lines: list[str] = []
+        self.ready = threading.Event()
+        self.proc = subprocess.Popen(argv, env=env, cwd=ROOT, stdin=subprocess.DEVNULL,
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                     text=True, bufsize=1, start_new_session=True)
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip("\n"))
+            if line.startswith(f"BIDEX_READY {self.name}"):
+                self.ready.set()
+
+    def wait_ready(self, timeout: float = 90.0) -> float:
+        t0 = time.monotonic()
+        while not self.ready.wait(0.2):
+            if self.proc.poll() is not None:
+                raise AssertionError(f"{self.name} exited ({self.proc.returncode}):\n"
+                                     + self.output())  # fmt: skip
+            if time.monotonic() - t0 > timeout:
+                raise AssertionError(f"{self.name} not ready in {timeout} s:\n" + self.output())
+        return time.monotonic() - t0
+
+    def output(self, n: int = 40) -> str:
+        return "\n".join(self.lines[-n:])
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self, timeout: float = 15.0) -> int:
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGINT)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(timeout=5)
+        return self.proc.returncode
+
+
+class Probe:
+    """A client process running ``PROBE_PRELUDE + code + PROBE_LOOP``; ``code`` must define
+    ``HANDLERS = {cmd: fn(args) -> dict}``."""
+
+    def __init__(self, code: str, env: dict[str, str]) -> None:
+        src = (textwrap.dedent(PROBE_PRELUDE) + textwrap.dedent(code)
+               + textwrap.dedent(PROBE_LOOP))  # fmt: skip
+        self.err = tempfile.TemporaryFile(mode="w+")
+        self.proc = subprocess.Popen([sys.executable, "-c", src], env=env, cwd=ROOT, text=True,
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     stderr=self.err, bufsize=1)  # fmt: skip
+        self.replies: queue.Queue = queue.Queue()
+        threading.Thread(target=self._read, daemon=True).start()
+        self._get(90.0)
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            if line.startswith("REPLY "):
+                self.replies.put(json.loads(line[len("REPLY "):]))
+        self.replies.put(None)
+
+    def _get(self, timeout: float) -> dict:
+        try:
+            reply = self.replies.get(timeout=timeout)
+        except queue.Empty:
+            msg = f"probe gave no answer within {timeout} s{self.stderr()}"
+            raise AssertionError(msg) from None
+        if reply is None:
+            raise AssertionError(f"probe exited ({self.proc.poll()}){self.stderr()}")
+        return reply
+
+    def stderr(self) -> str:
+        self.err.seek(0)
+        tail = self.err.read()[-3000:]
+        return f"; probe stderr:\n{tail}" if tail else ""
+
+    def __call__(self, cmd: str, timeout: float = 30.0, **args) -> dict:
+        self.proc.stdin.write(json.dumps({"cmd": cmd, "timeout": timeout, **args}) + "\n")
+        self.proc.stdin.flush()
+        reply = self._get(timeout + 30.0)
+        assert reply["ok"], reply["error"] + "\n" + reply.get("trace", "")
+        return reply
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.stdin.close()
+            try:
+                self.proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5)
+        self.err.close()
