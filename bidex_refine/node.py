@@ -1,0 +1,254 @@
+"""The ``refine`` node: object cloud + affordance keypoints -> ranked bimanual grasps.
+
+Run: ``python -m bidex_refine.node [--ros-args --params-file config/graph.yaml]``.
+
+A thin adapter over :func:`bidex_refine.refine.refine_cloud` (SDF grid of the cloud in the
+base frame, keypoint or random initialisation, the annealed optimiser with the table term) and
+:mod:`bidex_common.ros_msgs`.
+
+Service ``/refine/grasps`` (bidex_interfaces/RefineGrasps, reliable): ``cloud`` (PointCloud2
+in ``base_frame``, fields x y z [normal_x normal_y normal_z]; normals missing -> estimated),
+``first_keypoints`` / ``second_keypoints`` (base frame; one pair or several, cycled over the
+candidates; keypoint methods only), ``method`` (empty -> parameter ``method``), ``steps`` and
+``n_candidates`` (<= 0 -> the parameters ``steps`` / ``n_candidates``), ``seed``. The
+response's ``grasps`` are ranked best first (lowest optimiser energy), wrist poses in the base
+frame, ``energy``, ``score`` = 1 / (1 + energy) and ``method`` filled, finger joint names from
+the hand model. ``success=false`` with a ``reason`` for an empty cloud, NaN/inf points, missing
+fields, a cloud in another frame, too few points, missing or off-object keypoints, an unknown
+method, a budget over ``max_steps`` / ``max_candidates``, or an optimisation that does not
+finish within ``request_timeout_s``.
+
+Threads: the service sits in its own MutuallyExclusive callback group (one optimisation at a
+time: two would only halve each other's CPU), and the optimisation itself runs in a daemon
+worker thread that the callback waits on with the timeout, so the other callback groups (the
+parameter services, the status timer) keep being served by the MultiThreadedExecutor while it
+runs, and Ctrl-C never waits for an optimisation to end. The optimiser has no cancellation
+point: after a timeout it runs to its end in the background and the next request waits for it.
+
+Prints ``BIDEX_READY refine`` once set up and warmed up (the launcher waits for it).
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+import rclpy
+import torch
+from bidex_interfaces.srv import RefineGrasps
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+
+from bidex_common.ros_msgs import (
+    PointCloudError,
+    cloud_to_numpy,
+    grasps_to_msgs,
+    points_to_keypoints,
+)
+from bidex_refine.methods import METHODS
+from bidex_refine.refine import HAND_ASSIGNMENTS, RefineConfig, RefineError, refine_cloud
+
+NODE_NAME = "refine"
+READY_LINE = f"BIDEX_READY {NODE_NAME}"
+
+PARAMETERS: dict[str, tuple[object, str]] = {
+    "method": ("ours", f"method when the request names none ({', '.join(sorted(METHODS))}; "
+               "the 'poses' method ddpm is not served)"),
+    "steps": (600, "optimiser steps when the request gives <= 0 (measured on the 2-core "
+              "dev machine with both cores busy with another job: 16 x 600 in 18 s, 16 x 1000 "
+              "in 30 s; the grasp request's budget is 60 s end to end)"),
+    "n_candidates": (16, "hand pairs optimised when the request gives <= 0"),
+    "max_steps": (20000, "requests with more steps are rejected"),
+    "max_candidates": (256, "requests with more candidates are rejected"),
+    "max_grasps": (0, "return at most this many ranked grasps (0 = all candidates)"),
+    "table_height": (0.0, "table top z in the base frame [m]"),
+    "w_table": (125.0, "weight of the table penetration term (0 = no table)"),
+    "grid_resolution": (128, "SDF grid samples along the cloud's longest side"),
+    "grid_pad": (0.05, "SDF grid margin around the cloud [m]"),
+    "surfel_radius": (0.0, "disk radius of each cloud point in the SDF [m] (0 = the cloud's "
+                      "median point spacing)"),
+    "normal_radius": (0.02, "normal estimation radius for clouds without normals [m]"),
+    "hand_assignment": ("nearest_arm", "which hand takes the first keypoint: "
+                        + ", ".join(HAND_ASSIGNMENTS)),
+    "max_keypoint_distance": (0.05, "keypoints farther than this from the cloud are rejected [m]"),
+    "min_points": (128, "clouds with fewer points are rejected"),
+    "base_frame": ("base", "frame the request clouds and keypoints must be in (and the grasps')"),
+    "request_timeout_s": (120.0, "answer failure when an optimisation takes longer [s]"),
+    "torch_threads": (1, "torch intra-op threads (the graph's processes share the cores; "
+                      "more threads than free cores slow every op down)"),
+    "status_period_s": (60.0, "log requests served and their cost this often (0 = off)"),
+}  # fmt: skip
+
+
+class RequestError(ValueError):
+    """A request the node answers with success=false (the message is the reason)."""
+
+
+class RefineNode(Node):
+    def __init__(self) -> None:
+        super().__init__(NODE_NAME)
+        for name, (default, text) in PARAMETERS.items():
+            self.declare_parameter(name, default, ParameterDescriptor(description=text))
+        self.p = p = {name: self.get_parameter(name).value for name in PARAMETERS}
+        if int(p["torch_threads"]) > 0:
+            torch.set_num_threads(int(p["torch_threads"]))
+        # bad parameters (an unknown hand_assignment, a negative budget) fail here, at start
+        self.defaults = self._config(str(p["method"]), int(p["steps"]), int(p["n_candidates"]), 0)
+        self._worker_free = threading.Lock()  # held while an optimisation runs
+        self.served = 0
+        self.failed = 0
+        self.request_s: list[float] = []
+
+        work = MutuallyExclusiveCallbackGroup()
+        io = MutuallyExclusiveCallbackGroup()
+        self.create_service(RefineGrasps, "/refine/grasps", self._on_refine, callback_group=work)
+        if float(p["status_period_s"]) > 0:
+            self.create_timer(float(p["status_period_s"]), self._status, callback_group=io)
+
+    def _config(self, method: str, steps: int, n_candidates: int, seed: int) -> RefineConfig:
+        p = self.p
+        return RefineConfig(
+            method=method, steps=steps, n_candidates=n_candidates, seed=seed,
+            table_height=float(p["table_height"]), w_table=float(p["w_table"]),
+            grid_resolution=int(p["grid_resolution"]), grid_pad=float(p["grid_pad"]),
+            surfel_radius=float(p["surfel_radius"]) or None,
+            normal_radius=float(p["normal_radius"]), hand_assignment=str(p["hand_assignment"]),
+            max_keypoint_distance=float(p["max_keypoint_distance"]),
+            max_grasps=int(p["max_grasps"]),
+        )  # fmt: skip
+
+    def warm_up(self) -> None:
+        """A one-step refinement of a small sphere: builds the hand models and grid code paths
+        (seconds on a cold start) before the first real request."""
+        rng = np.random.default_rng(0)
+        d = rng.normal(size=(256, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        pts = d * 0.08 + [0.55, 0.0, 0.1]
+        cfg = RefineConfig(steps=1, n_candidates=1, grid_resolution=16, table_height=None,
+                           hand_assignment="nearest_arm")  # fmt: skip
+        refine_cloud(pts, d, pts[[0]], pts[[1]], cfg)
+
+    def _status(self) -> None:
+        recent = self.request_s[-100:]
+        s = float(np.mean(recent)) if recent else 0.0
+        self.get_logger().info(f"{self.served} requests served, {self.failed} failed, "
+                               f"{s:.1f} s per request (last {len(recent)})")  # fmt: skip
+
+    # ------------------------------------------------------------------ the service
+    def _request_config(self, req) -> RefineConfig:
+        p = self.p
+        method = req.method.strip() or self.defaults.method
+        if method not in METHODS:
+            raise RequestError(f"unknown method {method!r}; known: {', '.join(sorted(METHODS))}")
+        steps = int(req.steps) if req.steps > 0 else self.defaults.steps
+        n = int(req.n_candidates) if req.n_candidates > 0 else self.defaults.n_candidates
+        if steps > int(p["max_steps"]):
+            raise RequestError(f"steps {steps} > max_steps {p['max_steps']}")
+        if n > int(p["max_candidates"]):
+            raise RequestError(f"n_candidates {n} > max_candidates {p['max_candidates']}")
+        return self._config(method, steps, n, int(req.seed))
+
+    def _cloud(self, msg) -> tuple[np.ndarray, np.ndarray | None]:
+        base = str(self.p["base_frame"])
+        if msg.header.frame_id != base:
+            raise RequestError(f"cloud frame {msg.header.frame_id!r} is not the base frame "
+                               f"{base!r} (no transforms here: send base-frame clouds)")
+        try:
+            return cloud_to_numpy(msg, min_points=int(self.p["min_points"]))
+        except PointCloudError as exc:
+            raise RequestError(f"bad cloud: {exc}") from exc
+
+    def _in_worker(self, fn: Callable, timeout: float):
+        """``fn()`` in a daemon worker thread; its value or exception, or RequestError after
+        ``timeout`` seconds (the work then finishes in the background)."""
+        t0 = time.monotonic()
+        if not self._worker_free.acquire(timeout=timeout):
+            raise RequestError(f"an earlier refinement is still running after {timeout:.0f} s")
+        box: dict = {}
+        done = threading.Event()
+
+        def work() -> None:
+            try:
+                box["value"] = fn()
+            except BaseException as exc:  # noqa: BLE001 - handed to the waiting callback
+                box["error"] = exc
+            finally:
+                self._worker_free.release()
+                done.set()
+
+        threading.Thread(target=work, name="refine-worker", daemon=True).start()
+        if not done.wait(max(0.0, timeout - (time.monotonic() - t0))):
+            raise RequestError(f"refinement did not finish within {timeout:.0f} s "
+                               "(parameter request_timeout_s); it finishes in the background")
+        if "error" in box:
+            raise box["error"]
+        return box["value"]
+
+    def _on_refine(self, req, resp):
+        t0 = time.perf_counter()
+        try:
+            cfg = self._request_config(req)
+            pts, nrm = self._cloud(req.cloud)
+            first = points_to_keypoints(req.first_keypoints)
+            second = points_to_keypoints(req.second_keypoints)
+            res = self._in_worker(
+                lambda: refine_cloud(pts, nrm, first, second, cfg,
+                                     frame=str(self.p["base_frame"])),
+                float(self.p["request_timeout_s"]))  # fmt: skip
+        except (RequestError, RefineError, ValueError) as exc:
+            return self._fail(resp, str(exc))
+        except Exception as exc:  # noqa: BLE001 - the node must survive any bad request
+            return self._fail(resp, f"{type(exc).__name__}: {exc}", error=True)
+        resp.grasps = grasps_to_msgs(res.grasps, res.energy, res.score, res.method,
+                                     stamp=req.cloud.header.stamp)  # fmt: skip
+        resp.success = True
+        t = res.timings
+        resp.reason = (f"{len(res)} grasps ranked from {res.n_candidates} candidates x "
+                       f"{res.steps} steps ({res.method}) in {t['total_s']:.1f} s (grid "
+                       f"{t['grid_s']:.1f} s); best energy {res.energy[0]:.3f}")
+        self.get_logger().info(resp.reason)
+        self.served += 1
+        self.request_s.append(time.perf_counter() - t0)
+        del self.request_s[:-1000]
+        return resp
+
+    def _fail(self, resp, reason: str, error: bool = False):
+        self.failed += 1
+        resp.success, resp.reason = False, reason
+        (self.get_logger().error if error else self.get_logger().warning)(
+            f"refinement failed: {reason}")
+        return resp
+
+
+def main(argv: list[str] | None = None) -> int:
+    rclpy.init(args=sys.argv if argv is None else argv)
+    node = None
+    executor = MultiThreadedExecutor(num_threads=2)
+    try:
+        try:
+            node = RefineNode()
+        except ValueError as exc:  # bad parameters (RefineError included)
+            print(f"{NODE_NAME}: cannot start: {exc}", file=sys.stderr, flush=True)
+            return 2
+        node.warm_up()
+        executor.add_node(node)
+        print(READY_LINE, flush=True)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        # the worker is a daemon thread: no waiting for an optimisation to end
+        executor.shutdown(timeout_sec=2.0)
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
