@@ -423,6 +423,50 @@ class ReachabilityChecker:
         return done("")
 
 
+# ---------------------------------------------------------------------------------------------
+# Flattened arm joint solutions (FilterReachable.arm_joint_solutions)
+
+#: arm joints per solution (UR5e, ``bidex_common.arm.arm_joint_names()`` order)
+ARM_DOF = 6
+#: values per reachable grasp in the flattened layout: 2 arms x 3 phases x 6 joints
+SOLUTION_SIZE = len(SIDES) * len(PHASES) * ARM_DOF
+
+
+def flatten_solutions(solutions) -> np.ndarray:
+    """Arm joint solutions of G reachable grasps -> one flat float64 array (G * 36,).
+
+    ``solutions``: per grasp a ``BimanualReachability`` (its ``q``) or a ``{side: {phase:
+    (6,)}}`` dict. Order, outermost first: grasp (as given), arm side in ``SIDES`` (right,
+    left), phase in ``PHASES`` (pregrasp, grasp, lift), joint in ``arm_joint_names()`` order
+    (shoulder_pan ... wrist_3). So value ``((g * 2 + s) * 3 + p) * 6 + j`` is joint j of arm s
+    in phase p of grasp g. :func:`unflatten_solutions` is the inverse."""
+    out = np.empty((len(solutions), len(SIDES), len(PHASES), ARM_DOF))
+    for g, sol in enumerate(solutions):
+        q = sol.q if isinstance(sol, BimanualReachability) else sol
+        for s, side in enumerate(SIDES):
+            for p, phase in enumerate(PHASES):
+                try:
+                    v = np.asarray(q[side][phase], dtype=float).reshape(-1)
+                except KeyError as exc:
+                    raise ValueError(f"solution {g} has no {side} {phase} joints") from exc
+                if v.shape != (ARM_DOF,):
+                    raise ValueError(f"solution {g}: {side} {phase} has {v.size} joints, "
+                                     f"expected {ARM_DOF}")  # fmt: skip
+                out[g, s, p] = v
+    return out.reshape(-1)
+
+
+def unflatten_solutions(flat) -> list[dict[str, dict[str, np.ndarray]]]:
+    """Inverse of :func:`flatten_solutions`: per grasp ``{side: {phase: q (6,)}}``."""
+    a = np.asarray(flat, dtype=float).reshape(-1)
+    if a.size % SOLUTION_SIZE:
+        raise ValueError(f"{a.size} values is not a whole number of {SOLUTION_SIZE}-value "
+                         "solutions (2 arms x 3 phases x 6 joints)")  # fmt: skip
+    a = a.reshape(-1, len(SIDES), len(PHASES), ARM_DOF)
+    return [{side: {phase: a[g, s, p].copy() for p, phase in enumerate(PHASES)}
+             for s, side in enumerate(SIDES)} for g in range(len(a))]  # fmt: skip
+
+
 @functools.lru_cache(maxsize=1)
 def _default_checker() -> ReachabilityChecker:
     return ReachabilityChecker()
