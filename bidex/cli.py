@@ -176,6 +176,15 @@ def cmd_datagen(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- eval ------------------------------------------------------------------------------------
+def cmd_eval(args: argparse.Namespace) -> int:
+    from bidex import affordance_cmds, eval_cmds
+
+    if args.table == "table2":
+        return affordance_cmds.cmd_eval_table2(args)
+    return eval_cmds.COMMANDS[args.table](args)
+
+
 # --- bench -----------------------------------------------------------------------------------
 def cmd_bench(args: argparse.Namespace) -> int:
     from bidex import bench
@@ -272,13 +281,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="PATH")
     p.set_defaults(func=aff.cmd_predict)
 
+    from bidex import eval_cmds
+
     p = sub.add_parser("eval", help="reproduce the paper's tables")
-    p.add_argument("table", choices=["table2"])
-    p.add_argument("--data", default="data/affordance")
-    p.add_argument("--checkpoint")
-    p.add_argument("--json", metavar="PATH")
-    p.add_argument("--quick", action="store_true")
-    p.set_defaults(func=aff.cmd_eval_table2)
+    p.add_argument("table", choices=["table1", "table2", "steps", "table3"])
+    p.add_argument("--data", default="data/affordance", help="labelled dataset (bidex datagen)")
+    p.add_argument("--checkpoint", help=f"affordance checkpoint (default {aff.DEFAULT_CHECKPOINT})")
+    p.add_argument("--json", metavar="PATH", help="table2: output JSON")
+    p.add_argument("--quick", action="store_true", help="tiny end-to-end run (smoke test)")
+    eval_cmds.add_arguments(p)
+    p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("bench", help="performance benchmarks (prints and writes JSON)")
     p.add_argument("what", choices=["validate", "synth", "predict", "graph"])

@@ -1,0 +1,325 @@
+"""``bidex eval table1 | steps | table3``: the paper's refinement tables from one record store.
+
+All three commands share ``<results>/eval_records.json``: one record per (method, object,
+budget), computed by :func:`bidex_affordance.evaluation.run_object` (one optimisation per
+method and object with snapshots at every budget). A command runs only the records it lacks,
+saves after every object (an interrupted run resumes), then prints and writes its table.
+Records of model-initialised methods carry the checkpoint's hash and are recomputed when the
+checkpoint changes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import time
+from pathlib import Path
+
+from bidex.cli import command_line, write_json
+
+# FACTS.md section A (the paper, Isaac Gym validator, 1,024 candidates per object).
+PAPER_TABLE1 = {  # method: (seen, unseen, lamp, basket, steps)
+    "uni2bim": (4.7, 4.3, None, None, "10K"),
+    "bimangrasp": (14.5, 13.9, 14.8, 18.6, "10K"),
+    "ddpm": (15.8, 12.5, 11.3, 15.9, "1K"),
+    "ours-joint": (16.1, 17.6, None, None, "1K"),
+    "ours-uni": (35.7, 34.7, None, None, "1K"),
+    "ours": (36.9, 35.9, 35.8, 39.5, "1K"),
+}
+PAPER_TABLE3 = {"bimangrasp": 13.9, "ours": 35.9, "oracle": 37.4}
+PAPER_FAILURE_RATIO = {"wrong_region": 2, "collision": 3, "slip": 5}
+BASELINES = ("bimangrasp", "uni2bim")
+TABLE1_METHODS = ("uni2bim", "bimangrasp", "ddpm", "ours-joint", "ours-uni", "ours")
+GROUPS = ("seen", "unseen", "lamp", "basket")  # Table I columns
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--joint-checkpoint", default="models/affordance_joint.pt",
+                   help="joint-ablation checkpoint for ours-joint")  # fmt: skip
+    p.add_argument("--ddpm-checkpoint", default="models/ddpm.pt")
+    p.add_argument("--methods", help="comma-separated subset of the table's methods")
+    p.add_argument("--candidates", type=int, default=10, help="pairs per object and method")
+    p.add_argument("--per-category", type=int, default=1,
+                   help="seen/unseen instances per category (novel: 4 per category)")  # fmt: skip
+    p.add_argument("--splits", default="seen,unseen,novel")
+    p.add_argument("--objects", nargs="+", help="explicit object ids (instead of --splits)")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--results", default=None, help="folder (default results/, --quick out/)")
+
+
+def _file_hash(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:12]
+
+
+def _objects(args: argparse.Namespace) -> list[tuple[str, str]]:
+    """(object id, split) in a balanced order: instance r of every category, r = 0, 1, ..."""
+    from bidex_common.objects import list_objects
+
+    infos = list_objects(None)
+    if args.objects:
+        split_of = {i.id: i.split for i in infos}
+        unknown = [o for o in args.objects if o not in split_of]
+        if unknown:
+            raise SystemExit(f"error: unknown object ids {unknown} (see bidex objects)")
+        return [(o, split_of[o]) for o in args.objects]
+    wanted = args.splits.split(",")
+    chosen: list[tuple[str, str]] = []
+    for split in ("seen", "unseen", "novel"):
+        if split not in wanted:
+            continue
+        per_cat = 4 if split == "novel" else args.per_category
+        if args.quick:
+            per_cat = 1
+        cats = sorted({i.category for i in infos if i.split == split})
+        if args.quick:
+            cats = cats[:1]
+        for r in range(per_cat):
+            for c in cats:
+                ids = [i.id for i in infos if i.split == split and i.category == c]
+                if r < len(ids):
+                    chosen.append((ids[r], split))
+    return chosen
+
+
+def _sources(args: argparse.Namespace, methods: tuple[str, ...], object_ids: list[str]):
+    """Load what the requested methods need; returns (InitSources, {method: source tag})."""
+    from bidex.affordance_cmds import DEFAULT_CHECKPOINT
+    from bidex_affordance.checkpoint import load_checkpoint
+    from bidex_affordance.evaluation import InitSources, load_label_pairs
+    from bidex_refine.methods import get_method
+
+    sources, tags = InitSources(), {}
+    needs = {get_method(m).keypoint_source or get_method(m).init for m in methods}
+    if "model" in needs:
+        path = Path(args.checkpoint) if args.checkpoint else DEFAULT_CHECKPOINT
+        if path.exists():
+            sources.model = load_checkpoint(path)[0]
+            tags["model"] = f"{path.name}:{_file_hash(path)}"
+    if "joint-model" in needs and Path(args.joint_checkpoint).exists():
+        sources.joint_model = load_checkpoint(args.joint_checkpoint)[0]
+        tags["joint-model"] = f"{Path(args.joint_checkpoint).name}:{_file_hash(Path(args.joint_checkpoint))}"  # noqa: E501
+    if "poses" in needs and Path(args.ddpm_checkpoint).exists():
+        from bidex_affordance.ddpm import load_ddpm
+
+        sources.ddpm = load_ddpm(args.ddpm_checkpoint)[0]
+        tags["poses"] = f"{Path(args.ddpm_checkpoint).name}:{_file_hash(Path(args.ddpm_checkpoint))}"  # noqa: E501
+    if "labels" in needs or args.table == "table3":
+        sources.labels = load_label_pairs(args.data, object_ids)
+        tags["labels"] = "labels"
+    return sources, tags
+
+
+def _untrained_sources(sources, methods: tuple[str, ...]):
+    """--quick without trained models: untrained networks of the shipped architectures, so
+    the whole path runs end to end in the test suite (the numbers then mean nothing)."""
+    from bidex_affordance.model import AffordanceConfig, AffordanceNet
+
+    if sources.model is None:
+        sources.model = AffordanceNet(AffordanceConfig())
+    if sources.joint_model is None and "ours-joint" in methods:
+        sources.joint_model = AffordanceNet(AffordanceConfig(mode="joint"))
+    if sources.ddpm is None and "ddpm" in methods:
+        from bidex_affordance.ddpm import DDPMConfig, GraspDiffusion
+
+        sources.ddpm = GraspDiffusion(DDPMConfig())
+    return sources
+
+
+def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[str, tuple]
+            ) -> tuple[list[dict], dict[str, str], Path]:  # fmt: skip
+    """Records for ``methods`` on the chosen objects (running what is missing)."""
+    from tqdm import tqdm
+
+    from bidex_affordance.evaluation import EvalSettings, run_object
+    from bidex_common.objects import load_object
+    from bidex_refine.methods import get_method
+
+    results = Path(args.results or ("out/eval_quick" if args.quick else "results"))
+    store = results / "eval_records.json"
+    records: list[dict] = json.loads(store.read_text())["records"] if store.exists() else []
+    objects = _objects(args)
+    sources, tags = _sources(args, methods, [o for o, _ in objects])
+    if args.quick:
+        sources = _untrained_sources(sources, methods)
+        tags = {k: "untrained" for k in ("model", "joint-model", "poses")} | tags
+    settings = EvalSettings(candidates=2 if args.quick else args.candidates,
+                            threads=args.threads)  # fmt: skip
+    skipped: dict[str, str] = {}
+    todo = []
+    for method in methods:
+        why = sources.missing(method)
+        if why:
+            skipped[method] = why
+            continue
+        m = get_method(method)
+        tag = tags.get(m.keypoint_source or m.init, "")
+        for oid, split in objects:
+            if m.keypoint_source == "labels" and oid not in sources.labels:
+                skipped.setdefault(method, "")
+                skipped[method] += f"{oid}: no labels; "
+                continue
+            have = {r["steps"] for r in records
+                    if r["method"] == method and r["object"] == oid and r.get("source") == tag
+                    and r["n"] == settings.candidates and r["seed"] == settings.seed}  # fmt: skip
+            if not set(budgets[method]) <= have:
+                todo.append((method, oid, split, tag))
+    t0 = time.perf_counter()
+    for method, oid, split, tag in tqdm(todo, desc="eval", unit="run"):
+        records = [r for r in records if not (r["method"] == method and r["object"] == oid)]
+        new = run_object(method, load_object(oid), budgets[method], settings, sources, split)
+        records += [dict(r, source=tag) for r in new]
+        write_json(str(store), {"command": command_line(), "records": records})
+    print(f"{len(todo)} method x object runs in {time.perf_counter() - t0:.0f} s "
+          f"({len(records)} records in {store})")  # fmt: skip
+    for method, why in skipped.items():
+        print(f"note: {method}: {why}")
+    wanted = {o for o, _ in objects}
+    keep = [r for r in records if r["object"] in wanted and r["method"] in methods
+            and r.get("source") == tags.get(get_method(r["method"]).keypoint_source
+                                            or get_method(r["method"]).init, "")]  # fmt: skip
+    return keep, skipped, results
+
+
+def _group_of(record: dict) -> str:
+    return record["category"] if record["split"] == "novel" else record["split"]
+
+
+def _rate(records: list[dict], method: str, steps: int, group: str) -> dict | None:
+    from bidex_affordance.evaluation import aggregate
+
+    rows = [r for r in records if _group_of(r) == group]
+    return aggregate(rows, method, steps)
+
+
+def _cell(agg: dict | None) -> str:
+    if agg is None:
+        return "—"
+    return f"{100 * agg['success_rate']:.1f} ({agg['n_success']}/{agg['n']})"
+
+
+def _budgets(args: argparse.Namespace, baseline: bool, include_small: bool = True) -> tuple:
+    if args.quick:
+        return (5, 20) if baseline else (5, 10)
+    if baseline:
+        return (10, 100, 1000, 10000) if include_small else (1000, 10000)
+    return (10, 100, 1000)
+
+
+def _methods(args: argparse.Namespace, default: tuple[str, ...]) -> tuple[str, ...]:
+    from bidex_refine.methods import get_method
+
+    methods = tuple(args.methods.split(",")) if args.methods else default
+    for m in methods:
+        get_method(m)  # unknown -> KeyError with the list
+    return methods
+
+
+def cmd_table1(args: argparse.Namespace) -> int:
+    methods = _methods(args, TABLE1_METHODS)
+    budgets = {m: _budgets(args, m in BASELINES) for m in methods}
+    records, skipped, results = collect(args, methods, budgets)
+    header = "| method | steps | " + " | ".join(GROUPS) + " | diversity (m) | paper (s/u/l/b) |"
+    rows, lines = [], [header, "|---" * (len(GROUPS) + 4) + "|"]
+    for method in methods:
+        main = budgets[method][-1]
+        shown = [main] + ([budgets[method][-2]] if method in BASELINES else [])
+        for steps in shown:
+            cells = {g: _rate(records, method, steps, g) for g in GROUPS}
+            div = [c["diversity_m"] for c in cells.values() if c]
+            paper = PAPER_TABLE1.get(method)
+            paper_s = (" / ".join("—" if v is None else f"{v}" for v in paper[:4]) + f" @{paper[4]}"
+                       if paper else "—")  # fmt: skip
+            rows.append({"method": method, "steps": steps,
+                         "groups": {g: c for g, c in cells.items()}, "paper": paper})  # fmt: skip
+            div_s = f"{sum(div) / len(div):.3f}" if div else "—"
+            cells_s = " | ".join(_cell(cells[g]) for g in GROUPS)
+            lines.append(f"| {method} | {steps} | {cells_s} | {div_s} | {paper_s} |")
+    return _write_table(args, results, "table1", rows, lines, skipped)
+
+
+def cmd_steps(args: argparse.Namespace) -> int:
+    methods = _methods(args, ("bimangrasp", "ours"))
+    budgets = {m: _budgets(args, m in BASELINES) for m in methods}
+    records, skipped, results = collect(args, methods, budgets)
+    rows = []
+    for method in methods:
+        for steps in budgets[method]:
+            agg = _rate(records, method, steps, "unseen") or _rate(records, method, steps, "seen")
+            if agg:
+                rows.append(agg)
+    lines = ["| method | steps | success | diversity (m) |", "|---|---|---|---|"]
+    lines += [f"| {r['method']} | {r['steps']} | {_cell(r)} | {r['diversity_m']:.3f} |"
+              for r in rows]  # fmt: skip
+    png = results / ("steps.png")
+    _plot(rows, png)
+    return _write_table(args, results, "steps", rows, lines, skipped, {"plot": str(png)})
+
+
+def cmd_table3(args: argparse.Namespace) -> int:
+    methods = _methods(args, ("bimangrasp", "ours", "oracle"))
+    budgets = {m: _budgets(args, m in BASELINES, include_small=False) for m in methods}
+    records, skipped, results = collect(args, methods, budgets)
+    from bidex_affordance.evaluation import FAILURE_MODES, aggregate
+
+    rows, lines = [], ["| method | steps | success (unseen) | paper |", "|---|---|---|---|"]
+    for method in methods:
+        steps = budgets[method][-1]
+        # Table III is on unseen instances; a --quick or --objects run without any falls back
+        # to all evaluated objects (the JSON says which).
+        pool = [r for r in records if r["split"] == "unseen"] or records
+        agg = aggregate(pool, method, steps)
+        rows.append({"method": method, "steps": steps, "unseen": agg,
+                     "paper": PAPER_TABLE3.get(method)})  # fmt: skip
+        lines.append(f"| {method} | {steps} | {_cell(agg)} | {PAPER_TABLE3.get(method, '—')} |")
+    ours = next((r["unseen"] for r in rows if r["method"] == "ours" and r["unseen"]), None)
+    modes = ours.get("failure_modes") if ours else None
+    if modes:
+        total = sum(modes.values()) or 1
+        lines += ["", "| failure mode of ours | count | share | paper share |", "|---|---|---|---|"]
+        for m in FAILURE_MODES:
+            lines.append(f"| {m} | {modes[m]} | {100 * modes[m] / total:.0f}% | "
+                         f"{100 * PAPER_FAILURE_RATIO[m] / 10:.0f}% |")  # fmt: skip
+    extra = {"failure_modes_ours": modes,
+             "failure_mode_rules": "see bidex_affordance/evaluation.py module docstring"}
+    return _write_table(args, results, "table3", rows, lines, skipped, extra)
+
+
+def _write_table(args, results: Path, name: str, rows: list, lines: list[str],
+                 skipped: dict, extra: dict | None = None) -> int:  # fmt: skip
+    payload = {"command": command_line(), "candidates_per_object": args.candidates,
+               "quick": bool(args.quick), "rows": rows, "skipped": skipped, **(extra or {})}
+    write_json(str(results / f"{name}.json"), payload)
+    md = [f"`{command_line()}`", ""] + lines
+    if skipped:
+        md += ["", "Not run: " + "; ".join(f"{k} ({v})" for k, v in skipped.items())]
+    (results / f"{name}.md").write_text("\n".join(md) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+def _plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for method in sorted({r["method"] for r in rows}):
+        sel = [r for r in rows if r["method"] == method]
+        ax.plot([r["steps"] for r in sel], [100 * r["success_rate"] for r in sel], "o-",
+                label=method)  # fmt: skip
+    ax.set_xscale("log")
+    ax.set_xlabel("refinement steps")
+    ax.set_ylabel("validated success (%)")
+    ax.set_title("success vs steps (Fig. 3, MuJoCo protocol)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    print(f"wrote {path}")
+
+
+COMMANDS = {"table1": cmd_table1, "steps": cmd_steps, "table3": cmd_table3}

@@ -1,0 +1,86 @@
+"""Keypoint pairs for refinement: from the trained model (``ours``) or from labels (``oracle``).
+
+The model predicts *where* the first and second hand go, not *which* hand goes where. Hands
+are assigned by a geometric rule that any user can reproduce on a real robot: the right hand
+takes the keypoint with the smaller y coordinate (the right arm stands at -y in
+``bidex_common.arm.DualArmLayout``), so the two arms never cross. ``first_hand`` records which
+physical hand got the first keypoint.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from bidex_affordance.model import AffordanceNet, select_keypoint, validate_cloud
+
+
+@dataclass
+class KeypointPairs:
+    keypoints: np.ndarray  # [B, 2, 3] (right, left) hand keypoints
+    first_hand: np.ndarray  # [B] 0 = right hand took the first keypoint, 1 = left
+    first_index: np.ndarray  # [B] indices into the cloud
+    second_index: np.ndarray  # [B]
+
+    def __len__(self) -> int:
+        return len(self.keypoints)
+
+
+def assign_hands(points: np.ndarray, first_index: np.ndarray, second_index: np.ndarray
+                 ) -> KeypointPairs:  # fmt: skip
+    """(first, second) keypoint indices -> (right, left) keypoints by the y rule."""
+    first_index = np.asarray(first_index, dtype=np.int64).reshape(-1)
+    second_index = np.asarray(second_index, dtype=np.int64).reshape(-1)
+    first_xyz, second_xyz = points[first_index], points[second_index]
+    first_is_left = first_xyz[:, 1] > second_xyz[:, 1]
+    right = np.where(first_is_left[:, None], second_xyz, first_xyz)
+    left = np.where(first_is_left[:, None], first_xyz, second_xyz)
+    return KeypointPairs(np.stack([right, left], axis=1).astype(np.float64),
+                         first_is_left.astype(np.int64), first_index, second_index)  # fmt: skip
+
+
+@torch.no_grad()
+def model_keypoint_pairs(model: AffordanceNet, points: np.ndarray, normals: np.ndarray, n: int,
+                         selection: str = "sample", temperature: float = 0.05,
+                         seed: int = 0) -> KeypointPairs:  # fmt: skip
+    """``n`` keypoint pairs from one cloud: first keypoints drawn from the first-hand map
+    (``sample``: softmax with ``temperature``, for diversity; ``argmax``: all the same), then
+    each one's conditional second-hand map (batched over the ``n`` candidates) and its
+    keypoint. In the joint ablation the second map ignores the conditioning."""
+    if n <= 0:
+        raise ValueError(f"number of keypoint pairs must be positive, got {n}")
+    pts, nrm = validate_cloud(points, normals)
+    was_training = model.training
+    model.eval()
+    gen = torch.Generator().manual_seed(int(seed))
+    try:
+        p = torch.from_numpy(pts)[None]
+        features = model.encode(p, torch.from_numpy(nrm)[None])
+        first_map = model.first_heatmap(features)[0]
+        first = select_keypoint(first_map.expand(n, -1), selection, temperature, gen)
+        second_map = model.second_heatmap(features.expand(n, *features.shape[1:]),
+                                          p.expand(n, -1, -1), p[0, first])  # fmt: skip
+        second = select_keypoint(second_map, selection, temperature, gen)
+    finally:
+        model.train(was_training)
+    return assign_hands(pts, first.numpy(), second.numpy())
+
+
+def label_keypoint_pairs(points: np.ndarray, label_pairs: np.ndarray, n: int, seed: int = 0
+                         ) -> KeypointPairs:  # fmt: skip
+    """``n`` pairs drawn (with replacement) from an object's ground-truth (right, left)
+    keypoint indices [G, 2] of valid grasps: the oracle's initialisation. The first hand is
+    drawn at random (both orders of a valid pair are cooperative pairs)."""
+    label_pairs = np.asarray(label_pairs, dtype=np.int64)
+    if label_pairs.ndim != 2 or label_pairs.shape[1] != 2 or len(label_pairs) == 0:
+        raise ValueError(f"label pairs must be a non-empty [G, 2] array, got {label_pairs.shape}")
+    rng = np.random.default_rng(seed)
+    pick = label_pairs[rng.integers(len(label_pairs), size=n)]
+    points = np.asarray(points, dtype=np.float64)
+    keypoints = np.stack([points[pick[:, 0]], points[pick[:, 1]]], axis=1)
+    first_hand = rng.integers(2, size=n)
+    first_index = pick[np.arange(n), first_hand]
+    second_index = pick[np.arange(n), 1 - first_hand]
+    return KeypointPairs(keypoints, first_hand.astype(np.int64), first_index, second_index)

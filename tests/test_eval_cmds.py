@@ -1,0 +1,63 @@
+"""bidex eval table1 / steps / table3 end to end (--quick) on a tiny hand-labelled dataset."""
+
+import json
+
+import pytest
+
+from bidex.cli import main
+from bidex_affordance.datagen import DatagenConfig, write_shard
+from bidex_common.objects import load_object
+from bidex_sim_bridge.fixtures import palm_clamp
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data")
+    for oid in ("box/000", "box/010"):
+        asset = load_object(oid)
+        write_shard(root, asset, DatagenConfig(steps=0, candidates=2),
+                    palm_clamp(n=2, size=tuple(asset.mesh.extents)), 2, {"success": 2}, 0.0)
+    return root
+
+
+def _args(data, results, *extra):
+    return ["--quick", "--data", str(data), "--results", str(results), "--threads", "1",
+            "--checkpoint", str(results / "none.pt"), *extra]  # fmt: skip
+
+
+def test_table3_then_table1_and_steps_share_records(tiny_dataset, tmp_path):
+    assert main(["eval", "table3", *_args(tiny_dataset, tmp_path, "--objects", "box/010")]) == 0
+    t3 = json.loads((tmp_path / "table3.json").read_text())
+    by_method = {r["method"]: r for r in t3["rows"]}
+    assert set(by_method) == {"bimangrasp", "ours", "oracle"}
+    for row in by_method.values():
+        assert row["unseen"]["n"] == 2 and 0 <= row["unseen"]["n_success"] <= 2
+    modes = t3["failure_modes_ours"]
+    n_failed = 2 - by_method["ours"]["unseen"]["n_success"]
+    assert sum(modes.values()) == n_failed  # every failure gets exactly one mode
+    assert (tmp_path / "table3.md").read_text().count("|") > 10
+
+    records = json.loads((tmp_path / "eval_records.json").read_text())["records"]
+    n_before = len(records)
+    # steps reuses table3's bimangrasp/ours records of box/010 and only adds box/000 runs
+    # plus the small budgets
+    assert main(["eval", "steps", *_args(tiny_dataset, tmp_path, "--objects", "box/010")]) == 0
+    steps = json.loads((tmp_path / "steps.json").read_text())
+    assert {(r["method"], r["steps"]) for r in steps["rows"]} >= {("ours", 5), ("ours", 10)}
+    assert (tmp_path / "steps.png").stat().st_size > 5000
+    records = json.loads((tmp_path / "eval_records.json").read_text())["records"]
+    assert len(records) >= n_before
+
+    assert main(["eval", "table1", *_args(tiny_dataset, tmp_path, "--objects", "box/000",
+                                          "box/010", "--methods", "bimangrasp,ours")]) == 0
+    t1 = json.loads((tmp_path / "table1.json").read_text())
+    ours = next(r for r in t1["rows"] if r["method"] == "ours")
+    assert ours["groups"]["seen"]["n"] == 2 and ours["groups"]["unseen"]["n"] == 2
+    assert ours["groups"]["lamp"] is None
+
+
+def test_unknown_method_and_object_are_clear_errors(tiny_dataset, tmp_path):
+    with pytest.raises(KeyError, match="unknown method"):
+        main(["eval", "table1", *_args(tiny_dataset, tmp_path, "--methods", "nope")])
+    with pytest.raises(SystemExit, match="unknown object"):
+        main(["eval", "table1", *_args(tiny_dataset, tmp_path, "--objects", "nope/1")])
