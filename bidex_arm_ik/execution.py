@@ -78,7 +78,7 @@ class ExecutionConfig:
     via_height_m: float = 0.12
     # ... reached from the start pose on straight Cartesian lines of the palms (rotation
     # slerped; False = one joint-space move to the via point)
-    transfer_waypoints: bool = True
+    cartesian_transfer: bool = True
     line_step_m: float = 0.04  # Cartesian lines: at most this far per IK waypoint ...
     line_step_rad: float = 0.25  # ... and this much palm rotation
     max_step_jump_rad: float = 0.6  # a larger joint change between waypoints = IK branch change
@@ -364,7 +364,7 @@ def build_plan(grasp: BimanualGrasp, solutions: Mapping,
             descend = len(moves)
             via_q = up[-1]
             transfer = [via_q]
-            if config.transfer_waypoints:
+            if config.cartesian_transfer:
                 try:
                     home_pose = {s: planner.palm(s, start[s]) for s in SIDES}
                     back = planner.line(via_q, home_pose, "the transfer line")

@@ -1,0 +1,600 @@
+"""The ``executor`` node: a grasp request through the whole graph, and the execution action.
+
+Run: ``python -m bidex_arm_ik.executor_node [--ros-args --params-file config/graph.yaml]``.
+
+A thin adapter: planning and the phase checks are :mod:`bidex_arm_ik.execution` (ROS-free),
+message conversions :mod:`bidex_common.ros_msgs`; this file only talks to the other nodes.
+
+Service ``/bidex/grasp`` (bidex_interfaces/GraspRequest, reliable) -- the graph's top-level
+request. In order, each step with its own timeout parameter:
+
+1. ``object_id`` not empty: ``/sim/spawn_object`` (the object resting at the table centre; an
+   unknown id fails here with the sim's reason); empty: "whatever is on the table";
+2. the object cloud: the latest ``/object/cloud`` (sensor-data QoS) -- after a spawn the first
+   one rendered at least ``settle_after_spawn_s`` after it, else one no older than
+   ``cloud_max_age_s``; checked (x y z finite, ``min_points``);
+3. methods that start from keypoints (``ours``, ``ours-uni``, ``ours-joint``):
+   ``/affordance/predict``; random-start baselines (``bimangrasp``, ``uni2bim``) skip it;
+4. ``/refine/grasps`` (the cloud, the keypoints, method, steps, n_candidates, seed; 0 = the
+   refine node's defaults) -> ranked base-frame grasps;
+5. ``/ik_filter/filter`` -> the reachable ones with their arm solutions; the best-ranked
+   reachable grasp is the answer's ``grasp``;
+6. ``execute``: the ``/executor/execute_grasp`` action (below) on that grasp.
+
+The response carries ``success``, ``reason`` (empty on success; else ``"<step>: why"``), the
+chosen grasp, ``timings`` (seconds per step: spawn, perception, affordance, refine, ik, then the
+execution phases pre-grasp, approach, close, lift, hold timed from the action's feedback, and
+total) and ``lift_height_m``. A service that is not advertised within ``service_wait_s`` fails
+the request at once ("refine service /refine/grasps not available"); one that does not answer
+within its timeout fails it then ("refine did not answer within 90 s"); one whose server
+disappears while the request waits (the node died) fails it as soon as discovery notices. One
+grasp request at a time: a second one meanwhile is answered "busy".
+
+Action ``/executor/execute_grasp`` (bidex_interfaces/ExecuteGrasp): goal = a base-frame
+``grasp``, its 36 ``arm_joint_solutions`` (ik_filter's flattened layout), ``lift_height_m`` and
+``hold_s`` (<= 0: the parameters). Builds the plan from the arms' current joint states
+(:func:`bidex_arm_ik.execution.build_plan`), publishes each waypoint as a
+``/arm_hand/command`` JointTrajectory (the sim ramps it over ``time_from_start``), waits for
+the arms to arrive (``/joint_states``), and judges every phase from ``/object/pose_gt`` (the
+ground truth, as the issue asks) with the palms from the arms' forward kinematics. Feedback:
+``phase`` and ``progress`` (0..1 within it) per waypoint. Result: success (object lifted
+>= ``success_lift_m`` and still held after the hold), reason, lift height. Durations are wall
+seconds: the sim node runs in real time (it falls behind, never ahead, on a loaded machine).
+
+Callback groups: the grasp service and every client in a Reentrant group (the request handler
+is a coroutine that ``await``s its calls with timeouts: it never blocks a thread or spins),
+the action server in its own MutuallyExclusive group (one execution at a time; its callback
+blocks while the robot moves), the subscriptions in another; a MultiThreadedExecutor with
+``executor_threads`` threads serves them.
+
+Prints ``BIDEX_READY executor`` once set up (the launcher waits for it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import threading
+import time
+
+import numpy as np
+import rclpy
+from bidex_interfaces.action import ExecuteGrasp
+from bidex_interfaces.msg import PhaseTiming
+from bidex_interfaces.srv import (
+    FilterReachable,
+    GraspRequest,
+    PredictAffordance,
+    RefineGrasps,
+    SpawnObject,
+)
+from builtin_interfaces.msg import Duration
+from geometry_msgs.msg import PoseStamped
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.action import ActionClient, ActionServer, CancelResponse, GoalResponse
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.task import Future
+from sensor_msgs.msg import JointState, PointCloud2
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from bidex_arm_ik.execution import PHASES, ExecutionConfig, PlanError, build_plan, run_plan
+from bidex_arm_ik.ik import homogeneous
+from bidex_arm_ik.reachability import ReachabilityChecker, unflatten_solutions
+from bidex_common.arm import SIDES, arm_joint_names
+from bidex_common.hand import finger_joint_names
+from bidex_common.ros_msgs import (
+    GraspError,
+    PointCloudError,
+    cloud_to_numpy,
+    msg_to_grasp,
+    stamp_to_s,
+)
+from bidex_refine.methods import METHODS
+
+NODE_NAME = "executor"
+READY_LINE = f"BIDEX_READY {NODE_NAME}"
+#: joint names of the sim (bidex_sim_bridge.robot_scene: arm prefix right_/left_, hand rh_/lh_)
+ARM_JOINTS = {s: tuple(f"{s}_{n}" for n in arm_joint_names()) for s in SIDES}
+HAND_JOINTS = {s: tuple(f"{'rh' if s == 'right' else 'lh'}_{n}" for n in finger_joint_names(s))
+               for s in SIDES}  # fmt: skip
+#: methods the graph serves, and which of them start from affordance keypoints
+SERVED_METHODS = tuple(m for m, c in METHODS.items() if c.init == "random"
+                       or c.keypoint_source in ("model", "joint-model"))  # fmt: skip
+KEYPOINT_METHODS = tuple(m for m in SERVED_METHODS if METHODS[m].init == "keypoints")
+
+_EXEC_DEFAULTS = ExecutionConfig()
+_EXEC_TEXT = {
+    "pregrasp_s": "pre-grasp phase duration [s]",
+    "approach_s": "approach phase duration [s]",
+    "close_s": "finger closing duration [s]",
+    "lift_s": "lift duration [s]",
+    "hold_s": "hold duration [s] (a goal's hold_s > 0 overrides it)",
+    "settle_s": "extra wait for the servos after each waypoint [s]",
+    "lift_height_m": "lift height [m] (a goal's lift_height_m > 0 overrides it)",
+    "lift_waypoints": "IK waypoints of the lift",
+    "via_height_m": "via point above the pre-grasp poses [m] (0 = none)",
+    "cartesian_transfer": "reach the via point on straight Cartesian palm lines",
+    "line_step_m": "Cartesian line step [m]",
+    "line_step_rad": "Cartesian line rotation step [rad]",
+    "max_step_jump_rad": "largest joint change between line waypoints [rad]",
+    "open_rad": "pre-shape: flexion joints opened this much from the grasp [rad]",
+    "squeeze_rad": "close: flexion joints this much past the grasp (the validator's) [rad]",
+    "palm_squeeze_m": "close: palms pressed this much further along their normals [m]",
+    "success_lift_m": "success: the object at least this high above its start [m]",
+    "max_slip_m": "success: object motion relative to the palms during the hold below [m]",
+    "max_push_m": "failure: the object moved more than this before the fingers closed [m]",
+    "max_arm_error_rad": "failure: an arm this far from its target after a phase [rad]",
+}  # fmt: skip
+PARAMETERS: dict[str, tuple[object, str]] = {
+    "default_method": ("ours", "method when a request names none"),
+    "spawn_timeout_s": (60.0, "/sim/spawn_object must answer within this [s]"),
+    "settle_after_spawn_s": (0.5, "after a spawn, use clouds rendered this much later [s]"),
+    "cloud_timeout_s": (30.0, "wait this long for a fresh /object/cloud [s]"),
+    "cloud_max_age_s": (2.0, "without a spawn, the latest cloud may be this old [s]"),
+    "min_points": (128, "clouds with fewer points fail the request"),
+    "affordance_timeout_s": (30.0, "/affordance/predict must answer within this [s]"),
+    "affordance_selection": ("argmax", "keypoint selection: argmax or sample"),
+    "refine_timeout_s": (90.0, "/refine/grasps must answer within this [s]"),
+    "ik_timeout_s": (30.0, "/ik_filter/filter must answer within this [s]"),
+    "execute_timeout_s": (120.0, "the execution action must finish within this [s]"),
+    "service_wait_s": (5.0, "a service not advertised within this is 'not available' [s]"),
+    "server_gone_s": (3.0, "a server unseen this long during a call has died [s]"),
+    "joint_state_timeout_s": (5.0, "execution needs /joint_states and /object/pose_gt this "
+                              "fresh [s]"),
+    "arrive_tol_rad": (0.02, "an arm has arrived when within this of its target [rad]"),
+    "arrive_slack_s": (3.0, "extra wall time to arrive when the sim runs behind [s]"),
+    "executor_threads": (6, "MultiThreadedExecutor threads"),
+    "base_frame": ("base", "frame of clouds, grasps and poses"),
+    **{f.name: (getattr(_EXEC_DEFAULTS, f.name), _EXEC_TEXT[f.name])
+       for f in dataclasses.fields(ExecutionConfig)},
+}  # fmt: skip
+
+RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+
+
+class StepFailure(RuntimeError):
+    """A grasp request step that failed (the message is the response's reason)."""
+
+
+def _duration(seconds: float) -> Duration:
+    sec = int(math.floor(seconds))
+    return Duration(sec=sec, nanosec=int(round((seconds - sec) * 1e9)) % 1_000_000_000)
+
+
+class RosRobot:
+    """:class:`bidex_arm_ik.execution.Robot` over the sim node's topics."""
+
+    def __init__(self, node: ExecutorNode) -> None:
+        self.node = node
+
+    def move(self, arms, hands, duration_s: float, settle_s: float) -> None:
+        node = self.node
+        names: list[str] = []
+        values: list[float] = []
+        for side, q in (arms or {}).items():
+            names += ARM_JOINTS[side]
+            values += [float(v) for v in q]
+        for side, q in (hands or {}).items():
+            names += HAND_JOINTS[side]
+            values += [float(v) for v in q]
+        point = JointTrajectoryPoint(positions=values, time_from_start=_duration(duration_s))
+        msg = JointTrajectory(joint_names=names, points=[point])
+        msg.header.frame_id = node.base_frame
+        msg.header.stamp = node.get_clock().now().to_msg()
+        node.pub_cmd.publish(msg)
+        time.sleep(duration_s)
+        if not arms:
+            time.sleep(settle_s)
+            return
+        deadline = time.monotonic() + settle_s + float(node.p["arrive_slack_s"]) + duration_s
+        tol = float(node.p["arrive_tol_rad"])
+        while time.monotonic() < deadline:
+            err = max(float(np.abs(self.arm_q(s) - np.asarray(q)).max()) for s, q in arms.items())
+            if err < tol:
+                break
+            time.sleep(0.02)
+
+    def wait(self, seconds: float) -> None:
+        time.sleep(seconds)
+
+    def object_position(self) -> np.ndarray:
+        return self.node.latest_pose()
+
+    def arm_q(self, side: str) -> np.ndarray:
+        return self.node.latest_joints(ARM_JOINTS[side])
+
+    def palm_positions(self) -> dict[str, np.ndarray]:
+        c = self.node.checker
+        out = {}
+        for side in SIDES:
+            pos, rot = c.ik.fk(self.arm_q(side))
+            out[side] = (c.base[side] @ homogeneous(pos, rot) @ c.mount[side])[:3, 3]
+        return out
+
+
+class ExecutorNode(Node):
+    def __init__(self) -> None:
+        super().__init__(NODE_NAME)
+        for name, (default, text) in PARAMETERS.items():
+            self.declare_parameter(name, default, ParameterDescriptor(description=text))
+        self.p = p = {name: self.get_parameter(name).value for name in PARAMETERS}
+        self.exec_config = ExecutionConfig(**{
+            f.name: type(getattr(_EXEC_DEFAULTS, f.name))(p[f.name])
+            for f in dataclasses.fields(ExecutionConfig)})  # fmt: skip
+        if str(p["default_method"]) not in SERVED_METHODS:
+            raise ValueError(f"default_method {p['default_method']!r} is not served; "
+                             f"choose one of {', '.join(SERVED_METHODS)}")  # fmt: skip
+        self.base_frame = str(p["base_frame"])
+        self.checker = ReachabilityChecker()  # IK for the plan's waypoints and palm FK
+        self._state_lock = threading.Lock()
+        self._joints: dict[str, float] = {}
+        self._joints_at = 0.0
+        self._pose: np.ndarray | None = None
+        self._pose_at = 0.0
+        self._cloud: PointCloud2 | None = None
+        self._cloud_stamp = -math.inf
+        self._busy = threading.Lock()  # one grasp request at a time
+        self._executing = threading.Lock()  # one execution at a time
+        self.served = 0
+
+        calls = ReentrantCallbackGroup()
+        io = MutuallyExclusiveCallbackGroup()
+        motion = MutuallyExclusiveCallbackGroup()
+        self.calls = calls
+        self.create_subscription(JointState, "/joint_states", self._on_joints, RELIABLE,
+                                 callback_group=io)  # fmt: skip
+        self.create_subscription(PoseStamped, "/object/pose_gt", self._on_pose, RELIABLE,
+                                 callback_group=io)  # fmt: skip
+        self.create_subscription(PointCloud2, "/object/cloud", self._on_cloud,
+                                 qos_profile_sensor_data, callback_group=io)  # fmt: skip
+        self.pub_cmd = self.create_publisher(JointTrajectory, "/arm_hand/command", RELIABLE)
+        self.cli_spawn = self.create_client(SpawnObject, "/sim/spawn_object", callback_group=calls)
+        self.cli_affordance = self.create_client(PredictAffordance, "/affordance/predict",
+                                                 callback_group=calls)  # fmt: skip
+        self.cli_refine = self.create_client(RefineGrasps, "/refine/grasps", callback_group=calls)
+        self.cli_ik = self.create_client(FilterReachable, "/ik_filter/filter",
+                                         callback_group=calls)  # fmt: skip
+        self.action_server = ActionServer(
+            self, ExecuteGrasp, "/executor/execute_grasp", self._execute,
+            goal_callback=self._on_goal, cancel_callback=lambda _: CancelResponse.ACCEPT,
+            callback_group=motion,
+        )  # fmt: skip
+        self.action_client = ActionClient(self, ExecuteGrasp, "/executor/execute_grasp",
+                                          callback_group=calls)  # fmt: skip
+        self.create_service(GraspRequest, "/bidex/grasp", self._on_grasp, callback_group=calls)
+
+    # ------------------------------------------------------------------ state
+    def _on_joints(self, msg: JointState) -> None:
+        with self._state_lock:
+            self._joints.update(zip(msg.name, msg.position, strict=False))
+            self._joints_at = time.monotonic()
+
+    def _on_pose(self, msg: PoseStamped) -> None:
+        p = msg.pose.position
+        with self._state_lock:
+            self._pose = np.array([p.x, p.y, p.z])
+            self._pose_at = time.monotonic()
+
+    def _on_cloud(self, msg: PointCloud2) -> None:
+        with self._state_lock:
+            self._cloud, self._cloud_stamp = msg, stamp_to_s(msg.header.stamp)
+
+    def _fresh(self, at: float, what: str) -> None:
+        age = time.monotonic() - at
+        if age > float(self.p["joint_state_timeout_s"]):
+            raise StepFailure(f"no {what} for {age:.1f} s (is the sim node running?)")
+
+    def latest_joints(self, names) -> np.ndarray:
+        with self._state_lock:
+            self._fresh(self._joints_at, "/joint_states")
+            try:
+                return np.array([self._joints[n] for n in names])
+            except KeyError as exc:
+                raise StepFailure(f"/joint_states lacks joint {exc}") from None
+
+    def latest_pose(self) -> np.ndarray:
+        with self._state_lock:
+            if self._pose is None:
+                raise StepFailure("no /object/pose_gt received (is there an object?)")
+            self._fresh(self._pose_at, "/object/pose_gt")
+            return self._pose.copy()
+
+    def now_s(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    # ------------------------------------------------------------------ awaiting
+    def _sleep(self, seconds: float) -> Future:
+        """A future done after ``seconds`` (a one-shot timer): ``await node._sleep(0.1)``."""
+        fut = Future()
+        timer = None
+
+        def fire() -> None:
+            timer.cancel()
+            self.destroy_timer(timer)
+            if not fut.done():
+                fut.set_result(None)
+
+        timer = self.create_timer(max(seconds, 1e-3), fire, callback_group=self.calls)
+        return fut
+
+    async def _wait_service(self, client, label: str) -> None:
+        deadline = time.monotonic() + float(self.p["service_wait_s"])
+        while not client.service_is_ready():
+            if time.monotonic() >= deadline:
+                raise StepFailure(f"{label} service {client.srv_name} not available "
+                                  f"(not advertised within {self.p['service_wait_s']} s)")
+            await self._sleep(0.1)
+
+    async def _call(self, client, request, timeout: float, label: str):
+        """``client``'s response to ``request``, awaited with a timeout; StepFailure when the
+        service is not there, does not answer in time, or its server disappears meanwhile."""
+        await self._wait_service(client, label)
+        fut = client.call_async(request)
+        deadline = time.monotonic() + timeout
+        gone_since = None
+        while not fut.done():
+            now = time.monotonic()
+            if now >= deadline:
+                client.remove_pending_request(fut)
+                raise StepFailure(f"{label} did not answer within {timeout:.0f} s")
+            if client.service_is_ready():
+                gone_since = None
+            elif gone_since is None:
+                gone_since = now
+            elif now - gone_since > float(self.p["server_gone_s"]):
+                client.remove_pending_request(fut)
+                raise StepFailure(f"{label} service {client.srv_name} went away during the "
+                                  f"request (the node died?) after {now - deadline + timeout:.0f}"
+                                  " s")  # fmt: skip
+            await self._sleep(0.05)
+        if fut.exception() is not None:
+            raise StepFailure(f"{label} call failed: {fut.exception()}")
+        return fut.result()
+
+    async def _await_future(self, fut: Future, deadline: float, what: str):
+        while not fut.done():
+            if time.monotonic() >= deadline:
+                raise StepFailure(f"{what} within {self.p['execute_timeout_s']} s")
+            await self._sleep(0.05)
+        if fut.exception() is not None:
+            raise StepFailure(f"{what}: {fut.exception()}")
+        return fut.result()
+
+    # ------------------------------------------------------------------ the grasp request
+    async def _on_grasp(self, req, resp):
+        t_all = time.perf_counter()
+        timings: list[tuple[str, float]] = []
+        if not self._busy.acquire(blocking=False):
+            resp.success, resp.reason = False, "busy: another grasp request is running"
+            return resp
+        try:
+            await self._grasp(req, resp, timings)
+            resp.success, resp.reason = True, ""
+        except StepFailure as exc:
+            resp.success, resp.reason = False, str(exc)
+        except Exception as exc:  # noqa: BLE001 - the node must survive any bad request
+            resp.success, resp.reason = False, f"internal error: {type(exc).__name__}: {exc}"
+            self.get_logger().error(resp.reason)
+        finally:
+            self._busy.release()
+        timings.append(("total", time.perf_counter() - t_all))
+        resp.timings = [PhaseTiming(phase=n, seconds=float(s)) for n, s in timings]
+        self.served += 1
+        summary = ", ".join(f"{n} {s:.1f} s" for n, s in timings)
+        log = self.get_logger().info if resp.success else self.get_logger().warning
+        log(f"grasp request {req.object_id or '(table)'} / {req.method or 'default'}: "
+            f"{'success' if resp.success else 'failure: ' + resp.reason} ({summary})")
+        return resp
+
+    async def _grasp(self, req, resp, timings: list) -> None:
+        p = self.p
+        method = req.method.strip() or str(p["default_method"])
+        if method not in SERVED_METHODS:
+            raise StepFailure(f"request: unknown or unserved method {method!r}; the graph "
+                              f"serves {', '.join(SERVED_METHODS)}")  # fmt: skip
+        if req.steps < 0 or req.n_candidates < 0:
+            raise StepFailure(f"request: steps ({req.steps}) and n_candidates "
+                              f"({req.n_candidates}) must be >= 0 (0 = the refine defaults)")
+
+        # 1. spawn
+        t = time.perf_counter()
+        newer_than = self.now_s() - float(p["cloud_max_age_s"])
+        oid = req.object_id.strip()
+        if oid:
+            r = await self._call(self.cli_spawn, SpawnObject.Request(object_id=oid),
+                                 float(p["spawn_timeout_s"]), "spawn")  # fmt: skip
+            if not r.success:
+                raise StepFailure(f"spawn: {r.reason}")
+            newer_than = self.now_s() + float(p["settle_after_spawn_s"])
+            timings.append(("spawn", time.perf_counter() - t))
+
+        # 2. perception
+        t = time.perf_counter()
+        deadline = time.monotonic() + float(p["cloud_timeout_s"])
+        while True:
+            with self._state_lock:
+                cloud, stamp = self._cloud, self._cloud_stamp
+            if cloud is not None and stamp > newer_than:
+                break
+            if time.monotonic() >= deadline:
+                what = "after the spawn" if oid else f"of the last {p['cloud_max_age_s']} s"
+                raise StepFailure(f"perception: no /object/cloud {what} within "
+                                  f"{p['cloud_timeout_s']} s (is the perception node up?)")
+            await self._sleep(0.05)
+        if cloud.header.frame_id != self.base_frame:
+            raise StepFailure(f"perception: cloud in frame {cloud.header.frame_id!r}, not "
+                              f"{self.base_frame!r}")  # fmt: skip
+        try:
+            cloud_to_numpy(cloud, min_points=int(p["min_points"]))
+        except PointCloudError as exc:
+            raise StepFailure(f"perception: bad object cloud: {exc}") from exc
+        timings.append(("perception", time.perf_counter() - t))
+
+        # 3. affordance
+        rq = RefineGrasps.Request(cloud=cloud, method=method, steps=int(req.steps),
+                                  n_candidates=int(req.n_candidates), seed=int(req.seed))
+        if method in KEYPOINT_METHODS:
+            t = time.perf_counter()
+            a = await self._call(
+                self.cli_affordance,
+                PredictAffordance.Request(cloud=cloud, selection=str(p["affordance_selection"]),
+                                          seed=int(req.seed)),
+                float(p["affordance_timeout_s"]), "affordance")  # fmt: skip
+            if not a.success:
+                raise StepFailure(f"affordance: {a.reason}")
+            rq.first_keypoints = [a.result.first_keypoint]
+            rq.second_keypoints = [a.result.second_keypoint]
+            timings.append(("affordance", time.perf_counter() - t))
+
+        # 4. refine
+        t = time.perf_counter()
+        r = await self._call(self.cli_refine, rq, float(p["refine_timeout_s"]), "refine")
+        if not r.success:
+            raise StepFailure(f"refine: {r.reason}")
+        if not r.grasps:
+            raise StepFailure("refine: answered success with no grasps")
+        timings.append(("refine", time.perf_counter() - t))
+
+        # 5. reachability
+        t = time.perf_counter()
+        f = await self._call(self.cli_ik, FilterReachable.Request(grasps=list(r.grasps)),
+                             float(p["ik_timeout_s"]), "ik_filter")  # fmt: skip
+        timings.append(("ik", time.perf_counter() - t))
+        if not f.success or not f.reachable:
+            raise StepFailure(f"ik_filter: {f.reason or 'no reachable grasp'}")
+        resp.grasp = f.reachable[0]
+        solutions = list(f.arm_joint_solutions)[:36]
+        if not req.execute:
+            return
+
+        # 6. execution, through the action (feedback times the phases)
+        t = time.perf_counter()
+        goal = ExecuteGrasp.Goal(grasp=f.reachable[0], arm_joint_solutions=solutions,
+                                 lift_height_m=0.0, hold_s=0.0)  # fmt: skip
+        starts: dict[str, float] = {}
+
+        def feedback(fb) -> None:
+            starts.setdefault(fb.feedback.phase, time.perf_counter())
+
+        wait_until = time.monotonic() + float(p["service_wait_s"])
+        while not self.action_client.server_is_ready():
+            if time.monotonic() >= wait_until:
+                raise StepFailure("execute: action /executor/execute_grasp not available")
+            await self._sleep(0.1)
+        deadline = time.monotonic() + float(p["execute_timeout_s"])
+        handle = await self._await_future(
+            self.action_client.send_goal_async(goal, feedback_callback=feedback), deadline,
+            "execute: the action server did not accept the goal")  # fmt: skip
+        if not handle.accepted:
+            raise StepFailure("execute: goal rejected (another execution is running)")
+        try:
+            result = await self._await_future(handle.get_result_async(), deadline,
+                                              "execute: the execution did not finish")
+        except StepFailure:
+            handle.cancel_goal_async()
+            raise
+        end = time.perf_counter()
+        seen = [ph for ph in PHASES if ph in starts]
+        for k, ph in enumerate(seen):
+            nxt = starts[seen[k + 1]] if k + 1 < len(seen) else end
+            timings.append((ph, nxt - starts[ph]))
+        timings.append(("execute", end - t))
+        resp.lift_height_m = float(result.result.lift_height_m)
+        if not result.result.success:
+            raise StepFailure(f"execute: {result.result.reason}")
+
+    # ------------------------------------------------------------------ the action
+    def _on_goal(self, goal) -> GoalResponse:
+        return GoalResponse.REJECT if self._executing.locked() else GoalResponse.ACCEPT
+
+    def _execute(self, goal_handle):
+        result = ExecuteGrasp.Result()
+        if not self._executing.acquire(blocking=False):
+            result.success, result.reason = False, "another execution is running"
+            goal_handle.abort()
+            return result
+        try:
+            res = self._run(goal_handle)
+            result.success, result.reason = res.success, res.reason
+            result.lift_height_m = float(res.lift_height_m)
+        except (StepFailure, PlanError, GraspError, ValueError) as exc:
+            result.success, result.reason = False, str(exc)
+        except Exception as exc:  # noqa: BLE001 - the node must survive any bad goal
+            result.success, result.reason = False, f"internal error: {type(exc).__name__}: {exc}"
+            self.get_logger().error(result.reason)
+        finally:
+            self._executing.release()
+        if goal_handle.is_cancel_requested:
+            goal_handle.canceled()
+        elif result.success:
+            goal_handle.succeed()
+        else:
+            goal_handle.abort()
+        lift_cm = round(100 * result.lift_height_m, 1) + 0.0  # no "-0.0"
+        self.get_logger().info(f"execution: {'success' if result.success else result.reason} "
+                               f"(lift {lift_cm:.1f} cm)")  # fmt: skip
+        return result
+
+    def _run(self, goal_handle):
+        goal = goal_handle.request
+        grasp = msg_to_grasp(goal.grasp)
+        if grasp.frame != self.base_frame:
+            raise PlanError(f"the grasp is in frame {grasp.frame!r}, not {self.base_frame!r}")
+        sols = unflatten_solutions(list(goal.arm_joint_solutions))
+        if len(sols) != 1:
+            raise PlanError(f"expected the 36 arm joint values of one grasp, got {len(sols)} "
+                            "solutions")  # fmt: skip
+        cfg = self.exec_config
+        over = {}
+        if goal.lift_height_m > 0:
+            over["lift_height_m"] = float(goal.lift_height_m)
+            over["success_lift_m"] = min(cfg.success_lift_m, float(goal.lift_height_m))
+        if goal.hold_s > 0:
+            over["hold_s"] = float(goal.hold_s)
+        if over:
+            cfg = dataclasses.replace(cfg, **over)
+        robot = RosRobot(self)
+        start = {s: robot.arm_q(s) for s in SIDES}
+        robot.object_position()  # fails early without a ground-truth pose
+        plan = build_plan(grasp, sols[0], cfg, start_q=start)
+        fb = ExecuteGrasp.Feedback()
+
+        def progress(phase: str, fraction: float) -> None:
+            fb.phase, fb.progress = phase, float(fraction)
+            goal_handle.publish_feedback(fb)
+
+        return run_plan(robot, plan, cfg, on_progress=progress,
+                        should_stop=lambda: goal_handle.is_cancel_requested)  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    rclpy.init(args=sys.argv if argv is None else argv)
+    node = None
+    executor = None
+    try:
+        try:
+            node = ExecutorNode()
+        except (TypeError, ValueError) as exc:  # bad parameters
+            print(f"{NODE_NAME}: cannot start: {exc}", file=sys.stderr, flush=True)
+            return 2
+        executor = MultiThreadedExecutor(num_threads=int(node.p["executor_threads"]))
+        executor.add_node(node)
+        print(READY_LINE, flush=True)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if executor is not None:
+            executor.shutdown(timeout_sec=2.0)
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
