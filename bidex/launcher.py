@@ -45,8 +45,13 @@ from bidex.ros_env import ROOT, ros_env
 NODE_MODULES: dict[str, str] = {
     "sim": "bidex_sim_bridge.node",
     "perception": "bidex_perception.node",
+    "affordance": "bidex_affordance.node",
+    "refine": "bidex_refine.node",
+    "ik_filter": "bidex_arm_ik.ik_filter_node",
+    "executor": "bidex_arm_ik.executor_node",
 }
-DEFAULT_NODES = ("sim", "perception")
+#: the whole grasp graph (DESIGN.md section 6)
+DEFAULT_NODES = ("sim", "perception", "affordance", "refine", "ik_filter", "executor")
 DEFAULT_CONFIG = "config/graph.yaml"
 READY_PREFIX = "BIDEX_READY"
 

@@ -1,7 +1,9 @@
 # Parameters of the ROS 2 graph started by `bidex launch` (bidex/launcher.py).
 # Standard ROS 2 parameter-file format: every node gets `--ros-args --params-file <this>`,
 # and reads its own section. Descriptions: the PARAMETERS tables in bidex_sim_bridge/node.py
-# and bidex_perception/node.py (also `ros2 param describe` where ros2cli exists).
+# bidex_perception/node.py, bidex_affordance/node.py, bidex_refine/node.py,
+# bidex_arm_ik/ik_filter_node.py and bidex_arm_ik/executor_node.py (also `ros2 param describe`
+# where ros2cli exists).
 # Relative paths are taken from the working directory, else from the repository root.
 
 sim:
@@ -37,3 +39,96 @@ perception:
     base_frame: "base"
     log_throttle_s: 5.0
     status_period_s: 60.0         # log clouds published and their cost (0 = off)
+
+affordance:
+  ros__parameters:
+    checkpoint: "models/affordance.pt"  # bidex train; missing -> every request fails with why
+    base_frame: "base"
+    min_points: 128
+    max_points: 65536
+    normal_radius: 0.02
+    torch_threads: 1
+    status_period_s: 60.0
+
+refine:
+  ros__parameters:
+    method: "ours"                # when a request names none
+    steps: 600                    # when a request gives <= 0
+    n_candidates: 16
+    max_steps: 20000
+    max_candidates: 256
+    max_grasps: 0                 # 0 = return every ranked candidate
+    table_height: 0.0
+    w_table: 125.0                # table penetration term (0 = no table)
+    grid_resolution: 128
+    grid_pad: 0.05
+    surfel_radius: 0.0            # 0 = the cloud's median point spacing
+    normal_radius: 0.02
+    hand_assignment: "nearest_arm"
+    max_keypoint_distance: 0.05
+    min_points: 128
+    base_frame: "base"
+    request_timeout_s: 120.0
+    torch_threads: 1
+    status_period_s: 60.0
+
+ik_filter:
+  ros__parameters:
+    pregrasp_offset: 0.10         # m along the palm's +y (away from the object)
+    lift_height: 0.15
+    pos_tol: 0.001
+    rot_tol: 0.0174533            # 1 deg
+    max_restarts: 20
+    seed: 0
+    max_joint_jump: 1.5707963
+    arm_arm_margin: 0.02
+    table_margin: 0.01
+    hand_table_margin: 0.0
+    interp_steps: 3
+    base_frame: "base"
+    max_grasps: 256
+    max_reachable: 0              # 0 = check every candidate
+    status_period_s: 60.0
+
+executor:
+  ros__parameters:
+    default_method: "ours"
+    # timeouts of the steps of a grasp request [s]
+    spawn_timeout_s: 60.0
+    settle_after_spawn_s: 0.5
+    cloud_timeout_s: 30.0
+    cloud_max_age_s: 2.0
+    min_points: 128
+    affordance_timeout_s: 30.0
+    affordance_selection: "argmax"
+    refine_timeout_s: 90.0
+    ik_timeout_s: 30.0
+    execute_timeout_s: 120.0
+    service_wait_s: 5.0
+    server_gone_s: 3.0
+    joint_state_timeout_s: 5.0
+    arrive_tol_rad: 0.02
+    arrive_slack_s: 3.0
+    executor_threads: 6
+    base_frame: "base"
+    # execution (bidex_arm_ik.execution.ExecutionConfig)
+    pregrasp_s: 2.5
+    approach_s: 1.5
+    close_s: 1.0
+    lift_s: 2.0
+    hold_s: 2.0
+    settle_s: 0.3
+    lift_height_m: 0.15
+    lift_waypoints: 6
+    via_height_m: 0.12
+    cartesian_transfer: true
+    line_step_m: 0.04
+    line_step_rad: 0.25
+    max_step_jump_rad: 0.6
+    open_rad: 0.3
+    squeeze_rad: 0.05
+    palm_squeeze_m: 0.0
+    success_lift_m: 0.10
+    max_slip_m: 0.03
+    max_push_m: 0.03
+    max_arm_error_rad: 0.08
