@@ -9,12 +9,15 @@
 The calling process needs the ROS environment of :func:`bidex.ros_env.ros_env` (the interface
 install tree on the paths, ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, the graph's
 ``ROS_DOMAIN_ID``); ``python -m bidex.client ...`` in such an environment is a small CLI
-(``graph``, ``cloud``, ``pose``, ``rate TOPIC``, ``spawn ID [x y z]``, ``reset``), printing JSON.
+(``graph``, ``cloud``, ``pose``, ``rate TOPIC``, ``spawn ID [x y z]``, ``reset``,
+``grasp [object=ID] [method=M] [steps=K] [n_candidates=B] [seed=S] [execute=0|1]
+[timeout=S] [wait=S] [png=PATH] [title=TEXT]``: ``wait`` first waits for the whole graph,
+``png`` saves the camera frame after the answer), printing JSON.
 
 Every call has a timeout and returns a typed result; the client spins its own executor in the
 calling thread only while a call runs (no background threads), on a private rclpy context, so
-it does not disturb other rclpy use in the same process. Planned: ``request_grasp(...)``
-(the executor's grasp service) once that node exists.
+it does not disturb other rclpy use in the same process. :meth:`BidexClient.request_grasp`
+asks the executor's ``/bidex/grasp`` for a grasp and returns a :class:`GraspResult`.
 """
 
 from __future__ import annotations
@@ -48,14 +51,29 @@ PUBLISHED: dict[str, dict[str, str]] = {
         "/object/pose_gt": "geometry_msgs/msg/PoseStamped",
     },
     "perception": {"/object/cloud": "sensor_msgs/msg/PointCloud2"},
+    "affordance": {"/affordance/first_heatmap": "sensor_msgs/msg/PointCloud2",
+                   "/affordance/second_heatmap": "sensor_msgs/msg/PointCloud2",
+                   "/affordance/keypoints": "geometry_msgs/msg/PoseArray"},
 }
 #: node -> services it offers, with their types
 SERVICES: dict[str, dict[str, str]] = {
     "sim": {"/sim/spawn_object": "bidex_interfaces/srv/SpawnObject",
             "/sim/reset": "std_srvs/srv/Trigger"},
+    "affordance": {"/affordance/predict": "bidex_interfaces/srv/PredictAffordance"},
+    "refine": {"/refine/grasps": "bidex_interfaces/srv/RefineGrasps"},
+    "ik_filter": {"/ik_filter/filter": "bidex_interfaces/srv/FilterReachable"},
+    "executor": {"/bidex/grasp": "bidex_interfaces/srv/GraspRequest",
+                 "/executor/execute_grasp/_action/send_goal":
+                     "bidex_interfaces/action/ExecuteGrasp_SendGoal"},
 }  # fmt: skip
 SENSOR_TOPICS = {"/camera/color/image_raw", "/camera/depth/image_raw",
-                 "/camera/color/camera_info", "/object/cloud"}  # fmt: skip
+                 "/camera/color/camera_info", "/object/cloud", "/affordance/first_heatmap",
+                 "/affordance/second_heatmap"}  # fmt: skip
+#: the nodes of the whole grasp graph (bidex.launcher.DEFAULT_NODES)
+GRAPH_NODES = ("sim", "perception", "affordance", "refine", "ik_filter", "executor")
+#: phases of a grasp request, in order (GraspRequest timings; bidex_arm_ik.executor_node)
+REQUEST_STEPS = ("spawn", "perception", "affordance", "refine", "ik", "pre-grasp", "approach",
+                 "close", "lift", "hold", "execute", "total")
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 
 
@@ -119,6 +137,45 @@ class RateSample:
         if len(self.stamps_s) < 2:
             return 0.0
         return (len(self.stamps_s) - 1) / max(self.stamps_s[-1] - self.stamps_s[0], 1e-9)
+
+
+@dataclass(frozen=True)
+class GraspResult:
+    """The answer to :meth:`BidexClient.request_grasp` (the executor's ``/bidex/grasp``).
+
+    ``reason`` is empty on success, else ``"<step>: why"`` (step: request, spawn, perception,
+    affordance, refine, ik_filter, execute) or says that the service did not answer.
+    ``grasp`` is the chosen grasp (a one-grasp ``BimanualGrasp`` in the base frame) or None;
+    ``timings`` maps each step that ran (see :data:`REQUEST_STEPS`) to seconds, ``seconds``
+    is the call's wall time here."""
+
+    success: bool
+    reason: str
+    grasp: object | None = None  # bidex_common.grasp.BimanualGrasp
+    method: str = ""
+    energy: float = math.nan
+    score: float = math.nan
+    timings: dict[str, float] = field(default_factory=dict)
+    lift_height_m: float = 0.0
+    seconds: float = 0.0
+
+    def to_dict(self) -> dict:
+        """JSON-friendly: the grasp as lists (wrist poses, joints, first hand), NaN -> None."""
+
+        def num(x: float) -> float | None:
+            return None if not math.isfinite(x) else round(float(x), 6)
+
+        g = None
+        if self.grasp is not None:
+            g = {"frame": self.grasp.frame, "first_hand": int(self.grasp.first_hand[0]),
+                 "wrist_pos": self.grasp.wrist_pos[0].round(6).tolist(),
+                 "wrist_rot": self.grasp.wrist_rot[0].round(6).tolist(),
+                 "joints": self.grasp.joints[0].round(6).tolist()}  # fmt: skip
+        return {"success": self.success, "reason": self.reason, "method": self.method,
+                "energy": num(self.energy), "score": num(self.score),
+                "timings": {k: round(v, 3) for k, v in self.timings.items()},
+                "lift_height_m": round(self.lift_height_m, 4), "seconds": round(self.seconds, 2),
+                "grasp": g}  # fmt: skip
 
 
 def message_class(type_name: str):
@@ -353,6 +410,70 @@ class BidexClient:
             return ServiceResult(False, why, dt)
         return ServiceResult(bool(resp.success), str(resp.message), dt)
 
+    # ------------------------------------------------------------------ grasping
+    def request_grasp(self, object_id: str = "", method: str = "", steps: int = 0,
+                      n_candidates: int = 0, seed: int = 0, execute: bool = True,
+                      timeout: float = 300.0) -> GraspResult:  # fmt: skip
+        """Ask the graph for a grasp (``/bidex/grasp``): spawn ``object_id`` ("" = whatever
+        is on the table), perceive, predict (keypoint methods), refine, filter by IK and, with
+        ``execute``, run pre-grasp -> approach -> close -> lift -> hold. ``method`` "" and
+        ``steps``/``n_candidates`` 0 take the nodes' defaults. Never raises for a failed
+        grasp or an absent or silent service: ``success`` False and the ``reason``."""
+        from bidex_interfaces.srv import GraspRequest
+
+        from bidex_common.ros_msgs import msg_to_grasp
+
+        for name, v in (("steps", steps), ("n_candidates", n_candidates)):
+            if int(v) < 0:
+                raise ValueError(f"{name} must be >= 0 (0 = the node's default), got {v}")
+        req = GraspRequest.Request(object_id=str(object_id), method=str(method),
+                                   steps=int(steps), n_candidates=int(n_candidates),
+                                   seed=int(seed), execute=bool(execute))  # fmt: skip
+        t0 = time.monotonic()
+        resp, why = self._call("/bidex/grasp", GraspRequest, req, timeout)
+        dt = time.monotonic() - t0
+        if resp is None:
+            return GraspResult(False, why, seconds=dt)
+        grasp = None
+        if resp.grasp.first_hand.side:  # an empty message when no grasp was chosen
+            try:
+                grasp = msg_to_grasp(resp.grasp)
+            except ValueError as exc:
+                return GraspResult(False, f"the answer's grasp is malformed: {exc}", seconds=dt)
+        return GraspResult(
+            bool(resp.success), str(resp.reason), grasp, str(resp.grasp.method),
+            float(resp.grasp.energy), float(resp.grasp.score),
+            {t.phase: float(t.seconds) for t in resp.timings}, float(resp.lift_height_m), dt,
+        )  # fmt: skip
+
+    def get_camera_image(self, timeout: float = 10.0) -> np.ndarray:
+        """The next colour image (``/camera/color/image_raw``, rgb8) as (H, W, 3) uint8."""
+        from sensor_msgs.msg import Image
+
+        _, msg = self.wait_for_message("/camera/color/image_raw", Image, timeout,
+                                       qos_profile_sensor_data)  # fmt: skip
+        if msg.encoding != "rgb8":
+            raise ValueError(f"camera image encoding {msg.encoding!r}, expected rgb8")
+        data = np.frombuffer(bytes(msg.data), dtype=np.uint8)
+        rows = data.reshape(msg.height, msg.step)[:, : msg.width * 3]
+        return rows.reshape(msg.height, msg.width, 3).copy()
+
+    def save_camera_png(self, path, title: str = "", timeout: float = 10.0):
+        """Write the next camera frame to ``path`` (PNG), ``title`` printed on it."""
+        from pathlib import Path
+
+        from PIL import Image, ImageDraw
+
+        img = Image.fromarray(self.get_camera_image(timeout))
+        if title:
+            draw = ImageDraw.Draw(img)
+            draw.rectangle([0, 0, img.width, 22], fill=(255, 255, 255))
+            draw.text((6, 5), title, fill=(0, 0, 0))
+        out = Path(path)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        img.save(out)
+        return out
+
     def send_joint_command(self, joint_names: Sequence[str], positions: Sequence[float],
                            duration_s: float = 0.0) -> None:  # fmt: skip
         """Publish servo targets on ``/arm_hand/command`` (ramped over ``duration_s``)."""
@@ -415,6 +536,21 @@ def _main(argv: list[str] | None = None) -> int:
         elif cmd == "reset":
             r = bx.reset()
             out = {"success": r.success, "reason": r.reason}
+        elif cmd == "grasp":
+            kw = dict(a.split("=", 1) for a in rest if "=" in a)
+            if "wait" in kw:  # the whole grasp graph up first
+                bx.wait_for_graph(timeout=float(kw["wait"]), nodes=GRAPH_NODES)
+            r = bx.request_grasp(
+                object_id=kw.get("object", ""), method=kw.get("method", ""),
+                steps=int(kw.get("steps", 0)), n_candidates=int(kw.get("n_candidates", 0)),
+                seed=int(kw.get("seed", 0)), execute=kw.get("execute", "1") not in ("0", "false"),
+                timeout=float(kw.get("timeout", 300.0)))  # fmt: skip
+            out = r.to_dict()
+            if kw.get("png"):
+                try:
+                    out["png"] = str(bx.save_camera_png(kw["png"], title=kw.get("title", "")))
+                except (GraphTimeout, OSError, ValueError) as exc:
+                    out["png_error"] = str(exc)
         else:
             print(__doc__)
             return 2
