@@ -1,14 +1,483 @@
-"""Commands that drive the ROS 2 grasp graph: ``bidex trials`` and ``bidex bench graph``."""
+"""Commands that drive the ROS 2 grasp graph: ``bidex trials`` and ``bidex bench graph``.
+
+``bidex bench graph`` launches the whole graph (:data:`bidex.launcher.DEFAULT_NODES`, real
+processes, real DDS on loopback, a domain of its own), asks the executor for one grasp
+(``/bidex/grasp`` with execute) through :class:`bidex.client.BidexClient` in a client process,
+and reports the latency of every step (spawn, perception, affordance, refine, ik, the five
+execution phases, total) as the executor measured it, the client's wall time, the graph's
+start-up time and the peak RSS of all its processes together (DESIGN.md section 9: <= 60 s per
+request, <= 6 GiB RSS).
+
+``bidex trials`` is the sim trial protocol of issue 6 section 6, after the paper's real-robot
+study: N objects (seen and unseen) x M trials, each trial a random object pose on the table
+(upright, random yaw, +-5 cm around the table centre), a camera with depth noise and an
+extrinsic calibration error, and success counted only when every stage passes: perception
+(an object cloud from the noisy RGB-D frame and the erroneous extrinsic), the affordance
+keypoints (``ours``), refinement, the IK reachability filter (the best-ranked reachable grasp;
+workspace, arm-arm and arm-table collisions), and execution (collision-free approach --
+nothing pushed before the fingers close -- actuation, lift >= 10 cm and still held after the
+2 s hold, from the ground-truth pose). Methods run on the same poses (paired). It runs
+*in-process* through the same library functions the nodes call
+(:func:`bidex_perception.cloud.object_cloud`, ``AffordanceNet.predict``,
+:func:`bidex_refine.refine.refine_cloud`, :class:`bidex_arm_ik.reachability.ReachabilityChecker`,
+:func:`bidex_arm_ik.execution.build_plan` / :func:`~bidex_arm_ik.execution.run_plan`) on an
+in-process :class:`bidex_sim_bridge.robot_sim.RobotSim`: over DDS each trial would add the
+sim's real-time execution (~12 s) and the message transport, not a different computation. The
+JSON says so (``pipeline``). Rows follow DESIGN.md section 4 (``results/sim_trials.json``:
+rows ``{method, trials, successes}``) plus the per-stage failure counts and every trial.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from bidex.ros_env import ROOT
+
+DEMO_OBJECT = "box/000"
+#: seen (000, 001 instances) and unseen (010) objects of the trial protocol
+TRIAL_OBJECTS = ("box/000", "pot/000", "bucket/000", "basin/001", "kettle/000",
+                 "bucket/010", "basin/010", "jug/010", "kettle/010")  # fmt: skip
+QUICK_OBJECTS = ("box/000", "bucket/010")
+CHECKPOINT = "models/affordance.pt"
+
+
+def checkpoint_path(path: str | os.PathLike = CHECKPOINT) -> Path:
+    p = Path(path).expanduser()
+    return p if p.is_absolute() or p.exists() else ROOT / p
+
+
+# ----------------------------------------------------------------------------- the graph
+
+
+def _rss_kb(pid: int) -> int:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except (OSError, ValueError):
+        pass
+    return 0
+
+
+def _group_rss_kb(pgid: int) -> int:
+    """RSS of every process in process group ``pgid`` (a node and whatever it started)."""
+    total = 0
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            if os.getpgid(int(d.name)) == pgid:
+                total += _rss_kb(int(d.name))
+        except (ProcessLookupError, PermissionError):
+            continue
+    return total
+
+
+class RssSampler:
+    """Samples the graph's RSS (all node process groups) every ``period`` seconds."""
+
+    def __init__(self, graph, period: float = 0.5) -> None:
+        self.graph, self.period = graph, period
+        self.peak_total_mb = 0.0
+        self.peak_mb: dict[str, float] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="rss", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period):
+            total = 0.0
+            for name, pid in self.graph.pids().items():
+                mb = _group_rss_kb(pid) / 1024 if pid else 0.0
+                self.peak_mb[name] = max(self.peak_mb.get(name, 0.0), mb)
+                total += mb
+            self.peak_total_mb = max(self.peak_total_mb, total)
+
+    def stop(self) -> dict:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        return {"peak_total_mb": round(self.peak_total_mb, 1),
+                "peak_per_node_mb": {k: round(v, 1) for k, v in self.peak_mb.items()}}
+
+
+def free_domain_id() -> int:
+    """A ROS_DOMAIN_ID for a private graph: 100 + pid mod 100 (tests use 150-199 and others)."""
+    return 100 + os.getpid() % 50
+
+
+@dataclass
+class GraphRun:
+    """What :func:`request_through_graph` measured."""
+
+    answer: dict  # bidex.client GraspResult.to_dict() (+ png), or {"success": False, ...}
+    ready_s: float
+    client_s: float
+    rss: dict
+    method: str
+    nodes: list[str]
+    log_tail: list[str] = field(default_factory=list)
+
+
+def request_through_graph(object_id: str, method: str, steps: int = 0, n_candidates: int = 0,
+                          seed: int = 0, execute: bool = True, png: str | None = None,
+                          title: str = "", domain_id: int | None = None,
+                          ready_timeout: float = 300.0, request_timeout: float = 600.0,
+                          parameters: dict | None = None, log=print) -> GraphRun:  # fmt: skip
+    """Launch the whole graph, ask for one grasp from a client process, shut down."""
+    from bidex.launcher import DEFAULT_NODES, LaunchError, launch
+    from bidex.ros_env import ros_env
+
+    domain = free_domain_id() if domain_id is None else int(domain_id)
+    lines: list[str] = []
+
+    def sink(line: str) -> None:
+        lines.append(line)
+        del lines[:-400]
+        if log is not None and ("WARN" in line or "ERROR" in line or "[launcher]" in line
+                                or "grasp request" in line or "execution:" in line):
+            log(line)
+
+    t0 = time.monotonic()
+    graph = launch(DEFAULT_NODES, domain_id=domain, parameters=parameters, log=sink)
+    rss = RssSampler(graph)
+    try:
+        try:
+            ready = graph.wait_ready(ready_timeout)
+        except LaunchError as exc:
+            return GraphRun({"success": False, "reason": f"graph did not start: {exc}"},
+                            time.monotonic() - t0, 0.0, rss.stop(), method, list(DEFAULT_NODES),
+                            lines[-60:])  # fmt: skip
+        if log is not None:
+            log(f"[graph] ready in {ready:.1f} s (ROS_DOMAIN_ID={domain}); requesting a grasp "
+                f"of {object_id} with {method}")  # fmt: skip
+        argv = [sys.executable, "-m", "bidex.client", "grasp", f"object={object_id}",
+                f"method={method}", f"steps={steps}", f"n_candidates={n_candidates}",
+                f"seed={seed}", f"execute={int(execute)}", f"timeout={request_timeout}",
+                "wait=120"]  # fmt: skip
+        if png:
+            argv += [f"png={png}", f"title={title}"]
+        t1 = time.monotonic()
+        try:
+            proc = subprocess.run(argv, env=ros_env(domain), cwd=ROOT, capture_output=True,
+                                  text=True, timeout=request_timeout + 180)  # fmt: skip
+            out = proc.stdout.strip()
+            start = out.find("{")
+            answer = json.loads(out[start:]) if start >= 0 else None
+            if proc.returncode != 0 or answer is None:
+                answer = {"success": False, "reason": f"client failed (exit {proc.returncode}): "
+                          f"{proc.stderr.strip()[-1500:]}"}  # fmt: skip
+        except subprocess.TimeoutExpired:
+            answer = {"success": False,
+                      "reason": f"client got no answer within {request_timeout + 180:.0f} s"}
+        client_s = time.monotonic() - t1
+        return GraphRun(answer, ready, client_s, rss.stop(), method, list(DEFAULT_NODES),
+                        lines[-60:])  # fmt: skip
+    finally:
+        rss.stop()
+        graph.shutdown()
+
+
+def choose_method(method: str, checkpoint: str | os.PathLike = CHECKPOINT,
+                  log=print) -> tuple[str, str]:  # fmt: skip
+    """(method to run, note): ``ours`` without a trained checkpoint falls back to bimangrasp."""
+    from bidex_refine.methods import METHODS
+
+    if method in METHODS and METHODS[method].init == "keypoints":
+        path = checkpoint_path(checkpoint)
+        if not path.is_file():
+            note = (f"no trained affordance checkpoint at {path} (`bidex datagen` then "
+                    f"`bidex train` make one): method {method} needs it; falling back to "
+                    "bimangrasp (random initialisation)")  # fmt: skip
+            if log is not None:
+                log(f"[graph] NOTE: {note}")
+            return "bimangrasp", note
+    return method, ""
+
+
+def bench_graph(args: argparse.Namespace) -> dict:
+    """Latency per phase of one grasp request through the graph (``bidex bench graph``)."""
+    quick = bool(getattr(args, "quick", False))
+    method, note = choose_method("ours")
+    steps, n = (50, 4) if quick else (0, 0)  # 0 = the refine node's defaults (graph.yaml)
+    run = request_through_graph(DEMO_OBJECT, method, steps, n, seed=0, execute=True)
+    a = run.answer
+    timings = a.get("timings", {})
+    print(f"[bench graph] {'success' if a.get('success') else 'failure'}: "
+          f"{a.get('reason') or 'lifted ' + str(a.get('lift_height_m'))} m")
+    for k, v in timings.items():
+        print(f"  {k:>10}: {v:7.2f} s")
+    print(f"  graph start-up {run.ready_s:.1f} s; client wall {run.client_s:.1f} s; peak RSS "
+          f"{run.rss['peak_total_mb']:.0f} MB")
+    total = timings.get("total")
+    return {
+        "object": DEMO_OBJECT, "method": method, "method_note": note,
+        "steps": steps or "refine node default", "n_candidates": n or "refine node default",
+        "pipeline": "ROS 2 graph, one process per node, Fast DDS on loopback",
+        "success": bool(a.get("success")), "reason": a.get("reason", ""),
+        "lift_height_m": a.get("lift_height_m"), "phases_s": timings,
+        "request_total_s": total, "budget_request_s": 60.0,
+        "within_budget": None if total is None else bool(total <= 60.0),
+        "client_wall_s": round(run.client_s, 2), "graph_ready_s": round(run.ready_s, 2),
+        "rss": run.rss, "budget_rss_mb": 6144,
+    }  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- trials
+
+
+@dataclass(frozen=True)
+class TrialConfig:
+    """The sim trial protocol's settings (issue 6 section 6)."""
+
+    objects: tuple[str, ...] = TRIAL_OBJECTS
+    trials: int = 10
+    methods: tuple[str, ...] = ("ours", "bimangrasp")
+    steps: int = 600
+    n_candidates: int = 16
+    seed: int = 0
+    depth_noise_std_m: float = 0.001  # RealSense-like
+    extrinsic_error_deg: float = 0.5  # a calibrated camera, a little off
+    extrinsic_error_m: float = 0.005
+    xy_center: tuple[float, float] = (0.55, 0.0)
+    xy_halfwidth: float = 0.05
+    checkpoint: str = CHECKPOINT
+    torch_threads: int = 2
+
+
+def trial_pose(asset, cfg: TrialConfig, obj_index: int, trial: int):
+    """The random pose of one trial (the same for every method): upright, random yaw, xy
+    uniform in the square around the table centre."""
+    from bidex_sim_bridge.robot_scene import resting_pose
+
+    rng = np.random.default_rng([cfg.seed, obj_index, trial])
+    xy = np.asarray(cfg.xy_center) + rng.uniform(-cfg.xy_halfwidth, cfg.xy_halfwidth, 2)
+    yaw = float(rng.uniform(0.0, 2 * math.pi))
+    return resting_pose(asset, (float(xy[0]), float(xy[1])), yaw), [float(v) for v in xy], yaw
+
+
+class TrialRunner:
+    """One trial = fresh sim at the trial pose -> perception -> [affordance] -> refine -> IK
+    filter -> execution; the stage that failed and why."""
+
+    def __init__(self, cfg: TrialConfig) -> None:
+        import torch
+
+        from bidex_arm_ik.execution import ExecutionConfig
+        from bidex_arm_ik.reachability import ReachabilityChecker
+
+        torch.set_num_threads(cfg.torch_threads)
+        self.cfg = cfg
+        self.checker = ReachabilityChecker()
+        self.exec_config = ExecutionConfig()
+        self.model = None
+        self.model_error = ""
+        if any(_needs_keypoints(m) for m in cfg.methods):
+            from bidex_affordance.checkpoint import CheckpointError, load_checkpoint
+
+            path = checkpoint_path(cfg.checkpoint)
+            if not path.is_file():
+                self.model_error = f"no trained affordance checkpoint at {path}"
+            else:
+                try:
+                    self.model, _, _ = load_checkpoint(path)
+                except CheckpointError as exc:
+                    self.model_error = str(exc)
+
+    def run(self, asset, method: str, pose, seed: int) -> dict:
+        from bidex_arm_ik.execution import PlanError, SimRobot, build_plan, palm_poses_of, run_plan
+        from bidex_perception.cloud import object_cloud
+        from bidex_refine.refine import RefineConfig, RefineError, refine_cloud
+        from bidex_sim_bridge.robot_sim import RobotSim
+
+        cfg = self.cfg
+        out: dict = {"stage": "", "reason": "", "timings": {}}
+        t = out["timings"]
+
+        def fail(stage: str, reason: str) -> dict:
+            out.update(success=False, stage=stage, reason=f"{stage}: {reason}")
+            return out
+
+        with RobotSim(asset, object_pose=pose, depth_noise_std_m=cfg.depth_noise_std_m,
+                      extrinsic_error=(cfg.extrinsic_error_deg, cfg.extrinsic_error_m),
+                      seed=seed) as sim:  # fmt: skip
+            sim.step(int(0.3 / sim.dt))  # let it settle on the table
+            t0 = time.perf_counter()
+            try:
+                rgb, depth = sim.render_rgbd()
+                pts, nrm = object_cloud(rgb, depth, sim.camera_info(), sim.camera_extrinsic(),
+                                        seed=seed,
+                                        arm_q={s: sim.arm_q(s) for s in ("right", "left")})
+            except ValueError as exc:
+                return fail("perception", str(exc))
+            t["perception"] = time.perf_counter() - t0
+
+            first = second = ()
+            if _needs_keypoints(method):
+                if self.model is None:
+                    return fail("affordance", self.model_error)
+                import torch
+
+                t0 = time.perf_counter()
+                pred = self.model.predict(pts, nrm, generator=torch.Generator().manual_seed(seed))
+                first, second = pred["first_point"][None], pred["second_point"][None]
+                t["affordance"] = time.perf_counter() - t0
+
+            t0 = time.perf_counter()
+            try:
+                res = refine_cloud(pts, nrm, first, second,
+                                   RefineConfig(method=method, steps=cfg.steps,
+                                                n_candidates=cfg.n_candidates, seed=seed))
+            except RefineError as exc:
+                return fail("refine", str(exc))
+            t["refine"] = time.perf_counter() - t0
+
+            t0 = time.perf_counter()
+            chosen, reasons = None, Counter()
+            for i in range(len(res.grasps)):
+                palms = palm_poses_of(res.grasps, i)
+                r = self.checker.check_bimanual(palms["right"], palms["left"])
+                if r.reachable:
+                    chosen = (i, r)
+                    break
+                reasons[r.reason.split(" (")[0]] += 1
+            t["ik"] = time.perf_counter() - t0
+            if chosen is None:
+                top = "; ".join(f"{k} x{v}" for k, v in reasons.most_common(3))
+                return fail("ik", f"none of {len(res.grasps)} grasps reachable ({top})")
+            i, r = chosen
+            out["grasp_rank"], out["energy"] = i, float(res.energy[i])
+
+            t0 = time.perf_counter()
+            try:
+                plan = build_plan(res.grasps, r.q, self.exec_config, index=i)
+            except PlanError as exc:
+                return fail("plan", str(exc))
+            ex = run_plan(SimRobot(sim), plan, self.exec_config)
+            t["execute"] = time.perf_counter() - t0
+            out["lift_height_m"] = round(float(ex.lift_height_m), 4)
+            if not ex.success:
+                return fail(f"execute:{ex.failed_phase}", ex.reason)
+            out.update(success=True)
+            return out
+
+
+def _needs_keypoints(method: str) -> bool:
+    from bidex_refine.methods import METHODS
+
+    return method in METHODS and METHODS[method].init == "keypoints"
+
+
+def run_trials(cfg: TrialConfig, log=print) -> dict:
+    """Every object x trial x method; the DESIGN.md section 4 rows plus per-trial records."""
+    from bidex_common.objects import load_object
+    from bidex_refine.methods import METHODS
+
+    for m in cfg.methods:
+        if m not in METHODS or METHODS[m].init == "poses" or METHODS[m].keypoint_source == "labels":
+            raise SystemExit(f"bidex trials: method {m!r} is not served by the graph")
+    runner = TrialRunner(cfg)
+    records: list[dict] = []
+    t_all = time.perf_counter()
+    for k, oid in enumerate(cfg.objects):
+        asset = load_object(oid)
+        for trial in range(cfg.trials):
+            pose, xy, yaw = trial_pose(asset, cfg, k, trial)
+            seed = cfg.seed * 100_000 + k * 1000 + trial
+            for m in cfg.methods:
+                t0 = time.perf_counter()
+                rec = runner.run(asset, m, pose, seed)
+                rec.update(object=oid, split=asset.split, trial=trial, method=m,
+                           xy=[round(v, 4) for v in xy], yaw=round(yaw, 4),
+                           wall_s=round(time.perf_counter() - t0, 2))  # fmt: skip
+                rec["timings"] = {s: round(v, 3) for s, v in rec["timings"].items()}
+                records.append(rec)
+                if log is not None:
+                    log(f"[trials] {oid} trial {trial} {m}: "
+                        f"{'SUCCESS' if rec['success'] else rec['reason'][:150]} "
+                        f"({rec['wall_s']:.0f} s)")  # fmt: skip
+    rows = []
+    for m in cfg.methods:
+        mine = [r for r in records if r["method"] == m]
+        stages = Counter(r["stage"] for r in mine if not r["success"])
+        rows.append({"method": m, "trials": len(mine),
+                     "successes": sum(r["success"] for r in mine),
+                     "failures_by_stage": dict(sorted(stages.items()))})  # fmt: skip
+    return {
+        "pipeline": "in-process: the library functions the graph's nodes call, on an "
+                    "in-process RobotSim (perception -> affordance -> refine -> IK filter -> "
+                    "execution), not through DDS",
+        "config": {**asdict(cfg), "objects": list(cfg.objects), "methods": list(cfg.methods)},
+        "affordance_model": runner.model_error or "loaded",
+        "rows": rows, "trials": records,
+        "wall_s": round(time.perf_counter() - t_all, 1),
+    }  # fmt: skip
+
+
+def cmd_trials(args: argparse.Namespace) -> int:
+    from bidex.cli import command_line, write_json
+
+    objects = tuple(o for o in args.objects.split(",") if o) if args.objects else (
+        QUICK_OBJECTS if args.quick else TRIAL_OBJECTS)  # fmt: skip
+    cfg = TrialConfig(
+        objects=objects, trials=args.trials if args.trials is not None else (1 if args.quick
+                                                                              else 10),
+        methods=tuple(m for m in args.methods.split(",") if m),
+        steps=args.steps if args.steps is not None else (100 if args.quick else 600),
+        n_candidates=args.candidates if args.candidates is not None else (4 if args.quick
+                                                                          else 16),
+        seed=args.seed, depth_noise_std_m=args.depth_noise,
+        extrinsic_error_deg=args.extrinsic_error_deg, extrinsic_error_m=args.extrinsic_error_m,
+        checkpoint=args.checkpoint,
+    )  # fmt: skip
+    if cfg.trials < 1 or cfg.steps < 0 or cfg.n_candidates < 1:
+        raise SystemExit("bidex trials: need --trials >= 1, --steps >= 0, --candidates >= 1")
+    from bidex_common.objects import UnknownObjectError, load_object
+
+    for oid in cfg.objects:
+        try:
+            load_object(oid)
+        except UnknownObjectError as exc:
+            raise SystemExit(f"bidex trials: {exc}") from None
+    print(f"[trials] {len(cfg.objects)} objects x {cfg.trials} trials x methods "
+          f"{', '.join(cfg.methods)}; {cfg.n_candidates} candidates x {cfg.steps} steps; "
+          f"depth noise {cfg.depth_noise_std_m} m, extrinsic error {cfg.extrinsic_error_deg} deg"
+          f" / {cfg.extrinsic_error_m} m")  # fmt: skip
+    result = run_trials(cfg)
+    for row in result["rows"]:
+        print(f"[trials] {row['method']}: {row['successes']}/{row['trials']} "
+              f"(failures by stage {row['failures_by_stage']})")
+    path = args.json or ("out/sim_trials.json" if args.quick else "results/sim_trials.json")
+    write_json(path, {"command": command_line(), **result})
+    return 0
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
     """Register the graph subcommands on the ``bidex`` parser."""
-
-
-def bench_graph(args: argparse.Namespace) -> dict:
-    """Latency per phase of a grasp request through the graph."""
-    raise SystemExit("bidex bench graph: not built yet (issue 6)")
+    p = sub.add_parser("trials", help="sim trial protocol: objects x trials, ours vs bimangrasp")
+    p.add_argument("--objects", help=f"comma-separated ids (default: {','.join(TRIAL_OBJECTS)})")
+    p.add_argument("--trials", type=int, help="trials per object (default 10; --quick 1)")
+    p.add_argument("--methods", default="ours,bimangrasp")
+    p.add_argument("--steps", type=int, help="optimiser steps (default 600; --quick 100)")
+    p.add_argument("--candidates", type=int, help="hand pairs (default 16; --quick 4)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--depth-noise", type=float, default=TrialConfig.depth_noise_std_m,
+                   help="depth noise std [m]")
+    p.add_argument("--extrinsic-error-deg", type=float, default=TrialConfig.extrinsic_error_deg)
+    p.add_argument("--extrinsic-error-m", type=float, default=TrialConfig.extrinsic_error_m)
+    p.add_argument("--checkpoint", default=CHECKPOINT, help="affordance checkpoint (ours)")
+    p.add_argument("--json", metavar="PATH",
+                   help="default results/sim_trials.json (--quick: out/sim_trials.json)")
+    p.add_argument("--quick", action="store_true", help="2 objects x 1 trial, tiny budgets")
+    p.set_defaults(func=cmd_trials)
