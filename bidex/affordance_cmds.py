@@ -21,7 +21,7 @@ def _split_ids(split: str) -> list[str]:
     return [o.id for o in list_objects(split)]
 
 
-DEFAULT_DDPM_CHECKPOINT = "out/ddpm_train/last.pt"
+DEFAULT_DDPM_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("ddpm.pt")
 
 
 def cmd_train_ddpm(args: argparse.Namespace) -> int:
@@ -45,12 +45,19 @@ def cmd_train_ddpm(args: argparse.Namespace) -> int:
     steps = DDPMTrainConfig().steps if args.steps is None else args.steps
     out = args.out if args.out is not None else "out/ddpm_train"
     try:
-        result = train_ddpm(GraspDiffusion(DDPMConfig()), dataset,
+        model = GraspDiffusion(DDPMConfig())
+        result = train_ddpm(model, dataset,
                             DDPMTrainConfig(steps=steps, seed=args.seed), out,
                             resume=not args.fresh, command=command_line())  # fmt: skip
     except ValueError as exc:  # corrupt or mismatched last.pt
         raise SystemExit(f"error: {exc}") from None
     print({k: v for k, v in result.items() if not isinstance(v, list)})
+    if args.export:
+        from bidex_affordance.ddpm import save_ddpm
+
+        provenance = {"command": command_line(), "steps": result.get("step"),
+                      "num_grasps": n, "num_objects": len(dataset)}  # fmt: skip
+        print(f"exported {save_ddpm(args.export, model, provenance)}")
     return 0
 
 
@@ -90,6 +97,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     result = train(model, samples, TrainConfig(steps=steps, seed=args.seed), out,
                    resume=not args.fresh, command=command_line())  # fmt: skip
     print({k: v for k, v in result.items() if not isinstance(v, list)})
+    if args.export:
+        from bidex_affordance.checkpoint import save_checkpoint
+
+        # Weights + config + provenance only (no optimiser state): the shipped file stays
+        # small and `bidex predict` / the ROS graph load it like any checkpoint.
+        provenance = {"kind": "export", "command": command_line(), "step": result["step"],
+                      "num_samples": len(samples), "final_loss": result["loss"],
+                      "objects": sorted({s["object_id"] for s in samples})}  # fmt: skip
+        print(f"exported {save_checkpoint(args.export, model, model.config, provenance)}")
     return 0
 
 

@@ -37,7 +37,7 @@ GROUPS = ("seen", "unseen", "lamp", "basket")  # Table I columns
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--joint-checkpoint", default="models/affordance_joint.pt",
                    help="joint-ablation checkpoint for ours-joint")  # fmt: skip
-    p.add_argument("--ddpm-checkpoint", default="models/ddpm.pt")
+    p.add_argument("--ddpm-checkpoint", default="models/ddpm.pt", help="DDPM prior for ddpm")
     p.add_argument("--methods", help="comma-separated subset of the table's methods")
     p.add_argument("--candidates", type=int, default=10, help="pairs per object and method")
     p.add_argument("--per-category", type=int, default=1,

@@ -24,10 +24,13 @@ def tiny_dataset(tmp_path_factory):
 
 def test_train_predict_eval_round_trip(tiny_dataset, tmp_path):
     out = tmp_path / "train"
+    shipped = tmp_path / "models" / "affordance.pt"
     assert main(["train", "--data", str(tiny_dataset), "--out", str(out), "--steps", "3",
-                 "--threads", "1"]) == 0  # fmt: skip
-    ckpt = out / "last.pt"
-    assert ckpt.exists()
+                 "--threads", "1", "--export", str(shipped)]) == 0  # fmt: skip
+    assert (out / "last.pt").exists()
+    # the exported file has no optimiser state: much smaller than the training state
+    assert shipped.stat().st_size < 0.6 * (out / "last.pt").stat().st_size
+    ckpt = shipped
     js = tmp_path / "p.json"
     png = tmp_path / "p.png"
     assert main(["predict", "--object", "box/000", "--checkpoint", str(ckpt), "--json", str(js),
