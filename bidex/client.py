@@ -419,13 +419,13 @@ class BidexClient:
         ``execute``, run pre-grasp -> approach -> close -> lift -> hold. ``method`` "" and
         ``steps``/``n_candidates`` 0 take the nodes' defaults. Never raises for a failed
         grasp or an absent or silent service: ``success`` False and the ``reason``."""
+        for name, v in (("steps", steps), ("n_candidates", n_candidates)):
+            if int(v) < 0:
+                raise ValueError(f"{name} must be >= 0 (0 = the node's default), got {v}")
         from bidex_interfaces.srv import GraspRequest
 
         from bidex_common.ros_msgs import msg_to_grasp
 
-        for name, v in (("steps", steps), ("n_candidates", n_candidates)):
-            if int(v) < 0:
-                raise ValueError(f"{name} must be >= 0 (0 = the node's default), got {v}")
         req = GraspRequest.Request(object_id=str(object_id), method=str(method),
                                    steps=int(steps), n_candidates=int(n_candidates),
                                    seed=int(seed), execute=bool(execute))  # fmt: skip
@@ -547,8 +547,11 @@ def _main(argv: list[str] | None = None) -> int:
                 timeout=float(kw.get("timeout", 300.0)))  # fmt: skip
             out = r.to_dict()
             if kw.get("png"):
+                verdict = (f"SUCCESS: lifted {100 * r.lift_height_m:.1f} cm and held"
+                           if r.success else f"FAILURE: {r.reason[:90]}")  # fmt: skip
+                title = " | ".join(t for t in (kw.get("title", ""), verdict) if t)
                 try:
-                    out["png"] = str(bx.save_camera_png(kw["png"], title=kw.get("title", "")))
+                    out["png"] = str(bx.save_camera_png(kw["png"], title=title))
                 except (GraphTimeout, OSError, ValueError) as exc:
                     out["png_error"] = str(exc)
         else:

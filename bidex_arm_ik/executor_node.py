@@ -27,8 +27,10 @@ execution phases pre-grasp, approach, close, lift, hold timed from the action's 
 total) and ``lift_height_m``. A service that is not advertised within ``service_wait_s`` fails
 the request at once ("refine service /refine/grasps not available"); one that does not answer
 within its timeout fails it then ("refine did not answer within 90 s"); one whose server
-disappears while the request waits (the node died) fails it as soon as discovery notices. One
-grasp request at a time: a second one meanwhile is answered "busy".
+disappears while the request waits (the node died) fails it as soon as discovery notices, or as
+soon as the node's new process shows up (a respawn: a new ``/rosout`` publisher of that node
+name), whichever comes first. One grasp request at a time: a second one meanwhile is answered
+"busy".
 
 Action ``/executor/execute_grasp`` (bidex_interfaces/ExecuteGrasp): goal = a base-frame
 ``grasp``, its 36 ``arm_joint_solutions`` (ik_filter's flattened layout), ``lift_height_m`` and
@@ -265,6 +267,9 @@ class ExecutorNode(Node):
         )  # fmt: skip
         self.action_client = ActionClient(self, ExecuteGrasp, "/executor/execute_grasp",
                                           callback_group=calls)  # fmt: skip
+        self._sleep_lock = threading.Lock()
+        self._sleepers: list[tuple[float, Future]] = []
+        self.create_timer(0.02, self._tick, callback_group=MutuallyExclusiveCallbackGroup())
         self.create_service(GraspRequest, "/bidex/grasp", self._on_grasp, callback_group=calls)
 
     # ------------------------------------------------------------------ state
@@ -308,18 +313,22 @@ class ExecutorNode(Node):
 
     # ------------------------------------------------------------------ awaiting
     def _sleep(self, seconds: float) -> Future:
-        """A future done after ``seconds`` (a one-shot timer): ``await node._sleep(0.1)``."""
+        """A future done after about ``seconds`` (``await node._sleep(0.1)``), completed by
+        one shared 50 Hz tick timer (timers created and destroyed per sleep race with the
+        executor's wait set)."""
         fut = Future()
-        timer = None
-
-        def fire() -> None:
-            timer.cancel()
-            self.destroy_timer(timer)
-            if not fut.done():
-                fut.set_result(None)
-
-        timer = self.create_timer(max(seconds, 1e-3), fire, callback_group=self.calls)
+        with self._sleep_lock:
+            self._sleepers.append((time.monotonic() + seconds, fut))
         return fut
+
+    def _tick(self) -> None:
+        now = time.monotonic()
+        with self._sleep_lock:
+            due = [f for t, f in self._sleepers if t <= now]
+            self._sleepers = [(t, f) for t, f in self._sleepers if t > now]
+        for f in due:
+            if not f.done():
+                f.set_result(None)
 
     async def _wait_service(self, client, label: str) -> None:
         deadline = time.monotonic() + float(self.p["service_wait_s"])
@@ -333,14 +342,27 @@ class ExecutorNode(Node):
         """``client``'s response to ``request``, awaited with a timeout; StepFailure when the
         service is not there, does not answer in time, or its server disappears meanwhile."""
         await self._wait_service(client, label)
+        self.get_logger().info(f"grasp request: calling {label} ({client.srv_name}, timeout "
+                               f"{timeout:.0f} s)")  # fmt: skip
+        server = self._server_node(client.srv_name)
+        known = self._rosout_gids(server)
         fut = client.call_async(request)
-        deadline = time.monotonic() + timeout
+        t0 = time.monotonic()
+        deadline = t0 + timeout
         gone_since = None
+        next_check = t0 + 0.5
         while not fut.done():
             now = time.monotonic()
             if now >= deadline:
                 client.remove_pending_request(fut)
                 raise StepFailure(f"{label} did not answer within {timeout:.0f} s")
+            if server and now >= next_check:
+                next_check = now + 0.5
+                if self._rosout_gids(server) - known:
+                    client.remove_pending_request(fut)
+                    raise StepFailure(f"{label} restarted during the request (node {server!r} "
+                                      f"came back as a new process: the old one died) after "
+                                      f"{now - t0:.0f} s")  # fmt: skip
             if client.service_is_ready():
                 gone_since = None
             elif gone_since is None:
@@ -354,6 +376,28 @@ class ExecutorNode(Node):
         if fut.exception() is not None:
             raise StepFailure(f"{label} call failed: {fut.exception()}")
         return fut.result()
+
+    def _server_node(self, srv_name: str) -> str | None:
+        """Name of the node that offers ``srv_name`` now (None when none or several)."""
+        found = []
+        for name, ns in self.get_node_names_and_namespaces():
+            if name == self.get_name():
+                continue
+            try:
+                services = self.get_service_names_and_types_by_node(name, ns)
+            except Exception:  # noqa: BLE001 - a node that left meanwhile
+                continue
+            if any(s == srv_name for s, _ in services):
+                found.append(name)
+        return found[0] if len(set(found)) == 1 else None
+
+    def _rosout_gids(self, node_name: str | None) -> set[tuple[int, ...]]:
+        """Endpoint ids of ``node_name``'s /rosout publishers: a new one means a new process
+        of that node (a respawn), long before discovery drops the dead one's endpoints."""
+        if not node_name:
+            return set()
+        return {tuple(i.endpoint_gid) for i in self.get_publishers_info_by_topic("/rosout")
+                if i.node_name == node_name}  # fmt: skip
 
     async def _await_future(self, fut: Future, deadline: float, what: str):
         while not fut.done():
@@ -385,9 +429,13 @@ class ExecutorNode(Node):
         resp.timings = [PhaseTiming(phase=n, seconds=float(s)) for n, s in timings]
         self.served += 1
         summary = ", ".join(f"{n} {s:.1f} s" for n, s in timings)
-        log = self.get_logger().info if resp.success else self.get_logger().warning
-        log(f"grasp request {req.object_id or '(table)'} / {req.method or 'default'}: "
-            f"{'success' if resp.success else 'failure: ' + resp.reason} ({summary})")
+        text = (f"grasp request {req.object_id or '(table)'} / {req.method or 'default'}: "
+                f"{'success' if resp.success else 'failure: ' + resp.reason} ({summary})")
+        # (rclpy forbids one call site logging at two severities)
+        if resp.success:
+            self.get_logger().info(text)
+        else:
+            self.get_logger().warning(text)
         return resp
 
     async def _grasp(self, req, resp, timings: list) -> None:
