@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
-import mujoco
 import numpy as np
 import pytest
+from grasp_fixtures import fixture_grasp, placed_pose
 
 from bidex_arm_ik.execution import (
     PHASES,
@@ -27,13 +26,12 @@ from bidex_arm_ik.execution import (
     transform_grasp,
 )
 from bidex_arm_ik.reachability import ReachabilityChecker
-from bidex_common.arm import DEFAULT_LAYOUT, SIDES
+from bidex_common.arm import SIDES
 from bidex_common.grasp import BimanualGrasp
 from bidex_sim_bridge.fixtures import box_asset, palm_half_thickness
 from bidex_sim_bridge.robot_sim import RobotSim
 from bidex_sim_bridge.validator import squeeze_direction, validate_grasps
 
-DATA = Path(__file__).parent / "data"
 CLAMP_BOX = (0.16, 0.22, 0.20)  # wide in y: the two wrists stay > 2 cm apart
 # Palm frames (fingers +z, palm normal -y) with the fingers pointing away from the robot (+x)
 # and the thumbs up: the right palm on the box's -y face, the left one on its +y face.
@@ -194,36 +192,14 @@ def test_hands_inside_the_box_push_it_and_fail_before_closing(clamp_sim, checker
     assert "object moved" in res.reason or "short of its target" in res.reason, res.reason
 
 
-def _fixture_grasp() -> tuple[BimanualGrasp, dict]:
-    d = json.loads((DATA / "box000_grasp.json").read_text())
-    g = BimanualGrasp(np.array([d["wrist_pos"]]), np.array([d["wrist_rot"]]),
-                      np.array([d["joints"]]), np.array([d["first_hand"]]), "object",
-                      d["object_id"])  # fmt: skip
-    return g, d["placement"]
-
-
-def _placed(asset, placement) -> tuple[np.ndarray, np.ndarray]:
-    """4x4 base <- object resting on the table turned as ``placement`` says, and its quat."""
-    a, y = math.radians(placement["rot_x_deg"]), math.radians(placement["yaw_deg"])
-    rx = np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
-    rz = np.array([[math.cos(y), -math.sin(y), 0], [math.sin(y), math.cos(y), 0], [0, 0, 1]])
-    R = rz @ rx
-    z = DEFAULT_LAYOUT.table_top_z - (np.asarray(asset.mesh.vertices) @ R.T)[:, 2].min()
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, [*placement["xy"], z]
-    quat = np.zeros(4)
-    mujoco.mju_mat2Quat(quat, R.ravel())
-    return T, quat
-
-
 def test_a_synthesized_validated_grasp_lifts_box000(checker):
     from bidex_common.objects import load_object
 
-    g, placement = _fixture_grasp()
+    g, placement = fixture_grasp()
     asset = load_object(g.object_id)
     v = validate_grasps(asset, g)
     assert v.success[0], v.reason  # the validator's verdict on the floating hands
-    T, quat = _placed(asset, placement)
+    T, quat = placed_pose(asset, placement)
     gb = transform_grasp(g, T)
     np.testing.assert_allclose(gb.wrist_pos[0, 0], T[:3, :3] @ g.wrist_pos[0, 0] + T[:3, 3])
     with RobotSim(asset, object_pose=(T[:3, 3], quat), seed=0) as sim:
@@ -244,7 +220,7 @@ def test_a_synthesized_validated_grasp_lifts_box000(checker):
 
 
 def test_transform_grasp_rejects_base_frame_input():
-    g, _ = _fixture_grasp()
+    g, _ = fixture_grasp()
     gb = transform_grasp(g, np.eye(4))
     with pytest.raises(PlanError, match="object-frame"):
         transform_grasp(gb, np.eye(4))

@@ -1,0 +1,411 @@
+"""The whole grasp graph (sim, perception, affordance, refine, ik_filter, executor) started by
+bidex.launcher as real processes over real Fast DDS (loopback, a domain of its own, respawn
+on), driven from a probe process through bidex.client and raw service/action clients.
+
+- every node's topics and services exist with the right types; joint states, camera and cloud
+  publish at sane rates;
+- the affordance node, pointed (by parameter) at a small *untrained* checkpoint written with
+  the real checkpoint code, answers the live cloud with heatmap intensities in [0, 1];
+- malformed grasp requests (unknown object, unknown or unserved method, negative budget) fail
+  fast with a reason naming the step;
+- a grasp request without execution (``ours`` on that checkpoint, tiny budget) answers with a
+  grasp or a clear failure of a named step, with per-step timings;
+- the execution action lifts box/000 with a validated synthesized grasp
+  (tests/data/box000_grasp.json, the box spawned on its side): success from the ground truth;
+- killing ``refine`` mid-request fails the request in time, and the launcher respawns it;
+- shutdown leaves no process.
+
+Tests share one graph and run in file order. Skipped only when ros_ws/install does not exist.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+from grasp_fixtures import fixture_grasp, placed_pose
+from ros_harness import INSTALL, Probe, domain_id, ros_test_env
+
+pytestmark = pytest.mark.skipif(
+    not INSTALL.is_dir(),
+    reason="ros_ws/install does not exist: run `bash scripts/setup_ros.sh .venv` first",
+)
+
+DOMAIN = domain_id(200)  # 200-229: other ROS test modules use 10-199
+TINY = {"steps": 10, "n_candidates": 4}
+REFINE_TIMEOUT_S = 40.0  # the executor's refine_timeout_s in this graph
+
+PROBE = """
+    import math
+    from bidex_interfaces.action import ExecuteGrasp
+    from bidex_interfaces.srv import GraspRequest, PredictAffordance
+    from rclpy.action import ActionClient
+    from sensor_msgs.msg import PointCloud2
+    from bidex.client import GRAPH_NODES, BidexClient
+    from bidex_common.grasp import BimanualGrasp
+    from bidex_common.pointcloud import unpack_msg
+    from bidex_common.ros_msgs import grasp_to_msg
+
+    bx = BidexClient("bidex_test_grasp_probe")
+    clouds = collect(PointCloud2, "/object/cloud", qos_profile_sensor_data)
+    heat = collect(PointCloud2, "/affordance/first_heatmap", qos_profile_sensor_data)
+    grasp_cli = node.create_client(GraspRequest, "/bidex/grasp")
+    action = ActionClient(node, ExecuteGrasp, "/executor/execute_grasp")
+    pending = {}
+
+    def graph(a):
+        g = bx.wait_for_graph(timeout=a["timeout"], nodes=GRAPH_NODES)
+        return {"waited_s": g.waited_s, "nodes": g.nodes, "topics": g.topics,
+                "services": g.services}
+
+    def rate(a):
+        r = bx.topic_rate(a["topic"], a["duration"])
+        return {"count": r.count, "hz": r.hz}
+
+    def heatmap(a):
+        n0 = len(clouds)
+        spin_until(lambda: len(clouds) > n0, a["timeout"])
+        if len(clouds) == n0:
+            return {"error_": "no /object/cloud"}
+        h0 = len(heat)
+        r, dt = call(PredictAffordance, "/affordance/predict",
+                     PredictAffordance.Request(cloud=clouds[-1], selection="argmax"), a["timeout"])
+        if r is None:
+            return {"answered": False, "seconds": dt}
+        spin_until(lambda: len(heat) > h0, 5.0)
+        out = {"answered": True, "success": r.success, "reason": r.reason, "seconds": dt,
+               "published": len(heat) - h0, "n_cloud": clouds[-1].width}
+        if r.success:
+            maps = [unpack_msg(m, require=("x", "y", "z", "intensity"))
+                    for m in (r.result.first_heatmap, r.result.second_heatmap)]
+            out.update(n=[len(m.points) for m in maps],
+                       fields=[f.name for f in r.result.first_heatmap.fields],
+                       intensity=[[float(m.intensity.min()), float(m.intensity.max())]
+                                  for m in maps],
+                       frame=r.result.first_heatmap.header.frame_id,
+                       index=[r.result.first_index, r.result.second_index])
+        if len(heat) > h0:
+            pub = unpack_msg(heat[-1], require=("x", "y", "z", "intensity"))
+            out["published_intensity"] = [float(pub.intensity.min()), float(pub.intensity.max())]
+        return out
+
+    def grasp(a):
+        r = bx.request_grasp(object_id=a.get("object_id", ""), method=a.get("method", ""),
+                             steps=a.get("steps", 0), n_candidates=a.get("n_candidates", 0),
+                             seed=0, execute=a.get("execute", False), timeout=a["timeout"])
+        return r.to_dict()
+
+    def grasp_start(a):
+        spin_until(grasp_cli.service_is_ready, 10.0)
+        req = GraspRequest.Request(object_id=a.get("object_id", ""), method=a["method"],
+                                   steps=a.get("steps", 0),
+                                   n_candidates=a.get("n_candidates", 0),
+                                   execute=a.get("execute", False))
+        pending["fut"], pending["t0"] = grasp_cli.call_async(req), time.monotonic()
+        return {}
+
+    def grasp_finish(a):
+        fut = pending["fut"]
+        spin_until(fut.done, a["timeout"])
+        if not fut.done():
+            return {"answered": False, "seconds": time.monotonic() - pending["t0"]}
+        r = fut.result()
+        return {"answered": True, "success": r.success, "reason": r.reason,
+                "seconds": time.monotonic() - pending["t0"],
+                "timings": {t.phase: t.seconds for t in r.timings}}
+
+    def spawn(a):
+        r = bx.spawn_object(a["object_id"], (a["pos"], a["quat"]), timeout=a["timeout"])
+        return {"success": r.success, "reason": r.reason}
+
+    def pose(a):
+        p = bx.get_object_pose(timeout=a["timeout"])
+        return {"position": p.position.tolist()}
+
+    def execute(a):
+        g = BimanualGrasp(np.array([a["wrist_pos"]]), np.array([a["wrist_rot"]]),
+                          np.array([a["joints"]]), np.array([0]), "base")
+        goal = ExecuteGrasp.Goal(grasp=grasp_to_msg(g), arm_joint_solutions=a["solutions"])
+        if not action.wait_for_server(timeout_sec=10.0):
+            return {"error_": "no action server"}
+        phases = []
+        def fb(m):
+            if not phases or phases[-1] != m.feedback.phase:
+                phases.append(m.feedback.phase)
+        t0 = time.monotonic()
+        gf = action.send_goal_async(goal, feedback_callback=fb)
+        spin_until(gf.done, 10.0)
+        handle = gf.result()
+        if not handle.accepted:
+            return {"error_": "goal rejected"}
+        rf = handle.get_result_async()
+        spin_until(rf.done, a["timeout"])
+        if not rf.done():
+            return {"error_": "no result", "phases": phases}
+        r = rf.result().result
+        return {"success": r.success, "reason": r.reason, "lift_height_m": r.lift_height_m,
+                "phases": phases, "seconds": time.monotonic() - t0}
+
+    HANDLERS = {"graph": graph, "rate": rate, "heatmap": heatmap, "grasp": grasp,
+                "grasp_start": grasp_start, "grasp_finish": grasp_finish, "spawn": spawn,
+                "pose": pose, "execute": execute}
+"""
+
+
+def _tiny_checkpoint(path):
+    """A small untrained AffordanceNet saved with the project's checkpoint code."""
+    import torch
+
+    from bidex_affordance.checkpoint import save_checkpoint
+    from bidex_affordance.model import AffordanceConfig, AffordanceNet
+
+    torch.manual_seed(0)
+    model = AffordanceNet(AffordanceConfig(
+        sa_npoints=(64, 16), sa_mlps=((16, 16, 32), (32, 32, 64)), global_mlp=(64, 128),
+        fp_mlps=((64,), (64,), (32,)), feature_dim=32, head_hidden=32))  # fmt: skip
+    save_checkpoint(path, model)
+    return path
+
+
+@pytest.fixture(scope="module")
+def stats():
+    out: dict = {}
+    yield out
+    import json
+
+    print("\ngrasp graph measurements: " + json.dumps(out, indent=1, default=str))
+
+
+@pytest.fixture(scope="module")
+def graph(tmp_path_factory, stats):
+    from bidex.launcher import DEFAULT_NODES, launch
+
+    ckpt = _tiny_checkpoint(tmp_path_factory.mktemp("grasp_graph") / "untrained.pt")
+    params = {
+        "sim": {"object_id": "box/000", "status_period_s": 0.0},
+        "affordance": {"checkpoint": str(ckpt), "status_period_s": 0.0},
+        "refine": {"grid_resolution": 48, "status_period_s": 0.0},
+        "executor": {"refine_timeout_s": REFINE_TIMEOUT_S, "server_gone_s": 2.0},
+    }
+    lines: list[str] = []
+    t0 = time.monotonic()
+    g = launch(DEFAULT_NODES, domain_id=DOMAIN, respawn=True, parameters=params,
+               log=lines.append)  # fmt: skip
+    g.test_lines = lines
+    try:
+        stats["ready_s"] = round(g.wait_ready(timeout=180.0), 1)
+        stats["launch_to_ready_s"] = round(time.monotonic() - t0, 1)
+        yield g
+    finally:
+        g.shutdown()
+
+
+@pytest.fixture(scope="module")
+def probe(graph):
+    p = Probe(PROBE, ros_test_env(DOMAIN))
+    yield p
+    p.close()
+
+
+EXPECTED_TOPICS = {
+    "/camera/color/image_raw": "sensor_msgs/msg/Image",
+    "/camera/depth/image_raw": "sensor_msgs/msg/Image",
+    "/joint_states": "sensor_msgs/msg/JointState",
+    "/object/pose_gt": "geometry_msgs/msg/PoseStamped",
+    "/object/cloud": "sensor_msgs/msg/PointCloud2",
+    "/arm_hand/command": "trajectory_msgs/msg/JointTrajectory",
+    "/affordance/first_heatmap": "sensor_msgs/msg/PointCloud2",
+    "/affordance/second_heatmap": "sensor_msgs/msg/PointCloud2",
+    "/affordance/keypoints": "geometry_msgs/msg/PoseArray",
+}
+EXPECTED_SERVICES = {
+    "/sim/spawn_object": "bidex_interfaces/srv/SpawnObject",
+    "/affordance/predict": "bidex_interfaces/srv/PredictAffordance",
+    "/refine/grasps": "bidex_interfaces/srv/RefineGrasps",
+    "/ik_filter/filter": "bidex_interfaces/srv/FilterReachable",
+    "/bidex/grasp": "bidex_interfaces/srv/GraspRequest",
+    "/executor/execute_grasp/_action/send_goal": "bidex_interfaces/action/ExecuteGrasp_SendGoal",
+    "/executor/execute_grasp/_action/get_result":
+        "bidex_interfaces/action/ExecuteGrasp_GetResult",
+}  # fmt: skip
+
+
+def test_every_node_is_up_with_typed_topics_and_services(graph, probe, stats):
+    g = probe("graph", timeout=60.0)
+    stats["client_graph_wait_s"] = round(g["waited_s"], 2)
+    assert set(graph.nodes) <= set(g["nodes"])
+    for topic, typ in EXPECTED_TOPICS.items():
+        assert g["topics"].get(topic) == [typ], (topic, g["topics"].get(topic))
+    for srv, typ in EXPECTED_SERVICES.items():
+        assert g["services"].get(srv) == [typ], (srv, g["services"].get(srv))
+
+
+def test_joint_states_camera_and_cloud_rates(probe, stats):
+    joints = probe("rate", topic="/joint_states", duration=2.0)
+    cam = probe("rate", topic="/camera/color/image_raw", duration=3.0)
+    cloud = probe("rate", topic="/object/cloud", duration=3.0)
+    stats["hz"] = {"joint_states": round(joints["hz"], 1), "camera": round(cam["hz"], 1),
+                   "cloud": round(cloud["hz"], 1)}  # fmt: skip
+    assert joints["hz"] > 5.0, joints
+    assert cam["count"] >= 3 and cam["hz"] > 1.0, cam
+    assert cloud["count"] >= 1, cloud
+
+
+def test_affordance_heatmaps_of_the_live_cloud_are_in_unit_range(probe, stats):
+    r = probe("heatmap", timeout=60.0)
+    assert r["answered"], r
+    assert r["success"], r["reason"]
+    stats["affordance_s"] = round(r["seconds"], 2)
+    assert r["fields"] == ["x", "y", "z", "intensity"] and r["frame"] == "base"
+    assert r["n"] == [r["n_cloud"]] * 2 == [8192, 8192]
+    for lo, hi in r["intensity"]:
+        assert 0.0 <= lo <= hi <= 1.0, r["intensity"]
+    assert r["intensity"][0][1] > r["intensity"][0][0]  # a map, not a constant
+    assert r["published"] >= 1 and 0.0 <= r["published_intensity"][0] <= 1.0
+    assert all(0 <= i < 8192 for i in r["index"])
+
+
+@pytest.mark.parametrize("request_, words", [
+    ({"object_id": "pot/999", "method": "bimangrasp"}, ("spawn:", "pot/999", "unknown")),
+    ({"method": "teleport"}, ("request:", "unknown or unserved method 'teleport'")),
+    ({"method": "oracle"}, ("request:", "'oracle'")),
+    ({"method": "bimangrasp", "steps": -5}, ("request:", "must be >= 0")),
+], ids=["unknown-object", "unknown-method", "unserved-method", "negative-steps"])  # fmt: skip
+def test_malformed_requests_fail_fast_with_a_reason(probe, request_, words):
+    probe("grasp_start", timeout=15.0, execute=True, **request_)  # the raw service request
+    r = probe("grasp_finish", timeout=30.0)
+    assert r["answered"], r
+    assert r["success"] is False
+    for w in words:
+        assert w in r["reason"], r["reason"]
+    assert r["seconds"] < 15.0
+    assert "refine" not in r["timings"]  # failed before any optimisation
+
+
+def test_the_client_rejects_a_negative_budget_before_sending():
+    from bidex.client import BidexClient
+
+    with pytest.raises(ValueError, match="steps must be >= 0"):
+        BidexClient.request_grasp(None, steps=-1)
+
+
+def _log(graph, name: str, n: int = 25) -> str:
+    return f"\n{name} output:\n  " + "\n  ".join(graph.output(name)[-n:])
+
+
+def test_grasp_request_without_execution_answers_with_a_grasp_or_a_clear_failure(graph, probe,
+                                                                                  stats):
+    r = probe("grasp", timeout=120.0, object_id="box/000", method="ours", execute=False, **TINY)
+    stats["plan_only"] = {k: r[k] for k in ("success", "reason", "timings", "seconds")}
+    t = r["timings"]
+    assert {"spawn", "perception", "affordance", "total"} <= set(t), (r, _log(graph, "executor"))
+    assert t["total"] < 120.0
+    if r["success"]:
+        assert r["reason"] == "" and r["grasp"]["frame"] == "base"
+        assert {"refine", "ik"} <= set(t)
+        assert np.isfinite(r["energy"]) and len(r["grasp"]["joints"]) == 2
+        assert "pre-grasp" not in t  # nothing executed
+    else:
+        assert r["reason"].split(":")[0] in ("refine", "ik_filter"), r["reason"]
+        assert len(r["reason"]) > len("ik_filter: ") + 10
+
+
+def test_execution_action_lifts_box000_with_a_validated_grasp(probe, stats):
+    from bidex_arm_ik.execution import palm_poses_of, transform_grasp
+    from bidex_arm_ik.reachability import ReachabilityChecker, flatten_solutions
+    from bidex_common.objects import load_object
+
+    g, placement = fixture_grasp()
+    T, quat = placed_pose(load_object(g.object_id), placement)
+    s = probe("spawn", timeout=60.0, object_id=g.object_id, pos=T[:3, 3].tolist(),
+              quat=quat.tolist())  # fmt: skip
+    assert s["success"], s["reason"]
+    time.sleep(0.5)  # let it settle
+    start = probe("pose", timeout=10.0)["position"]
+    gb = transform_grasp(g, T)
+    palms = palm_poses_of(gb)
+    reach = ReachabilityChecker().check_bimanual(palms["right"], palms["left"])
+    assert reach.reachable, reach.reason
+    r = probe("execute", timeout=90.0, wrist_pos=gb.wrist_pos[0].tolist(),
+              wrist_rot=gb.wrist_rot[0].tolist(), joints=gb.joints[0].tolist(),
+              solutions=flatten_solutions([reach]).tolist())  # fmt: skip
+    stats["execute"] = r
+    assert "error_" not in r, r
+    assert r["phases"] == ["pre-grasp", "approach", "close", "lift", "hold"], r["phases"]
+    assert r["success"], r["reason"]
+    assert r["lift_height_m"] >= 0.10
+    end = probe("pose", timeout=10.0)["position"]
+    assert end[2] - start[2] >= 0.10  # still up, from the ground truth after the action
+
+
+def test_killing_refine_mid_request_fails_in_time_and_it_respawns(graph, probe, stats):
+    old = graph.pid("refine")
+    starts = graph.starts("refine")
+    mark = len(graph.output("executor"))
+    probe("grasp_start", timeout=15.0, object_id="box/000", method="bimangrasp", steps=20000,
+          n_candidates=64)  # fmt: skip
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline:  # the executor has sent the refine request
+        if any("calling refine" in ln for ln in graph.output("executor")[mark:]):
+            break
+        time.sleep(0.2)
+    else:
+        pytest.fail("the executor never called refine: " + "\n".join(graph.output("executor")))
+    time.sleep(1.0)
+    t_kill = time.monotonic()
+    os.kill(old, signal.SIGKILL)
+    r = probe("grasp_finish", timeout=REFINE_TIMEOUT_S + 30.0)
+    stats["kill_to_failure_s"] = round(time.monotonic() - t_kill, 1)
+    stats["kill_reason"] = r.get("reason")
+    assert r["answered"], "no answer after refine died"
+    assert r["success"] is False
+    assert r["reason"].startswith("refine"), r["reason"]
+    assert "restarted" in r["reason"] or "went away" in r["reason"], r["reason"]
+    assert time.monotonic() - t_kill < REFINE_TIMEOUT_S + 10.0
+    # the launcher brings refine back, and the graph serves requests again
+    respawn_deadline = time.monotonic() + 90.0
+    while graph.starts("refine") == starts and time.monotonic() < respawn_deadline:
+        time.sleep(0.2)
+    assert graph.starts("refine") == starts + 1
+    graph.wait_ready(timeout=max(1.0, respawn_deadline - time.monotonic()), names=["refine"])
+    assert graph.pid("refine") != old and graph.is_alive("executor")
+    stats["kill_to_respawned_s"] = round(time.monotonic() - t_kill, 1)
+    again = probe("grasp", timeout=120.0, method="bimangrasp", execute=False, **TINY)
+    stats["after_respawn"] = {k: again[k] for k in ("success", "reason", "timings")}
+    assert "refine" in again["timings"], again  # refine answered this time
+    assert again["success"] or again["reason"].startswith("ik_filter"), again["reason"]
+
+
+def _processes_in_domain(domain: int) -> list[int]:
+    """Pids of live processes whose environment has ROS_DOMAIN_ID=domain."""
+    needle = f"ROS_DOMAIN_ID={domain}".encode()
+    found = []
+    for d in os.scandir("/proc"):
+        if not d.name.isdigit() or int(d.name) == os.getpid():
+            continue
+        try:
+            with open(f"/proc/{d.name}/stat") as f:
+                if f.read().split(") ")[-1].startswith("Z"):
+                    continue  # a zombie is not running
+            with open(f"/proc/{d.name}/environ", "rb") as f:
+                if needle in f.read().split(b"\0"):
+                    found.append(int(d.name))
+        except OSError:
+            continue
+    return found
+
+
+def test_shutdown_leaves_no_processes(graph, probe, stats):
+    probe.close()
+    pids = [p for p in graph.pids().values() if p]
+    t0 = time.monotonic()
+    codes = graph.shutdown()
+    stats["shutdown_s"] = round(time.monotonic() - t0, 1)
+    stats["exit_codes"] = codes
+    assert set(codes) == set(graph.nodes)
+    for pid in pids:
+        assert not os.path.exists(f"/proc/{pid}"), f"pid {pid} still exists"
+    assert _processes_in_domain(DOMAIN) == []
