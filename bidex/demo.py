@@ -1,9 +1,17 @@
-"""``bidex demo``: the most complete pipeline that exists today, on built-in defaults.
+"""``bidex demo``: the main job -- the ROS 2 graph in simulation grasps an object.
 
-Synthesizes bimanual grasps for one library object with the BimanGrasp energy and annealer,
-validates every candidate in MuJoCo under the six-direction protocol, and saves a picture of
-the best grasps plus a JSON report. (The ROS 2 graph demo replaces this once the node graph
-lands; see the README for what works today.)
+Default: launch the whole graph (:data:`bidex.launcher.DEFAULT_NODES`, each node its own
+process, Fast DDS on loopback, a private ROS domain), ask the executor for a grasp of a seen
+library object (``/bidex/grasp``: spawn, perceive, affordance keypoints, refine, IK filter,
+then pre-grasp -> approach -> close -> lift 15 cm -> hold 2 s), print the answer with the
+latency of every step, save the camera's view after the hold (the lifted object, or what is
+left of the attempt) as ``demo.png`` and the answer as ``demo.json`` (at least ``success`` and
+``reason``). Method ``ours`` needs the trained affordance checkpoint
+(``models/affordance.pt``); without it the demo says so and falls back to ``bimangrasp``.
+
+``--offline`` runs the earlier demo instead, without ROS: in-process synthesis of bimanual
+grasps for the object with the BimanGrasp energy and annealer, every candidate validated in
+MuJoCo under the six-direction protocol, a picture of the best grasps and a JSON report.
 """
 
 from __future__ import annotations
@@ -14,16 +22,105 @@ from pathlib import Path
 
 import numpy as np
 
+from bidex.graph_cmds import CHECKPOINT, DEMO_OBJECT
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--object", default="box/000")
+    parser.add_argument("--object", default=DEMO_OBJECT, help="library id (bidex objects)")
+    parser.add_argument("--method", default="ours",
+                        help="ours (needs the trained checkpoint; else bimangrasp), "
+                             "bimangrasp, uni2bim, ours-uni, ours-joint")  # fmt: skip
+    parser.add_argument("--steps", type=int,
+                        help="optimiser steps (default: the refine node's, 600; --quick 50)")
+    parser.add_argument("--candidates", type=int,
+                        help="hand pairs (default: the refine node's, 16; --quick 4)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="out/demo", help="output folder")
-    parser.add_argument("--json", metavar="PATH")
-    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--json", metavar="PATH", help="report (default OUT/demo.json)")
+    parser.add_argument("--quick", action="store_true", help="tiny budgets (smoke test)")
+    parser.add_argument("--offline", action="store_true",
+                        help="no ROS graph: in-process synthesis + MuJoCo validation")
+    parser.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the demo's graph")
+    parser.add_argument("--checkpoint", default=CHECKPOINT,
+                        help="affordance checkpoint the graph loads (method ours)")
+    parser.add_argument("--timeout", type=float, default=600.0,
+                        help="seconds the grasp request may take")
 
 
 def run(args: argparse.Namespace) -> int:
+    return run_offline(args) if args.offline else run_graph(args)
+
+
+def run_graph(args: argparse.Namespace) -> int:
+    from bidex.cli import command_line, write_json
+    from bidex.graph_cmds import checkpoint_path, choose_method, request_through_graph
+    from bidex_common.objects import UnknownObjectError, load_object
+
+    t0 = time.perf_counter()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        asset = load_object(args.object)
+    except UnknownObjectError as exc:
+        raise SystemExit(f"bidex demo: {exc}") from None
+    method, note = choose_method(args.method, args.checkpoint,
+                                 log=lambda s: print(s.replace("[graph]", "[demo]")))
+    steps = args.steps if args.steps is not None else (50 if args.quick else 0)
+    n = args.candidates if args.candidates is not None else (4 if args.quick else 0)
+    budget = f"{n or 'default'} candidates x {steps or 'default'} steps"
+    print(f"[demo] {asset.id} ({asset.category}, {asset.extent_m:.2f} m, {asset.mass:.2f} kg): "
+          f"launching the ROS 2 graph, then one grasp request ({method}, {budget})")
+    png = out / "demo.png"
+    title = f"bidex demo: {asset.id}, {method}"
+    params = {"affordance": {"checkpoint": str(checkpoint_path(args.checkpoint))}}
+    run = request_through_graph(asset.id, method, steps, n, args.seed, execute=True,
+                                png=str(png), title=title, domain_id=args.domain_id,
+                                request_timeout=args.timeout, parameters=params,
+                                log=lambda s: print(f"[demo] {s}"))  # fmt: skip
+    a = run.answer
+    timings = a.get("timings", {})
+    ok = bool(a.get("success"))
+    lift = a.get("lift_height_m")
+    print(f"[demo] {'SUCCESS' if ok else 'FAILURE'}: "
+          + (f"lifted {100 * lift:.1f} cm and held" if ok else a.get("reason", "")))
+    if timings:
+        print("[demo] per step: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()))
+    picture = a.get("png")
+    if picture:
+        print(f"[demo] picture after the attempt: {picture}")
+    elif a.get("png_error"):
+        print(f"[demo] no picture: {a['png_error']}")
+    report = {
+        "command": command_line(),
+        "success": ok,
+        "reason": a.get("reason", ""),
+        "object": asset.id,
+        "method": method,
+        "method_requested": args.method,
+        "method_note": note,
+        "steps": steps or "refine node default",
+        "n_candidates": n or "refine node default",
+        "lift_height_m": lift,
+        "timings_s": timings,
+        "grasp": a.get("grasp"),
+        "energy": a.get("energy"),
+        "picture": picture,
+        "graph_ready_s": round(run.ready_s, 1),
+        "request_wall_s": round(run.client_s, 1),
+        "graph_peak_rss_mb": run.rss.get("peak_total_mb"),
+        "pipeline": "ROS 2 graph: " + ", ".join(run.nodes) + " (one process each)",
+        "total_s": round(time.perf_counter() - t0, 1),
+    }  # fmt: skip
+    if not picture and not ok and "graph did not start" in report["reason"]:
+        report["graph_log_tail"] = run.log_tail
+    path = args.json or str(out / "demo.json")
+    write_json(path, report)
+    got_answer = "timings" in a  # the executor answered (a failed grasp is still a result)
+    return 0 if got_answer else 1
+
+
+def run_offline(args: argparse.Namespace) -> int:
+    """The ROS-free demo: synthesize + validate grasps in-process."""
     import torch
 
     from bidex.cli import _load_asset, command_line, write_json
@@ -39,9 +136,12 @@ def run(args: argparse.Namespace) -> int:
     # The BimanGrasp annealer needs thousands of steps from a random start (bidex bench synth:
     # ~0% valid at 1K steps, ~20% at 10K); by 6K steps its temperature has all but vanished.
     steps, batch = (200, 16) if args.quick else (6000, 24)
+    steps = args.steps if args.steps is not None else steps
+    batch = args.candidates if args.candidates is not None else batch
     method = get_method("bimangrasp")
     print(f"[demo] {asset.id} ({asset.category}, {asset.extent_m:.2f} m, {asset.mass:.2f} kg): "
-          f"{batch} candidate pairs x {steps} optimiser steps, then MuJoCo validation")  # fmt: skip
+          f"{batch} candidate pairs x {steps} optimiser steps, then MuJoCo validation "
+          "(offline: no ROS graph)")  # fmt: skip
     res = synthesize(asset, method, steps, batch, seed=args.seed)
     summary = res.summary()
     grasps_path = res.save(out / "grasps.npz", {"method": method.name, "demo": True})
@@ -53,6 +153,7 @@ def run(args: argparse.Namespace) -> int:
         "command": command_line(),
         "success": bool(summary["n_success"] > 0),
         "reason": "" if summary["n_success"] else "no candidate passed the validator",
+        "pipeline": "offline: in-process synthesis + MuJoCo validation (no ROS graph)",
         **summary,
         "grasps_file": str(grasps_path),
         "picture": str(png),

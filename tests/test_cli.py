@@ -106,7 +106,7 @@ def test_synth_with_hand_picked_keypoints(tmp_path):
 
 def test_demo_quick_writes_report_and_picture(tmp_path):
     out = tmp_path / "demo"
-    assert main(["demo", "--quick", "--out", str(out)]) == 0
+    assert main(["demo", "--offline", "--quick", "--out", str(out)]) == 0  # no ROS graph
     report = json.loads((out / "demo.json").read_text())
     assert "success" in report and "reason" in report
     png = out / "demo.png"
