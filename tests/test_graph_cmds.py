@@ -1,0 +1,83 @@
+"""``bidex trials`` (the sim trial protocol, in-process through the nodes' library functions)
+on a tiny budget: the JSON contract (DESIGN.md section 4), paired poses, per-stage reasons."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from bidex.cli import main
+from bidex.graph_cmds import TrialConfig, trial_pose
+
+
+@pytest.fixture(scope="module")
+def untrained_checkpoint(tmp_path_factory):
+    import torch
+
+    from bidex_affordance.checkpoint import save_checkpoint
+    from bidex_affordance.model import AffordanceConfig, AffordanceNet
+
+    torch.manual_seed(0)
+    model = AffordanceNet(AffordanceConfig(
+        sa_npoints=(64, 16), sa_mlps=((16, 16, 32), (32, 32, 64)), global_mlp=(64, 128),
+        fp_mlps=((64,), (64,), (32,)), feature_dim=32, head_hidden=32))  # fmt: skip
+    path = tmp_path_factory.mktemp("trials") / "untrained.pt"
+    save_checkpoint(path, model)
+    return path
+
+
+def test_trials_write_rows_per_method_with_stage_reasons(tmp_path, untrained_checkpoint):
+    out = tmp_path / "trials.json"
+    assert main(["trials", "--objects", "box/000", "--trials", "1", "--methods",
+                 "ours,bimangrasp", "--steps", "5", "--candidates", "2", "--checkpoint",
+                 str(untrained_checkpoint), "--json", str(out)]) == 0  # fmt: skip
+    d = json.loads(out.read_text())
+    assert d["pipeline"].startswith("in-process")
+    assert d["affordance_model"] == "loaded"
+    assert [r["method"] for r in d["rows"]] == ["ours", "bimangrasp"]
+    for row in d["rows"]:
+        assert row["trials"] == 1 and row["successes"] in (0, 1)
+        assert sum(row["failures_by_stage"].values()) == 1 - row["successes"]
+    recs = {r["method"]: r for r in d["trials"]}
+    assert recs["ours"]["xy"] == recs["bimangrasp"]["xy"]  # paired: the same pose
+    assert recs["ours"]["yaw"] == recs["bimangrasp"]["yaw"]
+    assert "affordance" in recs["ours"]["timings"]  # the model ran on the sensed cloud
+    assert "affordance" not in recs["bimangrasp"]["timings"]
+    for r in d["trials"]:
+        assert "perception" in r["timings"]
+        if not r["success"]:
+            assert r["reason"].startswith(r["stage"].split(":")[0]), r
+    assert d["config"]["depth_noise_std_m"] > 0 and d["config"]["extrinsic_error_deg"] > 0
+
+
+def test_ours_without_a_checkpoint_fails_at_the_affordance_stage(tmp_path):
+    out = tmp_path / "t.json"
+    assert main(["trials", "--objects", "box/000", "--trials", "1", "--methods", "ours",
+                 "--steps", "1", "--candidates", "1", "--checkpoint",
+                 str(tmp_path / "missing.pt"), "--json", str(out)]) == 0  # fmt: skip
+    d = json.loads(out.read_text())
+    assert d["rows"] == [{"method": "ours", "trials": 1, "successes": 0,
+                          "failures_by_stage": {"affordance": 1}}]  # fmt: skip
+    assert "no trained affordance checkpoint" in d["trials"][0]["reason"]
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--objects", "pot/999"], "pot/999"),
+    (["--methods", "ddpm"], "not served"),
+    (["--trials", "0"], "--trials >= 1"),
+])  # fmt: skip
+def test_bad_trial_arguments_exit_with_a_reason(argv, words, tmp_path):
+    with pytest.raises(SystemExit, match=words):
+        main(["trials", *argv, "--json", str(tmp_path / "x.json")])
+
+
+def test_trial_poses_are_seeded_and_on_the_table():
+    from bidex_common.objects import load_object
+
+    asset = load_object("box/000")
+    cfg = TrialConfig()
+    a, b = trial_pose(asset, cfg, 0, 3), trial_pose(asset, cfg, 0, 3)
+    assert a[1] == b[1] and a[2] == b[2]
+    assert trial_pose(asset, cfg, 0, 4)[1] != a[1]
+    assert all(abs(v - c) <= cfg.xy_halfwidth for v, c in zip(a[1], cfg.xy_center, strict=True))

@@ -1,0 +1,86 @@
+"""The launcher's node table and config/graph.yaml against what the nodes declare.
+
+``config/graph.yaml`` repeats every node's parameter defaults: a name a node does not declare
+is silently ignored by ROS, and a value of the wrong type (``1`` for a double) makes the node
+fail at start. Both are checked against each node module's ``PARAMETERS`` table, read in a
+process with the ROS environment (the node modules import rclpy).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+from bidex.launcher import (
+    DEFAULT_CONFIG,
+    DEFAULT_NODES,
+    NODE_MODULES,
+    LaunchError,
+    _resolve_config,
+    launch,
+    node_argv,
+)
+from bidex.ros_env import INSTALL, ROOT
+
+
+def test_every_node_module_exists_and_the_default_graph_is_the_whole_graph():
+    for name, module in NODE_MODULES.items():
+        assert importlib.util.find_spec(module) is not None, (name, module)
+    assert set(DEFAULT_NODES) == {"sim", "perception", "affordance", "refine", "ik_filter",
+                                  "executor"}  # fmt: skip
+    assert set(DEFAULT_NODES) <= set(NODE_MODULES)
+
+
+def test_node_argv_names_the_node_and_passes_parameters():
+    argv = node_argv("executor", "config/graph.yaml", {"refine_timeout_s": 5.0, "x": True})
+    assert argv[1:3] == ["-m", "bidex_arm_ik.executor_node"]
+    assert argv[3:6] == ["--ros-args", "-r", "__node:=executor"]
+    assert "refine_timeout_s:=5.0" in argv and "x:=true" in argv
+
+
+def test_bad_launch_requests_fail_with_a_reason():
+    with pytest.raises(LaunchError, match="unknown nodes"):
+        launch(["sim", "planner"])
+    with pytest.raises(LaunchError, match="listed twice"):
+        launch(["sim", "sim"])
+    with pytest.raises(LaunchError, match="not launched"):
+        launch(["sim"], parameters={"refine": {"steps": 1}})
+    with pytest.raises(LaunchError, match="not found"):
+        _resolve_config("config/nope.yaml")
+
+
+DUMP = """
+import importlib, json, sys
+out = {}
+for name, module in json.loads(sys.argv[1]).items():
+    params = importlib.import_module(module).PARAMETERS
+    out[name] = {k: type(v[0]).__name__ for k, v in params.items()}
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.skipif(not INSTALL.is_dir(), reason="ros_ws/install does not exist: run "
+                    "`bash scripts/setup_ros.sh .venv` first")  # fmt: skip
+def test_graph_yaml_sets_only_declared_parameters_with_their_types():
+    from bidex.ros_env import ros_env
+
+    proc = subprocess.run([sys.executable, "-c", DUMP, json.dumps(NODE_MODULES)],
+                          env=ros_env(0), cwd=ROOT, capture_output=True, text=True,
+                          timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    declared = json.loads(proc.stdout.strip().splitlines()[-1])
+    config = yaml.safe_load((ROOT / DEFAULT_CONFIG).read_text())
+    assert set(config) == set(NODE_MODULES), "graph.yaml has a section per node"
+    for node, section in config.items():
+        params = section["ros__parameters"]
+        unknown = set(params) - set(declared[node])
+        assert not unknown, f"graph.yaml sets undeclared {node} parameters {sorted(unknown)}"
+        missing = set(declared[node]) - set(params)
+        assert not missing, f"graph.yaml lacks {node} parameters {sorted(missing)}"
+        for k, v in params.items():
+            assert type(v).__name__ == declared[node][k], (node, k, v, declared[node][k])
