@@ -77,14 +77,19 @@ class ObjectModel:
     def from_point_cloud(cls, points, normals=None, *, object_id: str = "cloud",
                          resolution: int = 128, pad: float = 0.05,
                          surfel_radius: float | None = None, normal_radius: float = 0.02,
-                         cache: bool = False, cache_dir: Path | None = None) -> ObjectModel:
+                         hull_clip: bool = True, support_z: float | None = None,
+                         cache: bool = False,
+                         cache_dir: Path | None = None) -> ObjectModel:  # fmt: skip
         """The SDF grid of a sensed cloud (its own frame, e.g. the robot base), see
         :class:`CloudGeometry`. ``normals`` None: estimated (open3d PCA, radius
         ``normal_radius``, oriented away from the centroid). ``cache``: keep the grid on disk
         keyed by the cloud's hash, as :meth:`from_asset` does; off by default because every
-        sensor cloud is new and a 128-resolution grid takes tens of MB."""
+        sensor cloud is new and a 128-resolution grid takes tens of MB. ``hull_clip``: close
+        the unseen side with the cloud's convex hull, extended down to the plane z =
+        ``support_z`` when given (see :class:`CloudGeometry`)."""
         geo = CloudGeometry.build(points, normals, object_id=object_id,
-                                  surfel_radius=surfel_radius, normal_radius=normal_radius)
+                                  surfel_radius=surfel_radius, normal_radius=normal_radius,
+                                  hull_clip=hull_clip, support_z=support_z)  # fmt: skip
         return cls.from_geometry(geo, resolution=resolution, pad=pad, cache=cache,
                                  cache_dir=cache_dir)
 
@@ -150,27 +155,51 @@ class CloudGeometry:
     spacing on the surface itself (contacts could never reach zero distance) and jump sign
     there; the disk version is zero on the sampled surface and the point distance far away.
     The radius defaults to the median nearest-neighbour spacing of the cloud.
+
+    A single view leaves the object's far side unseen, and there the nearest visible point's
+    normal calls everything behind the visible surface "inside": a phantom solid reaching to
+    the edge of the grid that no finger could wrap around. With ``hull_clip`` (default) the
+    solid is intersected with the convex hull of the cloud (SDF of an intersection: the max of
+    the two), so the unseen side is closed by the hull's faces. The hull part is the largest
+    plane distance of its faces: exact inside the hull, a lower bound of the distance outside
+    it, with the right sign everywhere. ``support_z`` (the table top under an object resting
+    on it) adds every point's drop onto that plane to the hull: the object fills the space
+    under what the camera saw down to the table, within the hull, which closes the hidden
+    lower back and the few millimetres above the table that table removal cut off. Parts that
+    the view misses entirely (a handle on the far side) stay unknown to the model.
     """
 
     id: str
     points: np.ndarray  # (N, 3) float64
     normals: np.ndarray  # (N, 3) unit, outward
     surfel_radius: float
+    hull_clip: bool = True
+    support_z: float | None = None
     com: np.ndarray = field(init=False)  # the cloud centroid (a partial view biases it)
     bounds: np.ndarray = field(init=False)  # (2, 3)
     geometry_hash: str = field(init=False)
+    hull_planes: np.ndarray | None = field(init=False)  # (F, 4): n.x + d <= 0 inside
 
     def __post_init__(self) -> None:
         self.com = self.points.mean(0)
         self.bounds = np.stack([self.points.min(0), self.points.max(0)])
         digest = hashlib.sha256(np.ascontiguousarray(self.points, np.float32).tobytes())
         digest.update(np.ascontiguousarray(self.normals, np.float32).tobytes())
-        digest.update(f"{self.surfel_radius:.9f}".encode())
+        digest.update(f"{self.surfel_radius:.9f}|{self.hull_clip}|{self.support_z}".encode())
         self.geometry_hash = "cloud-" + digest.hexdigest()[:24]
+        self.hull_planes = None
+        if self.hull_clip:
+            hull_pts = self.points
+            if self.support_z is not None:
+                dropped = self.points.copy()
+                dropped[:, 2] = min(float(self.support_z), float(self.points[:, 2].min()))
+                hull_pts = np.vstack([self.points, dropped])
+            self.hull_planes = _hull_planes(hull_pts)
 
     @classmethod
     def build(cls, points, normals=None, object_id: str = "cloud",
-              surfel_radius: float | None = None, normal_radius: float = 0.02) -> CloudGeometry:
+              surfel_radius: float | None = None, normal_radius: float = 0.02,
+              hull_clip: bool = True, support_z: float | None = None) -> CloudGeometry:  # fmt: skip
         """Check the cloud (ValueError naming the problem), estimate missing normals."""
         pts = _check_rows("points", points)
         if len(pts) < MIN_CLOUD_POINTS:
@@ -189,7 +218,10 @@ class CloudGeometry:
             surfel_radius = median_spacing(pts)
         if not np.isfinite(surfel_radius) or surfel_radius < 0:
             raise ValueError(f"surfel_radius must be a finite length >= 0, got {surfel_radius}")
-        return cls(object_id, pts, nrm, float(surfel_radius))
+        if support_z is not None and not np.isfinite(support_z):
+            raise ValueError(f"support_z must be finite, got {support_z}")
+        return cls(object_id, pts, nrm, float(surfel_radius), bool(hull_clip),
+                   None if support_z is None else float(support_z))
 
     @property
     def bbox_diagonal(self) -> float:
@@ -225,7 +257,41 @@ class CloudGeometry:
         s = np.einsum("ij,ij->i", v, self.normals[j])
         t = np.sqrt(np.maximum(np.einsum("ij,ij->i", v, v) - s * s, 0.0))
         dist = np.sqrt(s * s + np.maximum(t - self.surfel_radius, 0.0) ** 2)
-        return np.where(s < 0, -dist, dist).astype(np.float32)
+        sdf = np.where(s < 0, -dist, dist)
+        if self.hull_planes is not None:
+            # Only points behind the surface need the hull: where the surfel distance is >= 0
+            # it already is at least the distance to the hull, which contains every point
+            # (up to the surfel radius).
+            neg = np.flatnonzero(sdf < 0)
+            sdf[neg] = np.maximum(sdf[neg], self.hull_distance(q[neg]))
+        return sdf.astype(np.float32)
+
+    def hull_distance(self, query: np.ndarray, chunk: int = 65536) -> np.ndarray:
+        """Largest face-plane distance of the cloud's convex hull at (M, 3) points (negative
+        inside; see the class docstring); -inf (no constraint) when there is no hull."""
+        q = np.asarray(query, dtype=np.float64).reshape(-1, 3)
+        if self.hull_planes is None:
+            return np.full(len(q), -np.inf)
+        # float32 halves the cost of the (chunk, F) products (F: a few hundred faces) and is
+        # exact enough: the grid stores float32 anyway
+        n = self.hull_planes[:, :3].T.astype(np.float32)
+        d = self.hull_planes[:, 3].astype(np.float32)
+        q32 = q.astype(np.float32)
+        out = np.empty(len(q))
+        for i in range(0, len(q), chunk):
+            out[i:i + chunk] = (q32[i:i + chunk] @ n + d).max(axis=1)
+        return out
+
+
+def _hull_planes(points: np.ndarray) -> np.ndarray | None:
+    """Unit-normal plane equations (F, 4) of the convex hull (outward n, n.x + d <= 0 inside),
+    or None for a degenerate (flat or collinear) cloud, which then is not clipped."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        return ConvexHull(points).equations.copy()
+    except (QhullError, ValueError):
+        return None
 
 
 def _check_rows(name: str, a) -> np.ndarray:

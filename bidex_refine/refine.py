@@ -10,7 +10,8 @@ This is what the ``refine`` node serves and what an in-process trial runner call
 Frames: the object model is built from the cloud in the cloud's own frame (the robot
 ``base``), so the optimiser works in that frame directly and the grasps come back in it; no
 object frame is guessed from a partial view. The table top z = ``table_height`` in that frame
-enters the energy as the table penetration term (``EnergyConfig.w_table``).
+enters the energy as the table penetration term (``EnergyConfig.w_table``) and closes the
+cloud's unseen underside (``CloudGeometry.support_z``: the hull reaches down to the table).
 
 Keypoints and hands: the affordance model predicts a *first* and a *second* keypoint, not
 which physical hand takes which. ``hand_assignment`` decides per pair: ``nearest_arm``
@@ -160,7 +161,8 @@ def refine_cloud(points, normals, first_keypoints=(), second_keypoints=(),
     try:
         geo = geometry or CloudGeometry.build(points, normals, object_id=object_id,
                                               surfel_radius=config.surfel_radius,
-                                              normal_radius=config.normal_radius)
+                                              normal_radius=config.normal_radius,
+                                              support_z=config.table_height)  # fmt: skip
     except ValueError as exc:
         raise RefineError(f"bad cloud: {exc}") from exc
     n = config.n_candidates

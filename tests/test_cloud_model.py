@@ -73,6 +73,45 @@ def test_missing_normals_are_estimated_outward():
     assert np.mean(np.sign(geo.signed_distance(q)) == np.sign(box.signed_distance(q))) > 0.97
 
 
+def _box_view(keep) -> tuple[np.ndarray, np.ndarray]:
+    box = box_asset()  # 0.16 x 0.12 x 0.12 m about the origin
+    pts, nrm = np.asarray(box.points, float), np.asarray(box.normals, float)
+    seen = keep(nrm)
+    return pts[seen], nrm[seen]
+
+
+def test_hull_clip_closes_the_unseen_side_of_a_single_view():
+    # a camera in front (+x) and above (+z) sees the front and the top faces only
+    pts, nrm = _box_view(lambda n: (n[:, 0] > 0.5) | (n[:, 2] > 0.5))
+    behind = np.array([[-0.15, 0.0, 0.0], [-0.12, 0.0, -0.05]])  # outside, behind the box
+    phantom = CloudGeometry.build(pts, nrm, hull_clip=False).signed_distance(behind)
+    assert (phantom < 0).all()  # without the hull the hidden side is solid to the grid edge
+    # the hull of the two seen faces is a wedge: its slanted back face (top-back edge to
+    # front-bottom edge, outward normal (-0.6, 0, -0.8)) closes the hidden side
+    clipped = CloudGeometry.build(pts, nrm).signed_distance(behind)
+    np.testing.assert_allclose(clipped, [0.09, 0.112], atol=0.005)
+    # resting on a table at the box bottom (z = -0.06), the hull reaches down to it: the box
+    inside = np.array([[0.0, 0.0, 0.0], [-0.06, 0.0, -0.04]])
+    on_table = CloudGeometry.build(pts, nrm, support_z=-0.06)
+    np.testing.assert_allclose(on_table.signed_distance(behind), [0.07, 0.04], atol=0.005)
+    assert (on_table.signed_distance(inside) < 0).all()
+
+
+def test_support_plane_extends_the_hull_down_to_the_table():
+    # only the top face is seen (a flat cloud: no hull of its own) of a box on a table at z =
+    # -0.06; the object is taken to fill the space under it down to the table
+    pts, nrm = _box_view(lambda n: n[:, 2] > 0.5)
+    flat = CloudGeometry.build(pts, nrm)
+    assert flat.hull_planes is None  # degenerate hull: not clipped, never an error
+    geo = CloudGeometry.build(pts, nrm, support_z=-0.06)
+    q = np.array([[0.0, 0.0, 0.0], [0.05, 0.03, -0.05], [0.2, 0.0, 0.0], [0.0, 0.0, -0.1],
+                  [0.0, 0.1, -0.03]])  # fmt: skip
+    d = geo.signed_distance(q)
+    assert d[0] < 0 and d[1] < 0  # under the seen top face, above the table
+    np.testing.assert_allclose(d[2:], [0.12, 0.04, 0.04], atol=0.005)  # beside / below it
+    assert geo.geometry_hash != flat.geometry_hash
+
+
 def test_cloud_grid_cache_is_opt_in_and_reloads_identically(tmp_path):
     box = box_asset()
     a = ObjectModel.from_point_cloud(box.points, box.normals, resolution=20)
