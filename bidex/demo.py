@@ -76,7 +76,8 @@ def run_graph(args: argparse.Namespace) -> int:
     run = request_through_graph(asset.id, method, steps, n, args.seed, execute=True,
                                 png=str(png), title=title, domain_id=args.domain_id,
                                 request_timeout=args.timeout, parameters=params,
-                                log=lambda s: print(f"[demo] {s}"))  # fmt: skip
+                                log=lambda s: print(f"[demo] {s}"),
+                                log_file=out / "graph.log")  # fmt: skip
     a = run.answer
     timings = a.get("timings", {})
     ok = bool(a.get("success"))
@@ -109,6 +110,8 @@ def run_graph(args: argparse.Namespace) -> int:
         "request_wall_s": round(run.client_s, 1),
         "graph_peak_rss_mb": run.rss.get("peak_total_mb"),
         "pipeline": "ROS 2 graph: " + ", ".join(run.nodes) + " (one process each)",
+        "graph_log": str(out / "graph.log"),
+        "node_exits": run.node_exits,
         "total_s": round(time.perf_counter() - t0, 1),
     }  # fmt: skip
     if not picture and not ok and "graph did not start" in report["reason"]:

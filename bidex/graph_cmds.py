@@ -71,27 +71,43 @@ def _rss_kb(pid: int) -> int:
     return 0
 
 
-def _group_rss_kb(pgid: int) -> int:
-    """RSS of every process in process group ``pgid`` (a node and whatever it started)."""
-    total = 0
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of one process."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return 0.0
+
+
+def _group_usage(pgid: int) -> tuple[int, float]:
+    """(RSS [kB], CPU [s]) of every process in process group ``pgid`` (a node and whatever
+    it started)."""
+    rss, cpu = 0, 0.0
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
             continue
         try:
             if os.getpgid(int(d.name)) == pgid:
-                total += _rss_kb(int(d.name))
+                rss += _rss_kb(int(d.name))
+                cpu += _cpu_s(int(d.name))
         except (ProcessLookupError, PermissionError):
             continue
-    return total
+    return rss, cpu
 
 
 class RssSampler:
-    """Samples the graph's RSS (all node process groups) every ``period`` seconds."""
+    """Samples the graph's RSS (all node process groups) every ``period`` seconds, and the CPU
+    seconds each node spent between :meth:`mark` and :meth:`stop`."""
 
     def __init__(self, graph, period: float = 0.5) -> None:
         self.graph, self.period = graph, period
         self.peak_total_mb = 0.0
         self.peak_mb: dict[str, float] = {}
+        self.cpu_s: dict[str, float] = {}
+        self._cpu0: dict[str, float] | None = None
+        self._marked = 0.0
+        self._result: dict | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="rss", daemon=True)
         self._thread.start()
@@ -100,16 +116,30 @@ class RssSampler:
         while not self._stop.wait(self.period):
             total = 0.0
             for name, pid in self.graph.pids().items():
-                mb = _group_rss_kb(pid) / 1024 if pid else 0.0
-                self.peak_mb[name] = max(self.peak_mb.get(name, 0.0), mb)
-                total += mb
+                kb, cpu = _group_usage(pid) if pid else (0, 0.0)
+                self.peak_mb[name] = max(self.peak_mb.get(name, 0.0), kb / 1024)
+                self.cpu_s[name] = cpu
+                total += kb / 1024
             self.peak_total_mb = max(self.peak_total_mb, total)
 
+    def mark(self) -> None:
+        """Start of the measured request: CPU seconds count from here."""
+        self._cpu0 = {n: _group_usage(p)[1] if p else 0.0 for n, p in self.graph.pids().items()}
+        self._marked = time.monotonic()
+
     def stop(self) -> dict:
+        if self._result is not None:
+            return self._result
         self._stop.set()
         self._thread.join(timeout=5.0)
-        return {"peak_total_mb": round(self.peak_total_mb, 1),
-                "peak_per_node_mb": {k: round(v, 1) for k, v in self.peak_mb.items()}}
+        out = {"peak_total_mb": round(self.peak_total_mb, 1),
+               "peak_per_node_mb": {k: round(v, 1) for k, v in self.peak_mb.items()}}
+        if self._cpu0 is not None:
+            now = {n: _group_usage(p)[1] if p else 0.0 for n, p in self.graph.pids().items()}
+            out["request_cpu_s"] = {n: round(now[n] - self._cpu0.get(n, 0.0), 1) for n in now}
+            out["request_wall_s"] = round(time.monotonic() - self._marked, 1)
+        self._result = out
+        return out
 
 
 def free_domain_id() -> int:
@@ -128,23 +158,35 @@ class GraphRun:
     method: str
     nodes: list[str]
     log_tail: list[str] = field(default_factory=list)
+    node_exits: list[str] = field(default_factory=list)  # launcher lines: a node exited
 
 
 def request_through_graph(object_id: str, method: str, steps: int = 0, n_candidates: int = 0,
                           seed: int = 0, execute: bool = True, png: str | None = None,
                           title: str = "", domain_id: int | None = None,
                           ready_timeout: float = 300.0, request_timeout: float = 600.0,
-                          parameters: dict | None = None, log=print) -> GraphRun:  # fmt: skip
-    """Launch the whole graph, ask for one grasp from a client process, shut down."""
+                          parameters: dict | None = None, log=print,
+                          log_file: str | os.PathLike | None = None) -> GraphRun:  # fmt: skip
+    """Launch the whole graph, ask for one grasp from a client process, shut down.
+    ``log_file``: every (prefixed) output line of every node goes there too."""
     from bidex.launcher import DEFAULT_NODES, LaunchError, launch
     from bidex.ros_env import ros_env
 
     domain = free_domain_id() if domain_id is None else int(domain_id)
     lines: list[str] = []
+    exits: list[str] = []
+    fh = None
+    if log_file is not None:
+        Path(log_file).parent.mkdir(parents=True, exist_ok=True)
+        fh = open(log_file, "w", buffering=1)  # noqa: SIM115 - closed in the finally below
 
     def sink(line: str) -> None:
         lines.append(line)
         del lines[:-400]
+        if fh is not None:
+            fh.write(line + "\n")
+        if line.startswith("[launcher]") and "exited with code" in line:
+            exits.append(line)
         if log is not None and ("WARN" in line or "ERROR" in line or "[launcher]" in line
                                 or "grasp request" in line or "execution:" in line):
             log(line)
@@ -158,7 +200,7 @@ def request_through_graph(object_id: str, method: str, steps: int = 0, n_candida
         except LaunchError as exc:
             return GraphRun({"success": False, "reason": f"graph did not start: {exc}"},
                             time.monotonic() - t0, 0.0, rss.stop(), method, list(DEFAULT_NODES),
-                            lines[-60:])  # fmt: skip
+                            lines[-60:], exits)  # fmt: skip
         if log is not None:
             log(f"[graph] ready in {ready:.1f} s (ROS_DOMAIN_ID={domain}); requesting a grasp "
                 f"of {object_id} with {method}")  # fmt: skip
@@ -169,6 +211,7 @@ def request_through_graph(object_id: str, method: str, steps: int = 0, n_candida
         if png:
             argv += [f"png={png}", f"title={title}"]
         t1 = time.monotonic()
+        rss.mark()
         try:
             proc = subprocess.run(argv, env=ros_env(domain), cwd=ROOT, capture_output=True,
                                   text=True, timeout=request_timeout + 180)  # fmt: skip
@@ -183,10 +226,12 @@ def request_through_graph(object_id: str, method: str, steps: int = 0, n_candida
                       "reason": f"client got no answer within {request_timeout + 180:.0f} s"}
         client_s = time.monotonic() - t1
         return GraphRun(answer, ready, client_s, rss.stop(), method, list(DEFAULT_NODES),
-                        lines[-60:])  # fmt: skip
+                        lines[-60:], exits)  # fmt: skip
     finally:
         rss.stop()
         graph.shutdown()
+        if fh is not None:
+            fh.close()
 
 
 def choose_method(method: str, checkpoint: str | os.PathLike = CHECKPOINT,
@@ -211,15 +256,19 @@ def bench_graph(args: argparse.Namespace) -> dict:
     quick = bool(getattr(args, "quick", False))
     method, note = choose_method("ours")
     steps, n = (50, 4) if quick else (0, 0)  # 0 = the refine node's defaults (graph.yaml)
-    run = request_through_graph(DEMO_OBJECT, method, steps, n, seed=0, execute=True)
+    log_file = Path("out") / "bench_graph.log"
+    run = request_through_graph(DEMO_OBJECT, method, steps, n, seed=0, execute=True,
+                                log_file=log_file)  # fmt: skip
     a = run.answer
     timings = a.get("timings", {})
-    print(f"[bench graph] {'success' if a.get('success') else 'failure'}: "
-          f"{a.get('reason') or 'lifted ' + str(a.get('lift_height_m'))} m")
+    verdict = (f"lifted {a.get('lift_height_m')} m" if a.get("success")
+               else f"failure: {a.get('reason')}")  # fmt: skip
+    print(f"[bench graph] {verdict}")
     for k, v in timings.items():
         print(f"  {k:>10}: {v:7.2f} s")
     print(f"  graph start-up {run.ready_s:.1f} s; client wall {run.client_s:.1f} s; peak RSS "
-          f"{run.rss['peak_total_mb']:.0f} MB")
+          f"{run.rss['peak_total_mb']:.0f} MB; CPU s per node during the request "
+          f"{run.rss.get('request_cpu_s')}")
     total = timings.get("total")
     return {
         "object": DEMO_OBJECT, "method": method, "method_note": note,
@@ -230,7 +279,8 @@ def bench_graph(args: argparse.Namespace) -> dict:
         "request_total_s": total, "budget_request_s": 60.0,
         "within_budget": None if total is None else bool(total <= 60.0),
         "client_wall_s": round(run.client_s, 2), "graph_ready_s": round(run.ready_s, 2),
-        "rss": run.rss, "budget_rss_mb": 6144,
+        "rss": run.rss, "budget_rss_mb": 6144, "graph_log": str(log_file),
+        "node_exits": run.node_exits,
     }  # fmt: skip
 
 

@@ -149,13 +149,18 @@ PARAMETERS: dict[str, tuple[object, str]] = {
                               "fresh [s]"),
     "arrive_tol_rad": (0.02, "an arm has arrived when within this of its target [rad]"),
     "arrive_slack_s": (3.0, "extra wall time to arrive when the sim runs behind [s]"),
-    "executor_threads": (6, "MultiThreadedExecutor threads"),
+    "executor_threads": (3, "MultiThreadedExecutor threads (one blocks while the robot "
+                         "moves; more cost CPU while idle)"),
     "base_frame": ("base", "frame of clouds, grasps and poses"),
     **{f.name: (getattr(_EXEC_DEFAULTS, f.name), _EXEC_TEXT[f.name])
        for f in dataclasses.fields(ExecutionConfig)},
 }  # fmt: skip
 
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+#: how often a waiting request looks at its futures [s]: timeouts are seconds, and every
+#: wake-up of rclpy's Python executor costs CPU the refine node needs (a 50 ms poll made this
+#: node burn ~16 CPU-s during one 50 s request on 2 cores)
+POLL_S = 0.2
 
 
 class StepFailure(RuntimeError):
@@ -269,7 +274,7 @@ class ExecutorNode(Node):
                                           callback_group=calls)  # fmt: skip
         self._sleep_lock = threading.Lock()
         self._sleepers: list[tuple[float, Future]] = []
-        self.create_timer(0.02, self._tick, callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_timer(POLL_S / 2, self._tick, callback_group=MutuallyExclusiveCallbackGroup())
         self.create_service(GraspRequest, "/bidex/grasp", self._on_grasp, callback_group=calls)
 
     # ------------------------------------------------------------------ state
@@ -314,8 +319,8 @@ class ExecutorNode(Node):
     # ------------------------------------------------------------------ awaiting
     def _sleep(self, seconds: float) -> Future:
         """A future done after about ``seconds`` (``await node._sleep(0.1)``), completed by
-        one shared 50 Hz tick timer (timers created and destroyed per sleep race with the
-        executor's wait set)."""
+        one shared tick timer at 2 / ``POLL_S`` (timers created and destroyed per sleep race
+        with the executor's wait set)."""
         fut = Future()
         with self._sleep_lock:
             self._sleepers.append((time.monotonic() + seconds, fut))
@@ -372,7 +377,7 @@ class ExecutorNode(Node):
                 raise StepFailure(f"{label} service {client.srv_name} went away during the "
                                   f"request (the node died?) after {now - deadline + timeout:.0f}"
                                   " s")  # fmt: skip
-            await self._sleep(0.05)
+            await self._sleep(POLL_S)
         if fut.exception() is not None:
             raise StepFailure(f"{label} call failed: {fut.exception()}")
         return fut.result()
@@ -403,7 +408,7 @@ class ExecutorNode(Node):
         while not fut.done():
             if time.monotonic() >= deadline:
                 raise StepFailure(f"{what} within {self.p['execute_timeout_s']} s")
-            await self._sleep(0.05)
+            await self._sleep(POLL_S)
         if fut.exception() is not None:
             raise StepFailure(f"{what}: {fut.exception()}")
         return fut.result()
@@ -472,7 +477,7 @@ class ExecutorNode(Node):
                 what = "after the spawn" if oid else f"of the last {p['cloud_max_age_s']} s"
                 raise StepFailure(f"perception: no /object/cloud {what} within "
                                   f"{p['cloud_timeout_s']} s (is the perception node up?)")
-            await self._sleep(0.05)
+            await self._sleep(POLL_S)
         if cloud.header.frame_id != self.base_frame:
             raise StepFailure(f"perception: cloud in frame {cloud.header.frame_id!r}, not "
                               f"{self.base_frame!r}")  # fmt: skip

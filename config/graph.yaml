@@ -13,7 +13,8 @@ sim:
     seed: 0                       # depth noise / extrinsic error draw
     physics_rate_hz: 100.0        # physics timer
     realtime_factor: 1.0          # >1 faster than real time, 0 = as fast as possible
-    camera_rate_hz: 5.0           # RGB-D render + publish
+    camera_rate_hz: 2.0           # RGB-D render + publish (each render ~0.1-0.2 s of a core
+                                  # on this 2-core machine: 5 Hz starved the refine node)
     joint_state_rate_hz: 50.0
     pose_rate_hz: 10.0            # /object/pose_gt
     depth_noise_std_m: 0.0        # e.g. 0.001 for a RealSense-like camera
@@ -35,7 +36,8 @@ perception:
     normal_radius: 0.02
     seed: 0
     sync_slop_s: 0.01             # colour/depth stamps closer than this form a pair
-    max_rate_hz: 0.0              # 0 = every new RGB-D pair
+    max_rate_hz: 1.0              # clouds per second at most (0 = every new RGB-D pair); the
+                                  # executor takes one cloud per grasp request
     base_frame: "base"
     log_throttle_s: 5.0
     status_period_s: 60.0         # log clouds published and their cost (0 = off)
@@ -109,7 +111,7 @@ executor:
     joint_state_timeout_s: 5.0
     arrive_tol_rad: 0.02
     arrive_slack_s: 3.0
-    executor_threads: 6
+    executor_threads: 3            # more threads only cost CPU when idle (measured)
     base_frame: "base"
     # execution (bidex_arm_ik.execution.ExecutionConfig)
     pregrasp_s: 2.5
