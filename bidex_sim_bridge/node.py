@@ -162,10 +162,12 @@ class SimNode(Node):
         # Threads. The "render" thread owns the renderer (MuJoCo's GL context stays with the
         # thread that made it): it renders and publishes the camera frames at their rate and
         # runs the world changes (spawn, reset, close) between frames, while the executor
-        # thread waits for them; so physics never steps during a spawn or a reset. Physics may
-        # step while a frame's scene is being read (MuJoCo releases the GIL while it renders,
-        # which keeps joint states flowing): such a frame mixes two 2 ms steps at most
-        # (sub-millimetre), as a rolling-shutter camera would.
+        # thread waits for them; so physics never steps during a spawn or a reset. Physics and
+        # a render never overlap either (``_world_lock``): both use the MjData's stack and
+        # contact arena, and a render that read the scene while mj_step rewrote them crashed
+        # the node (SIGSEGV, seen while the hands touched the object); physics catches up on
+        # the frame's time afterwards (the realtime factor holds on average).
+        self._world_lock = threading.Lock()
         self.stopping = False
         self.first_frame = threading.Event()
         self.render_error: BaseException | None = None
@@ -219,9 +221,11 @@ class SimNode(Node):
         else:  # as fast as possible: ~80% of the tick period
             budget = 0.8 / max(float(self.p["physics_rate_hz"]), 1.0)
             while time.perf_counter() - now < budget:
-                self._step(20)
+                with self._world_lock:
+                    self._step(20)
             return
-        self._step(n)
+        with self._world_lock:
+            self._step(n)
 
     def _step(self, n: int) -> None:
         """``n`` physics steps, moving ramped servo targets (per actuator) as they go."""
@@ -265,7 +269,8 @@ class SimNode(Node):
                     if fn is None:
                         break
                     try:
-                        box.append((True, fn()))
+                        with self._world_lock:
+                            box.append((True, fn()))
                     except BaseException as exc:  # noqa: BLE001 - re-raised by the caller
                         box.append((False, exc))
                     done.set()
@@ -310,7 +315,8 @@ class SimNode(Node):
     def _camera_tick(self) -> None:
         t = time.perf_counter()
         hdr = self._header(self.camera_frame)
-        rgb, depth = self.sim.render_rgbd()
+        with self._world_lock:
+            rgb, depth = self.sim.render_rgbd()
         info = self.sim.camera_info()
         self.render_s += time.perf_counter() - t
         msg = CameraInfo(header=hdr, width=int(info["width"]), height=int(info["height"]),
