@@ -59,9 +59,9 @@ READY_LINE = f"BIDEX_READY {NODE_NAME}"
 PARAMETERS: dict[str, tuple[object, str]] = {
     "method": ("ours", f"method when the request names none ({', '.join(sorted(METHODS))}; "
                "the 'poses' method ddpm is not served)"),
-    "steps": (600, "optimiser steps when the request gives <= 0 (measured on the 2-core "
-              "dev machine with both cores busy with another job: 16 x 600 in 18 s, 16 x 1000 "
-              "in 30 s; the grasp request's budget is 60 s end to end)"),
+    "steps": (600, "optimiser steps when the request gives <= 0 (one request on the 2-core "
+              "dev machine shared with a 2-worker datagen job: 16 x 600 in 20-32 s, 16 x 1000 "
+              "in 30-46 s; the grasp request's budget is 60 s end to end)"),
     "n_candidates": (16, "hand pairs optimised when the request gives <= 0"),
     "max_steps": (20000, "requests with more steps are rejected"),
     "max_candidates": (256, "requests with more candidates are rejected"),
