@@ -72,8 +72,8 @@ SENSOR_TOPICS = {"/camera/color/image_raw", "/camera/depth/image_raw",
 #: the nodes of the whole grasp graph (bidex.launcher.DEFAULT_NODES)
 GRAPH_NODES = ("sim", "perception", "affordance", "refine", "ik_filter", "executor")
 #: phases of a grasp request, in order (GraspRequest timings; bidex_arm_ik.executor_node)
-REQUEST_STEPS = ("spawn", "perception", "affordance", "refine", "ik", "pre-grasp", "approach",
-                 "close", "lift", "hold", "execute", "total")
+REQUEST_STEPS = ("spawn", "perception", "affordance", "refine", "ik", "plan", "pre-grasp",
+                 "approach", "close", "lift", "hold", "execute", "total")
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 
 
@@ -144,7 +144,7 @@ class GraspResult:
     """The answer to :meth:`BidexClient.request_grasp` (the executor's ``/bidex/grasp``).
 
     ``reason`` is empty on success, else ``"<step>: why"`` (step: request, spawn, perception,
-    affordance, refine, ik_filter, execute) or says that the service did not answer.
+    affordance, refine, ik_filter, plan, execute) or says that the service did not answer.
     ``grasp`` is the chosen grasp (a one-grasp ``BimanualGrasp`` in the base frame) or None;
     ``timings`` maps each step that ran (see :data:`REQUEST_STEPS`) to seconds, ``seconds``
     is the call's wall time here."""

@@ -13,8 +13,9 @@ study: N objects (seen and unseen) x M trials, each trial a random object pose o
 (upright, random yaw, +-5 cm around the table centre), a camera with depth noise and an
 extrinsic calibration error, and success counted only when every stage passes: perception
 (an object cloud from the noisy RGB-D frame and the erroneous extrinsic), the affordance
-keypoints (``ours``), refinement, the IK reachability filter (the best-ranked reachable grasp;
-workspace, arm-arm and arm-table collisions), and execution (collision-free approach --
+keypoints (``ours``), refinement, the IK reachability filter (workspace, arm-arm and arm-table
+collisions), the executor's choice (the best-ranked reachable grasp whose arm links stay off the
+sensed cloud), and execution (collision-free approach --
 nothing pushed before the fingers close -- actuation, lift >= 10 cm and still held after the
 2 s hold, from the ground-truth pose). Methods run on the same poses (paired). It runs
 *in-process* through the same library functions the nodes call
@@ -346,7 +347,13 @@ class TrialRunner:
                     self.model_error = str(exc)
 
     def run(self, asset, method: str, pose, seed: int) -> dict:
-        from bidex_arm_ik.execution import PlanError, SimRobot, build_plan, palm_poses_of, run_plan
+        from bidex_arm_ik.execution import (
+            PlanError,
+            SimRobot,
+            palm_poses_of,
+            run_plan,
+            select_executable,
+        )
         from bidex_perception.cloud import object_cloud
         from bidex_refine.refine import RefineConfig, RefineError, refine_cloud
         from bidex_sim_bridge.robot_sim import RobotSim
@@ -393,27 +400,36 @@ class TrialRunner:
                 return fail("refine", str(exc))
             t["refine"] = time.perf_counter() - t0
 
-            t0 = time.perf_counter()
-            chosen, reasons = None, Counter()
+            t0 = time.perf_counter()  # the ik_filter node: every candidate, in rank order
+            reachable, sols, reasons = [], [], Counter()
             for i in range(len(res.grasps)):
                 palms = palm_poses_of(res.grasps, i)
                 r = self.checker.check_bimanual(palms["right"], palms["left"])
                 if r.reachable:
-                    chosen = (i, r)
-                    break
-                reasons[r.reason.split(" (")[0]] += 1
+                    reachable.append(i)
+                    sols.append(r.q)
+                else:
+                    reasons[r.reason.split(" (")[0]] += 1
             t["ik"] = time.perf_counter() - t0
-            if chosen is None:
+            if not reachable:
                 top = "; ".join(f"{k} x{v}" for k, v in reasons.most_common(3))
                 return fail("ik", f"none of {len(res.grasps)} grasps reachable ({top})")
-            i, r = chosen
+            out["n_reachable"] = len(reachable)
+
+            t0 = time.perf_counter()  # the executor's choice: arms clear of the sensed cloud
+            try:
+                k, plan, why = select_executable(res.grasps[reachable], sols, pts,
+                                                 self.exec_config)  # fmt: skip
+            except PlanError as exc:
+                return fail("plan", str(exc))
+            t["plan"] = time.perf_counter() - t0
+            if k is None:
+                return fail("plan", f"none of {len(reachable)} reachable grasps keeps the arms "
+                            f"off the object; {why[0]}")  # fmt: skip
+            i = reachable[k]
             out["grasp_rank"], out["energy"] = i, float(res.energy[i])
 
             t0 = time.perf_counter()
-            try:
-                plan = build_plan(res.grasps, r.q, self.exec_config, index=i)
-            except PlanError as exc:
-                return fail("plan", str(exc))
             ex = run_plan(SimRobot(sim), plan, self.exec_config)
             t["execute"] = time.perf_counter() - t0
             out["lift_height_m"] = round(float(ex.lift_height_m), 4)
@@ -513,8 +529,162 @@ def cmd_trials(args: argparse.Namespace) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------- placements
+
+#: resting orientations of an object: which of its axes points down (rotation about x or y)
+RESTING_FACES = {"up": (0.0, 0.0), "down": (180.0, 0.0), "x+": (90.0, 0.0), "x-": (-90.0, 0.0),
+                 "y+": (0.0, 90.0), "y-": (0.0, -90.0)}  # fmt: skip
+
+
+def load_valid_grasps(path: str | os.PathLike, object_id: str):
+    """Validated object-frame grasps from a ``bidex datagen`` shard or a ``bidex synth`` file
+    (only those its validator accepted)."""
+    from bidex_common.grasp import BimanualGrasp
+
+    path = Path(path)
+    if not path.is_file():
+        raise SystemExit(f"bidex placements: grasp file {path} does not exist")
+    with np.load(path, allow_pickle=False) as d:
+        if "grasp_wrist_pos" in d.files:  # a datagen shard: every stored grasp is valid
+            return BimanualGrasp(d["grasp_wrist_pos"], d["grasp_wrist_rot"], d["grasp_joints"],
+                                 d["grasp_first_hand"], "object", object_id)  # fmt: skip
+    grasps, extra, _ = BimanualGrasp.load(path)
+    if "success" in extra:
+        grasps = grasps[np.flatnonzero(extra["success"])]
+    return grasps
+
+
+def placement_pose(asset, face: str, yaw_deg: float, xy) -> np.ndarray:
+    """4x4 base <- object resting on ``face`` turned ``yaw_deg`` about z at ``xy``."""
+    from scipy.spatial.transform import Rotation
+
+    from bidex_common.arm import DEFAULT_LAYOUT
+
+    rx, ry = RESTING_FACES[face]
+    R = Rotation.from_euler("ZYX", [yaw_deg, ry, rx], degrees=True).as_matrix()  # Rz Ry Rx
+    z = DEFAULT_LAYOUT.table_top_z - (np.asarray(asset.mesh.vertices) @ R.T)[:, 2].min()
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, [float(xy[0]), float(xy[1]), z]
+    return T
+
+
+def run_placements(object_id: str, grasp_file: str, yaws: int = 12,
+                   positions=((0.55, 0.0), (0.45, 0.0)), log=print) -> dict:  # fmt: skip
+    """Every validated grasp x resting face x yaw x position: IK filter, then execution in
+    MuJoCo; counts by outcome (why synthesized grasps do or do not execute)."""
+    from scipy.spatial.transform import Rotation
+
+    from bidex_arm_ik.execution import (
+        ExecutionConfig,
+        PlanError,
+        arm_object_clearance,
+        execute_on_sim,
+        palm_poses_of,
+        transform_grasp,
+    )
+    from bidex_arm_ik.reachability import ReachabilityChecker
+    from bidex_common.objects import load_object
+    from bidex_sim_bridge.robot_sim import RobotSim
+
+    asset = load_object(object_id)
+    grasps = load_valid_grasps(grasp_file, object_id)
+    if len(grasps) == 0:
+        raise SystemExit(f"bidex placements: no validated grasps in {grasp_file}")
+    checker, cfg = ReachabilityChecker(), ExecutionConfig()
+    outcomes: Counter = Counter()
+    ik_reasons: Counter = Counter()
+    by_clearance: dict[str, Counter] = {"arms clear": Counter(),
+                                        "an arm link in the object": Counter()}
+    successes = []
+    t0 = time.perf_counter()
+    with RobotSim(asset, seed=0) as sim:
+        for face in RESTING_FACES:
+            for yaw in np.arange(yaws) * 360.0 / yaws:
+                for xy in positions:
+                    T = placement_pose(asset, face, float(yaw), xy)
+                    gb = transform_grasp(grasps, T)
+                    points = np.asarray(asset.points) @ T[:3, :3].T + T[:3, 3]
+                    quat = Rotation.from_matrix(T[:3, :3]).as_quat()[[3, 0, 1, 2]]
+                    for i in range(len(grasps)):
+                        palms = palm_poses_of(gb, i)
+                        r = checker.check_bimanual(palms["right"], palms["left"])
+                        if not r.reachable:
+                            outcomes["ik filter: unreachable"] += 1
+                            ik_reasons[r.reason.split(" (")[0]] += 1
+                            continue
+                        sim.reset(object_pose=(T[:3, 3], quat))
+                        try:
+                            plan, res = execute_on_sim(sim, gb, r.q, cfg, index=i)
+                        except PlanError as exc:
+                            outcomes["plan: " + str(exc).split(" (")[0]] += 1
+                            continue
+                        clear = arm_object_clearance(plan, points)[0] >= cfg.arm_object_margin_m
+                        by_clearance["arms clear" if clear else "an arm link in the object"][
+                            "success" if res.success else "failure"] += 1
+                        key = "executed: success" if res.success else (
+                            "executed: " + res.reason.split(" (")[0].split(" cm")[0])
+                        outcomes[_bucket(key)] += 1
+                        if res.success:
+                            successes.append({"grasp": i, "face": face, "yaw_deg": float(yaw),
+                                              "xy": list(xy),
+                                              "lift_height_m": round(res.lift_height_m, 4)})
+    n = len(grasps) * len(RESTING_FACES) * yaws * len(positions)
+    reachable = n - outcomes["ik filter: unreachable"]
+    if log is not None:
+        log(f"[placements] {object_id}: {len(grasps)} validated grasps x {n // len(grasps)} "
+            f"placements = {n}; {reachable} reachable; {outcomes['executed: success']} lifted "
+            f"and held")  # fmt: skip
+    return {"object": object_id, "grasp_file": str(grasp_file), "n_grasps": len(grasps),
+            "faces": list(RESTING_FACES), "yaws": yaws, "positions": [list(p) for p in positions],
+            "n_grasp_placements": n, "n_reachable": reachable,
+            "n_success": outcomes["executed: success"],
+            "outcomes": dict(outcomes.most_common()),
+            "ik_rejections": dict(ik_reasons.most_common(12)),
+            "executed_by_arm_clearance": {k: dict(v) for k, v in by_clearance.items()},
+            "successes": successes,
+            "wall_s": round(time.perf_counter() - t0, 1)}  # fmt: skip
+
+
+def _bucket(key: str) -> str:
+    """Outcome keys without the numbers (``the left arm`` / ``the right arm`` kept)."""
+    for stem in ("the object moved", "the object rose only", "the object did not rise",
+                 "the object dropped", "the object slid"):
+        if stem in key:
+            return key.split(stem)[0] + stem
+    return key.split(" stopped")[0] + " stopped short" if " stopped " in key else key
+
+
+def cmd_placements(args: argparse.Namespace) -> int:
+    from bidex.cli import command_line, write_json
+    from bidex_common.objects import UnknownObjectError, load_object
+
+    try:
+        load_object(args.object)
+    except UnknownObjectError as exc:
+        raise SystemExit(f"bidex placements: {exc}") from None
+    if args.yaws < 1:
+        raise SystemExit("bidex placements: --yaws must be >= 1")
+    result = run_placements(args.object, args.grasps, args.yaws)
+    for k, v in result["outcomes"].items():
+        print(f"  {v:5d}  {k}")
+    print(f"  executed, by the planner's arm-object clearance: "
+          f"{result['executed_by_arm_clearance']}")
+    write_json(args.json or f"out/placements_{args.object.replace('/', '_')}.json",
+               {"command": command_line(), **result})
+    return 0
+
+
 def add_parsers(sub: argparse._SubParsersAction) -> None:
     """Register the graph subcommands on the ``bidex`` parser."""
+    p = sub.add_parser("placements", help="which validated grasps the arms can execute: every "
+                       "grasp x resting face x yaw, IK filter + execution in MuJoCo")
+    p.add_argument("--object", required=True, help="library id")
+    p.add_argument("--grasps", required=True,
+                   help="bidex datagen shard or bidex synth .npz (validated grasps are used)")
+    p.add_argument("--yaws", type=int, default=12, help="yaw angles per resting face")
+    p.add_argument("--json", metavar="PATH", help="default out/placements_<object>.json")
+    p.set_defaults(func=cmd_placements)
+
     p = sub.add_parser("trials", help="sim trial protocol: objects x trials, ours vs bimangrasp")
     p.add_argument("--objects", help=f"comma-separated ids (default: {','.join(TRIAL_OBJECTS)})")
     p.add_argument("--trials", type=int, help="trials per object (default 10; --quick 1)")

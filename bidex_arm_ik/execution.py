@@ -89,6 +89,9 @@ class ExecutionConfig:
     max_slip_m: float = 0.03  # object motion relative to the palms during the hold
     max_push_m: float = 0.03  # object motion before the fingers close
     max_arm_error_rad: float = 0.08  # an arm further than this from its target is blocked
+    # planning check: the arm links (not the hands) stay this far from the object's points on
+    # the way to the grasp (the IK filter checks arm-arm and arm-table only)
+    arm_object_margin_m: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("pregrasp_s", "approach_s", "close_s", "lift_s"):
@@ -419,6 +422,86 @@ def _check_start(start_q: Mapping) -> dict[str, np.ndarray]:
             raise PlanError(f"start_q[{s!r}] must be 6 finite joint angles, got {v.shape}")
         out[s] = v
     return out
+
+
+# ------------------------------------------------------------------------------- object clearance
+
+
+def _point_segment_distances(points: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
+    """Distances [N, C] from points [N, 3] to segments p0-p1 [C, 3]."""
+    d = p1 - p0
+    L2 = np.maximum((d * d).sum(-1), 1e-12)
+    t = np.clip(((points[:, None, :] - p0[None]) * d[None]).sum(-1) / L2, 0.0, 1.0)
+    closest = p0[None] + t[..., None] * d[None]
+    return np.linalg.norm(points[:, None, :] - closest, axis=-1)
+
+
+def arm_object_clearance(plan: ExecutionPlan, points, layout: DualArmLayout = DEFAULT_LAYOUT,
+                         phases: tuple[str, ...] = ("pre-grasp", "approach"),
+                         max_points: int = 2048) -> tuple[float, str]:  # fmt: skip
+    """Smallest surface distance [m] between the arm links (capsules of the arm model, hands
+    excluded: they are meant to touch) and the object's points, over every arm waypoint of
+    ``phases`` and the midpoints between consecutive ones, and where it occurs. Negative: a
+    link would pass through the object (e.g. a forearm leaning on it)."""
+    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    if len(pts) == 0 or not np.isfinite(pts).all():
+        raise PlanError("object points must be a non-empty, finite (N, 3) array")
+    if len(pts) > max_points:
+        pts = pts[np.linspace(0, len(pts) - 1, max_points).astype(int)]
+    checker = _cached_checker(layout)
+    best, where = math.inf, ""
+    prev: dict[str, np.ndarray] | None = None
+    for phase in plan.phases:
+        for k, wp in enumerate(phase.waypoints):
+            if not wp.arms:
+                continue
+            if phase.name not in phases:
+                prev = {**(prev or {}), **wp.arms}
+                continue
+            for side, q in wp.arms.items():
+                configs = [(np.asarray(q, dtype=float), f"{phase.name} {k + 1}/"
+                            f"{len(phase.waypoints)}")]
+                if prev is not None and side in prev:
+                    configs.append((0.5 * (prev[side] + np.asarray(q)), f"{phase.name} "
+                                    f"{k + 1}/{len(phase.waypoints)} (midway)"))
+                geo = checker.geometry[side]
+                arm = ~geo.is_hand
+                for qq, label in configs:
+                    p0, p1 = checker.capsules(side, qq)
+                    dist = _point_segment_distances(pts, p0[arm], p1[arm]) - geo.radius[arm]
+                    i, j = np.unravel_index(int(np.argmin(dist)), dist.shape)
+                    if dist[i, j] < best:
+                        names = np.asarray(geo.names)[arm]
+                        best, where = float(dist[i, j]), f"{side} {names[j]} at {label}"
+            prev = {**(prev or {}), **wp.arms}
+    return best, where
+
+
+def select_executable(grasps: BimanualGrasp, solutions: list, points,
+                      config: ExecutionConfig = ExecutionConfig(),
+                      layout: DualArmLayout = DEFAULT_LAYOUT,
+                      start_q: Mapping[str, np.ndarray] | None = None,
+                      ) -> tuple[int | None, ExecutionPlan | None, list[str]]:  # fmt: skip
+    """The first grasp (in the given order, e.g. ranked and IK-filtered) whose plan builds and
+    keeps the arm links ``config.arm_object_margin_m`` clear of the object's ``points``:
+    (index, plan, one reason per grasp rejected before it); (None, None, reasons) if none."""
+    if len(solutions) != len(grasps):
+        raise PlanError(f"{len(grasps)} grasps but {len(solutions)} arm solutions")
+    reasons: list[str] = []
+    for i in range(len(grasps)):
+        try:
+            plan = build_plan(grasps, solutions[i], config, i, layout, start_q)
+        except PlanError as exc:
+            reasons.append(f"grasp {i}: {exc}")
+            continue
+        clearance, where = arm_object_clearance(plan, points, layout)
+        if clearance < config.arm_object_margin_m:
+            reasons.append(f"grasp {i}: the {where} would pass {-100 * clearance:.1f} cm into "
+                           f"the object" if clearance < 0 else f"grasp {i}: the {where} "
+                           f"would pass {100 * clearance:.1f} cm from the object")
+            continue
+        return i, plan, reasons
+    return None, None, reasons
 
 
 # ------------------------------------------------------------------------------- running

@@ -17,20 +17,22 @@ request. In order, each step with its own timeout parameter:
    ``/affordance/predict``; random-start baselines (``bimangrasp``, ``uni2bim``) skip it;
 4. ``/refine/grasps`` (the cloud, the keypoints, method, steps, n_candidates, seed; 0 = the
    refine node's defaults) -> ranked base-frame grasps;
-5. ``/ik_filter/filter`` -> the reachable ones with their arm solutions; the best-ranked
-   reachable grasp is the answer's ``grasp``;
+5. ``/ik_filter/filter`` -> the reachable ones with their arm solutions; then ``plan``: the
+   best-ranked reachable grasp whose execution plan keeps the arm links off the object's cloud
+   (:func:`bidex_arm_ik.execution.select_executable`; the IK filter checks arm-arm and
+   arm-table clearance only) is the answer's ``grasp``;
 6. ``execute``: the ``/executor/execute_grasp`` action (below) on that grasp.
 
 The response carries ``success``, ``reason`` (empty on success; else ``"<step>: why"``), the
-chosen grasp, ``timings`` (seconds per step: spawn, perception, affordance, refine, ik, then the
-execution phases pre-grasp, approach, close, lift, hold timed from the action's feedback, and
-total) and ``lift_height_m``. A service that is not advertised within ``service_wait_s`` fails
-the request at once ("refine service /refine/grasps not available"); one that does not answer
-within its timeout fails it then ("refine did not answer within 90 s"); one whose server
-disappears while the request waits (the node died) fails it as soon as discovery notices, or as
-soon as the node's new process shows up (a respawn: a new ``/rosout`` publisher of that node
-name), whichever comes first. One grasp request at a time: a second one meanwhile is answered
-"busy".
+chosen grasp, ``timings`` (seconds per step: spawn, perception, affordance, refine, ik, plan,
+then the execution phases pre-grasp, approach, close, lift, hold timed from the action's
+feedback, and total) and ``lift_height_m``. A service that is not advertised within
+``service_wait_s`` fails the request at once ("refine service /refine/grasps not
+available"); one that does not answer within its timeout fails it then ("refine did not answer
+within 90 s"); one whose server disappears while the request waits (the node died) fails it
+as soon as discovery notices, or as soon as the node's new process shows up (a respawn: a new
+``/rosout`` publisher of that node name), whichever comes first. One grasp request at a time:
+a second one meanwhile is answered "busy".
 
 Action ``/executor/execute_grasp`` (bidex_interfaces/ExecuteGrasp): goal = a base-frame
 ``grasp``, its 36 ``arm_joint_solutions`` (ik_filter's flattened layout), ``lift_height_m`` and
@@ -83,9 +85,16 @@ from rclpy.task import Future
 from sensor_msgs.msg import JointState, PointCloud2
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from bidex_arm_ik.execution import PHASES, ExecutionConfig, PlanError, build_plan, run_plan
+from bidex_arm_ik.execution import (
+    PHASES,
+    ExecutionConfig,
+    PlanError,
+    build_plan,
+    run_plan,
+    select_executable,
+)
 from bidex_arm_ik.ik import homogeneous
-from bidex_arm_ik.reachability import ReachabilityChecker, unflatten_solutions
+from bidex_arm_ik.reachability import SOLUTION_SIZE, ReachabilityChecker, unflatten_solutions
 from bidex_common.arm import SIDES, arm_joint_names
 from bidex_common.hand import finger_joint_names
 from bidex_common.ros_msgs import (
@@ -93,6 +102,7 @@ from bidex_common.ros_msgs import (
     PointCloudError,
     cloud_to_numpy,
     msg_to_grasp,
+    msgs_to_grasps,
     stamp_to_s,
 )
 from bidex_refine.methods import METHODS
@@ -130,6 +140,7 @@ _EXEC_TEXT = {
     "max_slip_m": "success: object motion relative to the palms during the hold below [m]",
     "max_push_m": "failure: the object moved more than this before the fingers closed [m]",
     "max_arm_error_rad": "failure: an arm this far from its target after a phase [rad]",
+    "arm_object_margin_m": "planning: arm links at least this far from the object cloud [m]",
 }  # fmt: skip
 PARAMETERS: dict[str, tuple[object, str]] = {
     "default_method": ("ours", "method when a request names none"),
@@ -245,6 +256,7 @@ class ExecutorNode(Node):
         self._cloud: PointCloud2 | None = None
         self._cloud_stamp = -math.inf
         self._busy = threading.Lock()  # one grasp request at a time
+        self._ik_lock = threading.Lock()  # the plans' IK (one Pinocchio data) in two threads
         self._executing = threading.Lock()  # one execution at a time
         self.served = 0
 
@@ -482,7 +494,7 @@ class ExecutorNode(Node):
             raise StepFailure(f"perception: cloud in frame {cloud.header.frame_id!r}, not "
                               f"{self.base_frame!r}")  # fmt: skip
         try:
-            cloud_to_numpy(cloud, min_points=int(p["min_points"]))
+            points, _ = cloud_to_numpy(cloud, min_points=int(p["min_points"]))
         except PointCloudError as exc:
             raise StepFailure(f"perception: bad object cloud: {exc}") from exc
         timings.append(("perception", time.perf_counter() - t))
@@ -519,8 +531,14 @@ class ExecutorNode(Node):
         timings.append(("ik", time.perf_counter() - t))
         if not f.success or not f.reachable:
             raise StepFailure(f"ik_filter: {f.reason or 'no reachable grasp'}")
-        resp.grasp = f.reachable[0]
-        solutions = list(f.arm_joint_solutions)[:36]
+
+        # 5b. the first reachable grasp whose arms stay off the object (the IK filter checks
+        # arm-arm and arm-table clearance only)
+        t = time.perf_counter()
+        k = self._choose(f, points)
+        timings.append(("plan", time.perf_counter() - t))
+        resp.grasp = f.reachable[k]
+        solutions = list(f.arm_joint_solutions)[SOLUTION_SIZE * k: SOLUTION_SIZE * (k + 1)]
         if not req.execute:
             return
 
@@ -559,6 +577,31 @@ class ExecutorNode(Node):
         resp.lift_height_m = float(result.result.lift_height_m)
         if not result.result.success:
             raise StepFailure(f"execute: {result.result.reason}")
+
+    def _choose(self, f, points: np.ndarray) -> int:
+        """Index of the reachable grasp to execute (see step 5b); StepFailure if none."""
+        try:
+            grasps = msgs_to_grasps(list(f.reachable))
+            sols = unflatten_solutions(list(f.arm_joint_solutions))
+        except (GraspError, ValueError) as exc:
+            raise StepFailure(f"ik_filter: malformed answer: {exc}") from exc
+        if len(sols) != len(grasps):
+            raise StepFailure(f"ik_filter: {len(grasps)} reachable grasps but {len(sols)} arm "
+                              "solutions")  # fmt: skip
+        try:
+            start = {s: self.latest_joints(ARM_JOINTS[s]) for s in SIDES}
+        except StepFailure:
+            start = None  # no joint states (yet): plan from home
+        with self._ik_lock:
+            k, _, reasons = select_executable(grasps, sols, points, self.exec_config,
+                                              start_q=start)  # fmt: skip
+        if k is None:
+            raise StepFailure(f"plan: none of {len(grasps)} reachable grasps keeps the arms off "
+                              f"the object; {reasons[0]}")  # fmt: skip
+        if reasons:
+            self.get_logger().info(f"grasp request: took reachable grasp {k}; before it: "
+                                   + "; ".join(reasons[:3]))  # fmt: skip
+        return k
 
     # ------------------------------------------------------------------ the action
     def _on_goal(self, goal) -> GoalResponse:
@@ -613,7 +656,8 @@ class ExecutorNode(Node):
         robot = RosRobot(self)
         start = {s: robot.arm_q(s) for s in SIDES}
         robot.object_position()  # fails early without a ground-truth pose
-        plan = build_plan(grasp, sols[0], cfg, start_q=start)
+        with self._ik_lock:
+            plan = build_plan(grasp, sols[0], cfg, start_q=start)
         fb = ExecuteGrasp.Feedback()
 
         def progress(phase: str, fraction: float) -> None:

@@ -226,3 +226,31 @@ def test_transform_grasp_rejects_base_frame_input():
         transform_grasp(gb, np.eye(4))
     with pytest.raises(PlanError, match="4x4"):
         transform_grasp(g, np.eye(3))
+
+
+def test_arm_object_clearance_finds_a_link_through_the_points(clamp_sim, checker):
+    from bidex_arm_ik.execution import arm_object_clearance, select_executable
+
+    clamp_sim.reset()
+    g = clamp_grasp(clamp_sim, 0.003)
+    q = solutions(checker, g)
+    plan = build_plan(g, q)
+    box = np.asarray(clamp_sim.asset.points) + clamp_sim.object_pose()[0]
+    clear, where = arm_object_clearance(plan, box)
+    assert clear > 0.0, where  # the clamp's arms stay off the box (the palms touch it)
+    # a point on the right forearm's axis at the approach pose: the check must see it
+    p0, p1 = checker.capsules("right", q["right"]["grasp"])
+    k = list(checker.geometry["right"].names).index("forearm")
+    inside = np.vstack([box, 0.5 * (p0[k] + p1[k])])
+    clear2, where2 = arm_object_clearance(plan, inside)
+    assert clear2 < -0.03 and where2.startswith("right forearm at approach"), (clear2, where2)
+    # selection skips the grasp whose arm passes through the points and takes the next one
+    two = BimanualGrasp.concatenate([g, g])
+    k, chosen, why = select_executable(two, [q, q], inside)
+    assert k is None and len(why) == 2 and "into the object" in why[0], why
+    k, chosen, why = select_executable(two, [q, q], box)
+    assert k == 0 and chosen is not None and why == []
+    with pytest.raises(PlanError, match="2 grasps but 1 arm solutions"):
+        select_executable(two, [q], box)
+    with pytest.raises(PlanError, match="non-empty, finite"):
+        arm_object_clearance(plan, np.full((3, 3), np.nan))
