@@ -94,7 +94,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     model = AffordanceNet(AffordanceConfig(mode=args.mode))
     steps = 4000 if args.steps is None else args.steps
     out = args.out or "out/affordance_train"
-    result = train(model, samples, TrainConfig(steps=steps, seed=args.seed), out,
+    config = TrainConfig(steps=steps, seed=args.seed, train_points=args.train_points)
+    result = train(model, samples, config, out,
                    resume=not args.fresh, command=command_line())  # fmt: skip
     print({k: v for k, v in result.items() if not isinstance(v, list)})
     if args.export:

@@ -270,6 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--fresh", action="store_true", help="ignore an existing last.pt")
+    p.add_argument("--train-points", type=int, help="points per cloud in training (default 2048)")
     p.add_argument("--export", metavar="PT", help="also write weights-only checkpoint (shipping)")
     p.set_defaults(func=aff.cmd_train)
 

@@ -45,6 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--splits", default="seen,unseen,novel")
     p.add_argument("--objects", nargs="+", help="explicit object ids (instead of --splits)")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--baseline-steps", type=int, default=10000,
+                   help="largest budget for bimangrasp/uni2bim (the paper: 10K)")  # fmt: skip
     p.add_argument("--results", default=None, help="folder (default results/, --quick out/)")
 
 
@@ -166,10 +168,8 @@ def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[st
                 todo.append((method, oid, split, tag))
     t0 = time.perf_counter()
     for method, oid, split, tag in tqdm(todo, desc="eval", unit="run"):
-        records = [r for r in records if not (r["method"] == method and r["object"] == oid)]
         new = run_object(method, load_object(oid), budgets[method], settings, sources, split)
-        records += [dict(r, source=tag) for r in new]
-        write_json(str(store), {"command": command_line(), "records": records})
+        records = _store_records(store, [dict(r, source=tag) for r in new])
     print(f"{len(todo)} method x object runs in {time.perf_counter() - t0:.0f} s "
           f"({len(records)} records in {store})")  # fmt: skip
     for method, why in skipped.items():
@@ -179,6 +179,21 @@ def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[st
             and r.get("source") == tags.get(get_method(r["method"]).keypoint_source
                                             or get_method(r["method"]).init, "")]  # fmt: skip
     return keep, skipped, results
+
+
+def _store_records(store: Path, new: list[dict]) -> list[dict]:
+    """Merge ``new`` into the store under a file lock, re-reading it first, so several eval
+    processes (e.g. one per core, different methods) can share one store."""
+    import fcntl
+
+    store.parent.mkdir(parents=True, exist_ok=True)
+    with open(store.with_name(store.name + ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        old = json.loads(store.read_text())["records"] if store.exists() else []
+        replaced = {(r["method"], r["object"]) for r in new}
+        records = [r for r in old if (r["method"], r["object"]) not in replaced] + new
+        write_json(str(store), {"command": command_line(), "records": records})
+    return records
 
 
 def _group_of(record: dict) -> str:
@@ -202,7 +217,8 @@ def _budgets(args: argparse.Namespace, baseline: bool, include_small: bool = Tru
     if args.quick:
         return (5, 20) if baseline else (5, 10)
     if baseline:
-        return (10, 100, 1000, 10000) if include_small else (1000, 10000)
+        full = (10, 100, 1000, 10000) if include_small else (1000, 10000)
+        return tuple(b for b in full if b <= args.baseline_steps) or (args.baseline_steps,)
     return (10, 100, 1000)
 
 
@@ -223,7 +239,8 @@ def cmd_table1(args: argparse.Namespace) -> int:
     rows, lines = [], [header, "|---" * (len(GROUPS) + 4) + "|"]
     for method in methods:
         main = budgets[method][-1]
-        shown = [main] + ([budgets[method][-2]] if method in BASELINES else [])
+        # baselines: their own 10K budget and the 1K budget of the keypoint methods
+        shown = [main] + [b for b in budgets[method][:-1] if method in BASELINES and b == 1000]
         for steps in shown:
             cells = {g: _rate(records, method, steps, g) for g in GROUPS}
             div = [c["diversity_m"] for c in cells.values() if c]
