@@ -438,11 +438,13 @@ def _point_segment_distances(points: np.ndarray, p0: np.ndarray, p1: np.ndarray)
 
 def arm_object_clearance(plan: ExecutionPlan, points, layout: DualArmLayout = DEFAULT_LAYOUT,
                          phases: tuple[str, ...] = ("pre-grasp", "approach"),
+                         hands_in: tuple[str, ...] = ("pre-grasp",),
                          max_points: int = 2048) -> tuple[float, str]:  # fmt: skip
-    """Smallest surface distance [m] between the arm links (capsules of the arm model, hands
-    excluded: they are meant to touch) and the object's points, over every arm waypoint of
-    ``phases`` and the midpoints between consecutive ones, and where it occurs. Negative: a
-    link would pass through the object (e.g. a forearm leaning on it)."""
+    """Smallest surface distance [m] between the arm links (the arm model's capsules; the palm
+    capsules too in ``hands_in`` phases -- not in the approach, where the hands are meant to
+    reach the object) and the object's points, over every arm waypoint of ``phases`` and the
+    midpoints between consecutive ones, and where it occurs. Negative: a link would pass
+    through the object (e.g. a forearm leaning on it). Fingers are not modelled."""
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     if len(pts) == 0 or not np.isfinite(pts).all():
         raise PlanError("object points must be a non-empty, finite (N, 3) array")
@@ -465,7 +467,7 @@ def arm_object_clearance(plan: ExecutionPlan, points, layout: DualArmLayout = DE
                     configs.append((0.5 * (prev[side] + np.asarray(q)), f"{phase.name} "
                                     f"{k + 1}/{len(phase.waypoints)} (midway)"))
                 geo = checker.geometry[side]
-                arm = ~geo.is_hand
+                arm = np.ones_like(geo.is_hand) if phase.name in hands_in else ~geo.is_hand
                 for qq, label in configs:
                     p0, p1 = checker.capsules(side, qq)
                     dist = _point_segment_distances(pts, p0[arm], p1[arm]) - geo.radius[arm]
