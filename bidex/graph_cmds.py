@@ -462,6 +462,8 @@ def run_trials(cfg: TrialConfig, log=print) -> dict:
             pose, xy, yaw = trial_pose(asset, cfg, k, trial)
             seed = cfg.seed * 100_000 + k * 1000 + trial
             for m in cfg.methods:
+                if _needs_keypoints(m) and runner.model is None:
+                    continue  # cannot run at all: reported once in its row, not per trial
                 t0 = time.perf_counter()
                 rec = runner.run(asset, m, pose, seed)
                 rec.update(object=oid, split=asset.split, trial=trial, method=m,
@@ -475,6 +477,11 @@ def run_trials(cfg: TrialConfig, log=print) -> dict:
                         f"({rec['wall_s']:.0f} s)")  # fmt: skip
     rows = []
     for m in cfg.methods:
+        if _needs_keypoints(m) and runner.model is None:
+            rows.append({"method": m, "trials": 0, "successes": 0,
+                         "not_run": f"{runner.model_error}: {m} starts from the affordance "
+                                    "model's keypoints"})  # fmt: skip
+            continue
         mine = [r for r in records if r["method"] == m]
         stages = Counter(r["stage"] for r in mine if not r["success"])
         rows.append({"method": m, "trials": len(mine),
@@ -522,6 +529,9 @@ def cmd_trials(args: argparse.Namespace) -> int:
           f" / {cfg.extrinsic_error_m} m")  # fmt: skip
     result = run_trials(cfg)
     for row in result["rows"]:
+        if "not_run" in row:
+            print(f"[trials] {row['method']}: not run ({row['not_run']})")
+            continue
         print(f"[trials] {row['method']}: {row['successes']}/{row['trials']} "
               f"(failures by stage {row['failures_by_stage']})")
     path = args.json or ("out/sim_trials.json" if args.quick else "results/sim_trials.json")

@@ -51,15 +51,16 @@ def test_trials_write_rows_per_method_with_stage_reasons(tmp_path, untrained_che
     assert d["config"]["depth_noise_std_m"] > 0 and d["config"]["extrinsic_error_deg"] > 0
 
 
-def test_ours_without_a_checkpoint_fails_at_the_affordance_stage(tmp_path):
+def test_ours_without_a_checkpoint_is_not_run_and_says_why(tmp_path):
     out = tmp_path / "t.json"
     assert main(["trials", "--objects", "box/000", "--trials", "1", "--methods", "ours",
                  "--steps", "1", "--candidates", "1", "--checkpoint",
                  str(tmp_path / "missing.pt"), "--json", str(out)]) == 0  # fmt: skip
     d = json.loads(out.read_text())
-    assert d["rows"] == [{"method": "ours", "trials": 1, "successes": 0,
-                          "failures_by_stage": {"affordance": 1}}]  # fmt: skip
-    assert "no trained affordance checkpoint" in d["trials"][0]["reason"]
+    (row,) = d["rows"]
+    assert (row["method"], row["trials"], row["successes"]) == ("ours", 0, 0)
+    assert "no trained affordance checkpoint" in row["not_run"]
+    assert d["trials"] == []
 
 
 @pytest.mark.parametrize("argv, words", [
