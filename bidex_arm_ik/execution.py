@@ -28,8 +28,9 @@ simulator); the ``executor`` node implements the same protocol over ROS topics. 
 ground-truth object position and the palm positions and stops at the first failed check, with a
 reason naming the phase:
 
-- pre-grasp / approach: an arm that stops short of its target (blocked), or an object moved
-  more than ``max_push_m`` before the fingers close (a hand or arm ran into it);
+- pre-grasp / approach (after every waypoint, so a blocked arm stops the run at once): an arm
+  that stops short of its target (blocked), or an object moved more than ``max_push_m`` before
+  the fingers close (a hand or arm ran into it);
 - lift: the object must rise at least ``success_lift_m`` (default 10 cm) above where it stood
   when execution started;
 - hold: at the end of the hold the object must still be ``success_lift_m`` up and must not have
@@ -614,6 +615,24 @@ def run_plan(robot: Robot, plan: ExecutionPlan, config: ExecutionConfig = Execut
                 worst, who = e, side
         return worst, who
 
+    def report(name: str, t0: float, s0: float | None) -> PhaseReport:
+        _, disp, lift = state()
+        return PhaseReport(name, time.perf_counter() - t0,
+                           (sim_time() - s0) if sim_time else None, disp, lift, arm_error()[0])
+
+    def approach_failure(name: str) -> str:
+        """Why the way to the grasp failed so far ("" if it did not)."""
+        _, disp, _ = state()
+        if disp > config.max_push_m:
+            what = ("the hands or arms ran into the object" if name == "pre-grasp"
+                    else "the hands pushed it before the fingers closed")  # fmt: skip
+            return f"{name}: the object moved {100 * disp:.1f} cm ({what})"
+        err, who = arm_error()
+        if err > config.max_arm_error_rad:
+            return (f"{name}: the {who} arm stopped {err:.2f} rad short of its target (blocked "
+                    "by a collision)")
+        return ""
+
     def finish(reason: str, phase: str | None) -> ExecutionResult:
         p, _, lift = state()
         return ExecutionResult(not reason, reason, lift, max(max_lift, lift), hold_slip, reports,
@@ -638,20 +657,14 @@ def run_plan(robot: Robot, plan: ExecutionPlan, config: ExecutionConfig = Execut
             max_lift = max(max_lift, state()[2])
             if on_progress:
                 on_progress(phase.name, (k + 1) / len(phase.waypoints))
+            if phase.name in ("pre-grasp", "approach"):  # stop at the first collision
+                why = approach_failure(phase.name)
+                if why:
+                    reports.append(report(phase.name, t0, s0))
+                    return finish(why, phase.name)
+        reports.append(report(phase.name, t0, s0))
         _, disp, lift = state()
-        err, who = arm_error()
-        reports.append(PhaseReport(phase.name, time.perf_counter() - t0,
-                                   (sim_time() - s0) if sim_time else None, disp, lift, err))
-        if phase.name in ("pre-grasp", "approach"):
-            if disp > config.max_push_m:
-                what = "the hands or arms ran into the object" if phase.name == "pre-grasp" \
-                    else "the hands pushed it before the fingers closed"
-                return finish(f"{phase.name}: the object moved {100 * disp:.1f} cm ({what})",
-                              phase.name)  # fmt: skip
-            if err > config.max_arm_error_rad:
-                return finish(f"{phase.name}: the {who} arm stopped {err:.2f} rad short of its "
-                              f"target (blocked by a collision)", phase.name)  # fmt: skip
-        elif phase.name == "lift" and lift < config.success_lift_m:
+        if phase.name == "lift" and lift < config.success_lift_m:
             rose = f"rose only {100 * lift:.1f} cm" if lift >= 0.0005 else "did not rise"
             return finish(f"lift: the object {rose} (needs {100 * config.success_lift_m:.0f} cm): "
                           f"not held, it stayed behind or slipped out of the hands",
