@@ -185,7 +185,7 @@ def bench_synth(args: argparse.Namespace) -> dict:
             })  # fmt: skip
             print(f"{method_name:<11} steps={k:<6} success {s}/{n} = {100 * rate:.1f}%")
     if args.png:
-        _plot_steps(out["summary"], Path(args.png))
+        plot_success_vs_steps(out["summary"], Path(args.png))
         out["plot"] = args.png
     return out
 
@@ -201,12 +201,15 @@ def merge_synth(paths: list[str], json_out: str, png: str) -> None:
                                   "wall_s": data.get("wall_s")})  # fmt: skip
         for key in ("step_time", "success_vs_steps", "summary"):
             merged[key] += data.get(key, [])
-    _plot_steps(merged["summary"], Path(png))
+    plot_success_vs_steps(merged["summary"], Path(png))
     merged["plot"] = png
     write_json(json_out, merged)
 
 
-def _plot_steps(summary: list[dict], path: Path) -> None:
+def plot_success_vs_steps(summary: list[dict], path: Path,
+                          title: str = "success vs steps (MuJoCo protocol)") -> None:  # fmt: skip
+    """Validated success (%) against optimiser steps, one line per method (rows with
+    ``method``, ``steps``, ``success_rate``); shared by bench synth and eval steps."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -220,7 +223,7 @@ def _plot_steps(summary: list[dict], path: Path) -> None:
     ax.set_xscale("log")
     ax.set_xlabel("optimiser steps")
     ax.set_ylabel("validated success (%)")
-    ax.set_title("success vs steps (MuJoCo protocol)")
+    ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()

@@ -268,8 +268,10 @@ def cmd_steps(args: argparse.Namespace) -> int:
     lines = ["| method | steps | success | diversity (m) |", "|---|---|---|---|"]
     lines += [f"| {r['method']} | {r['steps']} | {_cell(r)} | {r['diversity_m']:.3f} |"
               for r in rows]  # fmt: skip
-    png = results / ("steps.png")
-    _plot(rows, png)
+    from bidex.bench import plot_success_vs_steps
+
+    png = results / "steps.png"
+    plot_success_vs_steps(rows, png, "success vs steps (Fig. 3, MuJoCo protocol)")
     return _write_table(args, results, "steps", rows, lines, skipped, {"plot": str(png)})
 
 
@@ -313,30 +315,6 @@ def _write_table(args, results: Path, name: str, rows: list, lines: list[str],
     (results / f"{name}.md").write_text("\n".join(md) + "\n")
     print("\n".join(lines))
     return 0
-
-
-def _plot(rows: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 3.5))
-    for method in sorted({r["method"] for r in rows}):
-        sel = [r for r in rows if r["method"] == method]
-        ax.plot([r["steps"] for r in sel], [100 * r["success_rate"] for r in sel], "o-",
-                label=method)  # fmt: skip
-    ax.set_xscale("log")
-    ax.set_xlabel("refinement steps")
-    ax.set_ylabel("validated success (%)")
-    ax.set_title("success vs steps (Fig. 3, MuJoCo protocol)")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    print(f"wrote {path}")
 
 
 COMMANDS = {"table1": cmd_table1, "steps": cmd_steps, "table3": cmd_table3}
