@@ -480,6 +480,41 @@ def arm_object_clearance(plan: ExecutionPlan, points, layout: DualArmLayout = DE
     return best, where
 
 
+#: a whole hand (palm + straight fingers) as one capsule in the palm frame: from 2 cm to 16 cm
+#: along the fingers (+z), radius 3 cm (the palm is 6.4 cm wide, the fingers reach 17 cm)
+HAND_CAPSULE = ((0.0, 0.0, 0.02), (0.0, 0.0, 0.16), 0.03)
+
+
+def hand_hand_clearance(plan: ExecutionPlan, layout: DualArmLayout = DEFAULT_LAYOUT,
+                        phases: tuple[str, ...] = ("pre-grasp",)) -> tuple[float, str]:
+    """Smallest distance [m] between the two hands (each :data:`HAND_CAPSULE`) over the arm
+    waypoints of ``phases`` (the IK filter leaves hand-hand contact to the grasp optimiser,
+    which only knows the final grasp, not the way there), and where."""
+    checker = _cached_checker(layout)
+    a, b, radius = (np.asarray(v, dtype=float) for v in HAND_CAPSULE)
+    best, where = math.inf, ""
+    arms: dict[str, np.ndarray] = {}
+    for phase in plan.phases:
+        for k, wp in enumerate(phase.waypoints):
+            if wp.arms:
+                arms = {**arms, **wp.arms}
+            if phase.name not in phases or not wp.arms or len(arms) < 2:
+                continue
+            seg = {}
+            for side in SIDES:
+                pos, rot = checker.ik.fk(arms[side])
+                T = checker.base[side] @ homogeneous(pos, rot) @ checker.mount[side]
+                seg[side] = (T[:3, :3] @ a + T[:3, 3], T[:3, :3] @ b + T[:3, 3])
+            from bidex_arm_ik.reachability import segment_distances
+
+            d = float(segment_distances(seg["right"][0][None], seg["right"][1][None],
+                                        seg["left"][0][None], seg["left"][1][None])[0, 0])
+            d -= 2 * float(radius)
+            if d < best:
+                best, where = d, f"{phase.name} {k + 1}/{len(phase.waypoints)}"
+    return best, where
+
+
 def select_executable(grasps: BimanualGrasp, solutions: list, points,
                       config: ExecutionConfig = ExecutionConfig(),
                       layout: DualArmLayout = DEFAULT_LAYOUT,
@@ -496,6 +531,11 @@ def select_executable(grasps: BimanualGrasp, solutions: list, points,
             plan = build_plan(grasps, solutions[i], config, i, layout, start_q)
         except PlanError as exc:
             reasons.append(f"grasp {i}: {exc}")
+            continue
+        hands, at = hand_hand_clearance(plan, layout)
+        if hands < 0.0:
+            reasons.append(f"grasp {i}: the hands would run into each other at {at} "
+                           f"({-100 * hands:.1f} cm overlap)")
             continue
         clearance, where = arm_object_clearance(plan, points, layout)
         if clearance < config.arm_object_margin_m:

@@ -254,3 +254,22 @@ def test_arm_object_clearance_finds_a_link_through_the_points(clamp_sim, checker
         select_executable(two, [q], box)
     with pytest.raises(PlanError, match="non-empty, finite"):
         arm_object_clearance(plan, np.full((3, 3), np.nan))
+
+
+def test_hand_hand_clearance_flags_hands_in_one_place(clamp_sim, checker):
+    from bidex_arm_ik.execution import ExecutionPlan, Phase, Waypoint, hand_hand_clearance
+
+    clamp_sim.reset()
+    g = clamp_grasp(clamp_sim, 0.003)
+    q = solutions(checker, g)
+    plan = build_plan(g, q)
+    apart, _ = hand_hand_clearance(plan)
+    assert apart > 0.05  # the clamp's pre-grasp hands are ~30 cm apart
+    # the left palm where the right one is: overlap
+    T = checker.flange_target("left", plan.palm_poses["right"])
+    r = checker.ik.solve(T[:3, 3], T[:3, :3], q["left"]["pregrasp"])
+    assert r.success, r
+    clash = ExecutionPlan([Phase("pre-grasp", [Waypoint(1.0, arms={
+        "right": q["right"]["grasp"], "left": r.q})])], plan.palm_poses, 0.15, 2.0)
+    d, where = hand_hand_clearance(clash)
+    assert d < -0.05 and where == "pre-grasp 1/1", (d, where)
