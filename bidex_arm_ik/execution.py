@@ -437,15 +437,21 @@ def _point_segment_distances(points: np.ndarray, p0: np.ndarray, p1: np.ndarray)
     return np.linalg.norm(points[:, None, :] - closest, axis=-1)
 
 
+#: a whole hand (palm + straight fingers) as one capsule in the palm frame: from 2 cm to 16 cm
+#: along the fingers (+z), radius 3 cm (the palm is 6.4 cm wide, the fingers reach 17 cm)
+HAND_CAPSULE = ((0.0, 0.0, 0.02), (0.0, 0.0, 0.16), 0.03)
+
+
 def arm_object_clearance(plan: ExecutionPlan, points, layout: DualArmLayout = DEFAULT_LAYOUT,
                          phases: tuple[str, ...] = ("pre-grasp", "approach"),
                          hands_in: tuple[str, ...] = ("pre-grasp",),
                          max_points: int = 2048) -> tuple[float, str]:  # fmt: skip
-    """Smallest surface distance [m] between the arm links (the arm model's capsules; the palm
-    capsules too in ``hands_in`` phases -- not in the approach, where the hands are meant to
-    reach the object) and the object's points, over every arm waypoint of ``phases`` and the
-    midpoints between consecutive ones, and where it occurs. Negative: a link would pass
-    through the object (e.g. a forearm leaning on it). Fingers are not modelled."""
+    """Smallest surface distance [m] between the arm links (the arm model's capsules; in
+    ``hands_in`` phases the palm capsules and the whole hand, fingers included, as
+    :data:`HAND_CAPSULE` too -- not in the approach, where the hands are meant to reach the
+    object) and the object's points, over every arm waypoint of ``phases`` and the midpoints
+    between consecutive ones, and where it occurs. Negative: a link would pass through the
+    object (e.g. a forearm leaning on it)."""
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     if len(pts) == 0 or not np.isfinite(pts).all():
         raise PlanError("object points must be a non-empty, finite (N, 3) array")
@@ -471,18 +477,27 @@ def arm_object_clearance(plan: ExecutionPlan, points, layout: DualArmLayout = DE
                 arm = np.ones_like(geo.is_hand) if phase.name in hands_in else ~geo.is_hand
                 for qq, label in configs:
                     p0, p1 = checker.capsules(side, qq)
-                    dist = _point_segment_distances(pts, p0[arm], p1[arm]) - geo.radius[arm]
+                    p0, p1, rad = p0[arm], p1[arm], geo.radius[arm]
+                    names = list(np.asarray(geo.names)[arm])
+                    if phase.name in hands_in:  # the whole hand, fingers included
+                        h0, h1 = _hand_segment(checker, side, qq)
+                        p0, p1 = np.vstack([p0, h0]), np.vstack([p1, h1])
+                        rad = np.append(rad, HAND_CAPSULE[2])
+                        names.append("hand")
+                    dist = _point_segment_distances(pts, p0, p1) - rad
                     i, j = np.unravel_index(int(np.argmin(dist)), dist.shape)
                     if dist[i, j] < best:
-                        names = np.asarray(geo.names)[arm]
                         best, where = float(dist[i, j]), f"{side} {names[j]} at {label}"
             prev = {**(prev or {}), **wp.arms}
     return best, where
 
 
-#: a whole hand (palm + straight fingers) as one capsule in the palm frame: from 2 cm to 16 cm
-#: along the fingers (+z), radius 3 cm (the palm is 6.4 cm wide, the fingers reach 17 cm)
-HAND_CAPSULE = ((0.0, 0.0, 0.02), (0.0, 0.0, 0.16), 0.03)
+def _hand_segment(checker, side: str, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """End points of :data:`HAND_CAPSULE` (base frame) with ``side``'s arm at ``q``."""
+    pos, rot = checker.ik.fk(q)
+    T = checker.base[side] @ homogeneous(pos, rot) @ checker.mount[side]
+    a, b = (np.asarray(v, dtype=float) for v in HAND_CAPSULE[:2])
+    return T[:3, :3] @ a + T[:3, 3], T[:3, :3] @ b + T[:3, 3]
 
 
 def hand_hand_clearance(plan: ExecutionPlan, layout: DualArmLayout = DEFAULT_LAYOUT,
@@ -491,7 +506,7 @@ def hand_hand_clearance(plan: ExecutionPlan, layout: DualArmLayout = DEFAULT_LAY
     waypoints of ``phases`` (the IK filter leaves hand-hand contact to the grasp optimiser,
     which only knows the final grasp, not the way there), and where."""
     checker = _cached_checker(layout)
-    a, b, radius = (np.asarray(v, dtype=float) for v in HAND_CAPSULE)
+    radius = float(HAND_CAPSULE[2])
     best, where = math.inf, ""
     arms: dict[str, np.ndarray] = {}
     for phase in plan.phases:
@@ -500,16 +515,12 @@ def hand_hand_clearance(plan: ExecutionPlan, layout: DualArmLayout = DEFAULT_LAY
                 arms = {**arms, **wp.arms}
             if phase.name not in phases or not wp.arms or len(arms) < 2:
                 continue
-            seg = {}
-            for side in SIDES:
-                pos, rot = checker.ik.fk(arms[side])
-                T = checker.base[side] @ homogeneous(pos, rot) @ checker.mount[side]
-                seg[side] = (T[:3, :3] @ a + T[:3, 3], T[:3, :3] @ b + T[:3, 3])
+            seg = {side: _hand_segment(checker, side, arms[side]) for side in SIDES}
             from bidex_arm_ik.reachability import segment_distances
 
             d = float(segment_distances(seg["right"][0][None], seg["right"][1][None],
                                         seg["left"][0][None], seg["left"][1][None])[0, 0])
-            d -= 2 * float(radius)
+            d -= 2 * radius
             if d < best:
                 best, where = d, f"{phase.name} {k + 1}/{len(phase.waypoints)}"
     return best, where
