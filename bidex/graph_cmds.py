@@ -39,7 +39,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -304,7 +304,8 @@ class TrialConfig:
     xy_center: tuple[float, float] = (0.55, 0.0)
     xy_halfwidth: float = 0.05
     checkpoint: str = CHECKPOINT
-    torch_threads: int = 2
+    torch_threads: int = 2  # per process; with workers > 1 each worker gets 1
+    workers: int = 1  # processes, each running whole (object, trial) poses, all methods
 
 
 def trial_pose(asset, cfg: TrialConfig, obj_index: int, trial: int):
@@ -445,36 +446,79 @@ def _needs_keypoints(method: str) -> bool:
     return method in METHODS and METHODS[method].init == "keypoints"
 
 
-def run_trials(cfg: TrialConfig, log=print) -> dict:
-    """Every object x trial x method; the DESIGN.md section 4 rows plus per-trial records."""
+_WORKER_RUNNER: TrialRunner | None = None
+
+
+def _init_trial_worker(cfg: TrialConfig) -> None:
+    global _WORKER_RUNNER
+    _WORKER_RUNNER = TrialRunner(cfg)
+
+
+def _run_pose(runner: TrialRunner, cfg: TrialConfig, k: int, oid: str,
+              trial: int) -> list[dict]:  # fmt: skip
+    """Every method on one (object, trial) pose: the paired records."""
     from bidex_common.objects import load_object
+
+    asset = load_object(oid)
+    pose, xy, yaw = trial_pose(asset, cfg, k, trial)
+    seed = cfg.seed * 100_000 + k * 1000 + trial
+    out = []
+    for m in cfg.methods:
+        if _needs_keypoints(m) and runner.model is None:
+            continue  # cannot run at all: reported once in its row, not per trial
+        t0 = time.perf_counter()
+        rec = runner.run(asset, m, pose, seed)
+        rec.update(object=oid, split=asset.split, trial=trial, method=m,
+                   xy=[round(v, 4) for v in xy], yaw=round(yaw, 4),
+                   wall_s=round(time.perf_counter() - t0, 2))  # fmt: skip
+        rec["timings"] = {s: round(v, 3) for s, v in rec["timings"].items()}
+        out.append(rec)
+    return out
+
+
+def _pose_in_worker(cfg: TrialConfig, k: int, oid: str, trial: int) -> list[dict]:
+    assert _WORKER_RUNNER is not None
+    return _run_pose(_WORKER_RUNNER, cfg, k, oid, trial)
+
+
+def run_trials(cfg: TrialConfig, log=print) -> dict:
+    """Every object x trial x method; the DESIGN.md section 4 rows plus per-trial records.
+
+    With ``cfg.workers > 1`` the (object, trial) poses are spread over a process pool (one
+    torch thread per worker); records come back in the same order as a serial run."""
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
     from bidex_refine.methods import METHODS
 
     for m in cfg.methods:
         if m not in METHODS or METHODS[m].init == "poses" or METHODS[m].keypoint_source == "labels":
             raise SystemExit(f"bidex trials: method {m!r} is not served by the graph")
-    runner = TrialRunner(cfg)
-    records: list[dict] = []
+    if cfg.workers > 1:
+        cfg = replace(cfg, torch_threads=1)
+    runner = TrialRunner(cfg)  # also the model check for the rows
+    jobs = [(k, oid, trial) for k, oid in enumerate(cfg.objects) for trial in range(cfg.trials)]
     t_all = time.perf_counter()
-    for k, oid in enumerate(cfg.objects):
-        asset = load_object(oid)
-        for trial in range(cfg.trials):
-            pose, xy, yaw = trial_pose(asset, cfg, k, trial)
-            seed = cfg.seed * 100_000 + k * 1000 + trial
-            for m in cfg.methods:
-                if _needs_keypoints(m) and runner.model is None:
-                    continue  # cannot run at all: reported once in its row, not per trial
-                t0 = time.perf_counter()
-                rec = runner.run(asset, m, pose, seed)
-                rec.update(object=oid, split=asset.split, trial=trial, method=m,
-                           xy=[round(v, 4) for v in xy], yaw=round(yaw, 4),
-                           wall_s=round(time.perf_counter() - t0, 2))  # fmt: skip
-                rec["timings"] = {s: round(v, 3) for s, v in rec["timings"].items()}
-                records.append(rec)
-                if log is not None:
-                    log(f"[trials] {oid} trial {trial} {m}: "
-                        f"{'SUCCESS' if rec['success'] else rec['reason'][:150]} "
-                        f"({rec['wall_s']:.0f} s)")  # fmt: skip
+
+    def report(recs: list[dict]) -> None:
+        for rec in recs if log is not None else ():
+            log(f"[trials] {rec['object']} trial {rec['trial']} {rec['method']}: "
+                f"{'SUCCESS' if rec['success'] else rec['reason'][:150]} "
+                f"({rec['wall_s']:.0f} s)")  # fmt: skip
+
+    per_job: list[list[dict]] = []
+    if cfg.workers > 1:
+        with ProcessPoolExecutor(cfg.workers, mp_context=get_context("spawn"),
+                                 initializer=_init_trial_worker, initargs=(cfg,)) as pool:
+            futures = [pool.submit(_pose_in_worker, cfg, *job) for job in jobs]
+            for fut in futures:
+                per_job.append(fut.result())
+                report(per_job[-1])
+    else:
+        for job in jobs:
+            per_job.append(_run_pose(runner, cfg, *job))
+            report(per_job[-1])
+    records = [rec for recs in per_job for rec in recs]
     rows = []
     for m in cfg.methods:
         if _needs_keypoints(m) and runner.model is None:
@@ -512,10 +556,11 @@ def cmd_trials(args: argparse.Namespace) -> int:
                                                                           else 16),
         seed=args.seed, depth_noise_std_m=args.depth_noise,
         extrinsic_error_deg=args.extrinsic_error_deg, extrinsic_error_m=args.extrinsic_error_m,
-        checkpoint=args.checkpoint,
+        checkpoint=args.checkpoint, workers=args.workers,
     )  # fmt: skip
-    if cfg.trials < 1 or cfg.steps < 0 or cfg.n_candidates < 1:
-        raise SystemExit("bidex trials: need --trials >= 1, --steps >= 0, --candidates >= 1")
+    if cfg.trials < 1 or cfg.workers < 1 or cfg.steps < 0 or cfg.n_candidates < 1:
+        raise SystemExit("bidex trials: need --trials >= 1, --steps >= 0, --candidates >= 1, "
+                         "--workers >= 1")
     from bidex_common.objects import UnknownObjectError, load_object
 
     for oid in cfg.objects:
@@ -707,6 +752,8 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--extrinsic-error-deg", type=float, default=TrialConfig.extrinsic_error_deg)
     p.add_argument("--extrinsic-error-m", type=float, default=TrialConfig.extrinsic_error_m)
     p.add_argument("--checkpoint", default=CHECKPOINT, help="affordance checkpoint (ours)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes (each takes whole object poses, one torch thread each)")
     p.add_argument("--json", metavar="PATH",
                    help="default results/sim_trials.json (--quick: out/sim_trials.json)")
     p.add_argument("--quick", action="store_true", help="2 objects x 1 trial, tiny budgets")

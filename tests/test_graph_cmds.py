@@ -82,3 +82,17 @@ def test_trial_poses_are_seeded_and_on_the_table():
     assert a[1] == b[1] and a[2] == b[2]
     assert trial_pose(asset, cfg, 0, 4)[1] != a[1]
     assert all(abs(v - c) <= cfg.xy_halfwidth for v, c in zip(a[1], cfg.xy_center, strict=True))
+
+
+def test_worker_pool_gives_the_serial_records_in_the_serial_order():
+    from bidex.graph_cmds import run_trials
+
+    cfg = TrialConfig(objects=("box/000",), trials=2, methods=("bimangrasp",), steps=5,
+                      n_candidates=2, torch_threads=1)  # fmt: skip
+    keys = ("object", "trial", "method", "success", "stage", "xy", "yaw")
+    serial = run_trials(cfg, log=None)
+    pooled = run_trials(TrialConfig(**{**cfg.__dict__, "workers": 2}), log=None)
+    assert [[r[k] for k in keys] for r in pooled["trials"]] == [
+        [r[k] for k in keys] for r in serial["trials"]]  # fmt: skip
+    assert [r["trial"] for r in pooled["trials"]] == [0, 1]
+    assert pooled["config"]["workers"] == 2 and pooled["rows"] == serial["rows"]
