@@ -118,15 +118,22 @@ def write_shard(out_dir: str | Path, asset, config: DatagenConfig, valid_grasps,
 
 
 def write_manifest(out_dir: Path, config: DatagenConfig, object_ids: Sequence[str]) -> dict:
-    rows = []
+    """The manifest of every shard of this config in ``out_dir``: this run's ``object_ids``
+    first, then the shards earlier runs (other object lists) left there, which a rerun with a
+    new list must not drop from the record."""
+    headers: dict[str, dict | None] = {oid: None for oid in object_ids}
     for oid in object_ids:
-        header = _read_shard_header(shard_path(out_dir, oid))
-        if header and header.get("config_hash") == config.hash():
-            rows.append({k: header[k] for k in ("object_id", "n_candidates", "n_valid",
-                                                "reasons", "wall_s")})  # fmt: skip
+        headers[oid] = _read_shard_header(shard_path(out_dir, oid))
+    for path in sorted((Path(out_dir) / "shards").glob("*.npz")):
+        header = _read_shard_header(path)
+        if header and header.get("object_id") not in headers:
+            headers[header["object_id"]] = header
+    rows = [{k: h[k] for k in ("object_id", "n_candidates", "n_valid", "reasons", "wall_s")}
+            for h in headers.values() if h and h.get("config_hash") == config.hash()]  # fmt: skip
+    planned = set(object_ids) | {r["object_id"] for r in rows}
     manifest = {
         "version": DATASET_VERSION, "config": config.to_dict(), "config_hash": config.hash(),
-        "objects_planned": len(object_ids), "objects_done": len(rows),
+        "objects_planned": len(planned), "objects_done": len(rows),
         "n_candidates": sum(r["n_candidates"] for r in rows),
         "n_valid": sum(r["n_valid"] for r in rows),
         "compute_s": round(sum(r["wall_s"] for r in rows), 1), "shards": rows,

@@ -65,6 +65,10 @@ def test_datagen_is_resumable_and_writes_a_manifest(tmp_path):
     run_datagen(tmp_path, config, ids, workers=1, progress=False, on_shard=seen_headers.append)
     assert len(seen_headers) == 3 and shard_is_done(tmp_path, "tray/001", config)
     assert not shard_is_done(tmp_path, "box/000", DatagenConfig(steps=21, candidates=4))
+    # a run over another object list keeps the earlier shards in the manifest
+    manifest = run_datagen(tmp_path, config, ["tray/001"], workers=1, progress=False)
+    assert [r["object_id"] for r in manifest["shards"]] == ["tray/001", "box/000"]
+    assert manifest["objects_done"] == manifest["objects_planned"] == 2
 
 
 def test_shards_with_valid_grasps_load_as_training_samples(tmp_path):
