@@ -34,14 +34,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-import rclpy
 import torch
 from bidex_interfaces.msg import AffordanceResult
 from bidex_interfaces.srv import PredictAffordance
 from geometry_msgs.msg import PoseArray
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import PointCloud2
@@ -55,6 +52,7 @@ from bidex_common.ros_msgs import (
     keypoints_to_points,
     numpy_to_cloud,
 )
+from bidex_common.ros_node import declare_parameters, spin_node
 
 NODE_NAME = "affordance"
 READY_LINE = f"BIDEX_READY {NODE_NAME}"
@@ -83,9 +81,7 @@ class RequestError(ValueError):
 class AffordanceNode(Node):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
-        for name, (default, text) in PARAMETERS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(description=text))
-        self.p = p = {name: self.get_parameter(name).value for name in PARAMETERS}
+        self.p = p = declare_parameters(self, PARAMETERS)
         if int(p["torch_threads"]) > 0:
             torch.set_num_threads(int(p["torch_threads"]))
         self.checkpoint_arg = str(p["checkpoint"])
@@ -227,29 +223,9 @@ class AffordanceNode(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    rclpy.init(args=sys.argv if argv is None else argv)
-    node = None
-    executor = MultiThreadedExecutor(num_threads=2)
-    try:
-        try:
-            node = AffordanceNode()
-        except ValueError as exc:  # bad parameters
-            print(f"{NODE_NAME}: cannot start: {exc}", file=sys.stderr, flush=True)
-            return 2
-        node.warm_up()
-        executor.add_node(node)
-        print(READY_LINE, flush=True)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None and node.busy.acquire(timeout=5.0):
-            node.busy.release()  # a request in progress finishes before the node goes
-        executor.shutdown(timeout_sec=2.0)
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return spin_node(AffordanceNode, NODE_NAME, READY_LINE,
+                     start_errors=(ValueError,),
+                     argv=argv)
 
 
 if __name__ == "__main__":

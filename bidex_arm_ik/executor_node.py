@@ -63,7 +63,6 @@ import threading
 import time
 
 import numpy as np
-import rclpy
 from bidex_interfaces.action import ExecuteGrasp
 from bidex_interfaces.msg import PhaseTiming
 from bidex_interfaces.srv import (
@@ -75,10 +74,8 @@ from bidex_interfaces.srv import (
 )
 from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import PoseStamped
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.action import ActionClient, ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.task import Future
@@ -105,6 +102,7 @@ from bidex_common.ros_msgs import (
     msgs_to_grasps,
     stamp_to_s,
 )
+from bidex_common.ros_node import declare_parameters, spin_node
 from bidex_refine.methods import METHODS
 
 NODE_NAME = "executor"
@@ -237,9 +235,7 @@ class RosRobot:
 class ExecutorNode(Node):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
-        for name, (default, text) in PARAMETERS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(description=text))
-        self.p = p = {name: self.get_parameter(name).value for name in PARAMETERS}
+        self.p = p = declare_parameters(self, PARAMETERS)
         self.exec_config = ExecutionConfig(**{
             f.name: type(getattr(_EXEC_DEFAULTS, f.name))(p[f.name])
             for f in dataclasses.fields(ExecutionConfig)})  # fmt: skip
@@ -669,28 +665,11 @@ class ExecutorNode(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    rclpy.init(args=sys.argv if argv is None else argv)
-    node = None
-    executor = None
-    try:
-        try:
-            node = ExecutorNode()
-        except (TypeError, ValueError) as exc:  # bad parameters
-            print(f"{NODE_NAME}: cannot start: {exc}", file=sys.stderr, flush=True)
-            return 2
-        executor = MultiThreadedExecutor(num_threads=int(node.p["executor_threads"]))
-        executor.add_node(node)
-        print(READY_LINE, flush=True)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if executor is not None:
-            executor.shutdown(timeout_sec=2.0)
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return spin_node(ExecutorNode, NODE_NAME, READY_LINE,
+                     start_errors=(TypeError, ValueError),
+                     threads=lambda node: int(node.p["executor_threads"]),
+                     before_stop=None,
+                     argv=argv)
 
 
 if __name__ == "__main__":

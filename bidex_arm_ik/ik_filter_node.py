@@ -36,16 +36,14 @@ import threading
 import time
 
 import numpy as np
-import rclpy
 from bidex_interfaces.srv import FilterReachable
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 
 from bidex_arm_ik.ik import homogeneous
 from bidex_arm_ik.reachability import ReachabilityChecker, ReachabilityConfig, flatten_solutions
 from bidex_common.ros_msgs import GraspError, msg_to_grasp
+from bidex_common.ros_node import declare_parameters, spin_node
 
 NODE_NAME = "ik_filter"
 READY_LINE = f"BIDEX_READY {NODE_NAME}"
@@ -79,9 +77,7 @@ PARAMETERS: dict[str, tuple[object, str]] = {
 class IKFilterNode(Node):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
-        for name, (default, text) in PARAMETERS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(description=text))
-        self.p = p = {name: self.get_parameter(name).value for name in PARAMETERS}
+        self.p = p = declare_parameters(self, PARAMETERS)
         config = ReachabilityConfig(**{
             f.name: type(getattr(_REACH_DEFAULTS, f.name))(p[f.name])
             for f in dataclasses.fields(ReachabilityConfig)})  # fmt: skip
@@ -177,29 +173,9 @@ class IKFilterNode(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    rclpy.init(args=sys.argv if argv is None else argv)
-    node = None
-    executor = MultiThreadedExecutor(num_threads=2)
-    try:
-        try:
-            node = IKFilterNode()
-        except (TypeError, ValueError) as exc:  # bad parameters
-            print(f"{NODE_NAME}: cannot start: {exc}", file=sys.stderr, flush=True)
-            return 2
-        node.warm_up()
-        executor.add_node(node)
-        print(READY_LINE, flush=True)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None and node.busy.acquire(timeout=5.0):
-            node.busy.release()  # a request in progress finishes before the node goes
-        executor.shutdown(timeout_sec=2.0)
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return spin_node(IKFilterNode, NODE_NAME, READY_LINE,
+                     start_errors=(TypeError, ValueError),
+                     argv=argv)
 
 
 if __name__ == "__main__":

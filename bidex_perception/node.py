@@ -35,11 +35,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-import rclpy
 from geometry_msgs.msg import TransformStamped
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image, JointState, PointCloud2, PointField
@@ -47,6 +44,7 @@ from std_msgs.msg import Header
 
 from bidex_common.arm import SIDES, arm_joint_names
 from bidex_common.pointcloud import pack_cloud, to_msg
+from bidex_common.ros_node import declare_parameters, spin_node, wait_idle
 from bidex_perception.calibration import load_extrinsic
 from bidex_perception.cloud import N_POINTS, PerceptionError, object_cloud
 
@@ -135,9 +133,7 @@ def transform_of(msg: TransformStamped) -> np.ndarray:
 class PerceptionNode(Node):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
-        for name, (default, text) in PARAMETERS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(description=text))
-        self.p = p = {name: self.get_parameter(name).value for name in PARAMETERS}
+        self.p = p = declare_parameters(self, PARAMETERS)
         if p["extrinsic_source"] not in ("file", "topic"):
             raise ValueError(f"extrinsic_source must be 'file' or 'topic', "
                              f"got {p['extrinsic_source']!r}")  # fmt: skip
@@ -299,34 +295,16 @@ class PerceptionNode(Node):
         from scipy import ndimage  # noqa: F401
 
 
+def _stop(node: PerceptionNode) -> None:
+    node.stopping = True  # no new frame starts; the one in progress finishes
+    wait_idle(node)
+
+
 def main(argv: list[str] | None = None) -> int:
-    rclpy.init(args=sys.argv if argv is None else argv)
-    node = None
-    executor = MultiThreadedExecutor(num_threads=2)
-    try:
-        try:
-            node = PerceptionNode()
-        except (OSError, ValueError) as exc:  # a missing or bad extrinsic file, bad parameters
-            print(f"perception: cannot start: {exc}", file=sys.stderr, flush=True)
-            return 2
-        node.warm_up()
-        executor.add_node(node)
-        print(READY_LINE, flush=True)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.stopping = True
-            # rclpy's MultiThreadedExecutor.shutdown does not wait for running callbacks:
-            # let a frame in progress finish before its publisher is destroyed.
-            if node.busy.acquire(timeout=5.0):
-                node.busy.release()
-        executor.shutdown(timeout_sec=2.0)
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return spin_node(PerceptionNode, NODE_NAME, READY_LINE,
+                     start_errors=(OSError, ValueError),
+                     before_stop=_stop,
+                     argv=argv)
 
 
 if __name__ == "__main__":

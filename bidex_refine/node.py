@@ -36,12 +36,9 @@ import time
 from collections.abc import Callable
 
 import numpy as np
-import rclpy
 import torch
 from bidex_interfaces.srv import RefineGrasps
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 
 from bidex_common.ros_msgs import (
@@ -50,6 +47,7 @@ from bidex_common.ros_msgs import (
     grasps_to_msgs,
     points_to_keypoints,
 )
+from bidex_common.ros_node import declare_parameters, spin_node
 from bidex_refine.methods import METHODS
 from bidex_refine.refine import HAND_ASSIGNMENTS, RefineConfig, RefineError, refine_cloud
 
@@ -92,9 +90,7 @@ class RequestError(ValueError):
 class RefineNode(Node):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
-        for name, (default, text) in PARAMETERS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(description=text))
-        self.p = p = {name: self.get_parameter(name).value for name in PARAMETERS}
+        self.p = p = declare_parameters(self, PARAMETERS)
         if int(p["torch_threads"]) > 0:
             torch.set_num_threads(int(p["torch_threads"]))
         # bad parameters (an unknown hand_assignment, a negative budget) fail here, at start
@@ -226,28 +222,10 @@ class RefineNode(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    rclpy.init(args=sys.argv if argv is None else argv)
-    node = None
-    executor = MultiThreadedExecutor(num_threads=2)
-    try:
-        try:
-            node = RefineNode()
-        except ValueError as exc:  # bad parameters (RefineError included)
-            print(f"{NODE_NAME}: cannot start: {exc}", file=sys.stderr, flush=True)
-            return 2
-        node.warm_up()
-        executor.add_node(node)
-        print(READY_LINE, flush=True)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        # the worker is a daemon thread: no waiting for an optimisation to end
-        executor.shutdown(timeout_sec=2.0)
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return spin_node(RefineNode, NODE_NAME, READY_LINE,
+                     start_errors=(ValueError,),
+                     before_stop=None,  # the optimiser runs in a daemon thread: no waiting
+                     argv=argv)
 
 
 if __name__ == "__main__":

@@ -66,7 +66,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 import rclpy  # noqa: E402
 from geometry_msgs.msg import PoseStamped, TransformStamped  # noqa: E402
-from rcl_interfaces.msg import ParameterDescriptor  # noqa: E402
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.qos import (  # noqa: E402
@@ -82,6 +81,7 @@ from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
 from bidex_common.arm import SIDES  # noqa: E402
 from bidex_common.objects import ObjectError, UnknownObjectError, load_object  # noqa: E402
+from bidex_common.ros_node import declare_parameters
 from bidex_sim_bridge.robot_scene import resting_pose  # noqa: E402
 from bidex_sim_bridge.robot_sim import RobotSim  # noqa: E402
 
@@ -142,10 +142,7 @@ def image_msg(arr: np.ndarray, encoding: str, header) -> Image:
 class SimNode(Node):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
-        for name, (default, text) in PARAMETERS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(description=text))
-        p = {name: self.get_parameter(name).value for name in PARAMETERS}
-        self.p = p
+        self.p = p = declare_parameters(self, PARAMETERS)
         self.base_frame, self.camera_frame = str(p["base_frame"]), str(p["camera_frame"])
         self.extent = float(p["object_extent"]) or None
         t0 = time.perf_counter()

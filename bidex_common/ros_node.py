@@ -1,0 +1,78 @@
+"""The life cycle every service node of the graph shares: parameters, start-up, spin, shutdown.
+
+Node adapters only (like :mod:`bidex_common.ros_msgs`, tests/test_architecture.py enforces
+it). Each node file keeps its own ``PARAMETERS`` table (name -> (default, description)) and
+its callbacks; what was the same in all of them lives here once:
+
+- :func:`declare_parameters`: declare every entry of the table with its description (so
+  ``ros2 param describe`` documents it) and return the values as a dict;
+- :func:`spin_node`: ``rclpy.init``; build the node (a bad parameter is an exit status 2 with
+  the reason on stderr, not a traceback); ``warm_up()`` if the node has one; print the ready
+  line the launcher waits for; spin a MultiThreadedExecutor; on Ctrl-C or an external
+  shutdown let ``before_stop`` wait for a request in progress, then shut down in order.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+
+EXIT_BAD_PARAMETERS = 2
+
+
+def declare_parameters(node: Node, parameters: Mapping[str, tuple[Any, str]]) -> dict[str, Any]:
+    """Declare ``name -> (default, description)`` on ``node``; the values as given at launch."""
+    for name, (default, text) in parameters.items():
+        node.declare_parameter(name, default, ParameterDescriptor(description=text))
+    return {name: node.get_parameter(name).value for name in parameters}
+
+
+def wait_idle(node: Node, attribute: str = "busy", timeout_s: float = 5.0) -> None:
+    """Let a request in progress finish (the node holds ``node.<attribute>``, a Lock, while
+    serving): rclpy's MultiThreadedExecutor.shutdown does not wait for running callbacks, and
+    a callback whose publisher or client is destroyed under it raises."""
+    lock = getattr(node, attribute, None)
+    if lock is not None and lock.acquire(timeout=timeout_s):
+        lock.release()
+
+
+def spin_node(make_node: Callable[[], Node], name: str, ready_line: str, *,
+              start_errors: tuple[type[BaseException], ...] = (ValueError,),
+              threads: int | Callable[[Node], int] = 2,
+              before_stop: Callable[[Node], None] | None = wait_idle,
+              argv: list[str] | None = None) -> int:  # fmt: skip
+    """Run one node process to its end; the exit status (0, or 2 for bad parameters)."""
+    rclpy.init(args=sys.argv if argv is None else argv)
+    node = None
+    executor = None
+    try:
+        try:
+            node = make_node()
+        except start_errors as exc:
+            print(f"{name}: cannot start: {exc}", file=sys.stderr, flush=True)
+            return EXIT_BAD_PARAMETERS
+        warm_up = getattr(node, "warm_up", None)
+        if warm_up is not None:
+            warm_up()
+        executor = MultiThreadedExecutor(num_threads=threads(node) if callable(threads)
+                                         else threads)  # fmt: skip
+        executor.add_node(node)
+        print(ready_line, flush=True)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None and before_stop is not None:
+            before_stop(node)
+        if executor is not None:
+            executor.shutdown(timeout_sec=2.0)
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
