@@ -388,8 +388,13 @@ class TrialRunner:
                 import torch
 
                 t0 = time.perf_counter()
-                pred = self.model.predict(pts, nrm, generator=torch.Generator().manual_seed(seed))
-                first, second = pred["first_point"][None], pred["second_point"][None]
+                from bidex_affordance.inference import DEFAULT_SELECTION, DEFAULT_TEMPERATURE
+
+                # what the executor asks of the affordance node: one pair per candidate
+                pred = self.model.predict_pairs(pts, nrm, cfg.n_candidates, DEFAULT_SELECTION,
+                                                DEFAULT_TEMPERATURE,
+                                                torch.Generator().manual_seed(seed))  # fmt: skip
+                first, second = pred["first_points"], pred["second_points"]
                 t["affordance"] = time.perf_counter() - t0
 
             t0 = time.perf_counter()

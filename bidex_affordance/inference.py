@@ -14,7 +14,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from bidex_affordance.model import AffordanceNet, select_keypoint, validate_cloud
+from bidex_affordance.model import AffordanceNet, validate_cloud
+
+#: keypoint selection of refinement starts (offline evaluation, the trials and the graph):
+#: softmax sampling, so the candidates start from different pairs
+DEFAULT_SELECTION = "sample"
+DEFAULT_TEMPERATURE = 0.05
 
 
 @dataclass
@@ -41,31 +46,18 @@ def assign_hands(points: np.ndarray, first_index: np.ndarray, second_index: np.n
                          first_is_left.astype(np.int64), first_index, second_index)  # fmt: skip
 
 
-@torch.no_grad()
 def model_keypoint_pairs(model: AffordanceNet, points: np.ndarray, normals: np.ndarray, n: int,
-                         selection: str = "sample", temperature: float = 0.05,
+                         selection: str = DEFAULT_SELECTION,
+                         temperature: float = DEFAULT_TEMPERATURE,
                          seed: int = 0) -> KeypointPairs:  # fmt: skip
-    """``n`` keypoint pairs from one cloud: first keypoints drawn from the first-hand map
-    (``sample``: softmax with ``temperature``, for diversity; ``argmax``: all the same), then
-    each one's conditional second-hand map (batched over the ``n`` candidates) and its
-    keypoint. In the joint ablation the second map ignores the conditioning."""
-    if n <= 0:
-        raise ValueError(f"number of keypoint pairs must be positive, got {n}")
-    pts, nrm = validate_cloud(points, normals)
-    was_training = model.training
-    model.eval()
-    gen = torch.Generator().manual_seed(int(seed))
-    try:
-        p = torch.from_numpy(pts)[None]
-        features = model.encode(p, torch.from_numpy(nrm)[None])
-        first_map = model.first_heatmap(features)[0]
-        first = select_keypoint(first_map.expand(n, -1), selection, temperature, gen)
-        second_map = model.second_heatmap(features.expand(n, *features.shape[1:]),
-                                          p.expand(n, -1, -1), p[0, first])  # fmt: skip
-        second = select_keypoint(second_map, selection, temperature, gen)
-    finally:
-        model.train(was_training)
-    return assign_hands(pts, first.numpy(), second.numpy())
+    """``n`` keypoint pairs from one cloud (:meth:`AffordanceNet.predict_pairs`: first keypoints
+    drawn from the first-hand map, ``sample`` = softmax with ``temperature`` for diversity,
+    ``argmax`` = all the same; then each one's conditional second-hand map and its keypoint),
+    hands assigned by the y rule."""
+    pts, _ = validate_cloud(points, normals)
+    out = model.predict_pairs(points, normals, n, selection, temperature,
+                              torch.Generator().manual_seed(int(seed)))  # fmt: skip
+    return assign_hands(pts, out["first_indices"], out["second_indices"])
 
 
 def label_keypoint_pairs(points: np.ndarray, label_pairs: np.ndarray, n: int, seed: int = 0

@@ -460,7 +460,33 @@ class AffordanceNet(nn.Module):
         the selected first keypoint, or on ``first_index`` when given), ``second_index``, the
         keypoints' coordinates ``first_point``/``second_point`` and ``seconds`` (wall time).
         """
+        out = self.predict_pairs(points, normals, 1, selection, temperature, generator,
+                                 first_index)  # fmt: skip
+        return {
+            "first_heatmap": out["first_heatmap"], "first_index": int(out["first_indices"][0]),
+            "second_heatmap": out["second_heatmap"], "second_index": int(out["second_indices"][0]),
+            "first_point": out["first_points"][0], "second_point": out["second_points"][0],
+            "seconds": out["seconds"],
+        }  # fmt: skip
+
+    @torch.no_grad()
+    def predict_pairs(self, points: np.ndarray, normals: np.ndarray, n: int,
+                      selection: str = "sample", temperature: float = 0.1,
+                      generator: torch.Generator | None = None,
+                      first_index: int | None = None) -> dict:  # fmt: skip
+        """``n`` keypoint pairs for one cloud: ``n`` first keypoints selected from the first map
+        (``sample`` draws them independently, so they differ; ``argmax`` repeats one), then
+        each one's conditional second map (one batched pass over the ``n`` conditionings) and
+        its keypoint. The cloud is encoded once.
+
+        Returns ``first_heatmap`` [N], ``first_indices`` / ``second_indices`` [n],
+        ``first_points`` / ``second_points`` [n, 3], ``second_heatmap`` [N] (of pair 0) and
+        ``seconds``. In the joint ablation the second map ignores the conditioning.
+        """
         t0 = time.perf_counter()
+        if int(n) < 1:
+            raise ValueError(f"number of keypoint pairs must be positive, got {n}")
+        n = int(n)
         pts, nrm = validate_cloud(points, normals)
         if first_index is not None and not 0 <= int(first_index) < len(pts):
             raise ValueError(f"first_index {first_index} out of range for {len(pts)} points")
@@ -470,18 +496,21 @@ class AffordanceNet(nn.Module):
             p = torch.from_numpy(pts)[None]
             f = self.encode(p, torch.from_numpy(nrm)[None])
             h1 = self.first_heatmap(f)[0]
-            i1 = (int(first_index) if first_index is not None
-                  else select_keypoint(h1, selection, temperature, generator))
-            h2 = self.second_heatmap(f, p, p[:, i1])[0]
+            if first_index is not None:
+                i1 = torch.full((n,), int(first_index), dtype=torch.long)
+            else:
+                i1 = select_keypoint(h1.expand(n, -1), selection, temperature, generator)
+            h2 = self.second_heatmap(f.expand(n, *f.shape[1:]), p.expand(n, -1, -1), p[0, i1])
             i2 = select_keypoint(h2, selection, temperature, generator)
         finally:
             self.train(was_training)
+        i1, i2 = i1.numpy(), i2.numpy()
         return {
-            "first_heatmap": h1.numpy(), "first_index": i1,
-            "second_heatmap": h2.numpy(), "second_index": i2,
-            "first_point": pts[i1].copy(), "second_point": pts[i2].copy(),
+            "first_heatmap": h1.numpy(), "second_heatmap": h2[0].numpy(),
+            "first_indices": i1, "second_indices": i2,
+            "first_points": pts[i1].copy(), "second_points": pts[i2].copy(),
             "seconds": time.perf_counter() - t0,
-        }
+        }  # fmt: skip
 
 
 def validate_cloud(points, normals) -> tuple[np.ndarray, np.ndarray]:

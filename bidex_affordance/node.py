@@ -9,19 +9,23 @@ the first-hand head and the conditional second-hand head) loaded by
 Service ``/affordance/predict`` (bidex_interfaces/PredictAffordance, reliable):
 ``cloud`` (PointCloud2 in ``base_frame``, fields x y z [normal_x normal_y normal_z]; normals
 missing -> estimated with open3d like the perception node does), ``selection`` ("argmax", the
-default when empty, or "sample"), ``temperature`` (for "sample"; <= 0 -> 0.1), ``seed``. The
+default when empty, or "sample"), ``temperature`` (for "sample"; <= 0 -> 0.1), ``seed``,
+``num_pairs`` (<= 1: one pair; ``sample`` draws every pair's first keypoint independently and
+conditions its second map on it, so refinement candidates start from different pairs). The
 response's ``result`` holds both heatmaps as PointCloud2 (the request's points, fields
-x y z intensity float32, intensity in [0, 1], frame ``base_frame``, the request cloud's stamp),
-the keypoints and their indices into the request cloud. ``success=false`` with a ``reason``,
+x y z intensity float32, intensity in [0, 1], frame ``base_frame``, the request cloud's stamp;
+the second map is pair 0's), pair 0's keypoints and their indices into the request cloud, and
+every pair in ``first_keypoints`` / ``second_keypoints``. ``success=false`` with a ``reason``,
 never a crash, for: no checkpoint (the node still starts and reports ready; it retries
 loading on every request, so a checkpoint trained later is picked up), a corrupt or mismatched
 checkpoint (CheckpointError's message), an empty cloud, NaN/inf points, missing x/y/z fields,
-a cloud in another frame, fewer than ``min_points`` or more than ``max_points`` points.
+a cloud in another frame, fewer than ``min_points`` or more than ``max_points`` points, more
+than ``max_pairs`` pairs.
 
 Publishes after each successful prediction: ``/affordance/first_heatmap`` and
 ``/affordance/second_heatmap`` (sensor_msgs/PointCloud2, sensor-data QoS, as in the response)
-and ``/affordance/keypoints`` (geometry_msgs/PoseArray, reliable: first then second keypoint,
-identity orientations).
+and ``/affordance/keypoints`` (geometry_msgs/PoseArray, reliable: pair 0's first then second
+keypoint, identity orientations).
 
 Prints ``BIDEX_READY affordance`` once set up and warmed up (the launcher waits for it).
 """
@@ -68,6 +72,7 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "normal_radius": (0.02, "normal estimation radius for clouds without normals [m]"),
     "torch_threads": (1, "torch intra-op threads (the graph's processes share the cores; "
                       "more threads than free cores slow every op down)"),
+    "max_pairs": (64, "requests for more keypoint pairs (num_pairs) are rejected"),
     "status_period_s": (60.0, "log predictions served and their cost this often (0 = off)"),
 }  # fmt: skip
 
@@ -176,9 +181,12 @@ class AffordanceNode(Node):
         temperature = float(req.temperature)
         if not np.isfinite(temperature) or temperature <= 0:
             temperature = DEFAULT_TEMPERATURE
+        n_pairs = max(1, int(req.num_pairs))
+        if n_pairs > int(self.p["max_pairs"]):
+            raise RequestError(f"num_pairs {n_pairs} > {self.p['max_pairs']} (parameter "
+                               "max_pairs)")  # fmt: skip
         gen = torch.Generator().manual_seed(int(req.seed))
-        out = self.model.predict(pts, nrm, selection=selection, temperature=temperature,
-                                 generator=gen)  # fmt: skip
+        out = self.model.predict_pairs(pts, nrm, n_pairs, selection, temperature, gen)
         out["points"], out["selection"] = pts, selection
         return out
 
@@ -195,17 +203,21 @@ class AffordanceNode(Node):
             pts = out["points"]
             first = np.clip(out["first_heatmap"], 0.0, 1.0)
             second = np.clip(out["second_heatmap"], 0.0, 1.0)
-            i1, i2 = int(out["first_index"]), int(out["second_index"])
+            first_ids, second_ids = out["first_indices"], out["second_indices"]
+            i1, i2 = int(first_ids[0]), int(second_ids[0])
             kp = keypoints_to_points(pts[[i1, i2]])
             resp.result = AffordanceResult(
                 header=header(base, stamp),
                 first_heatmap=numpy_to_cloud(pts, intensity=first, frame_id=base, stamp=stamp),
                 second_heatmap=numpy_to_cloud(pts, intensity=second, frame_id=base, stamp=stamp),
                 first_keypoint=kp[0], second_keypoint=kp[1], first_index=i1, second_index=i2,
+                first_keypoints=keypoints_to_points(pts[first_ids]),
+                second_keypoints=keypoints_to_points(pts[second_ids]),
             )  # fmt: skip
             resp.success = True
-            resp.reason = (f"keypoints #{i1} and #{i2} of {len(pts)} points "
-                           f"({1e3 * out['seconds']:.0f} ms, {out['selection']})")
+            resp.reason = (f"{len(first_ids)} keypoint pair(s), the first #{i1} and #{i2} of "
+                           f"{len(pts)} points ({1e3 * out['seconds']:.0f} ms, "
+                           f"{out['selection']})")  # fmt: skip
             self.pub_first.publish(resp.result.first_heatmap)
             self.pub_second.publish(resp.result.second_heatmap)
             self.pub_keypoints.publish(keypoints_pose_array(pts[[i1, i2]], base, stamp))

@@ -82,6 +82,7 @@ from rclpy.task import Future
 from sensor_msgs.msg import JointState, PointCloud2
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from bidex_affordance.inference import DEFAULT_SELECTION, DEFAULT_TEMPERATURE
 from bidex_arm_ik.execution import (
     PHASES,
     ExecutionConfig,
@@ -148,7 +149,11 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "cloud_max_age_s": (2.0, "without a spawn, the latest cloud may be this old [s]"),
     "min_points": (128, "clouds with fewer points fail the request"),
     "affordance_timeout_s": (30.0, "/affordance/predict must answer within this [s]"),
-    "affordance_selection": ("argmax", "keypoint selection: argmax or sample"),
+    "affordance_selection": (DEFAULT_SELECTION, "keypoint selection: argmax or sample"),
+    "affordance_temperature": (DEFAULT_TEMPERATURE, "softmax temperature of 'sample'"),
+    "affordance_pairs": (16, "keypoint pairs asked of the affordance node when the request's "
+                         "n_candidates is <= 0 (else one pair per candidate); refine cycles "
+                         "them over its candidates"),
     "refine_timeout_s": (90.0, "/refine/grasps must answer within this [s]"),
     "ik_timeout_s": (30.0, "/ik_filter/filter must answer within this [s]"),
     "execute_timeout_s": (120.0, "the execution action must finish within this [s]"),
@@ -502,13 +507,16 @@ class ExecutorNode(Node):
             t = time.perf_counter()
             a = await self._call(
                 self.cli_affordance,
-                PredictAffordance.Request(cloud=cloud, selection=str(p["affordance_selection"]),
-                                          seed=int(req.seed)),
+                PredictAffordance.Request(
+                    cloud=cloud, selection=str(p["affordance_selection"]),
+                    temperature=float(p["affordance_temperature"]), seed=int(req.seed),
+                    num_pairs=int(req.n_candidates) if int(req.n_candidates) > 0
+                    else int(p["affordance_pairs"])),
                 float(p["affordance_timeout_s"]), "affordance")  # fmt: skip
             if not a.success:
                 raise StepFailure(f"affordance: {a.reason}")
-            rq.first_keypoints = [a.result.first_keypoint]
-            rq.second_keypoints = [a.result.second_keypoint]
+            rq.first_keypoints = list(a.result.first_keypoints) or [a.result.first_keypoint]
+            rq.second_keypoints = list(a.result.second_keypoints) or [a.result.second_keypoint]
             timings.append(("affordance", time.perf_counter() - t))
 
         # 4. refine

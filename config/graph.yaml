@@ -50,6 +50,7 @@ affordance:
     max_points: 65536
     normal_radius: 0.02
     torch_threads: 1
+    max_pairs: 64                 # keypoint pairs per request at most
     status_period_s: 60.0
 
 refine:
@@ -102,7 +103,9 @@ executor:
     cloud_max_age_s: 2.0
     min_points: 128
     affordance_timeout_s: 30.0
-    affordance_selection: "argmax"
+    affordance_selection: "sample"  # softmax sampling: every candidate its own keypoint pair
+    affordance_temperature: 0.05
+    affordance_pairs: 16          # pairs when a request gives n_candidates <= 0
     refine_timeout_s: 90.0
     ik_timeout_s: 30.0
     execute_timeout_s: 120.0

@@ -282,6 +282,25 @@ def _sphere(n, seed=0):
     return (0.2 * p).astype(np.float32), p.astype(np.float32)
 
 
+def test_predict_pairs_samples_distinct_pairs_and_predict_is_pair_zero():
+    import torch
+
+    model = AffordanceNet(TINY).eval()
+    pts, nrm = _sphere(512)
+    out = model.predict_pairs(pts, nrm, 8, "sample", 0.05, torch.Generator().manual_seed(2))
+    assert out["first_indices"].shape == out["second_indices"].shape == (8,)
+    np.testing.assert_array_equal(out["first_points"], pts[out["first_indices"]])
+    assert len(set(out["first_indices"].tolist())) > 1
+    # each second keypoint comes from the map conditioned on its own first keypoint
+    one = model.predict(pts, nrm, first_index=int(out["first_indices"][3]))
+    again = model.predict_pairs(pts, nrm, 1, "argmax", first_index=int(out["first_indices"][3]))
+    assert one["second_index"] == int(again["second_indices"][0])
+    argmax = model.predict_pairs(pts, nrm, 3, "argmax")
+    assert len(set(argmax["first_indices"].tolist())) == 1
+    with pytest.raises(ValueError, match="positive"):
+        model.predict_pairs(pts, nrm, 0)
+
+
 def test_predict_rejects_bad_input():
     model = AffordanceNet(TINY)
     pts, nrm = _sphere(100)

@@ -76,7 +76,7 @@ PROBE = """
 
     def predict(a):
         req = PredictAffordance.Request(cloud=cloud(a["case"]), selection=a.get("selection", ""),
-                                        seed=a.get("seed", 0))
+                                        seed=a.get("seed", 0), num_pairs=a.get("num_pairs", 0))
         before = {k: len(v) for k, v in inbox.items()}
         resp, dt = call(PredictAffordance, "/affordance/predict", req, a["timeout"])
         if resp is None:
@@ -101,6 +101,10 @@ PROBE = """
             index=[r.first_index, r.second_index],
             keypoints=[[r.first_keypoint.x, r.first_keypoint.y, r.first_keypoint.z],
                        [r.second_keypoint.x, r.second_keypoint.y, r.second_keypoint.z]],
+            pairs=[[[p.x, p.y, p.z] for p in r.first_keypoints],
+                   [[p.x, p.y, p.z] for p in r.second_keypoints]],
+            pair_gap=float(max(np.linalg.norm(POINTS - [p.x, p.y, p.z], axis=1).min()
+                               for p in [*r.first_keypoints, *r.second_keypoints])),
             published={k: len(v) - before[k] for k, v in inbox.items()},
             published_keypoints=None if kp is None else
                 [[p.position.x, p.position.y, p.position.z] for p in kp.poses],
@@ -214,6 +218,24 @@ def test_bad_cloud_fails_with_a_reason(node, probe, case, words):
     for w in words:
         assert w in r["reason"], (case, r["reason"])
     assert node.alive()
+
+
+def test_several_sampled_pairs_come_back_with_pair_zero_first(probe):
+    r = _answered(probe("predict", timeout=TIMEOUT, case="good", selection="sample", seed=5,
+                        num_pairs=6))  # fmt: skip
+    assert r["success"] is True, r["reason"]
+    first, second = (np.asarray(p) for p in r["pairs"])
+    assert first.shape == second.shape == (6, 3)
+    np.testing.assert_allclose([first[0], second[0]], r["keypoints"], atol=1e-6)
+    assert r["pair_gap"] < 1e-5  # every keypoint is a point of the request cloud
+    assert len({tuple(p) for p in first}) > 1  # sampling draws different first keypoints
+    one = _answered(probe("predict", timeout=TIMEOUT, case="good"))
+    assert np.asarray(one["pairs"]).shape == (2, 1, 3)  # num_pairs 0: one pair
+
+
+def test_too_many_pairs_fail_with_a_reason(probe):
+    r = _answered(probe("predict", timeout=TIMEOUT, case="good", num_pairs=65))
+    assert r["success"] is False and "max_pairs" in r["reason"]
 
 
 def test_bad_selection_fails_with_a_reason(probe):

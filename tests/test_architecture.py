@@ -12,8 +12,8 @@ PACKAGES = ["bidex_common", "bidex_refine", "bidex_sim_bridge", "bidex_perceptio
 # (bidex_arm_ik: ik_filter, executor). They may import anything, ROS included.
 NODE_SUFFIX = "_node.py"
 # The ROS message conversions and the node life cycle the node adapters share (one copy
-# instead of one per node). They import ROS, so it is exempt from the ROS-free rule; in exchange no library module
-# may import it (see test_ros_adapters_are_imported_only_by_nodes).
+# instead of one per node). They import ROS, so they are exempt from the ROS-free rule; in
+# exchange no library module may import them (see test_ros_adapters_are_imported_only_by_nodes).
 ROS_ADAPTERS = {"bidex_common/ros_msgs.py", "bidex_common/ros_node.py"}
 ROS_MODULES = {"rclpy", "rosidl_runtime_py", "builtin_interfaces", "std_msgs", "sensor_msgs",
                "geometry_msgs", "trajectory_msgs", "rcl_interfaces", "std_srvs",

@@ -106,10 +106,14 @@ def test_types_import_and_serialize():
             "second_keypoint",
             "first_index",
             "second_index",
+            "first_keypoints",
+            "second_keypoints",
         ]
     )
     assert f["PhaseTiming"] == {"phase": "string", "seconds": "double"}
-    assert f["PredictAffordance.Request"] == sorted(["cloud", "selection", "temperature", "seed"])
+    assert f["PredictAffordance.Request"] == sorted(
+        ["cloud", "selection", "temperature", "seed", "num_pairs"]
+    )
     assert f["RefineGrasps.Response"] == ["grasps", "reason", "success"]
     assert "arm_joint_solutions" in f["FilterReachable.Response"]
     assert f["GraspRequest.Request"] == sorted(
