@@ -96,7 +96,7 @@ class DDPMConfig:
     encoder_widths: tuple[int, ...] = (64, 128, 256)  # shared per-point MLP
     embed_dim: int = 256  # object embedding
     time_dim: int = 128  # sinusoidal time embedding
-    hidden: int = 512  # residual MLP width
+    hidden: int = 256  # residual MLP width (1.4M parameters, a 6 MB checkpoint; 512: 20 MB)
     depth: int = 4  # residual blocks
     dropout: float = 0.0
     clip_denoised: float = 0.0  # clip predicted x0 to +- this many stds while sampling (0: off)
