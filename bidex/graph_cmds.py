@@ -454,8 +454,11 @@ def _needs_keypoints(method: str) -> bool:
 _WORKER_RUNNER: TrialRunner | None = None
 
 
-def _init_trial_worker(cfg: TrialConfig) -> None:
+def _init_trial_worker(cfg: TrialConfig, parent_pid: int) -> None:
+    from bidex_common.processes import die_with_parent
+
     global _WORKER_RUNNER
+    die_with_parent(parent_pid)
     _WORKER_RUNNER = TrialRunner(cfg)
 
 
@@ -514,7 +517,8 @@ def run_trials(cfg: TrialConfig, log=print) -> dict:
     per_job: list[list[dict]] = []
     if cfg.workers > 1:
         with ProcessPoolExecutor(cfg.workers, mp_context=get_context("spawn"),
-                                 initializer=_init_trial_worker, initargs=(cfg,)) as pool:
+                                 initializer=_init_trial_worker,
+                                 initargs=(cfg, os.getpid())) as pool:  # fmt: skip
             futures = [pool.submit(_pose_in_worker, cfg, *job) for job in jobs]
             for fut in futures:
                 per_job.append(fut.result())

@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import atexit
 import collections
-import ctypes
 import os
 import signal
 import subprocess
@@ -40,6 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from bidex.ros_env import ROOT, ros_env
+from bidex_common.processes import die_with_parent
 
 #: node name -> Python module run with ``python -m``
 NODE_MODULES: dict[str, str] = {
@@ -58,13 +58,6 @@ READY_PREFIX = "BIDEX_READY"
 
 class LaunchError(RuntimeError):
     """A node could not be started or did not become ready (the message says why)."""
-
-
-def _pdeathsig() -> None:  # runs in the child between fork and exec
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
 
 
 def _param_arg(name: str, value) -> str:
@@ -145,7 +138,7 @@ class Graph:
         node.proc = subprocess.Popen(
             node.argv, env=self.env, cwd=self.cwd, stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
-            errors="replace", start_new_session=True, preexec_fn=_pdeathsig,
+            errors="replace", start_new_session=True, preexec_fn=die_with_parent,
         )  # fmt: skip
         self._log("launcher", f"started {node.name} (pid {node.proc.pid}, "
                               f"start {node.generation})")  # fmt: skip

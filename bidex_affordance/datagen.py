@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from bidex_affordance.labels import LabelConfig, gaussian_heatmap, label_object
+from bidex_common.processes import die_with_parent
 
 DATASET_VERSION = 1
 
@@ -176,7 +177,8 @@ def run_datagen(out_dir: str | Path, config: DatagenConfig, object_ids: Sequence
         from multiprocessing import get_context
 
         # spawn: forked torch/OpenMP state is not safe to reuse in children
-        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        with ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
+                                 initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
             futures = [pool.submit(generate_shard, oid, config, out, threads) for oid in todo]
             for fut in as_completed(futures):
                 done(fut.result())
