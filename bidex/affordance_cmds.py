@@ -187,15 +187,26 @@ def cmd_eval_table2(args: argparse.Namespace) -> int:
                              ("second_pred", pred["second"])):  # fmt: skip
             rows.append({"setting": setting, "split": split, "ap": res["ap"],
                          "iou1": res["iou1"], "iou5": res["iou5"], "auc": res.get("auc"),
-                         "aiou": res.get("aiou"), "mse": res.get("mse")})  # fmt: skip
+                         "aiou": res.get("aiou"), "mse": res.get("mse"),
+                         "chance_ap": res.get("chance_ap"),
+                         "count": res.get("count")})  # fmt: skip
     out = Path(args.json or ("out/table2.json" if args.quick else "results/table2.json"))
     write_json(str(out), {"command": command_line(), "checkpoint": str(ckpt), "rows": rows})
-    lines = ["| setting | split | AP | IoU@1% | IoU@5% | paper AP / IoU@1% / IoU@5% |",
-             "|---|---|---|---|---|---|"]  # fmt: skip
+    lines = ["| setting | split | AP | IoU@1% | IoU@5% | AUC | aIoU | MSE | chance AP | "
+             "paper AP / IoU@1% / IoU@5% |",
+             "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+
+    def num(v) -> str:
+        return "" if v is None else f"{v:.2f}" if abs(v) >= 0.005 or v == 0 else f"{v:.3f}"
+
     for r in rows:
         paper = " / ".join(f"{v:.2f}" for v in PAPER_TABLE2[r["setting"]])
-        lines.append(f"| {r['setting']} | {r['split']} | {r['ap']:.2f} | {r['iou1']:.2f} | "
-                     f"{r['iou5']:.2f} | {paper} |")  # fmt: skip
+        cells = [num(r[k]) for k in ("ap", "iou1", "iou5", "auc", "aiou", "mse", "chance_ap")]
+        lines.append(f"| {r['setting']} | {r['split']} | {' | '.join(cells)} | {paper} |")
+    lines += ["", "AP / IoU@k% / AUC / aIoU / MSE: bidex_affordance.metrics, means over the "
+              "split's objects (second maps: over their samples); chance AP = the fraction of "
+              "ground-truth points >= 0.5, the AP of an uninformative map.",
+              f"Command: `{command_line()}`; checkpoint {ckpt}."]
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

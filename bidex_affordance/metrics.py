@@ -9,6 +9,8 @@ ground-truth heatmap; the ground truth is binarised at ``target >= 0.5``.
 * ``aiou``: mean IoU of ``pred >= t`` against the binarised target over 20 thresholds
   ``t = linspace(0, 1, 20)``.
 * ``mse``: mean squared error against the soft target.
+* ``chance_ap``: the fraction of positive points, the expected AP of scores that carry no
+  information (a map is only informative as far as its ``ap`` exceeds this).
 * ``iou1``, ``iou5`` (the paper's IoU@k%): the top-k% points of the prediction and the top-k%
   points of the target (k% of N, at least one point; ties broken by the lower index), IoU.
 
@@ -116,6 +118,7 @@ def heatmap_metrics(pred: np.ndarray, target: np.ndarray, threshold: float = THR
         "auc": roc_auc(p, y),
         "aiou": aiou,
         "mse": float(np.mean((p - t) ** 2)),
+        "chance_ap": float(y.mean()),
     }
     for k in TOPK_PERCENTS:
         out[f"iou{k}"] = topk_iou(p, t, k)

@@ -44,7 +44,8 @@ def test_train_predict_eval_round_trip(tiny_dataset, tmp_path):
     assert {r["setting"] for r in rows} == {"first", "second_gt", "second_pred"}
     assert {r["split"] for r in rows} == {"unseen"}
     assert all(0.0 <= r["ap"] <= 1.0 for r in rows)
-    assert t2.with_suffix(".md").exists()
+    assert all(0.0 < r["chance_ap"] < 1.0 and r["count"] >= 1 for r in rows)
+    assert "chance AP" in t2.with_suffix(".md").read_text()
 
 
 def test_predict_without_a_checkpoint_or_with_a_corrupt_one(tmp_path):
