@@ -12,7 +12,20 @@ import numpy as np
 # The checkpoint that predict and the ROS graph load by default (trained by `bidex train`).
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "models" / "affordance.pt"
 PAPER_TABLE2 = {"first": (0.71, 0.59, 0.62), "second_gt": (0.63, 0.64, 0.69),
-                "second_pred": (0.48, 0.52, 0.61)}  # fmt: skip
+                "second_pred": (0.48, 0.52, 0.61),
+                "second_pred_all": (0.48, 0.52, 0.61)}  # fmt: skip
+#: what each Table II row scores (written under the markdown table)
+TABLE2_SETTINGS = {
+    "first": "the first-hand map against the object's multi-centre first-hand target",
+    "second_gt": "the second map conditioned on each labelled first keypoint, against that "
+                 "pair's second-hand map",
+    "second_pred": "the second map conditioned on the model's argmax first keypoint, against "
+                   "the second-hand map of the labelled pair whose first keypoint is nearest "
+                   "to it (first_gap: how far that is, in bounding-box diagonals)",
+    "second_pred_all": "the same map against every labelled pair's second-hand map of the "
+                       "object (pairs whose first keypoint is elsewhere count too: a lower "
+                       "bound)",
+}
 
 
 def _split_ids(split: str) -> list[str]:
@@ -182,14 +195,18 @@ def cmd_eval_table2(args: argparse.Namespace) -> int:
             print(f"no labelled {split} objects under {args.data}; skipping")
             continue
         gt = evaluate(model, samples, "gt")
-        pred = evaluate(model, samples, "pred")
+        pred = evaluate(model, samples, "pred", pred_target="nearest")
+        pred_all = evaluate(model, samples, "pred", pred_target="own")
         for setting, res in (("first", gt["first"]), ("second_gt", gt["second"]),
-                             ("second_pred", pred["second"])):  # fmt: skip
+                             ("second_pred", pred["second"]),
+                             ("second_pred_all", pred_all["second"])):  # fmt: skip
             rows.append({"setting": setting, "split": split, "ap": res["ap"],
                          "iou1": res["iou1"], "iou5": res["iou5"], "auc": res.get("auc"),
                          "aiou": res.get("aiou"), "mse": res.get("mse"),
                          "chance_ap": res.get("chance_ap"),
                          "count": res.get("count")})  # fmt: skip
+            if "first_gap" in res:
+                rows[-1]["first_gap"] = res["first_gap"]
     out = Path(args.json or ("out/table2.json" if args.quick else "results/table2.json"))
     write_json(str(out), {"command": command_line(), "checkpoint": str(ckpt), "rows": rows})
     lines = ["| setting | split | AP | IoU@1% | IoU@5% | AUC | aIoU | MSE | chance AP | "
@@ -203,6 +220,10 @@ def cmd_eval_table2(args: argparse.Namespace) -> int:
         paper = " / ".join(f"{v:.2f}" for v in PAPER_TABLE2[r["setting"]])
         cells = [num(r[k]) for k in ("ap", "iou1", "iou5", "auc", "aiou", "mse", "chance_ap")]
         lines.append(f"| {r['setting']} | {r['split']} | {' | '.join(cells)} | {paper} |")
+    lines += [""] + [f"- `{k}`: {v}" for k, v in TABLE2_SETTINGS.items()]
+    gaps = [f"{r['split']} {r['first_gap']:.3f}" for r in rows if "first_gap" in r]
+    if gaps:
+        lines.append(f"- mean first_gap: {', '.join(gaps)}")
     lines += ["", "AP / IoU@k% / AUC / aIoU / MSE: bidex_affordance.metrics, means over the "
               "split's objects (second maps: over their samples); chance AP = the fraction of "
               "ground-truth points >= 0.5, the AP of an uninformative map.",

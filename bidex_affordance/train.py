@@ -299,7 +299,8 @@ def evaluate(model: AffordanceNet, samples: Sequence[dict], conditioning: str = 
     model's own argmax first keypoint (``"pred"``), against the sample's ``second_heatmap``
     (``pred_target="own"``), or, with ``pred_target="nearest"``, against the second map of the
     object's sample whose first keypoint lies nearest to the predicted one (scored once per
-    object). In joint mode the second map does not depend on the conditioning.
+    object; ``first_gap`` = that sample's first keypoint's distance from the predicted one, in
+    bounding-box diagonals). In joint mode the second map does not depend on the conditioning.
     """
     if conditioning not in ("gt", "pred"):
         raise ValueError(f"conditioning must be 'gt' or 'pred', got {conditioning!r}")
@@ -319,14 +320,17 @@ def evaluate(model: AffordanceNet, samples: Sequence[dict], conditioning: str = 
             first_rows.append(heatmap_metrics(h1.numpy(), np.asarray(s0["first_heatmap"])))
             if conditioning == "pred":
                 ip = int(h1.argmax())
+                extra = {}
                 if pred_target == "nearest":
                     gt = np.array([int(samples[i]["first_index"]) for i in group])
                     d = np.linalg.norm(pts[0, gt].numpy() - pts[0, ip].numpy(), axis=1)
                     targets = [samples[group[int(d.argmin())]]["second_heatmap"]]
+                    diag = float((pts[0].amax(0) - pts[0].amin(0)).norm())
+                    extra["first_gap"] = float(d.min()) / diag  # how far that label is
                 else:
                     targets = [samples[i]["second_heatmap"] for i in group]
                 h2 = model.second_heatmap(f, pts, pts[:, ip])[0].numpy()
-                second_rows += [heatmap_metrics(h2, np.asarray(t)) for t in targets]
+                second_rows += [heatmap_metrics(h2, np.asarray(t)) | extra for t in targets]
                 continue
             for c in range(0, len(group), chunk):
                 part = group[c:c + chunk]

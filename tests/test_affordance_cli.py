@@ -41,7 +41,9 @@ def test_train_predict_eval_round_trip(tiny_dataset, tmp_path):
     assert main(["eval", "table2", "--data", str(tiny_dataset), "--checkpoint", str(ckpt),
                  "--json", str(t2)]) == 0  # fmt: skip
     rows = json.loads(t2.read_text())["rows"]
-    assert {r["setting"] for r in rows} == {"first", "second_gt", "second_pred"}
+    assert {r["setting"] for r in rows} == {"first", "second_gt", "second_pred",
+                                            "second_pred_all"}  # fmt: skip
+    assert all(("first_gap" in r) == (r["setting"] == "second_pred") for r in rows)
     assert {r["split"] for r in rows} == {"unseen"}
     assert all(0.0 <= r["ap"] <= 1.0 for r in rows)
     assert all(0.0 < r["chance_ap"] < 1.0 and r["count"] >= 1 for r in rows)

@@ -501,6 +501,7 @@ def test_train_joint_mode_and_evaluate(tmp_path):
     assert np.isfinite(r["loss"]) and r["step"] == 2
     ev = evaluate(model, samples, "pred", pred_target="nearest")
     assert ev["num_objects"] == 2 and ev["second"]["count"] == 2
+    assert 0.0 <= ev["second"]["first_gap"] <= 1.0
     assert set(ev["first"]) >= {"ap", "auc", "aiou", "mse", "iou1", "iou5"}
     with pytest.raises(ValueError, match="conditioning"):
         evaluate(model, samples, "oracle")
