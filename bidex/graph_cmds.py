@@ -306,6 +306,7 @@ class TrialConfig:
     checkpoint: str = CHECKPOINT
     torch_threads: int = 2  # per process; with workers > 1 each worker gets 1
     workers: int = 1  # processes, each running whole (object, trial) poses, all methods
+    first_trial: int = 0  # trials first_trial .. first_trial + trials - 1 (runs to --merge)
 
 
 def trial_pose(asset, cfg: TrialConfig, obj_index: int, trial: int):
@@ -505,7 +506,8 @@ def run_trials(cfg: TrialConfig, log=print) -> dict:
     if cfg.workers > 1:
         cfg = replace(cfg, torch_threads=1)
     runner = TrialRunner(cfg)  # also the model check for the rows
-    jobs = [(k, oid, trial) for k, oid in enumerate(cfg.objects) for trial in range(cfg.trials)]
+    jobs = [(k, oid, trial) for k, oid in enumerate(cfg.objects)
+            for trial in range(cfg.first_trial, cfg.first_trial + cfg.trials)]  # fmt: skip
     t_all = time.perf_counter()
 
     def report(recs: list[dict]) -> None:
@@ -528,11 +530,26 @@ def run_trials(cfg: TrialConfig, log=print) -> dict:
             per_job.append(_run_pose(runner, cfg, *job))
             report(per_job[-1])
     records = [rec for recs in per_job for rec in recs]
+    return {
+        "pipeline": "in-process: the library functions the graph's nodes call, on an "
+                    "in-process RobotSim (perception -> affordance -> refine -> IK filter -> "
+                    "execution), not through DDS",
+        "config": {**asdict(cfg), "objects": list(cfg.objects), "methods": list(cfg.methods)},
+        "affordance_model": runner.model_error or "loaded",
+        "rows": trial_rows(records, cfg.methods, runner.model_error if runner.model is None
+                           else ""),
+        "trials": records,
+        "wall_s": round(time.perf_counter() - t_all, 1),
+    }  # fmt: skip
+
+
+def trial_rows(records: list[dict], methods: tuple[str, ...], model_error: str = "") -> list[dict]:
+    """DESIGN.md section 4 rows: per method trials, successes and failures by stage."""
     rows = []
-    for m in cfg.methods:
-        if _needs_keypoints(m) and runner.model is None:
+    for m in methods:
+        if _needs_keypoints(m) and model_error:
             rows.append({"method": m, "trials": 0, "successes": 0,
-                         "not_run": f"{runner.model_error}: {m} starts from the affordance "
+                         "not_run": f"{model_error}: {m} starts from the affordance "
                                     "model's keypoints"})  # fmt: skip
             continue
         mine = [r for r in records if r["method"] == m]
@@ -540,19 +557,57 @@ def run_trials(cfg: TrialConfig, log=print) -> dict:
         rows.append({"method": m, "trials": len(mine),
                      "successes": sum(r["success"] for r in mine),
                      "failures_by_stage": dict(sorted(stages.items()))})  # fmt: skip
+    return rows
+
+
+#: config fields that may differ between runs merged into one result (which trials ran)
+_MERGE_FREE = {"trials", "first_trial", "workers", "torch_threads"}
+
+
+def merge_trial_results(results: list[dict]) -> dict:
+    """One result from runs over disjoint trial ranges of the same protocol (``--first-trial``):
+    the configs must agree except in which trials ran; a (object, trial, method) twice is an
+    error. Records sorted by object order, trial, method order."""
+    if not results:
+        raise ValueError("nothing to merge")
+    base = results[0]["config"]
+    for r in results[1:]:
+        diff = sorted(k for k in set(base) | set(r["config"])
+                      if k not in _MERGE_FREE and base.get(k) != r["config"].get(k))  # fmt: skip
+        if diff:
+            raise ValueError(f"runs differ in {diff}: not the same protocol")
+    records = [t for r in results for t in r["trials"]]
+    keys = [(t["object"], t["trial"], t["method"]) for t in records]
+    if len(set(keys)) != len(keys):
+        raise ValueError("a trial appears in more than one run")
+    objects, methods = list(base["objects"]), list(base["methods"])
+    records.sort(key=lambda t: (objects.index(t["object"]), t["trial"],
+                                methods.index(t["method"])))  # fmt: skip
+    errors = [r["affordance_model"] for r in results if r["affordance_model"] != "loaded"]
+    trials = sorted({t["trial"] for t in records})
     return {
-        "pipeline": "in-process: the library functions the graph's nodes call, on an "
-                    "in-process RobotSim (perception -> affordance -> refine -> IK filter -> "
-                    "execution), not through DDS",
-        "config": {**asdict(cfg), "objects": list(cfg.objects), "methods": list(cfg.methods)},
-        "affordance_model": runner.model_error or "loaded",
-        "rows": rows, "trials": records,
-        "wall_s": round(time.perf_counter() - t_all, 1),
+        "pipeline": results[0]["pipeline"],
+        "config": {**base, "trials": len(trials), "first_trial": trials[0] if trials else 0},
+        "affordance_model": errors[0] if errors else "loaded",
+        "rows": trial_rows(records, tuple(methods), errors[0] if errors else ""),
+        "trials": records,
+        "wall_s": round(sum(r["wall_s"] for r in results), 1),
+        "merged_from": [r.get("command", "") for r in results],
     }  # fmt: skip
 
 
 def cmd_trials(args: argparse.Namespace) -> int:
     from bidex.cli import command_line, write_json
+
+    if args.merge:
+        try:
+            merged = merge_trial_results([json.loads(Path(p).read_text()) for p in args.merge])
+        except (OSError, ValueError, KeyError) as exc:
+            raise SystemExit(f"bidex trials --merge: {exc}") from None
+        for row in merged["rows"]:
+            print(f"[trials] {row['method']}: {row['successes']}/{row['trials']}")
+        write_json(args.json or "results/sim_trials.json", {"command": command_line(), **merged})
+        return 0
 
     objects = tuple(o for o in args.objects.split(",") if o) if args.objects else (
         QUICK_OBJECTS if args.quick else TRIAL_OBJECTS)  # fmt: skip
@@ -565,11 +620,12 @@ def cmd_trials(args: argparse.Namespace) -> int:
                                                                           else 16),
         seed=args.seed, depth_noise_std_m=args.depth_noise,
         extrinsic_error_deg=args.extrinsic_error_deg, extrinsic_error_m=args.extrinsic_error_m,
-        checkpoint=args.checkpoint, workers=args.workers,
+        checkpoint=args.checkpoint, workers=args.workers, first_trial=args.first_trial,
     )  # fmt: skip
-    if cfg.trials < 1 or cfg.workers < 1 or cfg.steps < 0 or cfg.n_candidates < 1:
-        raise SystemExit("bidex trials: need --trials >= 1, --steps >= 0, --candidates >= 1, "
-                         "--workers >= 1")
+    if (cfg.trials < 1 or cfg.first_trial < 0 or cfg.workers < 1 or cfg.steps < 0
+            or cfg.n_candidates < 1):
+        raise SystemExit("bidex trials: need --trials >= 1, --first-trial >= 0, --steps >= 0, "
+                         "--candidates >= 1, --workers >= 1")
     from bidex_common.objects import UnknownObjectError, load_object
 
     for oid in cfg.objects:
@@ -761,6 +817,10 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--extrinsic-error-deg", type=float, default=TrialConfig.extrinsic_error_deg)
     p.add_argument("--extrinsic-error-m", type=float, default=TrialConfig.extrinsic_error_m)
     p.add_argument("--checkpoint", default=CHECKPOINT, help="affordance checkpoint (ours)")
+    p.add_argument("--first-trial", type=int, default=0,
+                   help="start at this trial index (split a long protocol into runs)")
+    p.add_argument("--merge", nargs="+", metavar="JSON",
+                   help="combine the results of runs over disjoint trials into --json")
     p.add_argument("--workers", type=int, default=1,
                    help="processes (each takes whole object poses, one torch thread each)")
     p.add_argument("--json", metavar="PATH",

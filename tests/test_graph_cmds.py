@@ -96,3 +96,22 @@ def test_worker_pool_gives_the_serial_records_in_the_serial_order():
         [r[k] for k in keys] for r in serial["trials"]]  # fmt: skip
     assert [r["trial"] for r in pooled["trials"]] == [0, 1]
     assert pooled["config"]["workers"] == 2 and pooled["rows"] == serial["rows"]
+
+
+def test_runs_over_disjoint_trials_merge_into_one_protocol(tmp_path):
+    a, b, merged = (tmp_path / f"{n}.json" for n in ("a", "b", "merged"))
+    common = ["trials", "--objects", "box/000", "--trials", "1", "--methods", "bimangrasp",
+              "--steps", "2", "--candidates", "1"]  # fmt: skip
+    assert main([*common, "--json", str(a)]) == 0
+    assert main([*common, "--first-trial", "1", "--json", str(b)]) == 0
+    assert main(["trials", "--merge", str(b), str(a), "--json", str(merged)]) == 0
+    d = json.loads(merged.read_text())
+    assert [t["trial"] for t in d["trials"]] == [0, 1]
+    assert d["rows"][0]["trials"] == 2 and d["config"]["trials"] == 2
+    assert d["trials"][1]["xy"] != d["trials"][0]["xy"]  # trial 1 is a new pose
+    with pytest.raises(SystemExit, match="more than one run"):
+        main(["trials", "--merge", str(a), str(a), "--json", str(tmp_path / "x.json")])
+    other = tmp_path / "c.json"
+    assert main([*common, "--first-trial", "2", "--seed", "7", "--json", str(other)]) == 0
+    with pytest.raises(SystemExit, match="seed"):
+        main(["trials", "--merge", str(a), str(other), "--json", str(tmp_path / "y.json")])
