@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from bidex_affordance.model import AffordanceNet, validate_cloud
+from bidex_affordance.model import AffordanceNet
 
 #: keypoint selection of refinement starts (offline evaluation, the trials and the graph):
 #: softmax sampling, so the candidates start from different pairs
@@ -54,10 +54,11 @@ def model_keypoint_pairs(model: AffordanceNet, points: np.ndarray, normals: np.n
     drawn from the first-hand map, ``sample`` = softmax with ``temperature`` for diversity,
     ``argmax`` = all the same; then each one's conditional second-hand map and its keypoint),
     hands assigned by the y rule."""
-    pts, _ = validate_cloud(points, normals)
     out = model.predict_pairs(points, normals, n, selection, temperature,
                               torch.Generator().manual_seed(int(seed)))  # fmt: skip
-    return assign_hands(pts, out["first_indices"], out["second_indices"])
+    # predict_pairs has validated the cloud; the same float32 points it indexed
+    return assign_hands(np.asarray(points, dtype=np.float32), out["first_indices"],
+                        out["second_indices"])  # fmt: skip
 
 
 def label_keypoint_pairs(points: np.ndarray, label_pairs: np.ndarray, n: int, seed: int = 0
