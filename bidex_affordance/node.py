@@ -32,7 +32,6 @@ Prints ``BIDEX_READY affordance`` once set up and warmed up (the launcher waits 
 
 from __future__ import annotations
 
-import sys
 import threading
 import time
 from pathlib import Path
@@ -56,7 +55,7 @@ from bidex_common.ros_msgs import (
     keypoints_to_points,
     numpy_to_cloud,
 )
-from bidex_common.ros_node import declare_parameters, spin_node
+from bidex_common.ros_node import declare_parameters, exit_process, spin_node
 
 NODE_NAME = "affordance"
 READY_LINE = f"BIDEX_READY {NODE_NAME}"
@@ -241,4 +240,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

@@ -58,7 +58,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
 import threading
 import time
 
@@ -103,7 +102,7 @@ from bidex_common.ros_msgs import (
     msgs_to_grasps,
     stamp_to_s,
 )
-from bidex_common.ros_node import declare_parameters, spin_node
+from bidex_common.ros_node import declare_parameters, exit_process, spin_node
 from bidex_refine.methods import METHODS
 
 NODE_NAME = "executor"
@@ -681,4 +680,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

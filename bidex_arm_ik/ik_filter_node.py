@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import array
 import dataclasses
-import sys
 import threading
 import time
 
@@ -43,7 +42,7 @@ from rclpy.node import Node
 from bidex_arm_ik.ik import homogeneous
 from bidex_arm_ik.reachability import ReachabilityChecker, ReachabilityConfig, flatten_solutions
 from bidex_common.ros_msgs import GraspError, msg_to_grasp
-from bidex_common.ros_node import declare_parameters, spin_node
+from bidex_common.ros_node import declare_parameters, exit_process, spin_node
 
 NODE_NAME = "ik_filter"
 READY_LINE = f"BIDEX_READY {NODE_NAME}"
@@ -179,4 +178,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

@@ -14,7 +14,10 @@ its callbacks; what was the same in all of them lives here once:
 
 from __future__ import annotations
 
+import faulthandler
+import os
 import sys
+import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -24,6 +27,7 @@ from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 
 EXIT_BAD_PARAMETERS = 2
+POOL_JOIN_TIMEOUT_S = 5.0
 
 
 def declare_parameters(node: Node, parameters: Mapping[str, tuple[Any, str]]) -> dict[str, Any]:
@@ -48,6 +52,7 @@ def spin_node(make_node: Callable[[], Node], name: str, ready_line: str, *,
               before_stop: Callable[[Node], None] | None = wait_idle,
               argv: list[str] | None = None) -> int:  # fmt: skip
     """Run one node process to its end; the exit status (0, or 2 for bad parameters)."""
+    faulthandler.enable()
     rclpy.init(args=sys.argv if argv is None else argv)
     node = None
     executor = None
@@ -70,9 +75,33 @@ def spin_node(make_node: Callable[[], Node], name: str, ready_line: str, *,
     finally:
         if node is not None and before_stop is not None:
             before_stop(node)
+        callbacks_done = True
         if executor is not None:
             executor.shutdown(timeout_sec=2.0)
-        if node is not None:
+            callbacks_done = stop_thread_pool(executor)
+        if node is not None and callbacks_done:
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def stop_thread_pool(executor: MultiThreadedExecutor,
+                     timeout_s: float = POOL_JOIN_TIMEOUT_S) -> bool:  # fmt: skip
+    """Stop the executor's worker pool (queued callbacks dropped) and join its threads for at
+    most ``timeout_s``; True when none is still running a callback."""
+    pool = getattr(executor, "_executor", None)  # rclpy keeps its ThreadPoolExecutor private
+    if pool is None:
+        return True
+    pool.shutdown(wait=False, cancel_futures=True)
+    deadline = time.monotonic() + timeout_s
+    for thread in list(getattr(pool, "_threads", ())):
+        thread.join(max(0.0, deadline - time.monotonic()))
+    return not any(t.is_alive() for t in getattr(pool, "_threads", ()))
+
+
+def exit_process(code: int) -> None:
+    """End a node process with ``code`` after :func:`spin_node` shut everything down: flush
+    the standard streams, then ``os._exit`` (no interpreter finalisation; module docstring)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

@@ -29,7 +29,6 @@ Prints ``BIDEX_READY perception`` once set up and warmed up (the launcher waits 
 
 from __future__ import annotations
 
-import sys
 import threading
 import time
 from pathlib import Path
@@ -44,7 +43,7 @@ from std_msgs.msg import Header
 
 from bidex_common.arm import SIDES, arm_joint_names
 from bidex_common.pointcloud import pack_cloud, to_msg
-from bidex_common.ros_node import declare_parameters, spin_node, wait_idle
+from bidex_common.ros_node import declare_parameters, exit_process, spin_node, wait_idle
 from bidex_perception.calibration import load_extrinsic
 from bidex_perception.cloud import N_POINTS, PerceptionError, object_cloud
 
@@ -308,4 +307,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

@@ -30,7 +30,6 @@ Prints ``BIDEX_READY refine`` once set up and warmed up (the launcher waits for 
 
 from __future__ import annotations
 
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -47,7 +46,7 @@ from bidex_common.ros_msgs import (
     grasps_to_msgs,
     points_to_keypoints,
 )
-from bidex_common.ros_node import declare_parameters, spin_node
+from bidex_common.ros_node import declare_parameters, exit_process, spin_node
 from bidex_refine.methods import METHODS
 from bidex_refine.refine import HAND_ASSIGNMENTS, RefineConfig, RefineError, refine_cloud
 
@@ -229,4 +228,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

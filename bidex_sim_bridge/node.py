@@ -54,6 +54,7 @@ out (the launcher waits for it).
 from __future__ import annotations
 
 import array
+import faulthandler
 import math
 import os
 import queue
@@ -81,7 +82,7 @@ from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
 from bidex_common.arm import SIDES  # noqa: E402
 from bidex_common.objects import ObjectError, UnknownObjectError, load_object  # noqa: E402
-from bidex_common.ros_node import declare_parameters
+from bidex_common.ros_node import declare_parameters, exit_process
 from bidex_sim_bridge.robot_scene import resting_pose  # noqa: E402
 from bidex_sim_bridge.robot_sim import RobotSim  # noqa: E402
 
@@ -469,6 +470,7 @@ class SimNode(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
+    faulthandler.enable()  # a crash in C code prints every thread's stack (ros_node docstring)
     rclpy.init(args=sys.argv if argv is None else argv)
     node = None
     try:
@@ -493,4 +495,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

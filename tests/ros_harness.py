@@ -142,6 +142,14 @@ class NodeUnderTest:
                 raise AssertionError(f"{self.name} not ready in {timeout} s:\n" + self.output())
         return time.monotonic() - t0
 
+    def stop_cleanly(self) -> None:
+        """Stop; fail with the exit status and the last output lines unless it exited as a
+        node should on SIGINT (0, or killed by the signal itself)."""
+        code = self.stop()
+        if code not in (0, -2, 130):
+            raise AssertionError(f"{self.name} exited with {code}; its last output:\n"
+                                 + self.output(80))  # fmt: skip
+
     def output(self, n: int = 40) -> str:
         return "\n".join(self.lines[-n:])
 

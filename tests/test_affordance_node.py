@@ -129,8 +129,7 @@ def node(checkpoint):
         n.wait_ready(120.0)
         yield n
     finally:
-        code = n.stop()
-        assert code in (0, -2, 130), (code, n.output())
+        n.stop_cleanly()
 
 
 @pytest.fixture(scope="module")

@@ -124,8 +124,7 @@ def node():
         n.wait_ready(120.0)
         yield n
     finally:
-        code = n.stop()
-        assert code in (0, -2, 130), (code, n.output())
+        n.stop_cleanly()
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,93 @@
+"""bidex_common/ros_node.py, the life cycle the node processes share: the executor's worker
+pool is stopped and joined before a node is destroyed (rclpy's own shutdown does not wait for
+running callbacks), and a node process ends through ``exit_process`` with its status and its
+output flushed. The checks run in child processes with the ROS environment (bidex.ros_env).
+Skipped when ros_ws/install does not exist."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import pytest
+from ros_harness import INSTALL, ROOT, ros_test_env
+
+pytestmark = pytest.mark.skipif(
+    not INSTALL.is_dir(),
+    reason="ros_ws/install does not exist: run `bash scripts/setup_ros.sh .venv` first",
+)
+
+DOMAIN = 230  # its own: the other ROS test modules use 0-229 (ros_harness.domain_id)
+POOL = r"""
+import threading, time, json, sys
+import rclpy
+from rclpy.executors import MultiThreadedExecutor
+from bidex_common.ros_node import stop_thread_pool
+
+SLEEP_S, JOIN_S = float(sys.argv[1]), float(sys.argv[2])
+rclpy.init()
+node = rclpy.create_node("pool_probe")
+started, finished = threading.Event(), threading.Event()
+
+def slow():
+    if started.is_set():
+        return
+    started.set()
+    time.sleep(SLEEP_S)  # a request being served when the node is told to stop
+    finished.set()
+
+node.create_timer(0.01, slow)
+executor = MultiThreadedExecutor(num_threads=2)
+executor.add_node(node)
+spinner = threading.Thread(target=executor.spin, daemon=True)
+spinner.start()
+assert started.wait(10.0)
+executor.shutdown(timeout_sec=0.1)
+stopped_during_callback = finished.is_set()
+t0 = time.monotonic()
+done = stop_thread_pool(executor, timeout_s=JOIN_S)
+print(json.dumps({"done": done, "finished": finished.is_set(),
+                  "finished_before_join": stopped_during_callback,
+                  "join_s": time.monotonic() - t0}), flush=True)
+if done:
+    node.destroy_node()
+rclpy.try_shutdown()
+"""
+
+
+def run_pool(sleep_s: float, join_s: float) -> dict:
+    import json
+
+    proc = subprocess.run([sys.executable, "-c", POOL, str(sleep_s), str(join_s)], cwd=ROOT,
+                          env=ros_test_env(DOMAIN), capture_output=True, text=True,
+                          timeout=120)  # fmt: skip
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    assert lines, proc.stdout[-2000:] + proc.stderr[-2000:]
+    return json.loads(lines[-1])
+
+
+def test_stop_thread_pool_waits_for_a_running_callback():
+    out = run_pool(sleep_s=1.0, join_s=5.0)
+    # rclpy's shutdown returned while the callback still slept; the join waited for it
+    assert not out["finished_before_join"]
+    assert out["done"] and out["finished"]
+
+
+def test_stop_thread_pool_gives_up_after_its_timeout():
+    out = run_pool(sleep_s=4.0, join_s=0.2)
+    assert not out["done"] and not out["finished"]
+    assert out["join_s"] < 2.0
+
+
+def test_exit_process_flushes_and_returns_the_status():
+    code = textwrap.dedent("""
+        import sys
+        from bidex_common.ros_node import exit_process
+        sys.stdout.write("no newline, still written")
+        exit_process(3)
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=ros_test_env(DOMAIN),
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 3, proc.stderr[-2000:]
+    assert proc.stdout.endswith("no newline, still written")
