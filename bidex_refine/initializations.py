@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import trimesh
+from scipy.spatial import cKDTree
 
 from bidex_common.hand import SIDES, finger_joint_limits
 from bidex_common.hand_kinematics import hand_kinematics
@@ -23,6 +24,9 @@ class InitConfig:
     hull_inflation: float = 0.2  # x object radius (DexGraspNet)
     palm_distance: tuple[float, float] = (0.03, 0.08)  # m beyond the inflated hull (random)
     keypoint_offset: float = 0.05  # m from the keypoint to the palm centre (keypoints)
+    # keypoints: approach direction between the paper's ray to the centre of mass (0) and the
+    # inward surface normal at the keypoint (1); see keypoint_init
+    normal_weight: float = 0.0
     cone_deg: float = 30.0  # approach jitter
     joint_sigma: float = 0.1  # x joint range, truncated normal around the open pose
     open_flexion: float = 0.2  # open pose: each flexion joint at this fraction of its range
@@ -144,7 +148,13 @@ def keypoint_init(asset, keypoints: np.ndarray, seed: int, config: InitConfig = 
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """Paper section II-D: per candidate and hand a surface keypoint x_h [B, 2, 3] (hand order
     right, left). Approach a_h = (c_O - x_h)/|c_O - x_h|, palm normal along a_h, random twist
-    about a_h, palm centre ``keypoint_offset`` outside the surface along -a_h."""
+    about a_h, palm centre ``keypoint_offset`` outside the surface along -a_h.
+
+    ``config.normal_weight`` w > 0 tilts a_h toward the inward normal -n(x_h) of the object
+    point nearest the keypoint: a_h = normalise((1 - w) a_com + w (-n)). Where the surface
+    is not facing the centre of mass (the end of a long object, a handle, a rim) the ray to
+    the centre runs nearly along the surface and the palm starts inside the object or
+    grazing it; along the normal it starts facing the surface."""
     keypoints = np.asarray(keypoints, dtype=float)
     if keypoints.ndim != 3 or keypoints.shape[1:] != (2, 3):
         raise ValueError(f"keypoints must be [B, 2, 3], got {keypoints.shape}")
@@ -157,6 +167,18 @@ def keypoint_init(asset, keypoints: np.ndarray, seed: int, config: InitConfig = 
     if (norm < 1e-6).any():
         raise ValueError("a keypoint coincides with the object's centre of mass")
     approach /= norm
+    w = float(config.normal_weight)
+    if not 0.0 <= w <= 1.0:
+        raise ValueError(f"normal_weight must be in [0, 1], got {w}")
+    if w > 0:
+        points = np.asarray(asset.points, dtype=float)
+        normals = np.asarray(asset.normals, dtype=float)
+        nearest = cKDTree(points).query(keypoints.reshape(-1, 3))[1]
+        inward = -normals[nearest].reshape(keypoints.shape)
+        blend = (1 - w) * approach + w * inward
+        norm = np.linalg.norm(blend, axis=-1, keepdims=True)
+        # opposite directions cancel (a normal pointing at the centre): keep the ray there
+        approach = np.where(norm > 1e-6, blend / np.maximum(norm, 1e-12), approach)
     return _assemble(keypoints - approach * config.keypoint_offset, approach, config, rng)
 
 

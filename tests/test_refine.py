@@ -16,6 +16,7 @@ from bidex_refine.energy import (
 )
 from bidex_refine.hand_pair import HandPair
 from bidex_refine.initializations import (
+    InitConfig,
     initial_state,
     keypoint_init,
     open_pose,
@@ -190,6 +191,26 @@ def test_keypoint_init_places_palms_at_offset_facing_the_centre(box):
         keypoint_init(box, np.full((1, 2, 3), np.nan), 0)
     with pytest.raises(ValueError, match=r"\[B, 2, 3\]"):
         keypoint_init(box, np.zeros((4, 3)), 0)
+
+
+def test_keypoint_init_normal_weight_tilts_the_approach_to_the_surface_normal(box):
+    pts, nrm = np.asarray(box.points), np.asarray(box.normals)
+    # two surface points whose normal is far from the ray to the centre (near edges)
+    ray = np.asarray(box.com) - pts
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    i, j = np.argsort((ray * -nrm).sum(1))[:2]
+    kp = np.stack([pts[[i, j]]] * 3)
+    a0 = -keypoint_init(box, kp, 0, InitConfig(normal_weight=0.0))[1][..., :, 1]
+    a1 = -keypoint_init(box, kp, 0, InitConfig(normal_weight=1.0))[1][..., :, 1]
+    ah = -keypoint_init(box, kp, 0, InitConfig(normal_weight=0.5))[1][..., :, 1]
+    np.testing.assert_allclose(a0[0], ray[[i, j]], atol=1e-9)
+    np.testing.assert_allclose(a1[0], -nrm[[i, j]], atol=1e-6)
+    half = ray[[i, j]] - nrm[[i, j]]
+    np.testing.assert_allclose(ah[0], half / np.linalg.norm(half, axis=1, keepdims=True),
+                               atol=1e-6)  # fmt: skip
+    assert (np.abs((a0[0] * a1[0]).sum(-1)) < 0.95).all()  # the two really differ here
+    with pytest.raises(ValueError, match="normal_weight"):
+        keypoint_init(box, kp, 0, InitConfig(normal_weight=1.5))
 
 
 def test_open_pose_is_within_limits_and_opposes_the_thumb():
