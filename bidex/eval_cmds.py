@@ -30,7 +30,8 @@ PAPER_TABLE1 = {  # method: (seen, unseen, lamp, basket, steps)
 PAPER_TABLE3 = {"bimangrasp": 13.9, "ours": 35.9, "oracle": 37.4}
 PAPER_FAILURE_RATIO = {"wrong_region": 2, "collision": 3, "slip": 5}
 BASELINES = ("bimangrasp", "uni2bim")
-TABLE1_METHODS = ("uni2bim", "bimangrasp", "ddpm", "ours-joint", "ours-uni", "ours")
+TABLE1_METHODS = ("uni2bim", "bimangrasp", "ddpm", "ours-joint", "ours-uni", "ours",
+                  "ours-normal")
 GROUPS = ("seen", "unseen", "lamp", "basket")  # Table I columns
 
 
@@ -135,7 +136,7 @@ def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[st
 
     from bidex_affordance.evaluation import EvalSettings, run_object
     from bidex_common.objects import load_object
-    from bidex_refine.methods import get_method
+    from bidex_refine.methods import get_method, method_fingerprint
 
     results = Path(args.results or ("out/eval_quick" if args.quick else "results"))
     store = results / "eval_records.json"
@@ -156,6 +157,7 @@ def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[st
             continue
         m = get_method(method)
         tag = tags.get(m.keypoint_source or m.init, "")
+        config = method_fingerprint(m)
         for oid, split in objects:
             if m.keypoint_source == "labels" and oid not in sources.labels:
                 skipped.setdefault(method, "")
@@ -163,13 +165,15 @@ def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[st
                 continue
             have = {r["steps"] for r in records
                     if r["method"] == method and r["object"] == oid and r.get("source") == tag
+                    and r.get("method_config") == config
                     and r["n"] == settings.candidates and r["seed"] == settings.seed}  # fmt: skip
             if not set(budgets[method]) <= have:
-                todo.append((method, oid, split, tag))
+                todo.append((method, oid, split, tag, config))
     t0 = time.perf_counter()
-    for method, oid, split, tag in tqdm(todo, desc="eval", unit="run"):
+    for method, oid, split, tag, config in tqdm(todo, desc="eval", unit="run"):
         new = run_object(method, load_object(oid), budgets[method], settings, sources, split)
-        records = _store_records(store, [dict(r, source=tag) for r in new])
+        records = _store_records(store, [dict(r, source=tag, method_config=config)
+                                         for r in new])  # fmt: skip
     print(f"{len(todo)} method x object runs in {time.perf_counter() - t0:.0f} s "
           f"({len(records)} records in {store})")  # fmt: skip
     for method, why in skipped.items():
@@ -177,7 +181,8 @@ def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[st
     wanted = {o for o, _ in objects}
     keep = [r for r in records if r["object"] in wanted and r["method"] in methods
             and r.get("source") == tags.get(get_method(r["method"]).keypoint_source
-                                            or get_method(r["method"]).init, "")]  # fmt: skip
+                                            or get_method(r["method"]).init, "")
+            and r.get("method_config") == method_fingerprint(get_method(r["method"]))]  # fmt: skip
     return keep, skipped, results
 
 
@@ -276,7 +281,7 @@ def cmd_steps(args: argparse.Namespace) -> int:
 
 
 def cmd_table3(args: argparse.Namespace) -> int:
-    methods = _methods(args, ("bimangrasp", "ours", "oracle"))
+    methods = _methods(args, ("bimangrasp", "ours", "oracle", "oracle-normal"))
     budgets = {m: _budgets(args, m in BASELINES, include_small=False) for m in methods}
     records, skipped, results = collect(args, methods, budgets)
     from bidex_affordance.evaluation import FAILURE_MODES, aggregate

@@ -498,7 +498,7 @@ def run_trials(cfg: TrialConfig, log=print) -> dict:
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
 
-    from bidex_refine.methods import METHODS
+    from bidex_refine.methods import METHODS, method_fingerprint
 
     for m in cfg.methods:
         if m not in METHODS or METHODS[m].init == "poses" or METHODS[m].keypoint_source == "labels":
@@ -535,6 +535,7 @@ def run_trials(cfg: TrialConfig, log=print) -> dict:
                     "in-process RobotSim (perception -> affordance -> refine -> IK filter -> "
                     "execution), not through DDS",
         "config": {**asdict(cfg), "objects": list(cfg.objects), "methods": list(cfg.methods)},
+        "method_configs": {m: method_fingerprint(METHODS[m]) for m in cfg.methods},
         "affordance_model": runner.model_error or "loaded",
         "rows": trial_rows(records, cfg.methods, runner.model_error if runner.model is None
                            else ""),
@@ -560,34 +561,54 @@ def trial_rows(records: list[dict], methods: tuple[str, ...], model_error: str =
     return rows
 
 
-#: config fields that may differ between runs merged into one result (which trials ran)
-_MERGE_FREE = {"trials", "first_trial", "workers", "torch_threads"}
+#: config fields that may differ between runs merged into one result (which trials ran, which
+#: methods: a method's records may come from another run than another method's)
+_MERGE_FREE = {"trials", "first_trial", "workers", "torch_threads", "methods"}
 
 
-def merge_trial_results(results: list[dict]) -> dict:
-    """One result from runs over disjoint trial ranges of the same protocol (``--first-trial``):
-    the configs must agree except in which trials ran; a (object, trial, method) twice is an
-    error. Records sorted by object order, trial, method order."""
+def merge_trial_results(results: list[dict],
+                        keep: list[tuple[str, ...] | None] | None = None) -> dict:  # fmt: skip
+    """One result from runs of the same protocol over disjoint trial ranges (``--first-trial``)
+    or with different methods; ``keep[i]`` (if given) takes only those methods of run ``i``
+    (``--merge old.json:bimangrasp new.json``). The configs must agree except in which trials
+    and methods ran; a (object, trial, method) twice is an error, and so is a method whose
+    configuration (``method_configs``, :func:`~bidex_refine.methods.method_fingerprint`)
+    differs between runs. Records sorted by object order, trial, method order."""
     if not results:
         raise ValueError("nothing to merge")
+    keep = list(keep or [None] * len(results))
     base = results[0]["config"]
     for r in results[1:]:
         diff = sorted(k for k in set(base) | set(r["config"])
                       if k not in _MERGE_FREE and base.get(k) != r["config"].get(k))  # fmt: skip
         if diff:
             raise ValueError(f"runs differ in {diff}: not the same protocol")
-    records = [t for r in results for t in r["trials"]]
+    methods: list[str] = []
+    fingerprints: dict[str, str] = {}
+    records = []
+    for r, only in zip(results, keep, strict=True):
+        run_methods = [m for m in r["config"]["methods"] if only is None or m in only]
+        if only is not None and set(only) - set(run_methods):
+            raise ValueError(f"run {r.get('command', '')!r} has no method "
+                             f"{sorted(set(only) - set(run_methods))}")  # fmt: skip
+        methods += [m for m in run_methods if m not in methods]
+        for m, fp in r.get("method_configs", {}).items():
+            if m in run_methods and fingerprints.setdefault(m, fp) != fp:
+                raise ValueError(f"method {m!r} ran with different configurations")
+        records += [t for t in r["trials"] if t["method"] in run_methods]
     keys = [(t["object"], t["trial"], t["method"]) for t in records]
     if len(set(keys)) != len(keys):
         raise ValueError("a trial appears in more than one run")
-    objects, methods = list(base["objects"]), list(base["methods"])
+    objects = list(base["objects"])
     records.sort(key=lambda t: (objects.index(t["object"]), t["trial"],
                                 methods.index(t["method"])))  # fmt: skip
     errors = [r["affordance_model"] for r in results if r["affordance_model"] != "loaded"]
     trials = sorted({t["trial"] for t in records})
     return {
         "pipeline": results[0]["pipeline"],
-        "config": {**base, "trials": len(trials), "first_trial": trials[0] if trials else 0},
+        "config": {**base, "trials": len(trials), "first_trial": trials[0] if trials else 0,
+                   "methods": methods},
+        "method_configs": fingerprints,
         "affordance_model": errors[0] if errors else "loaded",
         "rows": trial_rows(records, tuple(methods), errors[0] if errors else ""),
         "trials": records,
@@ -596,12 +617,25 @@ def merge_trial_results(results: list[dict]) -> dict:
     }  # fmt: skip
 
 
+def _merge_inputs(specs: list[str]) -> tuple[list[dict], list[tuple[str, ...] | None]]:
+    """``PATH`` or ``PATH:METHOD[,METHOD]`` (a path that exists as written is a path)."""
+    results, keep = [], []
+    for spec in specs:
+        path, only = spec, None
+        if not Path(spec).exists() and ":" in spec:
+            path, methods = spec.rsplit(":", 1)
+            only = tuple(m for m in methods.split(",") if m)
+        results.append(json.loads(Path(path).read_text()))
+        keep.append(only)
+    return results, keep
+
+
 def cmd_trials(args: argparse.Namespace) -> int:
     from bidex.cli import command_line, write_json
 
     if args.merge:
         try:
-            merged = merge_trial_results([json.loads(Path(p).read_text()) for p in args.merge])
+            merged = merge_trial_results(*_merge_inputs(args.merge))
         except (OSError, ValueError, KeyError) as exc:
             raise SystemExit(f"bidex trials --merge: {exc}") from None
         for row in merged["rows"]:
@@ -819,8 +853,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint", default=CHECKPOINT, help="affordance checkpoint (ours)")
     p.add_argument("--first-trial", type=int, default=0,
                    help="start at this trial index (split a long protocol into runs)")
-    p.add_argument("--merge", nargs="+", metavar="JSON",
-                   help="combine the results of runs over disjoint trials into --json")
+    p.add_argument("--merge", nargs="+", metavar="JSON[:METHODS]",
+                   help="combine the results of runs over disjoint trials, or of different "
+                        "methods, into --json (JSON:m1,m2 takes only those methods of a run)")
     p.add_argument("--workers", type=int, default=1,
                    help="processes (each takes whole object poses, one torch thread each)")
     p.add_argument("--json", metavar="PATH",

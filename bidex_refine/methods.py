@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field, replace
 
 from bidex_refine.energy import EnergyConfig
 from bidex_refine.initializations import InitConfig
@@ -24,6 +26,12 @@ class MethodConfig:
 
 
 _INDEPENDENT = EnergyConfig(coupling="independent")
+# The *-normal ablations start facing the surface at the keypoint (InitConfig.normal_weight
+# 1) instead of along the paper's ray to the centre of mass. Measured (10 candidates, 1K
+# steps, objects */000 seen, */010 unseen, */001 seen): with label keypoints it helps (oracle
+# 31/210 -> 54/210 valid), with predicted ones it does not (ours 78/330 -> 76/330), so ours
+# keeps the paper's start.
+_SURFACE_NORMAL = InitConfig(normal_weight=1.0)
 
 METHODS: dict[str, MethodConfig] = {
     "bimangrasp": MethodConfig(
@@ -48,6 +56,12 @@ METHODS: dict[str, MethodConfig] = {
         "ours-joint", "keypoints", keypoint_source="joint-model", default_steps=1000,
         description="keypoints from the joint (non-sequential) affordance ablation",
     ),
+    "ours-normal": MethodConfig(
+        "ours-normal", "keypoints", keypoint_source="model", default_steps=1000,
+        init_config=_SURFACE_NORMAL,
+        description="ours, each hand starting along the inward surface normal at its keypoint "
+                    "instead of the ray to the centre of mass",
+    ),
     "ddpm": MethodConfig(
         "ddpm", "poses", default_steps=1000,
         description="DDPM+Opt: samples of the object-conditioned grasp diffusion prior "
@@ -57,7 +71,24 @@ METHODS: dict[str, MethodConfig] = {
         "oracle", "keypoints", keypoint_source="labels", default_steps=1000,
         description="ground-truth label keypoints, same optimiser and budget as ours",
     ),
+    "oracle-normal": MethodConfig(
+        "oracle-normal", "keypoints", keypoint_source="labels", default_steps=1000,
+        init_config=_SURFACE_NORMAL,
+        description="oracle, each hand starting along the inward surface normal at its "
+                    "keypoint",
+    ),
 }  # fmt: skip
+
+
+def method_fingerprint(method: MethodConfig) -> str:
+    """A short hash of everything in ``method`` that changes its results (init, keypoint
+    source, energy, annealing, init config; not the name, text or default budget): stored
+    evaluation records carry it, so editing a method's configuration invalidates them."""
+    fields = asdict(method)
+    for key in ("name", "description", "default_steps"):
+        fields.pop(key)
+    text = json.dumps(fields, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
 def get_method(name: str, **overrides) -> MethodConfig:

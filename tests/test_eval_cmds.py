@@ -29,7 +29,7 @@ def test_table3_then_table1_and_steps_share_records(tiny_dataset, tmp_path):
     assert main(["eval", "table3", *_args(tiny_dataset, tmp_path, "--objects", "box/010")]) == 0
     t3 = json.loads((tmp_path / "table3.json").read_text())
     by_method = {r["method"]: r for r in t3["rows"]}
-    assert set(by_method) == {"bimangrasp", "ours", "oracle"}
+    assert set(by_method) == {"bimangrasp", "ours", "oracle", "oracle-normal"}
     for row in by_method.values():
         assert row["unseen"]["n"] == 2 and 0 <= row["unseen"]["n_success"] <= 2
     modes = t3["failure_modes_ours"]
@@ -61,3 +61,32 @@ def test_unknown_method_and_object_are_clear_errors(tiny_dataset, tmp_path):
         main(["eval", "table1", *_args(tiny_dataset, tmp_path, "--methods", "nope")])
     with pytest.raises(SystemExit, match="unknown object"):
         main(["eval", "table1", *_args(tiny_dataset, tmp_path, "--objects", "nope/1")])
+
+
+def test_editing_a_method_config_invalidates_its_records(tiny_dataset, tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    import bidex_refine.methods as methods
+    from bidex_refine.initializations import InitConfig
+
+    args = _args(tiny_dataset, tmp_path, "--objects", "box/010", "--methods", "bimangrasp,ours")
+    store = tmp_path / "eval_records.json"
+    assert main(["eval", "table1", *args]) == 0
+    before = json.loads(store.read_text())["records"]
+    stamp = {m: {r["method_config"] for r in before if r["method"] == m}
+             for m in ("bimangrasp", "ours")}  # fmt: skip
+    assert stamp["ours"] == {methods.method_fingerprint(methods.get_method("ours"))}
+
+    edited = replace(methods.METHODS["ours"], init_config=InitConfig(normal_weight=0.3))
+    monkeypatch.setitem(methods.METHODS, "ours", edited)
+    assert methods.method_fingerprint(edited) not in stamp["ours"]
+    assert main(["eval", "table1", *args]) == 0
+    after = json.loads(store.read_text())["records"]
+    # ours ran again under its new config; bimangrasp's records were reused as they were
+    assert {r["method_config"] for r in after if r["method"] == "ours"} == {
+        methods.method_fingerprint(edited)}
+    assert ([r for r in after if r["method"] == "bimangrasp"]
+            == [r for r in before if r["method"] == "bimangrasp"])  # fmt: skip
+    # a changed description is not a changed method
+    assert methods.method_fingerprint(replace(edited, description="x")) == \
+        methods.method_fingerprint(edited)

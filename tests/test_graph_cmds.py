@@ -115,3 +115,30 @@ def test_runs_over_disjoint_trials_merge_into_one_protocol(tmp_path):
     assert main([*common, "--first-trial", "2", "--seed", "7", "--json", str(other)]) == 0
     with pytest.raises(SystemExit, match="seed"):
         main(["trials", "--merge", str(a), str(other), "--json", str(tmp_path / "y.json")])
+
+
+def test_runs_of_different_methods_merge_and_configs_must_agree(tmp_path):
+    a, u, merged = (tmp_path / f"{n}.json" for n in ("a", "u", "merged"))
+    common = ["trials", "--objects", "box/000", "--trials", "1", "--steps", "2",
+              "--candidates", "1"]  # fmt: skip
+    assert main([*common, "--methods", "bimangrasp", "--json", str(a)]) == 0
+    assert main([*common, "--methods", "uni2bim,bimangrasp", "--json", str(u)]) == 0
+    # bimangrasp from the first run, uni2bim from the second (its bimangrasp left out)
+    assert main(["trials", "--merge", str(a), f"{u}:uni2bim", "--json", str(merged)]) == 0
+    d = json.loads(merged.read_text())
+    assert d["config"]["methods"] == ["bimangrasp", "uni2bim"]
+    assert [(t["trial"], t["method"]) for t in d["trials"]] == [(0, "bimangrasp"),
+                                                               (0, "uni2bim")]
+    assert set(d["method_configs"]) == {"bimangrasp", "uni2bim"}
+    with pytest.raises(SystemExit, match="more than one run"):
+        main(["trials", "--merge", str(a), str(u), "--json", str(tmp_path / "x.json")])
+    with pytest.raises(SystemExit, match="has no method"):
+        main(["trials", "--merge", f"{a}:uni2bim", "--json", str(tmp_path / "x.json")])
+    edited = json.loads(a.read_text())
+    edited["method_configs"]["bimangrasp"] = "another"
+    for t in edited["trials"]:
+        t["trial"] += 5
+    (tmp_path / "e.json").write_text(json.dumps(edited))
+    with pytest.raises(SystemExit, match="different configurations"):
+        main(["trials", "--merge", str(a), str(tmp_path / "e.json"), "--json",
+              str(tmp_path / "y.json")])  # fmt: skip
