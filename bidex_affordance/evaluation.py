@@ -28,7 +28,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bidex_affordance.inference import KeypointPairs, label_keypoint_pairs, model_keypoint_pairs
+from bidex_affordance.inference import (
+    DEFAULT_SELECTION,
+    DEFAULT_TEMPERATURE,
+    KeypointPairs,
+    label_keypoint_pairs,
+    model_keypoint_pairs,
+)
 from bidex_affordance.synthesis import EnergyFilter, wrist_diversity
 from bidex_refine.energy import GraspEnergy
 from bidex_refine.hand_pair import HandPair
@@ -49,8 +55,8 @@ class InitSources:
     joint_model: object | None = None  # AffordanceNet (joint) for ours-joint
     ddpm: object | None = None  # GraspDiffusion for ddpm
     labels: dict[str, np.ndarray] = field(default_factory=dict)  # object id -> [G, 2] indices
-    selection: str = "sample"
-    temperature: float = 0.05
+    selection: str = DEFAULT_SELECTION
+    temperature: float = DEFAULT_TEMPERATURE
 
     def missing(self, method: str) -> str | None:
         """Why ``method`` cannot run with these sources (None if it can)."""

@@ -14,12 +14,11 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from bidex_affordance.model import AffordanceNet
+from bidex_affordance.model import DEFAULT_TEMPERATURE, AffordanceNet
 
 #: keypoint selection of refinement starts (offline evaluation, the trials and the graph):
 #: softmax sampling, so the candidates start from different pairs
 DEFAULT_SELECTION = "sample"
-DEFAULT_TEMPERATURE = 0.05
 
 
 @dataclass

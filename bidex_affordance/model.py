@@ -534,7 +534,13 @@ def validate_cloud(points, normals) -> tuple[np.ndarray, np.ndarray]:
     return out[0], out[1]
 
 
-def select_keypoint(heatmap: Tensor, mode: str = "argmax", temperature: float = 0.1,
+#: softmax temperature of keypoint sampling (``select_keypoint(mode="sample")``) wherever a
+#: caller does not give one: the offline evaluation, the trials, the graph's nodes
+DEFAULT_TEMPERATURE = 0.05
+
+
+def select_keypoint(heatmap: Tensor, mode: str = "argmax",
+                    temperature: float = DEFAULT_TEMPERATURE,
                     generator: torch.Generator | None = None):
     """Pick a keypoint index from a heatmap [N] (-> int) or [B, N] (-> LongTensor [B]).
 

@@ -47,6 +47,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import PointCloud2
 
 from bidex_affordance.checkpoint import CheckpointError, load_checkpoint
+from bidex_affordance.inference import DEFAULT_TEMPERATURE
 from bidex_common.ros_msgs import (
     PointCloudError,
     cloud_to_numpy,
@@ -60,7 +61,6 @@ from bidex_common.ros_node import declare_parameters, exit_process, spin_node
 NODE_NAME = "affordance"
 READY_LINE = f"BIDEX_READY {NODE_NAME}"
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_TEMPERATURE = 0.1  # model.select_keypoint's default
 
 PARAMETERS: dict[str, tuple[object, str]] = {
     "checkpoint": ("models/affordance.pt", "affordance checkpoint (bidex train); relative paths "
