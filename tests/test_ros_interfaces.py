@@ -11,12 +11,9 @@ import os
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-INSTALL = ROOT / "ros_ws" / "install"
+from ros_harness import INSTALL, ROOT, ros_test_env
 
 pytestmark = pytest.mark.skipif(
     not INSTALL.is_dir(),
@@ -25,29 +22,9 @@ pytestmark = pytest.mark.skipif(
 
 
 def ros_env() -> dict[str, str]:
-    """The environment for a ROS process using the install tree (as ros_ws/install/env.sh)."""
-    pyver = f"python{sys.version_info[0]}.{sys.version_info[1]}"
-    pp, ld, ament = [], [], []
-    for pkg in sorted(INSTALL.iterdir()):
-        if not (pkg / "share" / "ament_index" / "resource_index" / "packages" / pkg.name).exists():
-            continue
-        site = pkg / "lib" / pyver / "site-packages"
-        if site.is_dir():
-            pp.append(str(site))
-        if (pkg / "lib").is_dir():
-            ld.append(str(pkg / "lib"))
-        ament.append(str(pkg))
-    env = dict(os.environ)
-    for key, parts in (("PYTHONPATH", pp), ("LD_LIBRARY_PATH", ld + [f"{sys.prefix}/lib"])):
-        old = env.get(key)
-        env[key] = os.pathsep.join(parts + ([old] if old else []))
-    env["AMENT_PREFIX_PATH"] = os.pathsep.join(ament + [sys.prefix])
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    env["ROS_DOMAIN_ID"] = str(100 + os.getpid() % 100)
-    env["PYTHONUNBUFFERED"] = "1"
-    # Let each child run the wheels' bootstrapper itself (it re-execs with LD_LIBRARY_PATH).
-    env.pop("_ROS_WHEELS_BOOTSTRAP_COMPLETE", None)
-    return env
+    """The project's environment for a ROS child process (bidex.ros_env), in this module's
+    own domain (100-199)."""
+    return ros_test_env(100 + os.getpid() % 100)
 
 
 def run_py(code: str, env: dict[str, str], timeout: float) -> subprocess.CompletedProcess:
