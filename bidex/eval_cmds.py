@@ -49,6 +49,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--baseline-steps", type=int, default=10000,
                    help="largest budget for bimangrasp/uni2bim (the paper: 10K)")  # fmt: skip
     p.add_argument("--results", default=None, help="folder (default results/, --quick out/)")
+    p.add_argument("--no-run", action="store_true",
+                   help="only tabulate the stored records: run nothing, list what is missing "
+                        "(e.g. baselines at 10K on some splits only)")  # fmt: skip
 
 
 def _file_hash(path: Path) -> str:
@@ -169,6 +172,14 @@ def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[st
                     and r["n"] == settings.candidates and r["seed"] == settings.seed}  # fmt: skip
             if not set(budgets[method]) <= have:
                 todo.append((method, oid, split, tag, config))
+    if getattr(args, "no_run", False) and todo:
+        missing: dict[str, list[str]] = {}
+        for method, oid, *_ in todo:
+            missing.setdefault(method, []).append(oid)
+        for method, oids in missing.items():
+            skipped[method] = (skipped.get(method, "") + f"--no-run: {len(oids)} objects lack "
+                               f"some budgets of {budgets[method]} ({', '.join(oids)}); ")
+        todo = []
     t0 = time.perf_counter()
     for method, oid, split, tag, config in tqdm(todo, desc="eval", unit="run"):
         new = run_object(method, load_object(oid), budgets[method], settings, sources, split)

@@ -90,3 +90,16 @@ def test_editing_a_method_config_invalidates_its_records(tiny_dataset, tmp_path,
     # a changed description is not a changed method
     assert methods.method_fingerprint(replace(edited, description="x")) == \
         methods.method_fingerprint(edited)
+
+
+def test_no_run_tabulates_only_what_is_stored(tiny_dataset, tmp_path):
+    store = tmp_path / "eval_records.json"
+    args = _args(tiny_dataset, tmp_path, "--methods", "bimangrasp")
+    assert main(["eval", "table1", *args, "--objects", "box/010"]) == 0
+    before = json.loads(store.read_text())["records"]
+    assert main(["eval", "table1", *args, "--objects", "box/010", "box/000", "--no-run"]) == 0
+    assert json.loads(store.read_text())["records"] == before  # nothing ran
+    t1 = json.loads((tmp_path / "table1.json").read_text())
+    assert "box/000" in t1["skipped"]["bimangrasp"] and "--no-run" in t1["skipped"]["bimangrasp"]
+    row = next(r for r in t1["rows"] if r["method"] == "bimangrasp")
+    assert row["groups"]["unseen"]["n"] == 2 and row["groups"]["seen"] is None
