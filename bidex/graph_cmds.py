@@ -307,6 +307,15 @@ class TrialConfig:
     torch_threads: int = 2  # per process; with workers > 1 each worker gets 1
     workers: int = 1  # processes, each running whole (object, trial) poses, all methods
     first_trial: int = 0  # trials first_trial .. first_trial + trials - 1 (runs to --merge)
+    # close squeeze of the execution (default: ExecutionConfig's; recorded, so runs with
+    # another squeeze do not merge)
+    squeeze_rad: float = field(default_factory=lambda: _execution_default("squeeze_rad"))
+
+
+def _execution_default(name: str):
+    from bidex_arm_ik.execution import ExecutionConfig
+
+    return getattr(ExecutionConfig(), name)
 
 
 def trial_pose(asset, cfg: TrialConfig, obj_index: int, trial: int):
@@ -333,7 +342,7 @@ class TrialRunner:
         torch.set_num_threads(cfg.torch_threads)
         self.cfg = cfg
         self.checker = ReachabilityChecker()
-        self.exec_config = ExecutionConfig()
+        self.exec_config = ExecutionConfig(squeeze_rad=cfg.squeeze_rad)
         self.model = None
         self.model_error = ""
         if any(_needs_keypoints(m) for m in cfg.methods):
@@ -655,11 +664,12 @@ def cmd_trials(args: argparse.Namespace) -> int:
         seed=args.seed, depth_noise_std_m=args.depth_noise,
         extrinsic_error_deg=args.extrinsic_error_deg, extrinsic_error_m=args.extrinsic_error_m,
         checkpoint=args.checkpoint, workers=args.workers, first_trial=args.first_trial,
+        **({} if args.squeeze_rad is None else {"squeeze_rad": args.squeeze_rad}),
     )  # fmt: skip
     if (cfg.trials < 1 or cfg.first_trial < 0 or cfg.workers < 1 or cfg.steps < 0
-            or cfg.n_candidates < 1):
+            or cfg.n_candidates < 1 or not cfg.squeeze_rad >= 0):
         raise SystemExit("bidex trials: need --trials >= 1, --first-trial >= 0, --steps >= 0, "
-                         "--candidates >= 1, --workers >= 1")
+                         "--candidates >= 1, --workers >= 1, --squeeze-rad >= 0")
     from bidex_common.objects import UnknownObjectError, load_object
 
     for oid in cfg.objects:
@@ -856,6 +866,8 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--merge", nargs="+", metavar="JSON[:METHODS]",
                    help="combine the results of runs over disjoint trials, or of different "
                         "methods, into --json (JSON:m1,m2 takes only those methods of a run)")
+    p.add_argument("--squeeze-rad", type=float, default=None,
+                   help="close squeeze of the execution [rad] (default: ExecutionConfig's)")
     p.add_argument("--workers", type=int, default=1,
                    help="processes (each takes whole object poses, one torch thread each)")
     p.add_argument("--json", metavar="PATH",

@@ -13,9 +13,10 @@ pre-grasp     both arms from where they are to the pre-grasp solution (the palm 
               every flexion joint
 approach      arms to the grasp solution (the palm moves in along its normal), hands still
               pre-shaped
-close         fingers to the grasp joints plus ``squeeze_rad`` on every flexion joint (the
-              validator's pre-squeeze, :mod:`bidex_sim_bridge.validator`); optionally both palms
-              pressed ``palm_squeeze_m`` further along their normals (arm IK)
+close         fingers to the grasp joints plus ``squeeze_rad`` on every flexion joint (in the
+              direction of the validator's pre-squeeze, :mod:`bidex_sim_bridge.validator`,
+              three times as far); optionally both palms pressed ``palm_squeeze_m`` further
+              along their normals (arm IK)
 lift          ``lift_waypoints`` arm IK solutions with both palms raised by equal steps up to
               ``lift_height_m`` (a straight vertical line in Cartesian space, not a joint-space
               chord), each seeded from the previous one
@@ -84,7 +85,11 @@ class ExecutionConfig:
     line_step_rad: float = 0.25  # ... and this much palm rotation
     max_step_jump_rad: float = 0.6  # a larger joint change between waypoints = IK branch change
     open_rad: float = 0.3  # pre-shape: every flexion joint this much more open than the grasp
-    squeeze_rad: float = 0.05  # close: flexion joints this much past the grasp (validator's)
+    # close: flexion joints this much past the grasp. The validator squeezes 0.05 rad; with
+    # that, 24 of the 90 ours trials (results/sim_trials.json before this change) dropped the
+    # object at the lift; rerun with 0.15 rad, 11 of those 24 lifted and held it (0.05 rad
+    # again: 1 of 24): the arms lift the object's weight through the fingers alone.
+    squeeze_rad: float = 0.15
     palm_squeeze_m: float = 0.0  # close: palms this much further along their normals
     success_lift_m: float = 0.10
     max_slip_m: float = 0.03  # object motion relative to the palms during the hold

@@ -132,7 +132,7 @@ _EXEC_TEXT = {
     "line_step_rad": "Cartesian line rotation step [rad]",
     "max_step_jump_rad": "largest joint change between line waypoints [rad]",
     "open_rad": "pre-shape: flexion joints opened this much from the grasp [rad]",
-    "squeeze_rad": "close: flexion joints this much past the grasp (the validator's) [rad]",
+    "squeeze_rad": "close: flexion joints this much past the grasp [rad]",
     "palm_squeeze_m": "close: palms pressed this much further along their normals [m]",
     "success_lift_m": "success: the object at least this high above its start [m]",
     "max_slip_m": "success: object motion relative to the palms during the hold below [m]",
