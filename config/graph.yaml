@@ -131,7 +131,7 @@ executor:
     line_step_rad: 0.25
     max_step_jump_rad: 0.6
     open_rad: 0.3
-    squeeze_rad: 0.05
+    squeeze_rad: 0.15
     palm_squeeze_m: 0.0
     success_lift_m: 0.10
     max_slip_m: 0.03

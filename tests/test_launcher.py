@@ -2,7 +2,8 @@
 
 ``config/graph.yaml`` repeats every node's parameter defaults: a name a node does not declare
 is silently ignored by ROS, and a value of the wrong type (``1`` for a double) makes the node
-fail at start. Both are checked against each node module's ``PARAMETERS`` table, read in a
+fail at start, and a value other than the default silently overrides a default changed in
+the code. All three are checked against each node module's ``PARAMETERS`` table, read in a
 process with the ROS environment (the node modules import rclpy).
 """
 
@@ -59,14 +60,19 @@ import importlib, json, sys
 out = {}
 for name, module in json.loads(sys.argv[1]).items():
     params = importlib.import_module(module).PARAMETERS
-    out[name] = {k: type(v[0]).__name__ for k, v in params.items()}
+    out[name] = {k: [type(v[0]).__name__, v[0]] for k, v in params.items()}
 print(json.dumps(out))
 """
 
 
+#: graph.yaml values that deliberately differ from the node's default (the graph runs six
+#: processes on two cores; a node started alone keeps its own default)
+GRAPH_OVERRIDES = {("sim", "camera_rate_hz"), ("perception", "max_rate_hz")}
+
+
 @pytest.mark.skipif(not INSTALL.is_dir(), reason="ros_ws/install does not exist: run "
                     "`bash scripts/setup_ros.sh .venv` first")  # fmt: skip
-def test_graph_yaml_sets_only_declared_parameters_with_their_types():
+def test_graph_yaml_sets_only_declared_parameters_with_their_types_and_defaults():
     from bidex.ros_env import ros_env
 
     proc = subprocess.run([sys.executable, "-c", DUMP, json.dumps(NODE_MODULES)],
@@ -83,4 +89,12 @@ def test_graph_yaml_sets_only_declared_parameters_with_their_types():
         missing = set(declared[node]) - set(params)
         assert not missing, f"graph.yaml lacks {node} parameters {sorted(missing)}"
         for k, v in params.items():
-            assert type(v).__name__ == declared[node][k], (node, k, v, declared[node][k])
+            kind, default = declared[node][k]
+            assert type(v).__name__ == kind, (node, k, v, kind)
+            # the file documents the defaults; a value that differs silently overrides a
+            # default changed in the code (the executor ran with an old squeeze_rad this way)
+            if (node, k) in GRAPH_OVERRIDES:
+                assert v != default, f"{node}.{k} is no longer an override: drop it from the list"
+                continue
+            assert v == pytest.approx(default) if kind == "float" else v == default, (
+                f"graph.yaml {node}.{k} = {v!r}, the node's default is {default!r}")
