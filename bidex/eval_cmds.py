@@ -151,6 +151,15 @@ def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[st
         tags = {k: "untrained" for k in ("model", "joint-model", "poses")} | tags
     settings = EvalSettings(candidates=2 if args.quick else args.candidates,
                             threads=args.threads)  # fmt: skip
+    # what a current record of each method carries: its init source and its config hash
+    stamp = {}
+    for method in methods:
+        m = get_method(method)
+        stamp[method] = (tags.get(m.keypoint_source or m.init, ""), method_fingerprint(m))
+
+    def current(r: dict) -> bool:
+        return (r.get("source"), r.get("method_config")) == stamp[r["method"]]
+
     skipped: dict[str, str] = {}
     todo = []
     for method in methods:
@@ -158,31 +167,28 @@ def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[st
         if why:
             skipped[method] = why
             continue
-        m = get_method(method)
-        tag = tags.get(m.keypoint_source or m.init, "")
-        config = method_fingerprint(m)
         for oid, split in objects:
-            if m.keypoint_source == "labels" and oid not in sources.labels:
+            if get_method(method).keypoint_source == "labels" and oid not in sources.labels:
                 skipped.setdefault(method, "")
                 skipped[method] += f"{oid}: no labels; "
                 continue
             have = {r["steps"] for r in records
-                    if r["method"] == method and r["object"] == oid and r.get("source") == tag
-                    and r.get("method_config") == config
+                    if r["method"] == method and r["object"] == oid and current(r)
                     and r["n"] == settings.candidates and r["seed"] == settings.seed}  # fmt: skip
             if not set(budgets[method]) <= have:
-                todo.append((method, oid, split, tag, config))
+                todo.append((method, oid, split))
     if getattr(args, "no_run", False) and todo:
         missing: dict[str, list[str]] = {}
-        for method, oid, *_ in todo:
+        for method, oid, _ in todo:
             missing.setdefault(method, []).append(oid)
         for method, oids in missing.items():
             skipped[method] = (skipped.get(method, "") + f"--no-run: {len(oids)} objects lack "
                                f"some budgets of {budgets[method]} ({', '.join(oids)}); ")
         todo = []
     t0 = time.perf_counter()
-    for method, oid, split, tag, config in tqdm(todo, desc="eval", unit="run"):
+    for method, oid, split in tqdm(todo, desc="eval", unit="run"):
         new = run_object(method, load_object(oid), budgets[method], settings, sources, split)
+        tag, config = stamp[method]
         records = _store_records(store, [dict(r, source=tag, method_config=config)
                                          for r in new])  # fmt: skip
     print(f"{len(todo)} method x object runs in {time.perf_counter() - t0:.0f} s "
@@ -190,10 +196,8 @@ def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[st
     for method, why in skipped.items():
         print(f"note: {method}: {why}")
     wanted = {o for o, _ in objects}
-    keep = [r for r in records if r["object"] in wanted and r["method"] in methods
-            and r.get("source") == tags.get(get_method(r["method"]).keypoint_source
-                                            or get_method(r["method"]).init, "")
-            and r.get("method_config") == method_fingerprint(get_method(r["method"]))]  # fmt: skip
+    keep = [r for r in records
+            if r["object"] in wanted and r["method"] in stamp and current(r)]  # fmt: skip
     return keep, skipped, results
 
 
