@@ -53,7 +53,12 @@ def run(args: argparse.Namespace) -> int:
 
 def run_graph(args: argparse.Namespace) -> int:
     from bidex.cli import command_line, write_json
-    from bidex.graph_cmds import checkpoint_path, choose_method, request_through_graph
+    from bidex.graph_cmds import (
+        GraphRequest,
+        checkpoint_path,
+        choose_method,
+        requests_through_graph,
+    )
     from bidex_common.objects import UnknownObjectError, load_object
 
     t0 = time.perf_counter()
@@ -73,12 +78,13 @@ def run_graph(args: argparse.Namespace) -> int:
     png = out / "demo.png"
     title = f"bidex demo: {asset.id}, {method}"
     params = {"affordance": {"checkpoint": str(checkpoint_path(args.checkpoint))}}
-    run = request_through_graph(asset.id, method, steps, n, args.seed, execute=True,
-                                png=str(png), title=title, domain_id=args.domain_id,
-                                request_timeout=args.timeout, parameters=params,
-                                log=lambda s: print(f"[demo] {s}"),
-                                log_file=out / "graph.log")  # fmt: skip
-    a = run.answer
+    request = GraphRequest(asset.id, method, steps, n, args.seed, execute=True, png=str(png),
+                           title=title)  # fmt: skip
+    run = requests_through_graph([request], domain_id=args.domain_id,
+                                 request_timeout=args.timeout, parameters=params,
+                                 log=lambda s: print(f"[demo] {s}"),
+                                 log_file=out / "graph.log")  # fmt: skip
+    a = run.answers[0]
     timings = a.get("timings", {})
     ok = bool(a.get("success"))
     lift = a.get("lift_height_m")
@@ -107,7 +113,7 @@ def run_graph(args: argparse.Namespace) -> int:
         "energy": a.get("energy"),
         "picture": picture,
         "graph_ready_s": round(run.ready_s, 1),
-        "request_wall_s": round(run.client_s, 1),
+        "request_wall_s": round(run.client_s[0], 1),
         "graph_peak_rss_mb": run.rss.get("peak_total_mb"),
         "pipeline": "ROS 2 graph: " + ", ".join(run.nodes) + " (one process each)",
         "graph_log": str(out / "graph.log"),

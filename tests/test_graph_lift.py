@@ -1,0 +1,61 @@
+"""`make demo`'s pipeline lifts an object: the whole graph (sim, perception, affordance,
+refine, ik_filter, executor) started by bidex.launcher as real processes over real Fast DDS,
+at its shipped parameters (config/graph.yaml) and with the shipped affordance checkpoint, and
+full grasp requests from client processes (bidex.client, ``/bidex/grasp`` with execute):
+spawn -> cloud -> affordance keypoints -> refinement (16 candidates x 600 steps) -> IK filter
+-> plan -> pre-grasp, approach, close, lift, hold. Success is the executor's, from the
+simulator's ground truth: lifted >= 10 cm and still held after the hold.
+
+The graph is deterministic for a given object and request seed (a resting object, one torch
+thread per node), and a single grasp attempt holds or not like a real one does: `ours` lifted
+bucket/000 with 3 of the 4 seeds 1-4 (`bidex bench graph --object bucket/000 --seeds 1-4`,
+README). So the test sends the requests of a few seeds one after another and stops at the
+first that lifts; it fails when none does.
+
+Skipped only when ros_ws/install does not exist.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from ros_harness import INSTALL
+
+from bidex.graph_cmds import CHECKPOINT, GraphRequest, checkpoint_path, requests_through_graph
+
+pytestmark = pytest.mark.skipif(
+    not INSTALL.is_dir(),
+    reason="ros_ws/install does not exist: run `bash scripts/setup_ros.sh .venv` first",
+)
+
+DOMAIN = 231  # its own: the other ROS test modules use 10-230
+LIFT_OBJECT = "bucket/000"  # a seen instance (training split)
+SEEDS = (1, 2, 3)
+EXECUTED_PHASES = ("pre-grasp", "approach", "close", "lift", "hold")
+
+
+def test_a_full_grasp_request_lifts_a_seen_object_and_holds_it():
+    assert checkpoint_path(CHECKPOINT).is_file(), "the shipped affordance checkpoint is missing"
+    lines: list[str] = []
+    run = requests_through_graph(
+        [GraphRequest(LIFT_OBJECT, "ours", seed=s) for s in SEEDS], domain_id=DOMAIN,
+        ready_timeout=180.0, request_timeout=240.0, log=lines.append,
+        until=lambda answer: bool(answer.get("success")))  # fmt: skip
+    tried = [{"seed": s, "success": a.get("success"), "reason": a.get("reason", ""),
+              "lift_height_m": a.get("lift_height_m"), "timings": a.get("timings", {})}
+             for s, a in zip(SEEDS, run.answers, strict=False)]  # fmt: skip
+    print("\nfull grasp requests: " + json.dumps(
+        {"ready_s": round(run.ready_s, 1), "client_s": [round(t, 1) for t in run.client_s],
+         "requests": tried, "peak_rss_mb": run.rss.get("peak_total_mb")}, indent=1))  # fmt: skip
+    assert run.node_exits == [], "a node died during the requests:\n" + "\n".join(lines[-80:])
+    lifted = [t for t in tried if t["success"]]
+    assert lifted, "no request lifted the object: " + "; ".join(
+        f"seed {t['seed']}: {t['reason']}" for t in tried)
+    won = lifted[0]
+    assert won["lift_height_m"] >= 0.10
+    for phase in ("perception", "affordance", "refine", "ik", *EXECUTED_PHASES):
+        assert phase in won["timings"], f"no timing for {phase}: {won['timings']}"
+    # every request before the winning one failed with a reason naming its step
+    for t in tried[:-1]:
+        assert not t["success"] and t["reason"].split(":")[0]
