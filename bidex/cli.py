@@ -304,9 +304,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--skip-step-time", action="store_true", help="bench synth: no step timing")
     p.add_argument("--only-step-time", action="store_true", help="bench synth: step timing only")
     p.add_argument("--merge", nargs="+", metavar="JSON", help="bench synth: merge result files")
-    p.add_argument("--object", help="bench graph: library id (default box/000)")
-    p.add_argument("--seeds", default="0",
-                   help="bench graph: one request per seed, e.g. 0-4 or 0,3 (default 0)")
+    p.add_argument("--object", help="bench graph: library id (default: the demo's object)")
+    p.add_argument("--seeds",
+                   help="bench graph: one request per seed, e.g. 0-4 or 0,3 (default: the "
+                        "demo's seed)")  # fmt: skip
     p.add_argument("--quick", action="store_true", help="small sizes (smoke test)")
     p.set_defaults(func=cmd_bench)
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bidex.graph_cmds import CHECKPOINT, DEMO_OBJECT
+from bidex.graph_cmds import CHECKPOINT, DEMO_OBJECT, DEMO_SEED
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -34,7 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="optimiser steps (default: the refine node's, 600; --quick 50)")
     parser.add_argument("--candidates", type=int,
                         help="hand pairs (default: the refine node's, 16; --quick 4)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=DEMO_SEED,
+                        help=f"request seed (keypoint sampling, refinement; default {DEMO_SEED})")
     parser.add_argument("--out", default="out/demo", help="output folder")
     parser.add_argument("--json", metavar="PATH", help="report (default OUT/demo.json)")
     parser.add_argument("--quick", action="store_true", help="tiny budgets (smoke test)")

@@ -9,8 +9,8 @@ simulator's ground truth: lifted >= 10 cm and still held after the hold.
 The graph is deterministic for a given object and request seed (a resting object, one torch
 thread per node), and a single grasp attempt holds or not like a real one does: `ours` lifted
 bucket/000 with 3 of the 4 seeds 1-4 (`bidex bench graph --object bucket/000 --seeds 1-4`,
-README). So the test sends the requests of a few seeds one after another and stops at the
-first that lifts; it fails when none does.
+README). So the test sends the demo's request and then those of two more seeds, one after
+another, and stops at the first that lifts; it fails when none does.
 
 Skipped only when ros_ws/install does not exist.
 """
@@ -22,7 +22,14 @@ import json
 import pytest
 from ros_harness import INSTALL
 
-from bidex.graph_cmds import CHECKPOINT, GraphRequest, checkpoint_path, requests_through_graph
+from bidex.graph_cmds import (
+    CHECKPOINT,
+    DEMO_OBJECT,
+    DEMO_SEED,
+    GraphRequest,
+    checkpoint_path,
+    requests_through_graph,
+)
 
 pytestmark = pytest.mark.skipif(
     not INSTALL.is_dir(),
@@ -30,8 +37,8 @@ pytestmark = pytest.mark.skipif(
 )
 
 DOMAIN = 231  # its own: the other ROS test modules use 10-230
-LIFT_OBJECT = "bucket/000"  # a seen instance (training split)
-SEEDS = (1, 2, 3)
+LIFT_OBJECT = DEMO_OBJECT  # bucket/000, a seen instance (training split)
+SEEDS = (DEMO_SEED, 2, 3)  # the demo's request first
 EXECUTED_PHASES = ("pre-grasp", "approach", "close", "lift", "hold")
 
 
