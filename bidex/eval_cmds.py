@@ -110,7 +110,10 @@ def _sources(args: argparse.Namespace, methods: tuple[str, ...], object_ids: lis
 
         sources.ddpm = load_ddpm(args.ddpm_checkpoint)[0]
         tags["poses"] = f"{Path(args.ddpm_checkpoint).name}:{_file_hash(Path(args.ddpm_checkpoint))}"  # noqa: E501
-    if "labels" in needs or args.table == "table3":
+    # the labels start `oracle`, and every keypoint method's failures need them: the
+    # wrong-region test compares its start keypoints with the labelled pairs (a run without
+    # them would record no wrong-region failures at all)
+    if needs & {"model", "joint-model", "labels"}:
         sources.labels = load_label_pairs(args.data, object_ids)
         tags["labels"] = "labels"
     return sources, tags

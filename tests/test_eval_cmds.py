@@ -103,3 +103,20 @@ def test_no_run_tabulates_only_what_is_stored(tiny_dataset, tmp_path):
     assert "box/000" in t1["skipped"]["bimangrasp"] and "--no-run" in t1["skipped"]["bimangrasp"]
     row = next(r for r in t1["rows"] if r["method"] == "bimangrasp")
     assert row["groups"]["unseen"]["n"] == 2 and row["groups"]["seen"] is None
+
+
+def test_failure_modes_of_ours_do_not_depend_on_the_table_that_ran_it(tiny_dataset, tmp_path):
+    """The wrong-region test needs the labels whether or not the run includes oracle."""
+
+    def ours_modes(results):
+        records = json.loads((results / "eval_records.json").read_text())["records"]
+        return {r["steps"]: r["failure_modes"] for r in records if r["method"] == "ours"}
+
+    alone, with_oracle = tmp_path / "alone", tmp_path / "with_oracle"
+    assert main(["eval", "table1", *_args(tiny_dataset, alone, "--objects", "box/010",
+                                          "--methods", "ours")]) == 0  # fmt: skip
+    assert main(["eval", "table3", *_args(tiny_dataset, with_oracle, "--objects",
+                                          "box/010")]) == 0  # fmt: skip
+    modes = ours_modes(alone)
+    assert modes == ours_modes(with_oracle)
+    assert sum(m["wrong_region"] for m in modes.values()) > 0  # untrained keypoints land far
