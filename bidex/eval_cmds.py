@@ -54,8 +54,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(e.g. baselines at 10K on some splits only)")  # fmt: skip
 
 
-def _file_hash(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()[:12]
+def file_tag(path: str | Path) -> str:
+    """``name:hash`` of a checkpoint file: what a result was computed with."""
+    path = Path(path)
+    return f"{path.name}:{hashlib.sha256(path.read_bytes()).hexdigest()[:12]}"
 
 
 def _objects(args: argparse.Namespace) -> list[tuple[str, str]]:
@@ -101,15 +103,15 @@ def _sources(args: argparse.Namespace, methods: tuple[str, ...], object_ids: lis
         path = Path(args.checkpoint) if args.checkpoint else DEFAULT_CHECKPOINT
         if path.exists():
             sources.model = load_checkpoint(path)[0]
-            tags["model"] = f"{path.name}:{_file_hash(path)}"
+            tags["model"] = file_tag(path)
     if "joint-model" in needs and Path(args.joint_checkpoint).exists():
         sources.joint_model = load_checkpoint(args.joint_checkpoint)[0]
-        tags["joint-model"] = f"{Path(args.joint_checkpoint).name}:{_file_hash(Path(args.joint_checkpoint))}"  # noqa: E501
+        tags["joint-model"] = file_tag(args.joint_checkpoint)
     if "poses" in needs and Path(args.ddpm_checkpoint).exists():
         from bidex_affordance.ddpm import load_ddpm
 
         sources.ddpm = load_ddpm(args.ddpm_checkpoint)[0]
-        tags["poses"] = f"{Path(args.ddpm_checkpoint).name}:{_file_hash(Path(args.ddpm_checkpoint))}"  # noqa: E501
+        tags["poses"] = file_tag(args.ddpm_checkpoint)
     # the labels start `oracle`, and every keypoint method's failures need them: the
     # wrong-region test compares its start keypoints with the labelled pairs (a run without
     # them would record no wrong-region failures at all)

@@ -407,6 +407,7 @@ class TrialRunner:
         self.exec_config = ExecutionConfig(squeeze_rad=cfg.squeeze_rad)
         self.model = None
         self.model_error = ""
+        self.model_tag = ""  # name:hash of the loaded checkpoint
         if any(_needs_keypoints(m) for m in cfg.methods):
             from bidex_affordance.checkpoint import CheckpointError, load_checkpoint
 
@@ -418,6 +419,10 @@ class TrialRunner:
                     self.model, _, _ = load_checkpoint(path)
                 except CheckpointError as exc:
                     self.model_error = str(exc)
+                else:
+                    from bidex.eval_cmds import file_tag
+
+                    self.model_tag = file_tag(path)
 
     def run(self, asset, method: str, pose, seed: int) -> dict:
         from bidex_arm_ik.execution import (
@@ -607,6 +612,8 @@ def run_trials(cfg: TrialConfig, log=print) -> dict:
                     "execution), not through DDS",
         "config": {**asdict(cfg), "objects": list(cfg.objects), "methods": list(cfg.methods)},
         "method_configs": {m: method_fingerprint(METHODS[m]) for m in cfg.methods},
+        # the checkpoint each keypoint method ran with (runs of two checkpoints do not merge)
+        "model_sources": {m: runner.model_tag for m in cfg.methods if _needs_keypoints(m)},
         "affordance_model": runner.model_error or "loaded",
         "rows": trial_rows(records, cfg.methods, runner.model_error if runner.model is None
                            else ""),
@@ -656,6 +663,7 @@ def merge_trial_results(results: list[dict],
             raise ValueError(f"runs differ in {diff}: not the same protocol")
     methods: list[str] = []
     fingerprints: dict[str, str] = {}
+    model_sources: dict[str, str] = {}
     records = []
     for r, only in zip(results, keep, strict=True):
         run_methods = [m for m in r["config"]["methods"] if only is None or m in only]
@@ -666,6 +674,12 @@ def merge_trial_results(results: list[dict],
         for m, fp in r.get("method_configs", {}).items():
             if m in run_methods and fingerprints.setdefault(m, fp) != fp:
                 raise ValueError(f"method {m!r} ran with different configurations")
+        for m in run_methods:
+            if _needs_keypoints(m):
+                src = r.get("model_sources", {}).get(m, "unrecorded")
+                if model_sources.setdefault(m, src) != src:
+                    raise ValueError(f"method {m!r} ran with different checkpoints "
+                                     f"({model_sources[m]} and {src})")  # fmt: skip
         records += [t for t in r["trials"] if t["method"] in run_methods]
     keys = [(t["object"], t["trial"], t["method"]) for t in records]
     if len(set(keys)) != len(keys):
@@ -680,6 +694,7 @@ def merge_trial_results(results: list[dict],
         "config": {**base, "trials": len(trials), "first_trial": trials[0] if trials else 0,
                    "methods": methods},
         "method_configs": fingerprints,
+        "model_sources": model_sources,
         "affordance_model": errors[0] if errors else "loaded",
         "rows": trial_rows(records, tuple(methods), errors[0] if errors else ""),
         "trials": records,

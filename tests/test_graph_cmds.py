@@ -4,6 +4,7 @@ on a tiny budget: the JSON contract (DESIGN.md section 4), paired poses, per-sta
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 
 import pytest
 
@@ -142,3 +143,22 @@ def test_runs_of_different_methods_merge_and_configs_must_agree(tmp_path):
     with pytest.raises(SystemExit, match="different configurations"):
         main(["trials", "--merge", str(a), str(tmp_path / "e.json"), "--json",
               str(tmp_path / "y.json")])  # fmt: skip
+
+
+def test_runs_of_a_keypoint_method_with_two_checkpoints_do_not_merge():
+    from bidex.graph_cmds import merge_trial_results
+
+    config = {**asdict(TrialConfig(objects=("box/000",), methods=("ours",), trials=1)),
+              "objects": ["box/000"], "methods": ["ours"]}  # fmt: skip
+
+    def run(trial: int, checkpoint_tag: str) -> dict:
+        return {"pipeline": "in-process", "config": {**config, "first_trial": trial},
+                "method_configs": {"ours": "fp"}, "model_sources": {"ours": checkpoint_tag},
+                "affordance_model": "loaded", "wall_s": 1.0,
+                "trials": [{"object": "box/000", "trial": trial, "method": "ours",
+                            "success": False, "stage": "ik", "reason": "ik: none"}]}  # fmt: skip
+
+    merged = merge_trial_results([run(0, "affordance.pt:aaa"), run(1, "affordance.pt:aaa")])
+    assert merged["model_sources"] == {"ours": "affordance.pt:aaa"}
+    with pytest.raises(ValueError, match="different checkpoints"):
+        merge_trial_results([run(0, "affordance.pt:aaa"), run(1, "affordance.pt:bbb")])
