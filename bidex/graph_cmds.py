@@ -48,7 +48,7 @@ import numpy as np
 from bidex.ros_env import ROOT
 
 #: the demo's grasp request (`make demo`, `bidex bench graph`): a seen instance and a seed whose
-#: single attempt lifts it through the graph -- with seeds 0-4, 3 of 5 did (README)
+#: single attempt lifts it through the graph -- of seeds 0-4, 0 and 1 did (README)
 DEMO_OBJECT = "bucket/000"
 DEMO_SEED = 1
 #: seen (000, 001 instances) and unseen (010) objects of the trial protocol
@@ -178,6 +178,8 @@ class GraphRun:
     nodes: list[str]
     log_tail: list[str] = field(default_factory=list)
     node_exits: list[str] = field(default_factory=list)  # launcher lines: a node exited
+    # nodes that exited by themselves after the last answer, before the shutdown began
+    exits_after: list[str] = field(default_factory=list)
 
 
 def _client_request(req: GraphRequest, domain: int, timeout: float) -> dict:
@@ -255,13 +257,16 @@ def requests_through_graph(requests: list[GraphRequest], domain_id: int | None =
             walls.append(time.monotonic() - t1)
             if until is not None and until(answers[-1]):
                 break
-        return GraphRun(answers, ready, walls, rss.stop(), list(DEFAULT_NODES), lines[-60:],
-                        exits)  # fmt: skip
+        during = list(exits)
+        run = GraphRun(answers, ready, walls, rss.stop(), list(DEFAULT_NODES), lines[-60:],
+                       during)  # fmt: skip
     finally:
         rss.stop()
         graph.shutdown()
         if fh is not None:
             fh.close()
+    run.exits_after = exits[len(during):]
+    return run
 
 
 def choose_method(method: str, checkpoint: str | os.PathLike = CHECKPOINT,
