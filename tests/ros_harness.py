@@ -28,8 +28,15 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 INSTALL = ROOT / "ros_ws" / "install"
+#: ``pytestmark = needs_ros_build``: the module needs the built ROS interfaces
+needs_ros_build = pytest.mark.skipif(
+    not INSTALL.is_dir(),
+    reason="ros_ws/install does not exist: run `bash scripts/setup_ros.sh .venv` first",
+)
 
 PROBE_PRELUDE = """
     import json, sys, time

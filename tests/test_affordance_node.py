@@ -12,12 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from ros_harness import INSTALL, NodeUnderTest, Probe, domain_id, ros_test_env
+from ros_harness import NodeUnderTest, Probe, domain_id, needs_ros_build, ros_test_env
 
-pytestmark = pytest.mark.skipif(
-    not INSTALL.is_dir(),
-    reason="ros_ws/install does not exist: run `bash scripts/setup_ros.sh .venv` first",
-)
+pytestmark = needs_ros_build
 
 DOMAIN = domain_id(10)
 TIMEOUT = 30.0  # every request must be answered within this

@@ -19,8 +19,7 @@ from __future__ import annotations
 
 import json
 
-import pytest
-from ros_harness import INSTALL
+from ros_harness import needs_ros_build
 
 from bidex.graph_cmds import (
     CHECKPOINT,
@@ -31,10 +30,7 @@ from bidex.graph_cmds import (
     requests_through_graph,
 )
 
-pytestmark = pytest.mark.skipif(
-    not INSTALL.is_dir(),
-    reason="ros_ws/install does not exist: run `bash scripts/setup_ros.sh .venv` first",
-)
+pytestmark = needs_ros_build
 
 DOMAIN = 231  # its own: the other ROS test modules use 10-230
 LIFT_OBJECT = DEMO_OBJECT  # bucket/000, a seen instance (training split)

@@ -27,12 +27,9 @@ import time
 import numpy as np
 import pytest
 from grasp_fixtures import fixture_grasp, placed_pose
-from ros_harness import INSTALL, Probe, domain_id, ros_test_env
+from ros_harness import Probe, domain_id, needs_ros_build, ros_test_env
 
-pytestmark = pytest.mark.skipif(
-    not INSTALL.is_dir(),
-    reason="ros_ws/install does not exist: run `bash scripts/setup_ros.sh .venv` first",
-)
+pytestmark = needs_ros_build
 
 DOMAIN = domain_id(200)  # 200-229: other ROS test modules use 10-199
 TINY = {"steps": 10, "n_candidates": 4}

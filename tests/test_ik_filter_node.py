@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 import pytest
-from ros_harness import INSTALL, NodeUnderTest, Probe, domain_id, ros_test_env
+from ros_harness import NodeUnderTest, Probe, domain_id, needs_ros_build, ros_test_env
 
 from bidex_arm_ik.reachability import (
     PHASES,
@@ -23,11 +23,6 @@ from bidex_arm_ik.reachability import (
     unflatten_solutions,
 )
 from bidex_common.arm import SIDES
-
-needs_ros = pytest.mark.skipif(
-    not INSTALL.is_dir(),
-    reason="ros_ws/install does not exist: run `bash scripts/setup_ros.sh .venv` first",
-)
 
 DOMAIN = domain_id(70)
 TIMEOUT = 30.0
@@ -131,7 +126,7 @@ def _answered(r: dict) -> dict:
     return r
 
 
-@needs_ros
+@needs_ros_build
 def test_reachable_grasp_comes_back_with_arm_solutions_that_reach_its_palms(probe):
     from bidex_arm_ik.ik import ArmIK, arm_to_base, flange_to_palm
 
@@ -151,7 +146,7 @@ def test_reachable_grasp_comes_back_with_arm_solutions_that_reach_its_palms(prob
         assert lift[2] - pos[2] == pytest.approx(0.15, abs=2e-3)  # lift = 15 cm up
 
 
-@needs_ros
+@needs_ros_build
 def test_each_rejected_grasp_gets_one_reason_naming_it(probe):
     kinds = ["behind", "good", "two_rights", "object_frame", "nan_joint", "over_limit"]
     r = _answered(probe("filter", timeout=TIMEOUT, kinds=kinds))
@@ -167,7 +162,7 @@ def test_each_rejected_grasp_gets_one_reason_naming_it(probe):
     assert "outside" in rej[4]
 
 
-@needs_ros
+@needs_ros_build
 def test_unreachable_only_request_fails_with_the_reason(probe):
     r = _answered(probe("filter", timeout=TIMEOUT, kinds=["behind"]))
     assert r["success"] is False and r["n_reachable"] == 0 and r["solutions"] == []
@@ -175,7 +170,7 @@ def test_unreachable_only_request_fails_with_the_reason(probe):
     assert "none of 1 grasps is reachable" in r["reason"] and "workspace" in r["reason"]
 
 
-@needs_ros
+@needs_ros_build
 def test_empty_request_fails_with_a_reason(node, probe):
     r = _answered(probe("filter", timeout=TIMEOUT, kinds=[]))
     assert r["success"] is False and r["reason"] == "no grasps to filter"

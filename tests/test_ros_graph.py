@@ -22,16 +22,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from ros_harness import ROOT, needs_ros_build
 
-ROOT = Path(__file__).resolve().parents[1]
-INSTALL = ROOT / "ros_ws" / "install"
 DOMAIN = 150 + os.getpid() % 50
 OBJECT = "pot/003"  # config/graph.yaml's default object
 
-pytestmark = pytest.mark.skipif(
-    not INSTALL.is_dir(),
-    reason="ros_ws/install does not exist: run `bash scripts/setup_ros.sh .venv` first",
-)
+pytestmark = needs_ros_build
 
 PROBE = """
     import json, sys, time

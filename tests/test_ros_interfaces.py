@@ -13,12 +13,9 @@ import sys
 import textwrap
 
 import pytest
-from ros_harness import INSTALL, ROOT, ros_test_env
+from ros_harness import ROOT, needs_ros_build, ros_test_env
 
-pytestmark = pytest.mark.skipif(
-    not INSTALL.is_dir(),
-    reason="ros_ws/install does not exist: run `bash scripts/setup_ros.sh .venv` first",
-)
+pytestmark = needs_ros_build
 
 
 def ros_env() -> dict[str, str]:

@@ -10,13 +10,9 @@ import subprocess
 import sys
 import textwrap
 
-import pytest
-from ros_harness import INSTALL, ROOT, ros_test_env
+from ros_harness import ROOT, needs_ros_build, ros_test_env
 
-pytestmark = pytest.mark.skipif(
-    not INSTALL.is_dir(),
-    reason="ros_ws/install does not exist: run `bash scripts/setup_ros.sh .venv` first",
-)
+pytestmark = needs_ros_build
 
 DOMAIN = 230  # its own: the other ROS test modules use 0-229 (ros_harness.domain_id)
 POOL = r"""
