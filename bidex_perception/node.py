@@ -216,8 +216,12 @@ class PerceptionNode(Node):
         key = reason.split(":")[0]
         if now - self._log_times.get(key, -1e9) >= float(self.p["log_throttle_s"]):
             self._log_times[key] = now
-            log = self.get_logger()
-            (log.info if reason.startswith("waiting") else log.warning)(f"no cloud: {reason}")
+            # Two call sites on purpose: rclpy remembers the severity of each call site and
+            # raises ValueError (killing the node) when one site logs at a second severity.
+            if reason.startswith("waiting"):
+                self.get_logger().info(f"no cloud: {reason}")
+            else:
+                self.get_logger().warning(f"no cloud: {reason}")
 
     def _newest_pair(self) -> tuple[Image, Image] | None:
         slop = float(self.p["sync_slop_s"])

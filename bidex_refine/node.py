@@ -215,8 +215,12 @@ class RefineNode(Node):
     def _fail(self, resp, reason: str, error: bool = False):
         self.failed += 1
         resp.success, resp.reason = False, reason
-        (self.get_logger().error if error else self.get_logger().warning)(
-            f"refinement failed: {reason}")
+        # One call site per severity: rclpy raises (and the node dies) when a call site
+        # that logged at one severity logs at another.
+        if error:
+            self.get_logger().error(f"refinement failed: {reason}")
+        else:
+            self.get_logger().warning(f"refinement failed: {reason}")
         return resp
 
 

@@ -74,3 +74,36 @@ def test_ros_adapters_are_imported_only_by_nodes():
                 continue
             used = _modules(path) & adapters
             assert not used, f"{path.relative_to(ROOT)} imports {used}: node adapters only"
+
+
+LOG_METHODS = {"debug", "info", "warn", "warning", "error", "fatal"}
+
+
+def _severity_chosen_at_run_time(call: ast.Call) -> bool:
+    """``(log.info if c else log.warning)(...)`` or ``getattr(log, level)(...)``: one call site
+    whose severity changes between calls."""
+    func = call.func
+    if isinstance(func, ast.IfExp):
+        branches = (func.body, func.orelse)
+        return any(isinstance(b, ast.Attribute) and b.attr in LOG_METHODS for b in branches)
+    return (isinstance(func, ast.Call) and isinstance(func.func, ast.Name)
+            and func.func.id == "getattr" and len(func.args) >= 2
+            and not isinstance(func.args[1], ast.Constant))  # fmt: skip
+
+
+def test_no_logging_call_site_changes_severity():
+    # rclpy remembers each call site's severity and raises ValueError when the same site logs
+    # at another one: in a node that kills the process (a perception node died this way when
+    # a "waiting" info line and a "no object" warning shared one line).
+    for package in PACKAGES:
+        for path in (ROOT / package).rglob("*.py"):
+            tree = ast.parse(path.read_text())
+            bad = [n.lineno for n in ast.walk(tree)
+                   if isinstance(n, ast.Call) and _severity_chosen_at_run_time(n)]  # fmt: skip
+            assert not bad, f"{path.relative_to(ROOT)}:{bad}: one logging call per severity"
+
+
+def test_severity_check_catches_the_pattern():
+    bad = ast.parse("(log.info if waiting else log.warning)('x')").body[0].value
+    good = ast.parse("log.warning('x')").body[0].value
+    assert _severity_chosen_at_run_time(bad) and not _severity_chosen_at_run_time(good)
