@@ -162,14 +162,15 @@ def cmd_datagen(args: argparse.Namespace) -> int:
     if args.limit:
         ids = ids[: args.limit]
     config = DatagenConfig(method=args.method, steps=args.steps, candidates=args.candidates,
-                           chunk=min(args.chunk, args.candidates), seed=args.seed)  # fmt: skip
+                           chunk=args.chunk, seed=args.seed)  # fmt: skip
     print(f"datagen: {len(ids)} objects x {config.candidates} candidates x {config.steps} "
           f"steps ({config.method}), {args.workers} worker(s), backend {args.backend}, "
           f"config {config.hash()} -> {args.out}")  # fmt: skip
     manifest = run_datagen(args.out, config, ids, workers=args.workers, backend=args.backend,
                            address=args.address)  # fmt: skip
-    summary = {k: manifest[k] for k in ("objects_planned", "objects_done", "n_candidates",
-                                        "n_valid", "compute_s", "config_hash")}  # fmt: skip
+    summary = {k: manifest[k] for k in ("objects_planned", "objects_done", "objects_partial",
+                                        "n_candidates", "n_valid", "compute_s", "config_hash",
+                                        "generation")}  # fmt: skip
     for k, v in summary.items():
         print(f"{k:>16}: {v}")
     write_json(args.json, {"command": command_line(), **summary})
@@ -248,9 +249,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--objects", nargs="+", help="explicit object ids (default: the split)")
     p.add_argument("--limit", type=int, default=0, help="only the first N objects")
     p.add_argument("--method", default="bimangrasp")
-    p.add_argument("--candidates", type=int, default=512, help="candidate pairs per object")
+    p.add_argument("--candidates", type=int, default=512,
+                   help="candidate pairs per object; a shard with fewer of the same "
+                        "generation is extended")
     p.add_argument("--steps", type=int, default=2000)
-    p.add_argument("--chunk", type=int, default=128, help="candidates optimised together")
+    p.add_argument("--chunk", type=int, default=32,
+                   help="candidates optimised together, and the unit a shard grows by")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--backend", choices=["local", "ray"], default="local")

@@ -1,8 +1,12 @@
 """Affordance dataset generation: synthesize, validate, label; one shard per object.
 
-Shards are written atomically (temp file + rename), so an interrupted run loses nothing
-already written and a rerun skips finished shards (same config hash). A manifest records
-the format version, the config and its hash, and per-object counts. Labels are compact:
+Shards are written atomically (temp file + rename) after every chunk of candidates, so an
+interrupted run loses at most the chunk in progress, and a rerun skips finished shards. Runs
+add up: chunk ``k`` of an object is always seeded ``seed * 1000 + k``, so a shard made with
+fewer candidates but the same *generation* (every config field but ``candidates``) is
+extended with its next chunks rather than redone (``--candidates 64`` today, 512 later, gives
+the same shard as 512 at once). A manifest records the format version, the config and its
+hash, and per-object counts. Labels are compact:
 valid grasps and their keypoint indices; heatmaps are regenerated from the object's seeded
 surface points when the dataset is loaded.
 """
@@ -14,7 +18,7 @@ import json
 import os
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +34,9 @@ class DatagenConfig:
     method: str = "bimangrasp"
     steps: int = 2000
     candidates: int = 512
-    chunk: int = 128  # candidates optimised together (memory and progress granularity)
+    # candidates optimised together; also the unit of resumption. 32 costs the same per
+    # candidate as 128 on this machine (0.27 vs 0.29 s per candidate per 200 steps, 1 thread)
+    chunk: int = 32
     seed: int = 0
     labels: LabelConfig = field(default_factory=LabelConfig)
 
@@ -38,8 +44,21 @@ class DatagenConfig:
         return asdict(self)
 
     def hash(self) -> str:
-        blob = json.dumps({"version": DATASET_VERSION, **self.to_dict()}, sort_keys=True)
-        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+        return _hash(self.to_dict())
+
+    def generation(self) -> str:
+        """The hash of everything that decides one chunk's grasps (``candidates`` only says
+        how many chunks): shards of one generation extend each other."""
+        return generation_of(self.to_dict())
+
+
+def _hash(config: dict) -> str:
+    blob = json.dumps({"version": DATASET_VERSION, **config}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def generation_of(config: dict) -> str:
+    return _hash({k: v for k, v in config.items() if k != "candidates"})
 
 
 def shard_path(out_dir: Path, object_id: str) -> Path:
@@ -54,14 +73,41 @@ def _read_shard_header(path: Path) -> dict | None:
         return None
 
 
+def _same_generation(header: dict | None, config: DatagenConfig) -> bool:
+    return bool(header) and header.get("version") == DATASET_VERSION and (
+        generation_of(header.get("config", {})) == config.generation())
+
+
 def shard_is_done(out_dir: Path, object_id: str, config: DatagenConfig) -> bool:
+    """The shard holds at least ``config.candidates`` candidates of this generation."""
     header = _read_shard_header(shard_path(out_dir, object_id))
-    return bool(header) and header.get("config_hash") == config.hash()
+    return _same_generation(header, config) and header["n_candidates"] >= config.candidates
+
+
+def _resume_point(out_dir: Path, object_id: str, config: DatagenConfig):
+    """(valid grasps or None, every candidate's energy, reasons, wall_s) of a shard this config
+    extends; nothing done when there is none, it is of another generation, or it ends inside
+    a chunk (a chunk's seed fixes all its candidates, so a partial one cannot be continued)."""
+    from bidex_common.grasp import BimanualGrasp
+
+    path = shard_path(out_dir, object_id)
+    header = _read_shard_header(path)
+    if not _same_generation(header, config) or header["n_candidates"] % config.chunk:
+        return None, np.zeros(0, np.float32), {}, 0.0
+    grasps = None
+    with np.load(path, allow_pickle=False) as d:
+        if header["n_valid"]:
+            grasps = BimanualGrasp(d["grasp_wrist_pos"], d["grasp_wrist_rot"], d["grasp_joints"],
+                                   d["grasp_first_hand"], "object", object_id)  # fmt: skip
+        energy = (d["candidate_energy"] if "candidate_energy" in d.files
+                  else np.full(header["n_candidates"], np.nan, np.float32))  # fmt: skip
+    return grasps, energy, dict(header["reasons"]), float(header["wall_s"])
 
 
 def generate_shard(object_id: str, config: DatagenConfig, out_dir: str | Path,
                    threads: int = 1) -> dict:  # fmt: skip
-    """Synthesize ``config.candidates`` pairs for one object, validate, label, write shard."""
+    """Synthesize, validate and label the candidates of one object that its shard lacks, a
+    chunk at a time, rewriting the shard after each chunk; the final header."""
     import torch
 
     from bidex_affordance.synthesis import EnergyFilter, synthesize
@@ -74,37 +120,47 @@ def generate_shard(object_id: str, config: DatagenConfig, out_dir: str | Path,
     torch.set_num_threads(threads)
     t0 = time.perf_counter()
     asset = load_object(object_id)
-    method = get_method(config.method)
-    obj = ObjectModel.from_asset(asset)
-    validator = GraspValidator(asset, ValidationConfig(threads=threads))
-    valid: list[BimanualGrasp] = []
-    reasons: dict[str, int] = {}
-    n_done = 0
-    for k, start in enumerate(range(0, config.candidates, config.chunk)):
-        n = min(config.chunk, config.candidates - start)
+    grasps, energy, reasons, wall_before = _resume_point(Path(out_dir), object_id, config)
+    n_done = len(energy)
+    header = None
+    if n_done < config.candidates:
+        method = get_method(config.method)
+        obj = ObjectModel.from_asset(asset)
+        validator = GraspValidator(asset, ValidationConfig(threads=threads))
+    for k in range(n_done // config.chunk, -(-config.candidates // config.chunk)):
+        n = min(config.chunk, config.candidates - k * config.chunk)
         res = synthesize(asset, method, config.steps, n, seed=config.seed * 1000 + k,
                          energy_filter=EnergyFilter(), progress=False, object_model=obj,
                          validator=validator)  # fmt: skip
         n_done += n
+        energy = np.concatenate([energy, np.asarray(res.energy, np.float32)])
         for r in res.validation.reason:
             key = r or "success"
             reasons[key] = reasons.get(key, 0) + 1
         if res.validation.success.any():
-            valid.append(res.grasps[np.flatnonzero(res.validation.success)])
-    grasps = BimanualGrasp.concatenate(valid) if valid else None
-    return write_shard(out_dir, asset, config, grasps, n_done, reasons,
-                       time.perf_counter() - t0)  # fmt: skip
+            new = res.grasps[np.flatnonzero(res.validation.success)]
+            grasps = new if grasps is None else BimanualGrasp.concatenate([grasps, new])
+        header = write_shard(out_dir, asset, config, grasps, n_done, reasons,
+                             wall_before + time.perf_counter() - t0, energy)  # fmt: skip
+    return header or _read_shard_header(shard_path(Path(out_dir), object_id))
 
 
 def write_shard(out_dir: str | Path, asset, config: DatagenConfig, valid_grasps, n_candidates: int,
-                reasons: dict[str, int], wall_s: float) -> dict:  # fmt: skip
-    """Label ``valid_grasps`` (or None) of ``asset`` and write its shard atomically."""
+                reasons: dict[str, int], wall_s: float,
+                candidate_energy: np.ndarray | None = None) -> dict:  # fmt: skip
+    """Label ``valid_grasps`` (or None) of ``asset`` and write its shard atomically.
+    ``candidate_energy``: every candidate's final pair energy, valid or not (NaN where a shard
+    from before this record was extended)."""
     object_id = asset.id
     n_valid = 0 if valid_grasps is None else len(valid_grasps)
+    # the header's config says how many candidates the shard holds, not how many were asked
+    config = replace(config, candidates=n_candidates)
     header = {"version": DATASET_VERSION, "object_id": object_id, "config_hash": config.hash(),
               "config": config.to_dict(), "n_candidates": n_candidates, "n_valid": n_valid,
               "reasons": reasons, "wall_s": round(wall_s, 1)}  # fmt: skip
     arrays: dict[str, np.ndarray] = {}
+    if candidate_energy is not None:
+        arrays["candidate_energy"] = np.asarray(candidate_energy, dtype=np.float32)
     if n_valid:
         labels = label_object(asset, valid_grasps, config.labels)
         arrays = {**{f"grasp_{k}": v for k, v in valid_grasps.to_arrays().items()},
@@ -119,7 +175,8 @@ def write_shard(out_dir: str | Path, asset, config: DatagenConfig, valid_grasps,
 
 
 def write_manifest(out_dir: Path, config: DatagenConfig, object_ids: Sequence[str]) -> dict:
-    """The manifest of every shard of this config in ``out_dir``: this run's ``object_ids``
+    """The manifest of every shard of this generation in ``out_dir`` (finished, or partial:
+    fewer candidates than ``config`` asks for): this run's ``object_ids``
     first, then the shards earlier runs (other object lists) left there, which a rerun with a
     new list must not drop from the record."""
     headers: dict[str, dict | None] = {oid: None for oid in object_ids}
@@ -130,11 +187,14 @@ def write_manifest(out_dir: Path, config: DatagenConfig, object_ids: Sequence[st
         if header and header.get("object_id") not in headers:
             headers[header["object_id"]] = header
     rows = [{k: h[k] for k in ("object_id", "n_candidates", "n_valid", "reasons", "wall_s")}
-            for h in headers.values() if h and h.get("config_hash") == config.hash()]  # fmt: skip
+            for h in headers.values() if _same_generation(h, config)]  # fmt: skip
     planned = set(object_ids) | {r["object_id"] for r in rows}
+    done = sum(r["n_candidates"] >= config.candidates for r in rows)
     manifest = {
         "version": DATASET_VERSION, "config": config.to_dict(), "config_hash": config.hash(),
-        "objects_planned": len(planned), "objects_done": len(rows),
+        "generation": config.generation(),
+        "objects_planned": len(planned), "objects_done": done,
+        "objects_partial": len(rows) - done,
         "n_candidates": sum(r["n_candidates"] for r in rows),
         "n_valid": sum(r["n_valid"] for r in rows),
         "compute_s": round(sum(r["wall_s"] for r in rows), 1), "shards": rows,

@@ -100,3 +100,48 @@ def test_parallel_workers_give_the_same_shards_as_serial(tmp_path):
         ) as b:  # fmt: skip
             ha, hb = json.loads(str(a["header"])), json.loads(str(b["header"]))
             assert ha["reasons"] == hb["reasons"] and ha["n_valid"] == hb["n_valid"]
+
+
+def test_runs_add_up_a_smaller_shard_is_extended_not_redone(tmp_path, monkeypatch):
+    """--candidates 2 then 4 gives the same shard as 4 at once (chunk k is seeded k), and the
+    extension only synthesizes the missing chunk."""
+    small = DatagenConfig(steps=15, candidates=2, chunk=2)
+    full = DatagenConfig(steps=15, candidates=4, chunk=2)
+    assert small.generation() == full.generation() and small.hash() != full.hash()
+    run_datagen(tmp_path / "grown", small, ["box/000"], workers=1, progress=False)
+    assert shard_is_done(tmp_path / "grown", "box/000", small)
+    with np.load(shard_path(tmp_path / "grown", "box/000")) as g:
+        first_chunk = g["candidate_energy"].copy()
+    assert not shard_is_done(tmp_path / "grown", "box/000", full)
+    manifest = run_datagen(tmp_path / "grown", full, [], workers=1, progress=False)
+    assert manifest["objects_partial"] == 1 and manifest["objects_done"] == 0
+    import bidex_affordance.synthesis as synthesis
+
+    seeds = []
+    real = synthesis.synthesize
+    def counted(*args, seed, **kwargs):
+        seeds.append(seed)
+        return real(*args, seed=seed, **kwargs)
+
+    monkeypatch.setattr(synthesis, "synthesize", counted)
+    manifest = run_datagen(tmp_path / "grown", full, ["box/000"], workers=1, progress=False)
+    assert manifest["objects_done"] == 1 and manifest["n_candidates"] == 4
+    assert seeds == [1]  # only the missing second chunk was synthesized
+    monkeypatch.undo()
+    with np.load(shard_path(tmp_path / "grown", "box/000")) as g:
+        assert np.array_equal(g["candidate_energy"][:2], first_chunk)
+    run_datagen(tmp_path / "direct", full, ["box/000"], workers=1, progress=False)
+    with np.load(shard_path(tmp_path / "grown", "box/000")) as g, np.load(
+        shard_path(tmp_path / "direct", "box/000")
+    ) as d:  # fmt: skip
+        hg, hd = json.loads(str(g["header"])), json.loads(str(d["header"]))
+        assert hg["config_hash"] == hd["config_hash"] == full.hash()
+        assert hg["reasons"] == hd["reasons"] and hg["n_valid"] == hd["n_valid"]
+        assert sorted(g.files) == sorted(d.files) and len(g["candidate_energy"]) == 4
+        for key in g.files:
+            if key != "header":
+                np.testing.assert_allclose(g[key], d[key], atol=1e-6)
+    # another generation (other steps) is redone from scratch, not extended
+    other = DatagenConfig(steps=16, candidates=4, chunk=2)
+    assert other.generation() != full.generation()
+    assert not shard_is_done(tmp_path / "grown", "box/000", other)
