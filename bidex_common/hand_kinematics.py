@@ -250,6 +250,21 @@ def _cached_right_sets() -> dict[str, HandPointSet]:
     return _right_hand_point_sets()
 
 
+@dataclass(frozen=True)
+class PosedGeoms:
+    """A batch of posed hands' collision geoms in world frame (see ``posed_geoms``); indexing
+    picks hands, so a subset of (hand, point) pairs is evaluated without re-posing."""
+
+    p0: torch.Tensor  # [B, C, 3] capsule segment starts
+    p1: torch.Tensor  # [B, C, 3] capsule segment ends
+    box_center: torch.Tensor  # [B, K, 3]
+    box_rot: torch.Tensor  # [B, K, 3, 3] box-to-world rotations
+
+    def __getitem__(self, index) -> PosedGeoms:
+        return PosedGeoms(self.p0[index], self.p1[index], self.box_center[index],
+                          self.box_rot[index])  # fmt: skip
+
+
 class HandKinematics:
     """Forward kinematics of one ShadowHand over a batch: wrist pose + 22 joints -> body frames.
 
@@ -380,6 +395,35 @@ class HandKinematics:
     def rotate(rot: torch.Tensor, body: torch.Tensor, local_dir: torch.Tensor) -> torch.Tensor:
         return (rot[:, body] @ local_dir.unsqueeze(-1)).squeeze(-1)
 
+    def posed_geoms(self, rot: torch.Tensor, pos: torch.Tensor) -> PosedGeoms:
+        """The collision geoms of hands posed as (rot [B,nb,3,3], pos [B,nb,3]), in world frame."""
+        p0 = self.transform(rot, pos, self.cap_body, self.cap_p0)  # [B, C, 3]
+        p1 = self.transform(rot, pos, self.cap_body, self.cap_p1)
+        if self.box_body.numel():
+            r_box = rot[:, self.box_body] @ self.box_rot  # [B, K, 3, 3]
+            c_box = self.transform(rot, pos, self.box_body, self.box_center)  # [B, K, 3]
+        else:
+            r_box, c_box = rot.new_zeros(rot.shape[0], 0, 3, 3), pos.new_zeros(pos.shape[0], 0, 3)
+        return PosedGeoms(p0, p1, c_box, r_box)
+
+    def geom_distance(self, geoms: PosedGeoms, x: torch.Tensor) -> torch.Tensor:
+        """Signed distance of points x [B, N, 3] to posed geoms (batch B each) -> [B, N]."""
+        p0, p1 = geoms.p0, geoms.p1
+        seg = p1 - p0
+        rel = x.unsqueeze(2) - p0.unsqueeze(1)  # [B, N, C, 3]
+        t = ((rel * seg.unsqueeze(1)).sum(-1) / (seg * seg).sum(-1).unsqueeze(1)).clamp(0, 1)
+        closest = rel - t.unsqueeze(-1) * seg.unsqueeze(1)
+        d_cap = (closest.square().sum(-1) + 1e-12).sqrt() - self.cap_radius  # [B, N, C]
+        d = d_cap.min(dim=-1).values
+        if self.box_body.numel():
+            local = ((x.unsqueeze(2) - geoms.box_center.unsqueeze(1)).unsqueeze(-2)
+                     @ geoms.box_rot.unsqueeze(1))  # fmt: skip
+            q = local.squeeze(-2).abs() - self.box_half  # [B, N, K, 3]
+            outside = (q.clamp(min=0).square().sum(-1) + 1e-12).sqrt()
+            inside = q.max(dim=-1).values.clamp(max=0)
+            d = torch.minimum(d, (outside + inside).min(dim=-1).values)
+        return d
+
     def signed_distance(
         self, rot: torch.Tensor, pos: torch.Tensor, x: torch.Tensor
     ) -> torch.Tensor:
@@ -388,23 +432,18 @@ class HandKinematics:
         Positive outside, negative inside; exact for capsules and boxes (min over geoms).
         Differentiable in x and in the body poses.
         """
-        p0 = self.transform(rot, pos, self.cap_body, self.cap_p0)  # [B, C, 3]
-        p1 = self.transform(rot, pos, self.cap_body, self.cap_p1)
-        seg = p1 - p0
-        rel = x.unsqueeze(2) - p0.unsqueeze(1)  # [B, N, C, 3]
-        t = ((rel * seg.unsqueeze(1)).sum(-1) / (seg * seg).sum(-1).unsqueeze(1)).clamp(0, 1)
-        closest = rel - t.unsqueeze(-1) * seg.unsqueeze(1)
-        d_cap = (closest.square().sum(-1) + 1e-12).sqrt() - self.cap_radius  # [B, N, C]
-        d = d_cap.min(dim=-1).values
-        if self.box_body.numel():
-            r_box = rot[:, self.box_body] @ self.box_rot  # [B, K, 3, 3]
-            c_box = self.transform(rot, pos, self.box_body, self.box_center)  # [B, K, 3]
-            local = ((x.unsqueeze(2) - c_box.unsqueeze(1)).unsqueeze(-2) @ r_box.unsqueeze(1))
-            q = local.squeeze(-2).abs() - self.box_half  # [B, N, K, 3]
-            outside = (q.clamp(min=0).square().sum(-1) + 1e-12).sqrt()
-            inside = q.max(dim=-1).values.clamp(max=0)
-            d = torch.minimum(d, (outside + inside).min(dim=-1).values)
-        return d
+        return self.geom_distance(self.posed_geoms(rot, pos), x)
+
+    def bounding_sphere(self, geoms: PosedGeoms) -> tuple[torch.Tensor, torch.Tensor]:
+        """A sphere (centre [B, 3], radius [B]) holding every posed geom: a capsule lies within
+        its radius of the farther segment end from any centre (distance is convex along the
+        segment), a box within its half-diagonal of its centre. So the signed distance of a
+        point x is at least |x - centre| - radius (used to skip far points, exactly)."""
+        centres = torch.cat([geoms.p0, geoms.p1, geoms.box_center], dim=1)  # [B, G, 3]
+        reach = torch.cat([self.cap_radius, self.cap_radius, self.box_half.norm(dim=-1)])
+        centre = centres.mean(1)
+        radius = ((centres - centre.unsqueeze(1)).norm(dim=-1) + reach).max(dim=1).values
+        return centre, radius
 
 
 @functools.lru_cache(maxsize=4)

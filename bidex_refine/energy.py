@@ -114,7 +114,10 @@ HAND_PAIR_RANGE = 0.3  # m between hand centres beyond which two hands cannot to
 def e_hand_hand(hands: HandPair, posed: PosedHands) -> torch.Tensor:
     """Symmetric hand-hand penetration -> [B]: each hand's penetration probes against the
     other hand's exact capsule/box SDF, in both directions (the released BimanGrasp code
-    checks only one). Evaluated only for pairs whose hands are within reach of each other."""
+    checks only one). Evaluated only for pairs whose hands are within reach of each other,
+    and there only for the probes inside the other hand's bounding sphere (grown by the
+    probe's radius): every other probe's SDF is at least its radius, so its penetration is
+    exactly zero. This term was half the energy's cost before the cut."""
     b = posed.probes.shape[0]
     centre = posed.spen.mean(2)  # [B, 2, 3]
     near = torch.nonzero((centre[:, 0] - centre[:, 1]).norm(dim=-1) < HAND_PAIR_RANGE)[:, 0]
@@ -122,13 +125,18 @@ def e_hand_hand(hands: HandPair, posed: PosedHands) -> torch.Tensor:
     if near.numel() == 0:
         return out
     rot, pos, probes = posed.rot[near], posed.pos[near], posed.probes[near]
-    right, left = hands.hands
-    into_left = left.signed_distance(rot[:, 1], pos[:, 1], probes[:, 0])
-    into_right = right.signed_distance(rot[:, 0], pos[:, 0], probes[:, 1])
-    radius = hands.probe_radius
-    pen = (torch.relu(radius[0] - into_left).sum(-1)
-           + torch.relu(radius[1] - into_right).sum(-1))  # fmt: skip
-    return out.index_add(0, near, pen)
+    for into, source in ((1, 0), (0, 1)):  # left hand's SDF at right probes, then the reverse
+        hand, radius = hands.hands[into], hands.probe_radius[source]
+        geoms = hand.posed_geoms(rot[:, into], pos[:, into])
+        with torch.no_grad():
+            sphere_c, sphere_r = hand.bounding_sphere(geoms)
+            gap = (probes[:, source] - sphere_c.unsqueeze(1)).norm(dim=-1) - sphere_r[:, None]
+            pair, probe = torch.nonzero(gap < radius).unbind(1)
+        if pair.numel() == 0:
+            continue
+        sdf = hand.geom_distance(geoms[pair], probes[pair, source, probe].unsqueeze(1))[:, 0]
+        out = out.index_add(0, near[pair], torch.relu(radius[probe] - sdf))
+    return out
 
 
 def e_joints(joints: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:

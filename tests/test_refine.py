@@ -159,6 +159,52 @@ def test_hand_hand_term_is_symmetric_and_fires_on_overlap(box_model):
     assert en.terms(mirrored, idx)["hand_hand"].sum() == pytest.approx(overlap.item(), rel=0.05)
 
 
+def _hand_hand_uncut(hands, posed):
+    """The hand-hand term on every probe of every pair (no distance cut): the reference."""
+    right, left = hands.hands
+    into_left = left.signed_distance(posed.rot[:, 1], posed.pos[:, 1], posed.probes[:, 0])
+    into_right = right.signed_distance(posed.rot[:, 0], posed.pos[:, 0], posed.probes[:, 1])
+    r = hands.probe_radius
+    return torch.relu(r[0] - into_left).sum(-1) + torch.relu(r[1] - into_right).sum(-1)
+
+
+def test_hand_hand_distance_cut_is_exact_in_value_and_gradient():
+    hands = HandPair(torch.float64)
+    gen = np.random.default_rng(3)
+    n = 32  # second wrist within 12 cm, random orientations and joints: overlapping or apart
+    pos = np.stack([np.zeros((n, 3)), gen.uniform(-0.12, 0.12, (n, 3))], 1)
+    rot = np.linalg.qr(gen.normal(size=(n, 2, 3, 3)))[0]
+    lower, upper = hands.lower.numpy(), hands.upper.numpy()
+    joints = gen.uniform(lower, upper, (n, 2, 22))
+    pose, idx = initial_state(hands, pos, rot, joints, 0)
+    pose = pose.clone().requires_grad_(True)
+    posed = hands.forward(pose, idx)
+    cut, full = e_hand_hand(hands, posed), _hand_hand_uncut(hands, posed)
+    assert (full > 0).sum() >= 10 and (full == 0).sum() >= 5  # both cases are exercised
+    torch.testing.assert_close(cut, full, rtol=1e-9, atol=1e-12)
+    (g_cut,) = torch.autograd.grad(cut.sum(), pose, retain_graph=True)
+    (g_full,) = torch.autograd.grad(full.sum(), pose)
+    torch.testing.assert_close(g_cut, g_full, rtol=1e-9, atol=1e-12)
+
+
+def test_bounding_sphere_holds_every_geom_point():
+    hands = HandPair(torch.float64)
+    gen = np.random.default_rng(4)
+    pose, idx = initial_state(hands, gen.normal(0, 0.1, (8, 2, 3)),
+                              np.linalg.qr(gen.normal(size=(8, 2, 3, 3)))[0],
+                              gen.uniform(hands.lower, hands.upper, (8, 2, 22)), 0)  # fmt: skip
+    posed = hands.forward(pose, idx)
+    hand = hands.hands[0]
+    geoms = hand.posed_geoms(posed.rot[:, 0], posed.pos[:, 0])
+    centre, radius = hand.bounding_sphere(geoms)
+    # points sampled inside the hand: the SDF is negative there, and the sphere must hold them
+    x = centre.unsqueeze(1) + torch.as_tensor(gen.normal(0, 0.08, (8, 4000, 3)))
+    inside = hand.geom_distance(geoms, x) < 0
+    assert inside.sum() > 100
+    assert ((x - centre.unsqueeze(1)).norm(dim=-1)[inside] <= radius.repeat_interleave(
+        inside.sum(1))).all()  # fmt: skip
+
+
 def test_random_init_uses_each_objects_own_hull_and_opposite_sides():
     small, big = box_asset(size=(0.1, 0.1, 0.1)), box_asset(size=(0.5, 0.4, 0.3))
     for asset in (small, big):
