@@ -16,6 +16,9 @@ PAPER_TABLE2 = {"first": (0.71, 0.59, 0.62), "second_gt": (0.63, 0.64, 0.69),
                 "second_pred_all": (0.48, 0.52, 0.61)}  # fmt: skip
 #: what each Table II row scores (written under the markdown table)
 TABLE2_SETTINGS = {
+    "first_split_half": "no model: the first-hand target of one random half of an object's "
+                        "valid grasps against that of the other half (the labels' own "
+                        "agreement; a noise ceiling for `first`)",
     "first": "the first-hand map against the object's multi-centre first-hand target",
     "second_gt": "the second map conditioned on each labelled first keypoint, against that "
                  "pair's second-hand map",
@@ -207,6 +210,7 @@ def cmd_eval_table2(args: argparse.Namespace) -> int:
                          "count": res.get("count")})  # fmt: skip
             if "first_gap" in res:
                 rows[-1]["first_gap"] = res["first_gap"]
+        rows.append(label_agreement_row(args.data, split))
     out = Path(args.json or ("out/table2.json" if args.quick else "results/table2.json"))
     write_json(str(out), {"command": command_line(), "checkpoint": str(ckpt), "rows": rows})
     lines = ["| setting | split | AP | IoU@1% | IoU@5% | AUC | aIoU | MSE | chance AP | "
@@ -217,10 +221,14 @@ def cmd_eval_table2(args: argparse.Namespace) -> int:
         return "" if v is None else f"{v:.2f}" if abs(v) >= 0.005 or v == 0 else f"{v:.3f}"
 
     for r in rows:
-        paper = " / ".join(f"{v:.2f}" for v in PAPER_TABLE2[r["setting"]])
+        paper = " / ".join(f"{v:.2f}" for v in PAPER_TABLE2.get(r["setting"], ()))
         cells = [num(r[k]) for k in ("ap", "iou1", "iou5", "auc", "aiou", "mse", "chance_ap")]
         lines.append(f"| {r['setting']} | {r['split']} | {' | '.join(cells)} | {paper} |")
     lines += [""] + [f"- `{k}`: {v}" for k, v in TABLE2_SETTINGS.items()]
+    halves = [f"{r['split']} {r['grasps_per_half']:.1f}" for r in rows
+              if r.get("grasps_per_half")]  # fmt: skip
+    if halves:
+        lines.append(f"- mean grasps per half (first_split_half): {', '.join(halves)}")
     gaps = [f"{r['split']} {r['first_gap']:.3f}" for r in rows if "first_gap" in r]
     if gaps:
         lines.append(f"- mean first_gap: {', '.join(gaps)}")
@@ -231,6 +239,26 @@ def cmd_eval_table2(args: argparse.Namespace) -> int:
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
+
+
+def label_agreement_row(data_dir: str, split: str) -> dict:
+    """Table II row ``first_split_half``: the labels scored against themselves
+    (:func:`bidex_affordance.metrics.split_half_agreement`), means over the split's objects
+    with at least 4 valid grasps."""
+    from bidex_affordance.evaluation import load_labels
+    from bidex_affordance.metrics import aggregate, split_half_agreement
+    from bidex_common.objects import load_object
+
+    scores = []
+    for oid, (keypoints, sigma) in load_labels(data_dir, _split_ids(split)).items():
+        points = np.asarray(load_object(oid).points, dtype=np.float32)
+        res = split_half_agreement(points, keypoints, sigma)
+        if res is not None:
+            scores.append({k: v for k, v in res.items() if k != "count"})
+    agg = aggregate(scores) if scores else {"count": 0}
+    return {"setting": "first_split_half", "split": split,
+            **{k: agg.get(k) for k in ("ap", "iou1", "iou5", "auc", "aiou", "mse", "chance_ap",
+                                       "count", "grasps_per_half")}}  # fmt: skip
 
 
 def bench_predict(args: argparse.Namespace) -> dict:

@@ -196,16 +196,23 @@ def aggregate(records: Sequence[dict], method: str, steps: int,
 
 def load_label_pairs(data_dir: str | Path, object_ids: Sequence[str]) -> dict[str, np.ndarray]:
     """Ground-truth (right, left) keypoint index pairs per labelled object (from the shards)."""
+    return {oid: kp for oid, (kp, _) in load_labels(data_dir, object_ids).items()}
+
+
+def load_labels(data_dir: str | Path, object_ids: Sequence[str]
+                ) -> dict[str, tuple[np.ndarray, float]]:  # fmt: skip
+    """(keypoint index pairs [G, 2], heatmap sigma) per labelled object (from the shards)."""
     import json
 
-    out: dict[str, np.ndarray] = {}
+    out: dict[str, tuple[np.ndarray, float]] = {}
     wanted = set(object_ids)
     for path in sorted((Path(data_dir) / "shards").glob("*.npz")):
         try:
             with np.load(path, allow_pickle=False) as data:
                 header = json.loads(str(data["header"]))
                 if header["object_id"] in wanted and "keypoints" in data.files:
-                    out[header["object_id"]] = np.asarray(data["keypoints"], dtype=np.int64)
+                    out[header["object_id"]] = (np.asarray(data["keypoints"], dtype=np.int64),
+                                                float(data["sigma"]))  # fmt: skip
         except Exception:  # a corrupt shard is datagen's to regenerate, not ours to trust
             continue
     return out

@@ -14,11 +14,11 @@ from bidex_sim_bridge.fixtures import palm_clamp
 def tiny_dataset(tmp_path_factory):
     """Palm-clamp grasps (labelled as if valid) on one seen and one unseen library box."""
     root = tmp_path_factory.mktemp("data")
-    for oid in ("box/000", "box/010"):
+    for oid, n in (("box/000", 2), ("box/010", 4)):  # 4: enough for the split-half row
         asset = load_object(oid)
         size = tuple(asset.mesh.extents)
-        write_shard(root, asset, DatagenConfig(steps=0, candidates=2),
-                    palm_clamp(n=2, size=size), 2, {"success": 2}, 0.0)  # fmt: skip
+        write_shard(root, asset, DatagenConfig(steps=0, candidates=n),
+                    palm_clamp(n=n, size=size), n, {"success": n}, 0.0)  # fmt: skip
     return root
 
 
@@ -41,6 +41,9 @@ def test_train_predict_eval_round_trip(tiny_dataset, tmp_path):
     assert main(["eval", "table2", "--data", str(tiny_dataset), "--checkpoint", str(ckpt),
                  "--json", str(t2)]) == 0  # fmt: skip
     rows = json.loads(t2.read_text())["rows"]
+    (labels,) = [r for r in rows if r["setting"] == "first_split_half"]
+    assert labels["count"] == 1 and labels["grasps_per_half"] == 2 and 0 <= labels["ap"] <= 1
+    rows = [r for r in rows if r is not labels]
     assert {r["setting"] for r in rows} == {"first", "second_gt", "second_pred",
                                             "second_pred_all"}  # fmt: skip
     assert all(("first_gap" in r) == (r["setting"] == "second_pred") for r in rows)

@@ -11,6 +11,7 @@ from bidex_affordance.metrics import (
     average_precision,
     heatmap_metrics,
     roc_auc,
+    split_half_agreement,
     topk_iou,
 )
 
@@ -136,3 +137,16 @@ def test_aggregate_nanmean_and_counts():
     allnan = aggregate([{"ap": math.nan}, {"ap": math.nan}])
     assert math.isnan(allnan["ap"]) and allnan["count_ap"] == 0
     assert aggregate([]) == {"count": 0}
+
+
+def test_split_half_agreement_of_consistent_and_of_scattered_labels():
+    gen = np.random.default_rng(0)
+    points = gen.normal(size=(2000, 3))
+    points /= np.linalg.norm(points, axis=1, keepdims=True)  # a unit sphere
+    # every grasp at the same two points: both halves give one map, AP 1
+    same = split_half_agreement(points, np.tile([[3, 700]], (10, 1)), 0.1)
+    assert same["ap"] == pytest.approx(1.0) and same["grasps_per_half"] == 5
+    # grasps scattered anywhere: the halves disagree, AP far below 1 (near chance)
+    scattered = split_half_agreement(points, gen.integers(0, 2000, (10, 2)), 0.1)
+    assert scattered["ap"] < 0.6 and scattered["ap"] < scattered["chance_ap"] + 0.25
+    assert split_half_agreement(points, np.array([[1, 2], [3, 4], [5, 6]]), 0.1) is None
