@@ -200,7 +200,7 @@ def write_manifest(out_dir: Path, config: DatagenConfig, object_ids: Sequence[st
         "compute_s": round(sum(r["wall_s"] for r in rows), 1), "shards": rows,
     }  # fmt: skip
     path = Path(out_dir) / "manifest.json"
-    tmp = path.with_name("manifest.json.tmp")
+    tmp = path.with_name(f"manifest.json.tmp{os.getpid()}")  # two runs may share a directory
     tmp.write_text(json.dumps(manifest, indent=1) + "\n")
     tmp.replace(path)
     return manifest
