@@ -84,32 +84,49 @@ def shard_is_done(out_dir: Path, object_id: str, config: DatagenConfig) -> bool:
     return _same_generation(header, config) and header["n_candidates"] >= config.candidates
 
 
-def _resume_point(out_dir: Path, object_id: str, config: DatagenConfig):
-    """(valid grasps or None, every candidate's energy, reasons, wall_s) of a shard this config
-    extends; nothing done when there is none, it is of another generation, or it ends inside
-    a chunk (a chunk's seed fixes all its candidates, so a partial one cannot be continued)."""
+@dataclass
+class _ShardState:
+    """What a shard holds so far: its valid grasps with their keypoints, every candidate's
+    energy, the validator's reasons and the compute spent."""
+
+    grasps: object = None  # BimanualGrasp | None
+    keypoints: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
+    energy: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    reasons: dict = field(default_factory=dict)
+    wall_s: float = 0.0
+
+
+def _resume_point(out_dir: Path, object_id: str, config: DatagenConfig) -> _ShardState:
+    """The state of a shard this config extends; empty when there is none, it is of another
+    generation, or it ends inside a chunk (a chunk's seed fixes all its candidates, so a
+    partial one cannot be continued)."""
     from bidex_common.grasp import BimanualGrasp
 
     path = shard_path(out_dir, object_id)
     header = _read_shard_header(path)
     if not _same_generation(header, config) or header["n_candidates"] % config.chunk:
-        return None, np.zeros(0, np.float32), {}, 0.0
-    grasps = None
+        return _ShardState()
+    state = _ShardState(reasons=dict(header["reasons"]), wall_s=float(header["wall_s"]))
     with np.load(path, allow_pickle=False) as d:
         if header["n_valid"]:
-            grasps = BimanualGrasp(d["grasp_wrist_pos"], d["grasp_wrist_rot"], d["grasp_joints"],
-                                   d["grasp_first_hand"], "object", object_id)  # fmt: skip
-        energy = (d["candidate_energy"] if "candidate_energy" in d.files
-                  else np.full(header["n_candidates"], np.nan, np.float32))  # fmt: skip
-    return grasps, energy, dict(header["reasons"]), float(header["wall_s"])
+            state.grasps = BimanualGrasp(d["grasp_wrist_pos"], d["grasp_wrist_rot"],
+                                         d["grasp_joints"], d["grasp_first_hand"], "object",
+                                         object_id)  # fmt: skip
+            state.keypoints = np.asarray(d["keypoints"], dtype=np.int64)
+        # shards written before the per-candidate record hold no energies: NaN for those
+        state.energy = (d["candidate_energy"] if "candidate_energy" in d.files
+                        else np.full(header["n_candidates"], np.nan, np.float32))  # fmt: skip
+    return state
 
 
 def generate_shard(object_id: str, config: DatagenConfig, out_dir: str | Path,
                    threads: int = 1) -> dict:  # fmt: skip
     """Synthesize, validate and label the candidates of one object that its shard lacks, a
-    chunk at a time, rewriting the shard after each chunk; the final header."""
+    chunk at a time, rewriting the shard after each chunk; the final header. Only each
+    chunk's new valid grasps are labelled (a grasp's keypoints do not depend on the others)."""
     import torch
 
+    from bidex_affordance.labels import contact_keypoints
     from bidex_affordance.synthesis import EnergyFilter, synthesize
     from bidex_common.grasp import BimanualGrasp
     from bidex_common.objects import load_object
@@ -120,8 +137,8 @@ def generate_shard(object_id: str, config: DatagenConfig, out_dir: str | Path,
     torch.set_num_threads(threads)
     t0 = time.perf_counter()
     asset = load_object(object_id)
-    grasps, energy, reasons, wall_before = _resume_point(Path(out_dir), object_id, config)
-    n_done = len(energy)
+    state = _resume_point(Path(out_dir), object_id, config)
+    n_done = len(state.energy)
     header = None
     if n_done < config.candidates:
         method = get_method(config.method)
@@ -133,22 +150,28 @@ def generate_shard(object_id: str, config: DatagenConfig, out_dir: str | Path,
                          energy_filter=EnergyFilter(), progress=False, object_model=obj,
                          validator=validator)  # fmt: skip
         n_done += n
-        energy = np.concatenate([energy, np.asarray(res.energy, np.float32)])
+        state.energy = np.concatenate([state.energy, np.asarray(res.energy, np.float32)])
         for r in res.validation.reason:
             key = r or "success"
-            reasons[key] = reasons.get(key, 0) + 1
+            state.reasons[key] = state.reasons.get(key, 0) + 1
         if res.validation.success.any():
             new = res.grasps[np.flatnonzero(res.validation.success)]
-            grasps = new if grasps is None else BimanualGrasp.concatenate([grasps, new])
-        header = write_shard(out_dir, asset, config, grasps, n_done, reasons,
-                             wall_before + time.perf_counter() - t0, energy)  # fmt: skip
+            new_kp = contact_keypoints(asset.points, asset.bbox_diagonal, new, config.labels)
+            state.grasps = new if state.grasps is None else BimanualGrasp.concatenate(
+                [state.grasps, new])  # fmt: skip
+            state.keypoints = np.concatenate([state.keypoints, new_kp])
+        header = write_shard(out_dir, asset, config, state.grasps, n_done, state.reasons,
+                             state.wall_s + time.perf_counter() - t0, state.energy,
+                             state.keypoints)  # fmt: skip
     return header or _read_shard_header(shard_path(Path(out_dir), object_id))
 
 
 def write_shard(out_dir: str | Path, asset, config: DatagenConfig, valid_grasps, n_candidates: int,
                 reasons: dict[str, int], wall_s: float,
-                candidate_energy: np.ndarray | None = None) -> dict:  # fmt: skip
-    """Label ``valid_grasps`` (or None) of ``asset`` and write its shard atomically.
+                candidate_energy: np.ndarray | None = None,
+                keypoints: np.ndarray | None = None) -> dict:  # fmt: skip
+    """Write the shard of ``asset`` atomically: its ``valid_grasps`` (or None) with their
+    keypoints (``keypoints`` [G, 2] when the caller has them, else labelled here).
     ``candidate_energy``: every candidate's final pair energy, valid or not (NaN where a shard
     from before this record was extended)."""
     object_id = asset.id
@@ -162,9 +185,13 @@ def write_shard(out_dir: str | Path, asset, config: DatagenConfig, valid_grasps,
     if candidate_energy is not None:
         arrays["candidate_energy"] = np.asarray(candidate_energy, dtype=np.float32)
     if n_valid:
-        labels = label_object(asset, valid_grasps, config.labels)
-        arrays = {**{f"grasp_{k}": v for k, v in valid_grasps.to_arrays().items()},
-                  "keypoints": labels.keypoints, "sigma": np.array(labels.sigma)}  # fmt: skip
+        if keypoints is None:
+            keypoints = label_object(asset, valid_grasps, config.labels).keypoints
+        if len(keypoints) != n_valid:
+            raise ValueError(f"{len(keypoints)} keypoint pairs for {n_valid} valid grasps")
+        sigma = config.labels.sigma_factor * asset.bbox_diagonal
+        arrays.update({f"grasp_{k}": v for k, v in valid_grasps.to_arrays().items()})
+        arrays.update(keypoints=np.asarray(keypoints, dtype=np.int64), sigma=np.array(sigma))
     path = shard_path(Path(out_dir), object_id)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + f".tmp{os.getpid()}")

@@ -48,15 +48,30 @@ def posed_hand_surface(grasps: BimanualGrasp) -> np.ndarray:
     return np.stack(out, axis=1)
 
 
+LABEL_BATCH = 4  # grasps per distance matrix: each costs 2 x 2048 x 8192 float64 = 268 MB
+
+
 def contact_keypoints(object_points: np.ndarray, bbox_diagonal: float, grasps: BimanualGrasp,
-                      config: LabelConfig = LabelConfig()) -> np.ndarray:  # fmt: skip
-    """Keypoint index into ``object_points`` per grasp and hand: [B, 2] (hands right, left)."""
+                      config: LabelConfig = LabelConfig(), batch: int = LABEL_BATCH
+                      ) -> np.ndarray:  # fmt: skip
+    """Keypoint index into ``object_points`` per grasp and hand: [B, 2] (hands right, left).
+
+    Grasps are labelled ``batch`` at a time: the hand-to-object distance matrix of all of an
+    object's valid grasps at once grew to 15 GB at 58 grasps and got a datagen worker killed
+    by the OOM killer."""
     obj = torch.as_tensor(np.asarray(object_points, dtype=np.float64))
     hands = torch.as_tensor(posed_hand_surface(grasps))  # [B, 2, P, 3]
+    return np.concatenate([_keypoints(obj, hands[i:i + batch], bbox_diagonal, config)
+                           for i in range(0, len(hands), batch)])  # fmt: skip
+
+
+def _keypoints(obj: torch.Tensor, hands: torch.Tensor, bbox_diagonal: float,
+               config: LabelConfig) -> np.ndarray:  # fmt: skip
     b = hands.shape[0]
     # distance from every object point to the hand (nearest hand surface sample), normalised
     d = torch.cdist(hands.reshape(b * 2, -1, 3), obj.unsqueeze(0).expand(b * 2, -1, -1))
     dist = d.min(dim=1).values / bbox_diagonal  # [B*2, N]
+    del d
     radius = config.contact_radius_factor
     near = dist <= radius
     # too few points in contact range: take the closest ones instead (a light touch)

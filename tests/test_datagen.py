@@ -1,6 +1,7 @@
 """Affordance labels and resumable dataset generation."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -33,6 +34,17 @@ def test_far_hand_falls_back_to_nearest_points_and_heatmaps_peak_at_keypoints():
     heat = gaussian_heatmap(asset.points, asset.points[kp[0]], 0.02)
     assert heat.max() == pytest.approx(1.0) and heat.min() >= 0
     assert set(np.argsort(-heat)[:2]) <= set(np.flatnonzero(heat > 0.999))
+
+
+def test_keypoints_do_not_depend_on_the_labelling_batch():
+    asset = box_asset()
+    grasps = palm_clamp(n=7)
+    grasps.wrist_pos[:, :, 2] += np.linspace(-0.04, 0.04, 7)[:, None]  # seven distinct grasps
+    one_batch = contact_keypoints(asset.points, asset.bbox_diagonal, grasps, batch=100)
+    assert one_batch.shape == (7, 2) and len(np.unique(one_batch[:, 0])) == 7
+    for batch in (1, 3):
+        np.testing.assert_array_equal(
+            contact_keypoints(asset.points, asset.bbox_diagonal, grasps, batch=batch), one_batch)
 
 
 def test_label_object_both_hand_orders():
@@ -145,3 +157,20 @@ def test_runs_add_up_a_smaller_shard_is_extended_not_redone(tmp_path, monkeypatc
     other = DatagenConfig(steps=16, candidates=4, chunk=2)
     assert other.generation() != full.generation()
     assert not shard_is_done(tmp_path / "grown", "box/000", other)
+
+
+def test_a_shard_with_valid_grasps_keeps_energies_and_resumes_with_its_keypoints(tmp_path):
+    from bidex_affordance.datagen import _resume_point
+
+    asset = box_asset()
+    grasps = palm_clamp(n=4)
+    config = DatagenConfig(steps=0, candidates=4, chunk=4)
+    energy = np.arange(4, dtype=np.float32)
+    header = write_shard(tmp_path, asset, config, grasps, 4, {"success": 4}, 1.0, energy)
+    assert header["n_valid"] == 4
+    state = _resume_point(tmp_path, asset.id, replace(config, candidates=8))
+    np.testing.assert_array_equal(state.energy, energy)
+    np.testing.assert_array_equal(state.keypoints, label_object(asset, grasps).keypoints)
+    assert len(state.grasps) == 4 and state.reasons == {"success": 4} and state.wall_s == 1.0
+    with pytest.raises(ValueError, match="3 keypoint pairs for 4 valid grasps"):
+        write_shard(tmp_path, asset, config, grasps, 4, {}, 0.0, energy, state.keypoints[:3])
