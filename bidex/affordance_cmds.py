@@ -19,6 +19,11 @@ TABLE2_SETTINGS = {
     "first_split_half": "no model: the first-hand target of one random half of an object's "
                         "valid grasps against that of the other half (the labels' own "
                         "agreement; a noise ceiling for `first`)",
+    "second_neighbours": "no model: for each labelled pair, the multi-centre map of the "
+                         "second keypoints of other grasps whose first keypoint lies within "
+                         "one sigma of its own, against the pair's second-hand map (how far "
+                         "a first contact fixes its partner in the labels; a reference for "
+                         "`second_gt`; coverage: the share of pairs with such a neighbour)",
     "first": "the first-hand map against the object's multi-centre first-hand target",
     "second_gt": "the second map conditioned on each labelled first keypoint, against that "
                  "pair's second-hand map",
@@ -210,7 +215,7 @@ def cmd_eval_table2(args: argparse.Namespace) -> int:
                          "count": res.get("count")})  # fmt: skip
             if "first_gap" in res:
                 rows[-1]["first_gap"] = res["first_gap"]
-        rows.append(label_agreement_row(args.data, split))
+        rows += label_agreement_rows(args.data, split)
     out = Path(args.json or ("out/table2.json" if args.quick else "results/table2.json"))
     write_json(str(out), {"command": command_line(), "checkpoint": str(ckpt), "rows": rows})
     lines = ["| setting | split | AP | IoU@1% | IoU@5% | AUC | aIoU | MSE | chance AP | "
@@ -229,6 +234,9 @@ def cmd_eval_table2(args: argparse.Namespace) -> int:
               if r.get("grasps_per_half")]  # fmt: skip
     if halves:
         lines.append(f"- mean grasps per half (first_split_half): {', '.join(halves)}")
+    coverage = [f"{r['split']} {r['coverage']:.2f}" for r in rows if r.get("coverage")]
+    if coverage:
+        lines.append(f"- pairs with a neighbour (second_neighbours): {', '.join(coverage)}")
     gaps = [f"{r['split']} {r['first_gap']:.3f}" for r in rows if "first_gap" in r]
     if gaps:
         lines.append(f"- mean first_gap: {', '.join(gaps)}")
@@ -241,24 +249,38 @@ def cmd_eval_table2(args: argparse.Namespace) -> int:
     return 0
 
 
-def label_agreement_row(data_dir: str, split: str) -> dict:
-    """Table II row ``first_split_half``: the labels scored against themselves
-    (:func:`bidex_affordance.metrics.split_half_agreement`), means over the split's objects
-    with at least 4 valid grasps."""
+def label_agreement_rows(data_dir: str, split: str) -> list[dict]:
+    """Table II rows that score the labels against themselves: ``first_split_half``
+    (:func:`bidex_affordance.metrics.split_half_agreement`, means over the split's objects
+    with at least 4 valid grasps) and ``second_neighbours``
+    (:func:`bidex_affordance.metrics.second_neighbour_agreement`, means over the pairs that
+    have a neighbour, like the ``second_*`` rows)."""
     from bidex_affordance.evaluation import load_labels
-    from bidex_affordance.metrics import aggregate, split_half_agreement
+    from bidex_affordance.metrics import (
+        aggregate,
+        second_neighbour_agreement,
+        split_half_agreement,
+    )
     from bidex_common.objects import load_object
 
-    scores = []
+    keys = ("ap", "iou1", "iou5", "auc", "aiou", "mse", "chance_ap")
+    halves, pair_rows, n_pairs = [], [], 0
     for oid, (keypoints, sigma) in load_labels(data_dir, _split_ids(split)).items():
         points = np.asarray(load_object(oid).points, dtype=np.float32)
         res = split_half_agreement(points, keypoints, sigma)
         if res is not None:
-            scores.append({k: v for k, v in res.items() if k != "count"})
-    agg = aggregate(scores) if scores else {"count": 0}
-    return {"setting": "first_split_half", "split": split,
-            **{k: agg.get(k) for k in ("ap", "iou1", "iou5", "auc", "aiou", "mse", "chance_ap",
-                                       "count", "grasps_per_half")}}  # fmt: skip
+            halves.append({k: v for k, v in res.items() if k != "count"})
+        n_pairs += 2 * len(keypoints)
+        res = second_neighbour_agreement(points, keypoints, sigma)
+        if res is not None:  # weight objects by their pairs, as the second_* rows do
+            pair_rows += [{k: res[k] for k in keys}] * res["count"]
+    first = aggregate(halves) if halves else {"count": 0}
+    second = aggregate(pair_rows) if pair_rows else {"count": 0}
+    return [{"setting": "first_split_half", "split": split,
+             **{k: first.get(k) for k in (*keys, "count", "grasps_per_half")}},
+            {"setting": "second_neighbours", "split": split,
+             **{k: second.get(k) for k in (*keys, "count")},
+             "coverage": second["count"] / n_pairs if n_pairs else None}]  # fmt: skip
 
 
 def bench_predict(args: argparse.Namespace) -> dict:

@@ -173,3 +173,33 @@ def split_half_agreement(points: np.ndarray, keypoints: np.ndarray, sigma: float
         map_b = gaussian_heatmap(points, points[b.reshape(-1)], sigma)
         scores.append(heatmap_metrics(map_a, map_b))
     return {**aggregate(scores), "count": 1, "grasps_per_half": half}
+
+
+def second_neighbour_agreement(points: np.ndarray, keypoints: np.ndarray, sigma: float,
+                               radius: float = 1.0) -> dict | None:  # fmt: skip
+    """How far a first contact fixes its partner in the labels themselves. Every valid grasp
+    (keypoint index pairs [G, 2]) gives two ordered (first, second) pairs, as in training.
+    For each pair, the *other* grasps' pairs whose first keypoint lies within
+    ``radius * sigma`` of its own are its neighbours; the multi-centre map of the neighbours'
+    second keypoints is scored (:func:`heatmap_metrics`) against the pair's own second-hand
+    map. A model conditioned on that first keypoint sees the same evidence, so this reads as
+    a reference for the ``second_gt`` row of Table II: where nearby first contacts were
+    completed by second hands in different places, no conditional map can pick the one the
+    pair used. Means over the pairs that have a neighbour (``count``); ``coverage`` = their
+    share of all pairs; None when no pair has one."""
+    from bidex_affordance.labels import gaussian_heatmap
+
+    keypoints = np.asarray(keypoints, dtype=np.int64).reshape(-1, 2)
+    first = np.r_[keypoints[:, 0], keypoints[:, 1]]
+    second = np.r_[keypoints[:, 1], keypoints[:, 0]]
+    grasp = np.r_[np.arange(len(keypoints)), np.arange(len(keypoints))]
+    xyz = np.asarray(points)[first]
+    near = np.linalg.norm(xyz[:, None] - xyz[None], axis=-1) <= radius * sigma
+    near &= grasp[:, None] != grasp[None]  # the pair's own grasp (either order) is no evidence
+    scores = []
+    for i in np.flatnonzero(near.any(axis=1)):
+        pred = gaussian_heatmap(points, points[second[near[i]]], sigma)
+        scores.append(heatmap_metrics(pred, gaussian_heatmap(points, points[second[i]], sigma)))
+    if not scores:
+        return None
+    return {**aggregate(scores), "coverage": len(scores) / len(first)}

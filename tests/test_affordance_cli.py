@@ -43,7 +43,9 @@ def test_train_predict_eval_round_trip(tiny_dataset, tmp_path):
     rows = json.loads(t2.read_text())["rows"]
     (labels,) = [r for r in rows if r["setting"] == "first_split_half"]
     assert labels["count"] == 1 and labels["grasps_per_half"] == 2 and 0 <= labels["ap"] <= 1
-    rows = [r for r in rows if r is not labels]
+    (partners,) = [r for r in rows if r["setting"] == "second_neighbours"]
+    assert 0 <= partners["coverage"] <= 1 and partners["count"] >= 0
+    rows = [r for r in rows if r is not labels and r is not partners]
     assert {r["setting"] for r in rows} == {"first", "second_gt", "second_pred",
                                             "second_pred_all"}  # fmt: skip
     assert all(("first_gap" in r) == (r["setting"] == "second_pred") for r in rows)

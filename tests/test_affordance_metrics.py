@@ -11,6 +11,7 @@ from bidex_affordance.metrics import (
     average_precision,
     heatmap_metrics,
     roc_auc,
+    second_neighbour_agreement,
     split_half_agreement,
     topk_iou,
 )
@@ -150,3 +151,21 @@ def test_split_half_agreement_of_consistent_and_of_scattered_labels():
     scattered = split_half_agreement(points, gen.integers(0, 2000, (10, 2)), 0.1)
     assert scattered["ap"] < 0.6 and scattered["ap"] < scattered["chance_ap"] + 0.25
     assert split_half_agreement(points, np.array([[1, 2], [3, 4], [5, 6]]), 0.1) is None
+
+
+def test_second_neighbour_agreement_of_fixed_and_of_ambiguous_partners():
+    gen = np.random.default_rng(0)
+    points = gen.normal(size=(2000, 3))
+    points /= np.linalg.norm(points, axis=1, keepdims=True)
+    # the partner of a first contact is always the same point: the neighbours predict it
+    fixed = second_neighbour_agreement(points, np.tile([[3, 700]], (6, 1)), 0.1)
+    assert fixed["ap"] == pytest.approx(1.0) and fixed["coverage"] == 1.0
+    assert fixed["count"] == 12  # both orders of every grasp
+    # one first contact, partners anywhere: the neighbours' partners miss this pair's
+    scattered = np.c_[np.full(12, 3), gen.integers(0, 2000, 12)]
+    ambiguous = second_neighbour_agreement(points, scattered, 0.1)
+    assert ambiguous["ap"] < 0.5
+    # a single grasp, or first contacts far apart, leaves no neighbour
+    assert second_neighbour_agreement(points, np.array([[3, 700]]), 0.1) is None
+    far = np.argsort(points[:, 0])[[0, -1]]  # the two ends of the sphere along x
+    assert second_neighbour_agreement(points, np.array([[far[0], 5], [far[1], 6]]), 0.1) is None
