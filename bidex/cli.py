@@ -6,6 +6,7 @@ import argparse
 import json
 import os
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -166,13 +167,20 @@ def cmd_datagen(args: argparse.Namespace) -> int:
     print(f"datagen: {len(ids)} objects x {config.candidates} candidates x {config.steps} "
           f"steps ({config.method}), {args.workers} worker(s), backend {args.backend}, "
           f"config {config.hash()} -> {args.out}")  # fmt: skip
+    if args.hours is not None and args.hours <= 0:
+        raise SystemExit(f"error: --hours must be positive, got {args.hours}")
+    deadline = None if args.hours is None else time.time() + 3600 * args.hours
     manifest = run_datagen(args.out, config, ids, workers=args.workers, backend=args.backend,
-                           address=args.address)  # fmt: skip
+                           address=args.address, deadline=deadline)  # fmt: skip
     summary = {k: manifest[k] for k in ("objects_planned", "objects_done", "objects_partial",
                                         "n_candidates", "n_valid", "compute_s", "config_hash",
                                         "generation")}  # fmt: skip
     for k, v in summary.items():
         print(f"{k:>16}: {v}")
+    left = manifest["objects_planned"] - manifest["objects_done"]
+    if deadline is not None and time.time() >= deadline and left:
+        print(f"time budget of {args.hours} h used up with {left} object(s) unfinished; "
+              "the same command continues them")  # fmt: skip
     write_json(args.json, {"command": command_line(), **summary})
     return 0
 
@@ -259,6 +267,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--backend", choices=["local", "ray"], default="local")
     p.add_argument("--address", help="Ray cluster address (--backend ray); 'local' = local mode")
+    p.add_argument("--hours", type=float, default=None,
+                   help="time budget: no chunk starts after this many hours (chunks in "
+                        "progress finish); a rerun extends the partial shards")
     p.add_argument("--out", default="data/affordance")
     p.add_argument("--json", metavar="PATH")
     p.set_defaults(func=cmd_datagen)

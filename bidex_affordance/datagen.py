@@ -119,11 +119,22 @@ def _resume_point(out_dir: Path, object_id: str, config: DatagenConfig) -> _Shar
     return state
 
 
+def _clock() -> float:
+    """Wall-clock seconds since the epoch: deadlines must hold across worker processes."""
+    return time.time()
+
+
+def _past(deadline: float | None) -> bool:
+    return deadline is not None and _clock() >= deadline
+
+
 def generate_shard(object_id: str, config: DatagenConfig, out_dir: str | Path,
-                   threads: int = 1) -> dict:  # fmt: skip
+                   threads: int = 1, deadline: float | None = None) -> dict | None:
     """Synthesize, validate and label the candidates of one object that its shard lacks, a
-    chunk at a time, rewriting the shard after each chunk; the final header. Only each
-    chunk's new valid grasps are labelled (a grasp's keypoints do not depend on the others)."""
+    chunk at a time, rewriting the shard after each chunk; the final header (None when the
+    object has no shard yet and ``deadline`` had passed). Only each chunk's new valid grasps
+    are labelled (a grasp's keypoints do not depend on the others). No chunk starts after
+    ``deadline`` (epoch seconds); one in progress finishes, so the shard stays extendable."""
     import torch
 
     from bidex_affordance.labels import contact_keypoints
@@ -134,6 +145,8 @@ def generate_shard(object_id: str, config: DatagenConfig, out_dir: str | Path,
     from bidex_refine.object_model import ObjectModel
     from bidex_sim_bridge.validator import GraspValidator, ValidationConfig
 
+    if _past(deadline):
+        return _read_shard_header(shard_path(Path(out_dir), object_id))
     torch.set_num_threads(threads)
     t0 = time.perf_counter()
     asset = load_object(object_id)
@@ -145,6 +158,8 @@ def generate_shard(object_id: str, config: DatagenConfig, out_dir: str | Path,
         obj = ObjectModel.from_asset(asset)
         validator = GraspValidator(asset, ValidationConfig(threads=threads))
     for k in range(n_done // config.chunk, -(-config.candidates // config.chunk)):
+        if _past(deadline):
+            break
         n = min(config.chunk, config.candidates - k * config.chunk)
         res = synthesize(asset, method, config.steps, n, seed=config.seed * 1000 + k,
                          energy_filter=EnergyFilter(), progress=False, object_model=obj,
@@ -235,9 +250,11 @@ def write_manifest(out_dir: Path, config: DatagenConfig, object_ids: Sequence[st
 
 def run_datagen(out_dir: str | Path, config: DatagenConfig, object_ids: Sequence[str],
                 workers: int = 2, backend: str = "local", address: str | None = None,
-                progress: bool = True,
-                on_shard: Callable[[dict], None] | None = None) -> dict:  # fmt: skip
-    """Generate every missing shard; returns the manifest. Resumable and parallel."""
+                progress: bool = True, on_shard: Callable[[dict], None] | None = None,
+                deadline: float | None = None) -> dict:  # fmt: skip
+    """Generate every missing shard; returns the manifest. Resumable and parallel. With a
+    ``deadline`` (epoch seconds) no chunk starts after it: the run ends with partial shards
+    that a rerun extends (a time budget for long generations)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     todo = [oid for oid in object_ids if not shard_is_done(out, oid, config)]
@@ -246,19 +263,21 @@ def run_datagen(out_dir: str | Path, config: DatagenConfig, object_ids: Sequence
     bar = tqdm(total=len(object_ids), initial=len(object_ids) - len(todo), desc="datagen",
                unit="object", disable=not progress)  # fmt: skip
 
-    def done(header: dict) -> None:
+    def done(header: dict | None) -> None:
+        bar.update(1)
+        if header is None:  # not started before the deadline
+            return
         write_manifest(out, config, object_ids)
         bar.set_postfix(valid=header["n_valid"], refresh=False)
-        bar.update(1)
         if on_shard:
             on_shard(header)
 
     threads = max(1, (os.cpu_count() or 2) // max(workers, 1))
     if backend == "ray":
-        _run_ray(todo, config, out, threads, address, done)
+        _run_ray(todo, config, out, threads, address, done, deadline)
     elif workers <= 1:
         for oid in todo:
-            done(generate_shard(oid, config, out, threads))
+            done(generate_shard(oid, config, out, threads, deadline))
     else:
         from concurrent.futures import ProcessPoolExecutor, as_completed
         from multiprocessing import get_context
@@ -266,7 +285,8 @@ def run_datagen(out_dir: str | Path, config: DatagenConfig, object_ids: Sequence
         # spawn: forked torch/OpenMP state is not safe to reuse in children
         with ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
                                  initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
-            futures = [pool.submit(generate_shard, oid, config, out, threads) for oid in todo]
+            futures = [pool.submit(generate_shard, oid, config, out, threads, deadline)
+                       for oid in todo]  # fmt: skip
             for fut in as_completed(futures):
                 done(fut.result())
     bar.close()
@@ -274,7 +294,8 @@ def run_datagen(out_dir: str | Path, config: DatagenConfig, object_ids: Sequence
 
 
 def _run_ray(todo: Sequence[str], config: DatagenConfig, out: Path, threads: int,
-             address: str | None, done: Callable[[dict], None]) -> None:  # fmt: skip
+             address: str | None, done: Callable[[dict | None], None],
+             deadline: float | None = None) -> None:  # fmt: skip
     try:
         import ray
     except ImportError as exc:
@@ -287,7 +308,7 @@ def _run_ray(todo: Sequence[str], config: DatagenConfig, out: Path, threads: int
         else:
             ray.init(address=address, include_dashboard=False, log_to_driver=False)
     task = ray.remote(num_cpus=threads)(generate_shard)
-    pending = [task.remote(oid, config, str(out), threads) for oid in todo]
+    pending = [task.remote(oid, config, str(out), threads, deadline) for oid in todo]
     while pending:
         ready, pending = ray.wait(pending, num_returns=1)
         done(ray.get(ready[0]))

@@ -174,3 +174,46 @@ def test_a_shard_with_valid_grasps_keeps_energies_and_resumes_with_its_keypoints
     assert len(state.grasps) == 4 and state.reasons == {"success": 4} and state.wall_s == 1.0
     with pytest.raises(ValueError, match="3 keypoint pairs for 4 valid grasps"):
         write_shard(tmp_path, asset, config, grasps, 4, {}, 0.0, energy, state.keypoints[:3])
+
+
+def test_a_deadline_stops_between_chunks_and_a_rerun_continues(tmp_path, monkeypatch):
+    """No chunk starts after the deadline; the chunk in progress is kept, objects not yet
+    started get no shard, and a run without a deadline completes the partial shard."""
+    import bidex_affordance.datagen as datagen
+    import bidex_affordance.synthesis as synthesis
+
+    config = DatagenConfig(steps=5, candidates=4, chunk=2)
+    now = [0.0]
+    monkeypatch.setattr(datagen, "_clock", lambda: now[0])
+    real = synthesis.synthesize
+    seeds = []
+
+    def slow(*args, seed, **kwargs):  # each chunk "takes" 10 s of the fake clock
+        seeds.append(seed)
+        now[0] += 10.0
+        return real(*args, seed=seed, **kwargs)
+
+    monkeypatch.setattr(synthesis, "synthesize", slow)
+    manifest = run_datagen(tmp_path, config, ["box/000", "tray/001"], workers=1,
+                           progress=False, deadline=5.0)  # fmt: skip
+    assert seeds == [0]  # box/000's first chunk started before the deadline, nothing after
+    assert manifest["objects_partial"] == 1 and manifest["objects_done"] == 0
+    assert manifest["n_candidates"] == 2 and not shard_path(tmp_path, "tray/001").exists()
+    manifest = run_datagen(tmp_path, config, ["box/000", "tray/001"], workers=1,
+                           progress=False)  # fmt: skip
+    assert seeds == [0, 1, 0, 1] and manifest["objects_done"] == 2
+
+
+def test_datagen_cli_time_budget(tmp_path, capsys):
+    from bidex.cli import main
+
+    base = ["datagen", "--objects", "box/000", "--candidates", "2", "--steps", "1",
+            "--workers", "1", "--out", str(tmp_path)]  # fmt: skip
+    with pytest.raises(SystemExit, match="--hours must be positive"):
+        main([*base, "--hours", "0"])
+    assert main([*base, "--hours", "1e-9"]) == 0  # spent before the first chunk
+    assert not shard_path(tmp_path, "box/000").exists()
+    assert "1 object(s) unfinished" in capsys.readouterr().out
+    assert main([*base, "--hours", "1"]) == 0
+    assert shard_path(tmp_path, "box/000").exists()
+    assert "objects_done: 1" in capsys.readouterr().out
