@@ -171,7 +171,8 @@ def cmd_datagen(args: argparse.Namespace) -> int:
         raise SystemExit(f"error: --hours must be positive, got {args.hours}")
     deadline = None if args.hours is None else time.time() + 3600 * args.hours
     manifest = run_datagen(args.out, config, ids, workers=args.workers, backend=args.backend,
-                           address=args.address, deadline=deadline)  # fmt: skip
+                           address=args.address, deadline=deadline,
+                           order=args.order)  # fmt: skip
     summary = {k: manifest[k] for k in ("objects_planned", "objects_done", "objects_partial",
                                         "n_candidates", "n_valid", "compute_s", "config_hash",
                                         "generation")}  # fmt: skip
@@ -266,10 +267,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--backend", choices=["local", "ray"], default="local")
-    p.add_argument("--address", help="Ray cluster address (--backend ray); 'local' = local mode")
+    p.add_argument("--address",
+                   help="Ray cluster address (--backend ray); default or 'local': a fresh "
+                        "Ray on this machine, bound to loopback")
     p.add_argument("--hours", type=float, default=None,
                    help="time budget: no chunk starts after this many hours (chunks in "
                         "progress finish); a rerun extends the partial shards")
+    p.add_argument("--order", choices=["depth", "breadth"], default="depth",
+                   help="depth: one object after another; breadth: every object grows by a "
+                        "chunk per round (a run cut short by --hours stays balanced)")
     p.add_argument("--out", default="data/affordance")
     p.add_argument("--json", metavar="PATH")
     p.set_defaults(func=cmd_datagen)

@@ -251,16 +251,42 @@ def write_manifest(out_dir: Path, config: DatagenConfig, object_ids: Sequence[st
 def run_datagen(out_dir: str | Path, config: DatagenConfig, object_ids: Sequence[str],
                 workers: int = 2, backend: str = "local", address: str | None = None,
                 progress: bool = True, on_shard: Callable[[dict], None] | None = None,
-                deadline: float | None = None) -> dict:  # fmt: skip
-    """Generate every missing shard; returns the manifest. Resumable and parallel. With a
-    ``deadline`` (epoch seconds) no chunk starts after it: the run ends with partial shards
-    that a rerun extends (a time budget for long generations)."""
+                deadline: float | None = None, order: str = "depth") -> dict:  # fmt: skip
+    """Generate every missing shard; returns the manifest. Resumable and parallel.
+
+    ``order="depth"`` finishes one object after another; ``"breadth"`` grows every object by
+    one chunk per round (the shards are the same in the end: chunk k is seeded k), so a run
+    cut short stays balanced across objects. With a ``deadline`` (epoch seconds) no chunk
+    starts after it: the run ends with partial shards that a rerun extends (a time budget)."""
+    if order not in ("depth", "breadth"):
+        raise ValueError(f"order must be 'depth' or 'breadth', got {order!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    n_chunks = -(-config.candidates // config.chunk)
+    targets = ([config.candidates] if order == "depth" else
+               [min(k * config.chunk, config.candidates) for k in range(1, n_chunks + 1)])
+    for target in targets:
+        if _past(deadline):
+            break
+        round_config = replace(config, candidates=target)
+        desc = "datagen" if target == config.candidates and order == "depth" else \
+            f"datagen {target}/{config.candidates}"
+        _run_round(out, round_config, object_ids, workers, backend, address, progress,
+                   on_shard, deadline, desc)  # fmt: skip
+    return write_manifest(out, config, object_ids)
+
+
+def _run_round(out: Path, config: DatagenConfig, object_ids: Sequence[str], workers: int,
+               backend: str, address: str | None, progress: bool,
+               on_shard: Callable[[dict], None] | None, deadline: float | None,
+               desc: str) -> None:  # fmt: skip
+    """Bring every shard of ``object_ids`` to ``config.candidates`` (see run_datagen)."""
     todo = [oid for oid in object_ids if not shard_is_done(out, oid, config)]
+    if not todo:
+        return
     from tqdm import tqdm
 
-    bar = tqdm(total=len(object_ids), initial=len(object_ids) - len(todo), desc="datagen",
+    bar = tqdm(total=len(object_ids), initial=len(object_ids) - len(todo), desc=desc,
                unit="object", disable=not progress)  # fmt: skip
 
     def done(header: dict | None) -> None:
@@ -290,30 +316,37 @@ def run_datagen(out_dir: str | Path, config: DatagenConfig, object_ids: Sequence
             for fut in as_completed(futures):
                 done(fut.result())
     bar.close()
-    return write_manifest(out, config, object_ids)
 
 
 def _run_ray(todo: Sequence[str], config: DatagenConfig, out: Path, threads: int,
              address: str | None, done: Callable[[dict | None], None],
              deadline: float | None = None) -> None:  # fmt: skip
+    local = address in (None, "local")
+    if local:
+        # Ray turns 127.0.0.1 into the host's routable address and listens on every
+        # interface, unless its single-machine mode (meant for macOS/Windows) is on, which
+        # binds all its servers to loopback. Read at `import ray`, inherited by its processes.
+        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     try:
         import ray
     except ImportError as exc:
-        raise RuntimeError("--backend ray needs Ray: pip install 'ray>=2.9'") from exc
+        raise RuntimeError("--backend ray needs Ray: pip install 'bidex[ray]'") from exc
     started_here = not ray.is_initialized()
     if started_here:
-        # address=None starts a local Ray; "local" runs tasks in this process (tests)
-        if address == "local":
-            ray.init(local_mode=True, include_dashboard=False, log_to_driver=False)
+        if local:  # a fresh Ray on this machine (its old in-process local_mode is gone)
+            ray.init(num_cpus=os.cpu_count() or 2, include_dashboard=False,
+                     log_to_driver=False, _node_ip_address="127.0.0.1")  # fmt: skip
         else:
             ray.init(address=address, include_dashboard=False, log_to_driver=False)
-    task = ray.remote(num_cpus=threads)(generate_shard)
-    pending = [task.remote(oid, config, str(out), threads, deadline) for oid in todo]
-    while pending:
-        ready, pending = ray.wait(pending, num_returns=1)
-        done(ray.get(ready[0]))
-    if started_here:
-        ray.shutdown()
+    try:
+        task = ray.remote(num_cpus=threads)(generate_shard)
+        pending = [task.remote(oid, config, str(out), threads, deadline) for oid in todo]
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            done(ray.get(ready[0]))
+    finally:
+        if started_here:
+            ray.shutdown()
 
 
 def load_samples(out_dir: str | Path, object_ids: Sequence[str] | None = None,

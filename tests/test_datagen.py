@@ -114,6 +114,31 @@ def test_parallel_workers_give_the_same_shards_as_serial(tmp_path):
             assert ha["reasons"] == hb["reasons"] and ha["n_valid"] == hb["n_valid"]
 
 
+def test_ray_backend_gives_the_same_shards_as_serial(tmp_path):
+    """A real local Ray instance (raylet, workers in their own processes), loopback only."""
+    config = DatagenConfig(steps=10, candidates=2, chunk=2)
+    ids = ["box/000", "pot/001"]
+    serial = run_datagen(tmp_path / "a", config, ids, workers=1, progress=False)
+    headers, addresses = [], set()
+
+    def on_shard(header):  # runs while Ray is up: where do its nodes listen?
+        import ray
+
+        headers.append(header)
+        addresses.update(n["NodeManagerAddress"] for n in ray.nodes())
+
+    manifest = run_datagen(tmp_path / "b", config, ids, backend="ray", address="local",
+                           progress=False, on_shard=on_shard)  # fmt: skip
+    assert sorted(h["object_id"] for h in headers) == sorted(ids)
+    assert addresses == {"127.0.0.1"}  # the network rule: loopback only
+    assert manifest["n_candidates"] == serial["n_candidates"] == 4
+    for oid in ids:
+        with np.load(shard_path(tmp_path / "a", oid)) as a, np.load(
+            shard_path(tmp_path / "b", oid)
+        ) as b:  # fmt: skip
+            np.testing.assert_allclose(a["candidate_energy"], b["candidate_energy"], atol=1e-6)
+
+
 def test_runs_add_up_a_smaller_shard_is_extended_not_redone(tmp_path, monkeypatch):
     """--candidates 2 then 4 gives the same shard as 4 at once (chunk k is seeded k), and the
     extension only synthesizes the missing chunk."""
@@ -202,6 +227,36 @@ def test_a_deadline_stops_between_chunks_and_a_rerun_continues(tmp_path, monkeyp
     manifest = run_datagen(tmp_path, config, ["box/000", "tray/001"], workers=1,
                            progress=False)  # fmt: skip
     assert seeds == [0, 1, 0, 1] and manifest["objects_done"] == 2
+
+
+@pytest.mark.parametrize("order, expected", [
+    ("depth", [("box/000", 0), ("box/000", 1), ("tray/001", 0)]),
+    ("breadth", [("box/000", 0), ("tray/001", 0), ("box/000", 1)]),
+])  # fmt: skip
+def test_breadth_first_order_keeps_a_cut_run_balanced(tmp_path, monkeypatch, order, expected):
+    import bidex_affordance.datagen as datagen
+    import bidex_affordance.synthesis as synthesis
+
+    config = DatagenConfig(steps=3, candidates=4, chunk=2)
+    now = [0.0]
+    monkeypatch.setattr(datagen, "_clock", lambda: now[0])
+    real = synthesis.synthesize
+    chunks = []
+
+    def slow(asset, *args, seed, **kwargs):
+        chunks.append((asset.id, seed))
+        now[0] += 10.0
+        return real(asset, *args, seed=seed, **kwargs)
+
+    monkeypatch.setattr(synthesis, "synthesize", slow)
+    ids = ["box/000", "tray/001"]
+    manifest = run_datagen(tmp_path, config, ids, workers=1, progress=False, deadline=25.0,
+                           order=order)  # fmt: skip
+    assert chunks == expected and manifest["n_candidates"] == 6
+    manifest = run_datagen(tmp_path, config, ids, workers=1, progress=False, order=order)
+    assert manifest["objects_done"] == 2 and len(chunks) == 4
+    with pytest.raises(ValueError, match="order"):
+        run_datagen(tmp_path, config, ids, workers=1, progress=False, order="random")
 
 
 def test_datagen_cli_time_budget(tmp_path, capsys):
