@@ -269,8 +269,7 @@ def run_datagen(out_dir: str | Path, config: DatagenConfig, object_ids: Sequence
         if _past(deadline):
             break
         round_config = replace(config, candidates=target)
-        desc = "datagen" if target == config.candidates and order == "depth" else \
-            f"datagen {target}/{config.candidates}"
+        desc = f"datagen {target}/{config.candidates}" if order == "breadth" else "datagen"
         _run_round(out, round_config, object_ids, workers, backend, address, progress,
                    on_shard, deadline, desc)  # fmt: skip
     return write_manifest(out, config, object_ids)
