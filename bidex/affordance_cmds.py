@@ -271,9 +271,9 @@ def label_agreement_rows(data_dir: str, split: str) -> list[dict]:
         if res is not None:
             halves.append({k: v for k, v in res.items() if k != "count"})
         n_pairs += 2 * len(keypoints)
-        res = second_neighbour_agreement(points, keypoints, sigma)
-        if res is not None:  # weight objects by their pairs, as the second_* rows do
-            pair_rows += [{k: res[k] for k in keys}] * res["count"]
+        res = second_neighbour_agreement(points, keypoints, sigma, return_rows=True)
+        if res is not None:  # means over pairs, as the second_* rows take them
+            pair_rows += res["rows"]
     first = aggregate(halves) if halves else {"count": 0}
     second = aggregate(pair_rows) if pair_rows else {"count": 0}
     return [{"setting": "first_split_half", "split": split,

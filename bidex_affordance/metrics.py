@@ -176,7 +176,8 @@ def split_half_agreement(points: np.ndarray, keypoints: np.ndarray, sigma: float
 
 
 def second_neighbour_agreement(points: np.ndarray, keypoints: np.ndarray, sigma: float,
-                               radius: float = 1.0) -> dict | None:  # fmt: skip
+                               radius: float = 1.0, return_rows: bool = False
+                               ) -> dict | None:  # fmt: skip
     """How far a first contact fixes its partner in the labels themselves. Every valid grasp
     (keypoint index pairs [G, 2]) gives two ordered (first, second) pairs, as in training.
     For each pair, the *other* grasps' pairs whose first keypoint lies within
@@ -186,7 +187,8 @@ def second_neighbour_agreement(points: np.ndarray, keypoints: np.ndarray, sigma:
     a reference for the ``second_gt`` row of Table II: where nearby first contacts were
     completed by second hands in different places, no conditional map can pick the one the
     pair used. Means over the pairs that have a neighbour (``count``); ``coverage`` = their
-    share of all pairs; None when no pair has one."""
+    share of all pairs; ``rows``, with ``return_rows``, the per-pair scores; None when no
+    pair has one."""
     from bidex_affordance.labels import gaussian_heatmap
 
     keypoints = np.asarray(keypoints, dtype=np.int64).reshape(-1, 2)
@@ -202,4 +204,5 @@ def second_neighbour_agreement(points: np.ndarray, keypoints: np.ndarray, sigma:
         scores.append(heatmap_metrics(pred, gaussian_heatmap(points, points[second[i]], sigma)))
     if not scores:
         return None
-    return {**aggregate(scores), "coverage": len(scores) / len(first)}
+    out = {**aggregate(scores), "coverage": len(scores) / len(first)}
+    return out | {"rows": scores} if return_rows else out
