@@ -131,8 +131,8 @@ def _past(deadline: float | None) -> bool:
 def generate_shard(object_id: str, config: DatagenConfig, out_dir: str | Path,
                    threads: int = 1, deadline: float | None = None) -> dict | None:
     """Synthesize, validate and label the candidates of one object that its shard lacks, a
-    chunk at a time, rewriting the shard after each chunk; the final header (None when the
-    object has no shard yet and ``deadline`` had passed). Only each chunk's new valid grasps
+    chunk at a time, rewriting the shard after each chunk; the final header, or None when
+    ``deadline`` passed before this call added a chunk. Only each chunk's new valid grasps
     are labelled (a grasp's keypoints do not depend on the others). No chunk starts after
     ``deadline`` (epoch seconds); one in progress finishes, so the shard stays extendable."""
     import torch
@@ -146,7 +146,7 @@ def generate_shard(object_id: str, config: DatagenConfig, out_dir: str | Path,
     from bidex_sim_bridge.validator import GraspValidator, ValidationConfig
 
     if _past(deadline):
-        return _read_shard_header(shard_path(Path(out_dir), object_id))
+        return None
     torch.set_num_threads(threads)
     t0 = time.perf_counter()
     asset = load_object(object_id)
@@ -178,6 +178,8 @@ def generate_shard(object_id: str, config: DatagenConfig, out_dir: str | Path,
         header = write_shard(out_dir, asset, config, state.grasps, n_done, state.reasons,
                              state.wall_s + time.perf_counter() - t0, state.energy,
                              state.keypoints)  # fmt: skip
+    if header is None and n_done < config.candidates:
+        return None  # the deadline passed before the first missing chunk
     return header or _read_shard_header(shard_path(Path(out_dir), object_id))
 
 
@@ -290,7 +292,7 @@ def _run_round(out: Path, config: DatagenConfig, object_ids: Sequence[str], work
 
     def done(header: dict | None) -> None:
         bar.update(1)
-        if header is None:  # not started before the deadline
+        if header is None:  # nothing added before the deadline: the shard is as it was
             return
         write_manifest(out, config, object_ids)
         bar.set_postfix(valid=header["n_valid"], refresh=False)

@@ -8,6 +8,7 @@ import pytest
 
 from bidex_affordance.datagen import (
     DatagenConfig,
+    generate_shard,
     load_samples,
     run_datagen,
     shard_is_done,
@@ -219,14 +220,25 @@ def test_a_deadline_stops_between_chunks_and_a_rerun_continues(tmp_path, monkeyp
         return real(*args, seed=seed, **kwargs)
 
     monkeypatch.setattr(synthesis, "synthesize", slow)
+    reported = []
     manifest = run_datagen(tmp_path, config, ["box/000", "tray/001"], workers=1,
-                           progress=False, deadline=5.0)  # fmt: skip
+                           progress=False, deadline=5.0, on_shard=reported.append)  # fmt: skip
     assert seeds == [0]  # box/000's first chunk started before the deadline, nothing after
     assert manifest["objects_partial"] == 1 and manifest["objects_done"] == 0
     assert manifest["n_candidates"] == 2 and not shard_path(tmp_path, "tray/001").exists()
+    assert [(h["object_id"], h["n_candidates"]) for h in reported] == [("box/000", 2)]
+    # a second sitting whose budget runs out during tray/001's first chunk: box/000's
+    # partial shard is left as it was, and not reported as if it had grown
+    run_datagen(tmp_path, config, ["tray/001", "box/000"], workers=1, progress=False,
+                deadline=now[0] + 5.0, on_shard=reported.append)  # fmt: skip
+    assert seeds == [0, 0]
+    assert [(h["object_id"], h["n_candidates"]) for h in reported[1:]] == [("tray/001", 2)]
+    assert generate_shard("box/000", config, tmp_path, deadline=now[0] - 1.0) is None
     manifest = run_datagen(tmp_path, config, ["box/000", "tray/001"], workers=1,
                            progress=False)  # fmt: skip
-    assert seeds == [0, 1, 0, 1] and manifest["objects_done"] == 2
+    assert seeds == [0, 0, 1, 1] and manifest["objects_done"] == 2
+    header = generate_shard("box/000", config, tmp_path)  # finished: its header, no work
+    assert header["n_candidates"] == 4 and seeds == [0, 0, 1, 1]
 
 
 @pytest.mark.parametrize("order, expected", [
