@@ -1,4 +1,5 @@
-"""``bidex train``, ``bidex predict``, ``bidex eval table2`` and ``bidex bench predict``."""
+"""``bidex train``, ``bidex labels``, ``bidex predict``, ``bidex eval table2`` and
+``bidex bench predict``."""
 
 from __future__ import annotations
 
@@ -100,6 +101,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     import torch
 
     from bidex.cli import command_line
+    from bidex_affordance.checkpoint import CheckpointError
     from bidex_affordance.datagen import load_samples
     from bidex_affordance.model import AffordanceConfig, AffordanceNet
     from bidex_affordance.train import TrainConfig, train
@@ -114,10 +116,15 @@ def cmd_train(args: argparse.Namespace) -> int:
           f"{len({s['object_id'] for s in samples})} seen objects")  # fmt: skip
     model = AffordanceNet(AffordanceConfig(mode=args.mode))
     steps = 4000 if args.steps is None else args.steps
-    out = args.out or "out/affordance_train"
+    # one default folder per mode: a joint run must not resume or overwrite a sequential one
+    out = args.out or ("out/affordance_train" if args.mode == "sequential"
+                       else f"out/affordance_train_{args.mode}")  # fmt: skip
     config = TrainConfig(steps=steps, seed=args.seed, train_points=args.train_points)
-    result = train(model, samples, config, out,
-                   resume=not args.fresh, command=command_line())  # fmt: skip
+    try:
+        result = train(model, samples, config, out,
+                       resume=not args.fresh, command=command_line())  # fmt: skip
+    except (CheckpointError, FloatingPointError, ValueError) as exc:
+        raise SystemExit(f"error: {exc}") from None
     print({k: v for k, v in result.items() if not isinstance(v, list)})
     if args.export:
         from bidex_affordance.checkpoint import save_checkpoint
@@ -132,15 +139,18 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def _load_model(path: str | None):
-    from bidex_affordance.checkpoint import load_checkpoint
+    from bidex_affordance.checkpoint import CheckpointError, load_checkpoint
 
     ckpt = Path(path) if path else DEFAULT_CHECKPOINT
     if not ckpt.exists():
         raise SystemExit(
             f"error: no affordance checkpoint at {ckpt}. Train one with `bidex datagen` then "
-            "`bidex train`, and pass --checkpoint PATH (no trained model is shipped yet)."
+            "`bidex train --export PATH`, and pass --checkpoint PATH."
         )
-    model, config, extra = load_checkpoint(ckpt)
+    try:
+        model, config, extra = load_checkpoint(ckpt)
+    except CheckpointError as exc:  # corrupt, truncated or mismatched: say which and why
+        raise SystemExit(f"error: {exc}") from None
     model.eval()
     return model, ckpt
 
@@ -160,6 +170,30 @@ def cmd_predict(args: argparse.Namespace) -> int:
     write_json(args.json, {"object": asset.id, "checkpoint": str(ckpt),
                            "first_index": out["first_index"], "second_index": out["second_index"],
                            "first_point": fp, "second_point": sp, "seconds": out["seconds"]})
+    return 0
+
+
+def cmd_labels(args: argparse.Namespace) -> int:
+    """Print an object's labels (from its dataset shard) and render them to PNG."""
+    from bidex.cli import _load_asset, write_json
+    from bidex_affordance.datagen import shard_labels
+    from bidex_affordance.labels import render_labels
+
+    asset = _load_asset(args.object, None)
+    try:
+        labels, header = shard_labels(args.data, asset)
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    n_valid = len(labels.keypoints)
+    print(f"{asset.id}: {n_valid} validated grasps of {header['n_candidates']} candidates, "
+          f"{2 * n_valid} (first, second) samples, sigma {labels.sigma:.4f} m, "
+          f"{len(np.unique(labels.keypoints))} distinct keypoints")  # fmt: skip
+    png = args.png or f"out/labels_{asset.id.replace('/', '_')}.png"
+    Path(png).parent.mkdir(parents=True, exist_ok=True)
+    print(f"rendered {render_labels(asset, labels, png, n_pairs=args.pairs)}")
+    write_json(args.json, {"object": asset.id, "data": str(args.data), "png": png,
+                           "n_candidates": header["n_candidates"], "n_valid": n_valid,
+                           "sigma": labels.sigma, "keypoints": labels.keypoints})  # fmt: skip
     return 0
 
 

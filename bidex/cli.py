@@ -285,7 +285,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train the affordance model (or the DDPM baseline)")
     p.add_argument("--model", choices=["affordance", "ddpm"], default="affordance")
     p.add_argument("--data", default="data/affordance")
-    p.add_argument("--out", default=None, help="default out/affordance_train or out/ddpm_train")
+    p.add_argument("--out", default=None,
+                   help="default out/affordance_train (joint: out/affordance_train_joint) "
+                        "or out/ddpm_train")  # fmt: skip
     p.add_argument("--mode", choices=["sequential", "joint"], default="sequential")
     p.add_argument("--steps", type=int, default=None, help="default 4000 (affordance)")
     p.add_argument("--seed", type=int, default=0)
@@ -294,6 +296,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--train-points", type=int, help="points per cloud in training (default 2048)")
     p.add_argument("--export", metavar="PT", help="also write weights-only checkpoint (shipping)")
     p.set_defaults(func=aff.cmd_train)
+
+    p = sub.add_parser("labels", help="an object's affordance labels (dataset shard) to PNG")
+    p.add_argument("--object", required=True, help="a library object id")
+    p.add_argument("--data", default="data/affordance", help="labelled dataset (bidex datagen)")
+    p.add_argument("--png", metavar="PATH", help="default out/labels_<object>.png")
+    p.add_argument("--pairs", type=int, default=3, help="(first, second) pairs to draw")
+    p.add_argument("--json", metavar="PATH")
+    p.set_defaults(func=aff.cmd_labels)
 
     p = sub.add_parser("predict", help="affordance heatmaps + keypoints for one object")
     p.add_argument("--object", required=True)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bidex_affordance.labels import LabelConfig, gaussian_heatmap, label_object
+from bidex_affordance.labels import LabelConfig, ObjectLabels, gaussian_heatmap, label_object
 from bidex_common.processes import die_with_parent
 
 DATASET_VERSION = 1
@@ -352,26 +352,48 @@ def _run_ray(todo: Sequence[str], config: DatagenConfig, out: Path, threads: int
 
 def load_samples(out_dir: str | Path, object_ids: Sequence[str] | None = None,
                  loader: Callable | None = None) -> list[dict]:  # fmt: skip
-    """Training samples from finished shards: per (valid grasp, hand order) one dict with
+    """Training samples from the shards (finished or partial: a budgeted run toward more
+    candidates trains on what it has): per (valid grasp, hand order) one dict with
     points, normals, first_heatmap (the object's multi-centre map), first_index,
-    second_heatmap, first_side, object_id. ``loader`` maps an id to its ObjectAsset."""
+    second_heatmap, first_side, object_id. ``loader`` maps an id to its ObjectAsset.
+
+    ValueError, naming the file, for an unreadable shard, shards of more than one dataset
+    generation (labels of different synthesis settings must not be mixed silently), or
+    keypoints that do not index the object's point cloud."""
     if loader is None:
         from bidex_common.objects import load_object as loader
 
     out = Path(out_dir)
     paths = sorted((out / "shards").glob("*.npz"))
     samples: list[dict] = []
+    generations: dict[str, Path] = {}
     for path in paths:
-        with np.load(path, allow_pickle=False) as data:
-            header = json.loads(str(data["header"]))
-            if object_ids is not None and header["object_id"] not in object_ids:
-                continue
-            if "keypoints" not in data.files:
-                continue  # an object without valid grasps contributes no labels
-            keypoints, sigma = data["keypoints"], float(data["sigma"])
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                header = json.loads(str(data["header"]))
+                keypoints, sigma = None, 0.0  # an object without valid grasps has no labels
+                if "keypoints" in data.files:
+                    keypoints, sigma = data["keypoints"], float(data["sigma"])
+        except Exception as exc:  # zip, EOF, JSON, missing entry: say which file
+            raise ValueError(f"shard {path}: unreadable ({type(exc).__name__}: {exc}); "
+                             "delete it and rerun bidex datagen") from exc
+        if object_ids is not None and header["object_id"] not in object_ids:
+            continue
+        generations.setdefault(generation_of(header.get("config", {})), path)
+        if len(generations) > 1:
+            first, other = generations.values()
+            raise ValueError(f"shards of different dataset generations under {out}: {first} "
+                             f"and {other}; train on one generation (bidex datagen "
+                             "regenerates shards of another)")  # fmt: skip
+        if keypoints is None:
+            continue
         asset = loader(header["object_id"])
         pts = np.asarray(asset.points, dtype=np.float32)
         nrm = np.asarray(asset.normals, dtype=np.float32)
+        if keypoints.size and not (0 <= keypoints.min() and keypoints.max() < len(pts)):
+            raise ValueError(f"shard {path}: keypoint indices up to {keypoints.max()} for a "
+                             f"cloud of {len(pts)} points (was the object sampled "
+                             "differently?)")  # fmt: skip
         first = gaussian_heatmap(pts, pts[keypoints.reshape(-1)], sigma)
         for right, left in keypoints:
             for f, s, side in ((right, left, "right"), (left, right, "left")):
@@ -382,3 +404,30 @@ def load_samples(out_dir: str | Path, object_ids: Sequence[str] | None = None,
                     "second_heatmap": gaussian_heatmap(pts, pts[s], sigma),
                 })  # fmt: skip
     return samples
+
+
+def shard_labels(out_dir: str | Path, asset) -> tuple[ObjectLabels, dict]:
+    """(labels, shard header) of ``asset`` from its shard; ValueError saying why not (no
+    shard, an unreadable one, no valid grasp, keypoints beyond the object's cloud)."""
+    path = shard_path(Path(out_dir), asset.id)
+    if not path.is_file():
+        raise ValueError(f"no shard for {asset.id} under {out_dir} (bidex datagen --objects "
+                         f"{asset.id} makes one)")  # fmt: skip
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            header = json.loads(str(data["header"]))
+            keypoints = sigma = None
+            if "keypoints" in data.files:
+                keypoints = np.asarray(data["keypoints"], dtype=np.int64)
+                sigma = float(data["sigma"])
+    except Exception as exc:  # zip, EOF, JSON, missing entry
+        raise ValueError(f"shard {path}: unreadable ({type(exc).__name__}: {exc})") from exc
+    if keypoints is None:
+        raise ValueError(f"{asset.id}: none of its {header['n_candidates']} candidates is a "
+                         f"validated grasp, so it has no labels ({path})")
+    points = np.asarray(asset.points, dtype=np.float64)
+    if keypoints.min() < 0 or keypoints.max() >= len(points):
+        raise ValueError(f"shard {path}: keypoint indices up to {keypoints.max()} for a cloud "
+                         f"of {len(points)} points")  # fmt: skip
+    first = gaussian_heatmap(points, points[keypoints.reshape(-1)], sigma)
+    return ObjectLabels(asset.id, keypoints, first, sigma), header

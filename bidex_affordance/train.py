@@ -84,6 +84,26 @@ def check_samples(samples: Sequence[dict]) -> None:
                 raise ValueError(f"sample {i}: {k} must be [N]={n}, got {np.shape(s[k])}")
         if not 0 <= int(s["first_index"]) < n:
             raise ValueError(f"sample {i}: first_index {s['first_index']} out of range")
+        for k in ("points", "normals", "first_heatmap", "second_heatmap"):
+            if not np.isfinite(s[k]).all():  # one NaN would poison every weight it reaches
+                raise ValueError(f"sample {i}: {k} is not finite")
+
+
+#: TrainConfig fields that a resumed run may change: they do not alter what is computed
+RESUMABLE_CHANGES = ("checkpoint_every", "log_every")
+
+
+def _changed_settings(extra: dict, cfg: TrainConfig, num_samples: int) -> list[str]:
+    """What differs between a train_state checkpoint's settings and this call's."""
+    changed = []
+    stored = extra.get("train_config")
+    if isinstance(stored, dict):
+        for key, value in asdict(cfg).items():
+            if key not in RESUMABLE_CHANGES and key in stored and stored[key] != value:
+                changed.append(f"{key} {stored[key]!r} -> {value!r}")
+    if "num_samples" in extra and int(extra["num_samples"]) != num_samples:
+        changed.append(f"num_samples {extra['num_samples']} -> {num_samples}")
+    return changed
 
 
 def _lr_at(step: int, total: int, cfg: TrainConfig) -> float:
@@ -189,7 +209,10 @@ def train(model: AffordanceNet, samples: Sequence[dict], config: TrainConfig | N
     """Train ``model`` in place; checkpoints in ``out_dir/last.pt``. Returns losses and steps.
 
     With ``resume`` and an existing ``last.pt`` the weights, optimiser state and step count are
-    restored first (its model config must equal ``model.config``, else CheckpointError).
+    restored first; its model config, training config (but the logging and checkpoint
+    cadence) and number of samples must equal this call's, else CheckpointError: a resumed run
+    is only the same run with the same settings. Without ``resume`` an old ``last.pt`` is
+    deleted first, so an early interruption cannot leave it to be resumed later.
     ``stop_after``: run at most this many steps in this call (time-sliced training; the next
     call resumes), checkpointing where it stops. ``command`` is stored for provenance.
     """
@@ -207,14 +230,20 @@ def train(model: AffordanceNet, samples: Sequence[dict], config: TrainConfig | N
         if ck_config != model.config:
             raise CheckpointError(f"checkpoint {last}: model config differs from the model "
                                   f"being trained ({ck_config} vs {model.config})")
+        changed = _changed_settings(extra, cfg, len(samples))
+        if changed:
+            raise CheckpointError(f"checkpoint {last}: cannot resume a run with other settings "
+                                  f"({'; '.join(changed)}); use the same ones, or start "
+                                  "fresh (--fresh)")  # fmt: skip
         model.load_state_dict(ck_model.state_dict())
         if "optimizer" in extra:
             opt.load_state_dict(extra["optimizer"])
         step = int(extra.get("step", 0))
         history = list(extra.get("history", []))
         elapsed = float(extra.get("seconds", 0.0))
-    else:
-        (out_dir / LOG).unlink(missing_ok=True)  # a fresh run starts a fresh log
+    else:  # a fresh run starts a fresh log and leaves no old state to resume
+        (out_dir / LOG).unlink(missing_ok=True)
+        last.unlink(missing_ok=True)
     start_step = step
     saved = [step if last.exists() else -1]
 
@@ -243,6 +272,10 @@ def train(model: AffordanceNet, samples: Sequence[dict], config: TrainConfig | N
             for g in opt.param_groups:
                 g["lr"] = lr
             loss, l1, l2 = compute_loss(model, batch, cfg)
+            if not torch.isfinite(loss):  # stop before the update: last.pt stays usable
+                kept = f"{last} holds step {saved[0]}" if saved[0] >= 0 else "nothing saved"
+                raise FloatingPointError(f"training loss is {loss.item()} at step {step} "
+                                         f"({kept})")  # fmt: skip
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip > 0:

@@ -28,6 +28,9 @@ def test_train_predict_eval_round_trip(tiny_dataset, tmp_path):
     assert main(["train", "--data", str(tiny_dataset), "--out", str(out), "--steps", "3",
                  "--threads", "1", "--export", str(shipped)]) == 0  # fmt: skip
     assert (out / "last.pt").exists()
+    with pytest.raises(SystemExit, match=r"error: .*other settings \(steps 3 -> 4\).*--fresh"):
+        main(["train", "--data", str(tiny_dataset), "--out", str(out), "--steps", "4",
+              "--threads", "1"])  # fmt: skip
     # the exported file has no optimiser state: much smaller than the training state
     assert shipped.stat().st_size < 0.6 * (out / "last.pt").stat().st_size
     ckpt = shipped
@@ -60,8 +63,28 @@ def test_predict_without_a_checkpoint_or_with_a_corrupt_one(tmp_path):
         main(["predict", "--object", "box/000", "--checkpoint", str(tmp_path / "none.pt")])
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"\x00" * 100)
-    with pytest.raises(ValueError, match="bad.pt"):
+    with pytest.raises(SystemExit, match="error: checkpoint .*bad.pt: not a readable"):
         main(["predict", "--object", "box/000", "--checkpoint", str(bad)])
+
+
+def test_labels_renders_a_shard_and_says_why_it_cannot(tiny_dataset, tmp_path, capsys):
+    png, js = tmp_path / "labels.png", tmp_path / "labels.json"
+    assert main(["labels", "--object", "box/010", "--data", str(tiny_dataset), "--png",
+                 str(png), "--json", str(js)]) == 0  # fmt: skip
+    assert "4 validated grasps of 4 candidates, 8 (first, second) samples" in (
+        capsys.readouterr().out)  # fmt: skip
+    assert png.stat().st_size > 5000
+    record = json.loads(js.read_text())
+    assert record["n_valid"] == 4 and len(record["keypoints"]) == 4
+    with pytest.raises(SystemExit, match="no shard for tray/000"):
+        main(["labels", "--object", "tray/000", "--data", str(tiny_dataset)])
+    with pytest.raises(SystemExit, match="unknown object"):
+        main(["labels", "--object", "nosuch/000", "--data", str(tiny_dataset)])
+    empty = tmp_path / "empty"
+    write_shard(empty, load_object("box/000"), DatagenConfig(steps=0, candidates=2), None, 2,
+                {"penetration": 2}, 0.0)  # fmt: skip
+    with pytest.raises(SystemExit, match="none of its 2 candidates is a validated grasp"):
+        main(["labels", "--object", "box/000", "--data", str(empty)])
 
 
 def test_train_without_data_is_a_clear_error(tmp_path):

@@ -488,9 +488,34 @@ def test_train_resume_continues_exactly(tmp_path):
     assert [h["step"] for h in extra["history"]] == [2, 4, 6]
     # finished: a further call does nothing
     assert train(resumed, samples, cfg, tmp_path / "b", progress=False)["start_step"] == 6
-    # another architecture cannot resume this run
+    # another architecture cannot resume this run, nor can other settings or other data
     with pytest.raises(CheckpointError, match="differs"):
         train(_tiny_model(head_hidden=24), samples, cfg, tmp_path / "b", progress=False)
+    with pytest.raises(CheckpointError, match=r"other settings \(lr 0.003 -> 0.001\)"):
+        train(_tiny_model(), samples, dataclasses.replace(cfg, lr=1e-3), tmp_path / "b",
+              progress=False)
+    with pytest.raises(CheckpointError, match="num_samples 8 -> 6"):
+        train(_tiny_model(), samples[:6], cfg, tmp_path / "b", progress=False)
+    # the cadence of logs and checkpoints may change on resume
+    assert train(_tiny_model(), samples, dataclasses.replace(cfg, log_every=1), tmp_path / "b",
+                 progress=False)["start_step"] == 6  # fmt: skip
+
+
+def test_a_fresh_run_removes_the_old_state_and_a_nan_loss_stops_training(tmp_path):
+    samples = synthetic_samples(3, 4, 2, n=256)
+    cfg = TrainConfig(steps=4, batch_size=2, warmup_steps=1, checkpoint_every=2)
+    train(_tiny_model(), samples, cfg, tmp_path, progress=False)
+    assert (tmp_path / "last.pt").exists()
+    broken = _tiny_model()
+    with torch.no_grad():
+        next(broken.parameters()).fill_(float("nan"))
+    with pytest.raises(FloatingPointError, match="loss is nan at step 0 .nothing saved"):
+        train(broken, samples, cfg, tmp_path, resume=False, progress=False)
+    # the interrupted fresh run left no old state behind that a later run would resume
+    assert not (tmp_path / "last.pt").exists()
+    bad = [dict(samples[0], first_heatmap=np.full(256, np.nan, np.float32))]
+    with pytest.raises(ValueError, match="sample 0: first_heatmap is not finite"):
+        train(_tiny_model(), bad, cfg, tmp_path, progress=False)
 
 
 def test_train_joint_mode_and_evaluate(tmp_path):

@@ -100,6 +100,28 @@ def test_shards_with_valid_grasps_load_as_training_samples(tmp_path):
             0.08 if s["first_side"] == "right" else -0.08, abs=1e-3)  # fmt: skip
     # an object whose candidates all failed contributes a shard but no samples
     write_shard(tmp_path, box_asset(), DatagenConfig(steps=1), None, 3, {"penetration": 3}, 0)
+    assert load_samples(tmp_path, loader=lambda oid: asset) == []
+
+
+def test_load_samples_refuses_what_it_cannot_trust(tmp_path):
+    """Unreadable shards, mixed generations and keypoints beyond the cloud are errors that
+    name the file, not silently skipped or mixed into training."""
+    from dataclasses import replace as replace_asset
+
+    asset = box_asset()
+    config = DatagenConfig(steps=0, candidates=3)
+    write_shard(tmp_path, asset, config, palm_clamp(n=3), 3, {"success": 3}, 0.0)
+    small = replace_asset(asset, points=asset.points[:64], normals=asset.normals[:64])
+    with pytest.raises(ValueError, match="keypoint indices up to .* 64 points"):
+        load_samples(tmp_path, loader=lambda oid: small)
+    other = replace_asset(asset, id="fixture/box2")
+    write_shard(tmp_path, other, DatagenConfig(steps=1), None, 3, {"penetration": 3}, 0)
+    with pytest.raises(ValueError, match="different dataset generations"):
+        load_samples(tmp_path, loader=lambda oid: asset)
+    assert len(load_samples(tmp_path, ["fixture/box"], loader=lambda oid: asset)) == 6
+    shard_path(tmp_path, "fixture/box2").write_bytes(b"PK\x03\x04 truncated")
+    with pytest.raises(ValueError, match=r"box2.*unreadable"):
+        load_samples(tmp_path, loader=lambda oid: asset)
 
 
 def test_parallel_workers_give_the_same_shards_as_serial(tmp_path):
