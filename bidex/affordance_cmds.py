@@ -160,7 +160,17 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
     model, ckpt = _load_model(args.checkpoint)
     asset = _load_asset(args.object, args.extent)
-    out = model.predict(asset.points, asset.normals, selection=args.selection)
+    import torch
+
+    from bidex_affordance.model import DEFAULT_TEMPERATURE
+
+    generator = torch.Generator().manual_seed(args.seed)  # --selection sample: reproducible
+    temperature = DEFAULT_TEMPERATURE if args.temperature is None else args.temperature
+    try:
+        out = model.predict(asset.points, asset.normals, selection=args.selection,
+                            temperature=temperature, generator=generator)  # fmt: skip
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from None
     fp, sp = asset.points[out["first_index"]], asset.points[out["second_index"]]
     print(f"{asset.id}: first keypoint #{out['first_index']} at {np.round(fp, 3)}, second "
           f"#{out['second_index']} at {np.round(sp, 3)} ({1e3 * out['seconds']:.0f} ms, {ckpt})")

@@ -157,13 +157,34 @@ def cmd_datagen(args: argparse.Namespace) -> int:
     from bidex_common.objects import list_objects
 
     if args.objects:
+        known = {o.id for o in list_objects()}
+        unknown = [oid for oid in args.objects if oid not in known]
+        if unknown:  # before any work: a worker would otherwise fail hours into the run
+            raise SystemExit(f"error: unknown object id(s) {', '.join(unknown)} (datagen takes "
+                             "library ids; `bidex objects` lists them)")  # fmt: skip
         ids = args.objects
     else:
         ids = [o.id for o in list_objects(args.split)]
     if args.limit:
         ids = ids[: args.limit]
-    config = DatagenConfig(method=args.method, steps=args.steps, candidates=args.candidates,
-                           chunk=args.chunk, seed=args.seed)  # fmt: skip
+    from bidex_refine.methods import get_method
+
+    try:
+        method = get_method(args.method)
+    except KeyError as exc:
+        raise SystemExit(f"error: {exc.args[0]}") from None
+    if method.init != "random":  # the dataset is what trains the keypoints and priors
+        raise SystemExit(f"error: datagen needs a method that starts from random poses; "
+                         f"{args.method!r} starts from {method.init}")  # fmt: skip
+    try:
+        config = DatagenConfig(method=args.method, steps=args.steps, candidates=args.candidates,
+                               chunk=args.chunk, seed=args.seed)  # fmt: skip
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    if config.candidates % config.chunk:
+        print(f"warning: --candidates {config.candidates} is not a multiple of --chunk "
+              f"{config.chunk}: a later run toward more candidates cannot extend these shards "
+              "(a chunk's seed fixes all its candidates) and regenerates them")  # fmt: skip
     print(f"datagen: {len(ids)} objects x {config.candidates} candidates x {config.steps} "
           f"steps ({config.method}), {args.workers} worker(s), backend {args.backend}, "
           f"config {config.hash()} -> {args.out}")  # fmt: skip
@@ -310,6 +331,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--extent", type=float)
     p.add_argument("--checkpoint", help=f"default {aff.DEFAULT_CHECKPOINT}")
     p.add_argument("--selection", choices=["argmax", "sample"], default="argmax")
+    p.add_argument("--temperature", type=float, default=None,
+                   help="softmax temperature of --selection sample (default: the model's "
+                        "DEFAULT_TEMPERATURE, 0.05)")  # fmt: skip
+    p.add_argument("--seed", type=int, default=0, help="seed of --selection sample")
     p.add_argument("--png", metavar="PATH")
     p.add_argument("--json", metavar="PATH")
     p.set_defaults(func=aff.cmd_predict)

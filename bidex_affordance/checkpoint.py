@@ -19,7 +19,6 @@ when its config and weights do not match (missing/unexpected keys, shapes).
 from __future__ import annotations
 
 import json
-import math
 import os
 import tempfile
 from pathlib import Path
@@ -141,6 +140,3 @@ def load_checkpoint(path: str | os.PathLike) -> tuple[AffordanceNet, AffordanceC
     model.eval()
     return model, config, payload["extra"]
 
-
-def file_size_mb(path: str | os.PathLike) -> float:
-    return Path(path).stat().st_size / 2**20 if Path(path).exists() else math.nan

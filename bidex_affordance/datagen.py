@@ -40,6 +40,11 @@ class DatagenConfig:
     seed: int = 0
     labels: LabelConfig = field(default_factory=LabelConfig)
 
+    def __post_init__(self) -> None:
+        for name, low in (("steps", 0), ("candidates", 1), ("chunk", 1)):
+            if int(getattr(self, name)) < low:
+                raise ValueError(f"datagen {name} must be >= {low}, got {getattr(self, name)}")
+
     def to_dict(self) -> dict:
         return asdict(self)
 
@@ -315,7 +320,13 @@ def _run_round(out: Path, config: DatagenConfig, object_ids: Sequence[str], work
             futures = [pool.submit(generate_shard, oid, config, out, threads, deadline)
                        for oid in todo]  # fmt: skip
             for fut in as_completed(futures):
-                done(fut.result())
+                try:
+                    header = fut.result()
+                except BaseException:  # fail now, not after every queued object has run
+                    for other in futures:
+                        other.cancel()
+                    raise
+                done(header)
     bar.close()
 
 

@@ -499,12 +499,6 @@ def sample_grasps(model: GraspDiffusion, asset, n: int, seed: int = 0, steps: in
     return split_pose_vector(poses, com, scale)
 
 
-def ddpm_init(asset, n: int, seed: int, model: GraspDiffusion, steps: int | None = None
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
-    """Initialisation with the signature of ``random_init`` (pos, rot, joints) for synthesis."""
-    return sample_grasps(model, asset, n, seed, steps)
-
-
 # ----------------------------------------------------------------------------- checkpoints
 
 

@@ -62,6 +62,11 @@ PHI_BASE = 4  # relative position (3) + distance (1)
 _EVAL_PRIORITY_SEED = 1234  # fixed ball-query priorities in eval mode
 
 
+#: softmax temperature of keypoint sampling (``select_keypoint(mode="sample")``) wherever a
+#: caller does not give one: the offline evaluation, the trials, the graph's nodes
+DEFAULT_TEMPERATURE = 0.05
+
+
 @dataclass(frozen=True)
 class AffordanceConfig:
     """Model hyper-parameters. All lengths are in the normalised object frame (see module doc)."""
@@ -416,8 +421,9 @@ class AffordanceNet(nn.Module):
         return base * (1 + 2 * self.config.fourier_octaves)
 
     def phi(self, points: Tensor, first_xyz: Tensor) -> Tensor:
-        """phi(x_i, x_first) [B, N, 4 or 5]: x_i - x_first and its length d_i in the normalised
-        frame, and (``phi_relative_distance``) d_i / max_j d_j."""
+        """phi(x_i, x_first) [B, N, ``phi_dim``]: x_i - x_first and its length d_i in the
+        normalised frame, and (``phi_relative_distance``) d_i / max_j d_j: 4 or 5 channels,
+        each extended with its ``fourier_octaves`` sin/cos features (65 by default)."""
         _, _, scale = normalize_cloud(points)
         rel = (points - first_xyz.unsqueeze(1)) / scale
         d = rel.norm(dim=-1, keepdim=True)
@@ -452,7 +458,7 @@ class AffordanceNet(nn.Module):
     # ---------------------------------------------------------------- inference
     @torch.no_grad()
     def predict(self, points: np.ndarray, normals: np.ndarray, selection: str = "argmax",
-                temperature: float = 0.1, generator: torch.Generator | None = None,
+                temperature: float = DEFAULT_TEMPERATURE, generator: torch.Generator | None = None,
                 first_index: int | None = None) -> dict:
         """Heatmaps and keypoints for one cloud (e.g. 8192 points), eval mode, no grad.
 
@@ -471,7 +477,7 @@ class AffordanceNet(nn.Module):
 
     @torch.no_grad()
     def predict_pairs(self, points: np.ndarray, normals: np.ndarray, n: int,
-                      selection: str = "sample", temperature: float = 0.1,
+                      selection: str = "sample", temperature: float = DEFAULT_TEMPERATURE,
                       generator: torch.Generator | None = None,
                       first_index: int | None = None) -> dict:  # fmt: skip
         """``n`` keypoint pairs for one cloud: ``n`` first keypoints selected from the first map
@@ -532,11 +538,6 @@ def validate_cloud(points, normals) -> tuple[np.ndarray, np.ndarray]:
     if out[0].shape != out[1].shape:
         raise ValueError(f"points {out[0].shape} and normals {out[1].shape} differ in shape")
     return out[0], out[1]
-
-
-#: softmax temperature of keypoint sampling (``select_keypoint(mode="sample")``) wherever a
-#: caller does not give one: the offline evaluation, the trials, the graph's nodes
-DEFAULT_TEMPERATURE = 0.05
 
 
 def select_keypoint(heatmap: Tensor, mode: str = "argmax",

@@ -9,7 +9,8 @@ the first-hand head and the conditional second-hand head) loaded by
 Service ``/affordance/predict`` (bidex_interfaces/PredictAffordance, reliable):
 ``cloud`` (PointCloud2 in ``base_frame``, fields x y z [normal_x normal_y normal_z]; normals
 missing -> estimated with open3d like the perception node does), ``selection`` ("argmax", the
-default when empty, or "sample"), ``temperature`` (for "sample"; <= 0 -> 0.1), ``seed``,
+default when empty, or "sample"), ``temperature`` (for "sample"; <= 0 -> the model's
+DEFAULT_TEMPERATURE, 0.05), ``seed``,
 ``num_pairs`` (<= 1: one pair; ``sample`` draws every pair's first keypoint independently and
 conditions its second map on it, so refinement candidates start from different pairs). The
 response's ``result`` holds both heatmaps as PointCloud2 (the request's points, fields

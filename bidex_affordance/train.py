@@ -46,7 +46,6 @@ LOG = "train_log.jsonl"
 @dataclass
 class TrainConfig:
     steps: int = 4000
-    epochs: int | None = None  # if set: steps = epochs * ceil(len(samples) / batch_size)
     batch_size: int = 4
     lr: float = 1e-3
     min_lr_factor: float = 0.05  # cosine decay from lr to lr * min_lr_factor
@@ -61,11 +60,6 @@ class TrainConfig:
     loss: str = "l1"  # "l1" (paper) or "bce" (binary cross-entropy on the logits, same weights)
     checkpoint_every: int = 200
     log_every: int = 20
-
-    def total_steps(self, num_samples: int) -> int:
-        if self.epochs is not None:
-            return int(self.epochs) * math.ceil(num_samples / self.batch_size)
-        return int(self.steps)
 
 
 def check_samples(samples: Sequence[dict]) -> None:
@@ -221,7 +215,7 @@ def train(model: AffordanceNet, samples: Sequence[dict], config: TrainConfig | N
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     last = out_dir / LAST
-    total = cfg.total_steps(len(samples))
+    total = int(cfg.steps)
     tp = cfg.train_points or model.config.train_points
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step, history, elapsed = 0, [], 0.0

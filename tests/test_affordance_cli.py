@@ -40,6 +40,15 @@ def test_train_predict_eval_round_trip(tiny_dataset, tmp_path):
                  "--png", str(png)]) == 0  # fmt: skip
     pred = json.loads(js.read_text())
     assert 0 <= pred["first_index"] < 8192 and png.stat().st_size > 5000
+    sampled = []
+    for _ in range(2):  # sampling is seeded: the same seed draws the same keypoints
+        assert main(["predict", "--object", "box/000", "--checkpoint", str(ckpt), "--selection",
+                     "sample", "--seed", "5", "--json", str(js)]) == 0  # fmt: skip
+        sampled.append(json.loads(js.read_text())["first_index"])
+    assert sampled[0] == sampled[1]
+    with pytest.raises(SystemExit, match="temperature must be positive"):
+        main(["predict", "--object", "box/000", "--checkpoint", str(ckpt), "--selection",
+              "sample", "--temperature", "0"])  # fmt: skip
     t2 = tmp_path / "t2.json"
     assert main(["eval", "table2", "--data", str(tiny_dataset), "--checkpoint", str(ckpt),
                  "--json", str(t2)]) == 0  # fmt: skip

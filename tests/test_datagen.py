@@ -300,6 +300,14 @@ def test_datagen_cli_time_budget(tmp_path, capsys):
             "--workers", "1", "--out", str(tmp_path)]  # fmt: skip
     with pytest.raises(SystemExit, match="--hours must be positive"):
         main([*base, "--hours", "0"])
+    with pytest.raises(SystemExit, match="unknown object id.s. box/999, nosuch"):
+        main([*base[:2], "box/000", "box/999", "nosuch", *base[3:]])
+    with pytest.raises(SystemExit, match="chunk must be >= 1, got 0"):
+        main([*base, "--chunk", "0"])
+    with pytest.raises(SystemExit, match="unknown method 'nosuch'"):
+        main([*base, "--method", "nosuch"])
+    with pytest.raises(SystemExit, match="'ours' starts from keypoints"):
+        main([*base, "--method", "ours"])
     assert main([*base, "--hours", "1e-9"]) == 0  # spent before the first chunk
     assert not shard_path(tmp_path, "box/000").exists()
     assert "1 object(s) unfinished" in capsys.readouterr().out
