@@ -66,6 +66,27 @@ def generation_of(config: dict) -> str:
     return _hash({k: v for k, v in config.items() if k != "candidates"})
 
 
+def points_fingerprint(points: np.ndarray) -> str:
+    """Hash of an object's sampled surface cloud: keypoints are indices into it, so labels
+    are only valid for the very cloud they were made on (a resampled object breaks them)."""
+    blob = np.ascontiguousarray(points, dtype=np.float32).tobytes()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def _check_cloud(path: Path, header: dict, keypoints: np.ndarray, points: np.ndarray) -> None:
+    """ValueError when a shard's keypoints cannot index ``points`` or were made on another
+    cloud (shards from before the fingerprint are checked by index range only)."""
+    stored = header.get("points_hash")
+    if stored is not None and stored != points_fingerprint(points):
+        raise ValueError(f"shard {path}: its keypoints index another point cloud of "
+                         f"{header['object_id']} than the one loaded now (points hash "
+                         f"{stored} vs {points_fingerprint(points)}); regenerate the shard")
+    if keypoints.size and not (0 <= keypoints.min() and keypoints.max() < len(points)):
+        raise ValueError(f"shard {path}: keypoint indices up to {keypoints.max()} for a "
+                         f"cloud of {len(points)} points (was the object sampled "
+                         "differently?)")  # fmt: skip
+
+
 def shard_path(out_dir: Path, object_id: str) -> Path:
     return Path(out_dir) / "shards" / f"{object_id.replace('/', '_')}.npz"
 
@@ -202,7 +223,8 @@ def write_shard(out_dir: str | Path, asset, config: DatagenConfig, valid_grasps,
     config = replace(config, candidates=n_candidates)
     header = {"version": DATASET_VERSION, "object_id": object_id, "config_hash": config.hash(),
               "config": config.to_dict(), "n_candidates": n_candidates, "n_valid": n_valid,
-              "reasons": reasons, "wall_s": round(wall_s, 1)}  # fmt: skip
+              "reasons": reasons, "wall_s": round(wall_s, 1),
+              "points_hash": points_fingerprint(asset.points)}  # fmt: skip
     arrays: dict[str, np.ndarray] = {}
     if candidate_energy is not None:
         arrays["candidate_energy"] = np.asarray(candidate_energy, dtype=np.float32)
@@ -401,10 +423,7 @@ def load_samples(out_dir: str | Path, object_ids: Sequence[str] | None = None,
         asset = loader(header["object_id"])
         pts = np.asarray(asset.points, dtype=np.float32)
         nrm = np.asarray(asset.normals, dtype=np.float32)
-        if keypoints.size and not (0 <= keypoints.min() and keypoints.max() < len(pts)):
-            raise ValueError(f"shard {path}: keypoint indices up to {keypoints.max()} for a "
-                             f"cloud of {len(pts)} points (was the object sampled "
-                             "differently?)")  # fmt: skip
+        _check_cloud(path, header, keypoints, np.asarray(asset.points))
         first = gaussian_heatmap(pts, pts[keypoints.reshape(-1)], sigma)
         for right, left in keypoints:
             for f, s, side in ((right, left, "right"), (left, right, "left")):
@@ -436,9 +455,7 @@ def shard_labels(out_dir: str | Path, asset) -> tuple[ObjectLabels, dict]:
     if keypoints is None:
         raise ValueError(f"{asset.id}: none of its {header['n_candidates']} candidates is a "
                          f"validated grasp, so it has no labels ({path})")
+    _check_cloud(path, header, keypoints, np.asarray(asset.points))
     points = np.asarray(asset.points, dtype=np.float64)
-    if keypoints.min() < 0 or keypoints.max() >= len(points):
-        raise ValueError(f"shard {path}: keypoint indices up to {keypoints.max()} for a cloud "
-                         f"of {len(points)} points")  # fmt: skip
     first = gaussian_heatmap(points, points[keypoints.reshape(-1)], sigma)
     return ObjectLabels(asset.id, keypoints, first, sigma), header

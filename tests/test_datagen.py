@@ -111,6 +111,17 @@ def test_load_samples_refuses_what_it_cannot_trust(tmp_path):
     asset = box_asset()
     config = DatagenConfig(steps=0, candidates=3)
     write_shard(tmp_path, asset, config, palm_clamp(n=3), 3, {"success": 3}, 0.0)
+    moved = replace_asset(asset, points=asset.points + 1e-3)
+    with pytest.raises(ValueError, match="another point cloud of fixture/box"):
+        load_samples(tmp_path, loader=lambda oid: moved)
+    # a shard from before the fingerprint: the index range is still checked
+    with np.load(shard_path(tmp_path, asset.id)) as data:
+        arrays = dict(data)
+    header = json.loads(str(arrays["header"]))
+    del header["points_hash"]
+    arrays["header"] = np.array(json.dumps(header))
+    np.savez_compressed(shard_path(tmp_path, asset.id), **arrays)
+    assert len(load_samples(tmp_path, loader=lambda oid: moved)) == 6
     small = replace_asset(asset, points=asset.points[:64], normals=asset.normals[:64])
     with pytest.raises(ValueError, match="keypoint indices up to .* 64 points"):
         load_samples(tmp_path, loader=lambda oid: small)
