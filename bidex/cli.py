@@ -185,6 +185,14 @@ def cmd_datagen(args: argparse.Namespace) -> int:
         print(f"warning: --candidates {config.candidates} is not a multiple of --chunk "
               f"{config.chunk}: a later run toward more candidates cannot extend these shards "
               "(a chunk's seed fixes all its candidates) and regenerates them")  # fmt: skip
+    if args.plan:
+        from bidex_affordance.datagen import plan_datagen
+
+        plan = plan_datagen(args.out, config, ids, args.workers)
+        for k, v in plan.items():
+            print(f"{k:>18}: {v}")
+        write_json(args.json, {"command": command_line(), **plan})
+        return 0
     print(f"datagen: {len(ids)} objects x {config.candidates} candidates x {config.steps} "
           f"steps ({config.method}), {args.workers} worker(s), backend {args.backend}, "
           f"config {config.hash()} -> {args.out}")  # fmt: skip
@@ -294,6 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hours", type=float, default=None,
                    help="time budget: no chunk starts after this many hours (chunks in "
                         "progress finish); a rerun extends the partial shards")
+    p.add_argument("--plan", action="store_true",
+                   help="only say what the run has left: chunks, and hours at the measured "
+                        "cost per chunk (nothing is generated)")
     p.add_argument("--order", choices=["depth", "breadth"], default="depth",
                    help="depth: one object after another; breadth: every object grows by a "
                         "chunk per round (a run cut short by --hours stays balanced)")

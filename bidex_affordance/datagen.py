@@ -120,6 +120,7 @@ class _ShardState:
     energy: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
     reasons: dict = field(default_factory=dict)
     wall_s: float = 0.0
+    chunk_s: list = field(default_factory=list)  # worker seconds of each chunk since recorded
 
 
 def _resume_point(out_dir: Path, object_id: str, config: DatagenConfig) -> _ShardState:
@@ -132,7 +133,8 @@ def _resume_point(out_dir: Path, object_id: str, config: DatagenConfig) -> _Shar
     header = _read_shard_header(path)
     if not _same_generation(header, config) or header["n_candidates"] % config.chunk:
         return _ShardState()
-    state = _ShardState(reasons=dict(header["reasons"]), wall_s=float(header["wall_s"]))
+    state = _ShardState(reasons=dict(header["reasons"]), wall_s=float(header["wall_s"]),
+                        chunk_s=list(header.get("chunk_s", [])))  # fmt: skip
     with np.load(path, allow_pickle=False) as d:
         if header["n_valid"]:
             state.grasps = BimanualGrasp(d["grasp_wrist_pos"], d["grasp_wrist_rot"],
@@ -187,6 +189,7 @@ def generate_shard(object_id: str, config: DatagenConfig, out_dir: str | Path,
         if _past(deadline):
             break
         n = min(config.chunk, config.candidates - k * config.chunk)
+        t_chunk = time.perf_counter()
         res = synthesize(asset, method, config.steps, n, seed=config.seed * 1000 + k,
                          energy_filter=EnergyFilter(), progress=False, object_model=obj,
                          validator=validator)  # fmt: skip
@@ -201,9 +204,10 @@ def generate_shard(object_id: str, config: DatagenConfig, out_dir: str | Path,
             state.grasps = new if state.grasps is None else BimanualGrasp.concatenate(
                 [state.grasps, new])  # fmt: skip
             state.keypoints = np.concatenate([state.keypoints, new_kp])
+        state.chunk_s.append(round(time.perf_counter() - t_chunk, 1))
         header = write_shard(out_dir, asset, config, state.grasps, n_done, state.reasons,
                              state.wall_s + time.perf_counter() - t0, state.energy,
-                             state.keypoints)  # fmt: skip
+                             state.keypoints, state.chunk_s)  # fmt: skip
     if header is None and n_done < config.candidates:
         return None  # the deadline passed before the first missing chunk
     return header or _read_shard_header(shard_path(Path(out_dir), object_id))
@@ -212,11 +216,13 @@ def generate_shard(object_id: str, config: DatagenConfig, out_dir: str | Path,
 def write_shard(out_dir: str | Path, asset, config: DatagenConfig, valid_grasps, n_candidates: int,
                 reasons: dict[str, int], wall_s: float,
                 candidate_energy: np.ndarray | None = None,
-                keypoints: np.ndarray | None = None) -> dict:  # fmt: skip
+                keypoints: np.ndarray | None = None,
+                chunk_s: Sequence[float] | None = None) -> dict:  # fmt: skip
     """Write the shard of ``asset`` atomically: its ``valid_grasps`` (or None) with their
     keypoints (``keypoints`` [G, 2] when the caller has them, else labelled here).
     ``candidate_energy``: every candidate's final pair energy, valid or not (NaN where a shard
-    from before this record was extended)."""
+    from before this record was extended). ``chunk_s``: the worker seconds of each chunk
+    (those since the record began; ``bidex datagen --plan`` estimates from them)."""
     object_id = asset.id
     n_valid = 0 if valid_grasps is None else len(valid_grasps)
     # the header's config says how many candidates the shard holds, not how many were asked
@@ -225,6 +231,8 @@ def write_shard(out_dir: str | Path, asset, config: DatagenConfig, valid_grasps,
               "config": config.to_dict(), "n_candidates": n_candidates, "n_valid": n_valid,
               "reasons": reasons, "wall_s": round(wall_s, 1),
               "points_hash": points_fingerprint(asset.points)}  # fmt: skip
+    if chunk_s is not None:
+        header["chunk_s"] = [float(t) for t in chunk_s]
     arrays: dict[str, np.ndarray] = {}
     if candidate_energy is not None:
         arrays["candidate_energy"] = np.asarray(candidate_energy, dtype=np.float32)
@@ -275,6 +283,52 @@ def write_manifest(out_dir: Path, config: DatagenConfig, object_ids: Sequence[st
     tmp.write_text(json.dumps(manifest, indent=1) + "\n")
     tmp.replace(path)
     return manifest
+
+
+def plan_datagen(out_dir: str | Path, config: DatagenConfig, object_ids: Sequence[str],
+                 workers: int = 2) -> dict:  # fmt: skip
+    """What a run of ``config`` over ``object_ids`` still has to do, from the shards alone:
+    chunks left (a shard that ends inside a chunk, or is of another generation, starts over),
+    the measured shard time per chunk of this generation, and the implied compute.
+    The cost per chunk is the median of the chunk timings the shards record (the recent
+    chunks), else the shards' total time per chunk (older shards record no timings).
+    Estimates are ``None`` until a chunk of this generation exists."""
+    out = Path(out_dir)
+    n_chunks = -(-config.candidates // config.chunk)
+    left = 0
+    have = started = 0
+    spent_s, chunks_done, timings = 0.0, 0, []
+    for oid in object_ids:
+        header = _read_shard_header(shard_path(out, oid))
+        if not _same_generation(header, config):
+            left += n_chunks
+            continue
+        n = int(header["n_candidates"])
+        spent_s += float(header["wall_s"])
+        timings += header.get("chunk_s", [])
+        chunks_done += -(-n // config.chunk)
+        if n % config.chunk:  # cannot be extended (see _resume_point)
+            left += n_chunks
+            continue
+        have += min(n, config.candidates)
+        started += 1
+        left += max(0, n_chunks - n // config.chunk)
+    per_chunk = (float(np.median(timings)) if timings
+                 else spent_s / chunks_done if chunks_done else None)  # fmt: skip
+    worker_s = None if per_chunk is None else left * per_chunk
+    return {
+        "objects": len(object_ids), "objects_started": started,
+        "objects_done": sum(1 for oid in object_ids if shard_is_done(out, oid, config)),
+        "candidates": have, "candidates_planned": len(object_ids) * config.candidates,
+        "chunks_left": left,
+        "s_per_chunk": None if per_chunk is None else round(per_chunk, 1),
+        "cost_from": ("chunk timings" if timings else "shard totals") if chunks_done else None,
+        "chunk_timings": len(timings),
+        "worker_hours_left": None if worker_s is None else round(worker_s / 3600, 2),
+        "wall_hours_left": (None if worker_s is None
+                            else round(worker_s / 3600 / max(workers, 1), 2)),  # fmt: skip
+        "workers": workers,
+    }  # fmt: skip
 
 
 def run_datagen(out_dir: str | Path, config: DatagenConfig, object_ids: Sequence[str],

@@ -319,9 +319,41 @@ def test_datagen_cli_time_budget(tmp_path, capsys):
         main([*base, "--method", "nosuch"])
     with pytest.raises(SystemExit, match="'ours' starts from keypoints"):
         main([*base, "--method", "ours"])
+    assert main([*base, "--plan"]) == 0  # says what is left, generates nothing
+    assert "chunks_left: 1" in capsys.readouterr().out
+    assert not shard_path(tmp_path, "box/000").exists()
     assert main([*base, "--hours", "1e-9"]) == 0  # spent before the first chunk
     assert not shard_path(tmp_path, "box/000").exists()
     assert "1 object(s) unfinished" in capsys.readouterr().out
     assert main([*base, "--hours", "1"]) == 0
     assert shard_path(tmp_path, "box/000").exists()
     assert "objects_done: 1" in capsys.readouterr().out
+
+
+def test_plan_counts_the_chunks_left_and_prices_them_from_the_recorded_timings(tmp_path):
+    from bidex_affordance.datagen import plan_datagen
+
+    config = DatagenConfig(steps=3, candidates=2, chunk=2)
+    ids = ["box/000", "tray/001"]
+    before = plan_datagen(tmp_path, config, ids)
+    assert before["chunks_left"] == 2 and before["s_per_chunk"] is None
+    assert before["wall_hours_left"] is None and before["cost_from"] is None
+    run_datagen(tmp_path, config, ids[:1], workers=1, progress=False)
+    header = json.loads(str(np.load(shard_path(tmp_path, "box/000"))["header"]))
+    assert len(header["chunk_s"]) == 1 and header["chunk_s"][0] > 0
+    target = replace(config, candidates=6)
+    plan = plan_datagen(tmp_path, target, ids, workers=2)
+    # box/000 has 1 of 3 chunks; tray/001 none
+    assert plan["chunks_left"] == 2 + 3 and plan["objects_started"] == 1
+    assert plan["candidates"] == 2 and plan["candidates_planned"] == 12
+    assert plan["cost_from"] == "chunk timings" and plan["s_per_chunk"] == header["chunk_s"][0]
+    assert plan["wall_hours_left"] == pytest.approx(5 * plan["s_per_chunk"] / 3600 / 2, abs=0.01)
+    run_datagen(tmp_path, replace(config, candidates=4), ids[:1], workers=1, progress=False)
+    header = json.loads(str(np.load(shard_path(tmp_path, "box/000"))["header"]))
+    assert len(header["chunk_s"]) == 2  # a resumed shard keeps its earlier chunks' timings
+    # a shard that ends inside a chunk cannot be extended: all its chunks are left
+    run_datagen(tmp_path / "odd", replace(config, candidates=3), ids[:1], workers=1,
+                progress=False)  # fmt: skip
+    odd = plan_datagen(tmp_path / "odd", target, ids[:1])
+    assert odd["chunks_left"] == 3 and odd["objects_started"] == 0
+    assert odd["cost_from"] == "chunk timings"  # its chunks were still timed
