@@ -237,6 +237,7 @@ def render_prediction(asset, out: dict, path: str) -> None:
 def cmd_eval_table2(args: argparse.Namespace) -> int:
     from bidex.cli import command_line, write_json
     from bidex_affordance.datagen import load_samples
+    from bidex_affordance.metrics import object_bootstrap_ci
     from bidex_affordance.train import evaluate
 
     model, ckpt = _load_model(args.checkpoint)
@@ -246,13 +247,17 @@ def cmd_eval_table2(args: argparse.Namespace) -> int:
         if not samples:
             print(f"no labelled {split} objects under {args.data}; skipping")
             continue
-        gt = evaluate(model, samples, "gt")
-        pred = evaluate(model, samples, "pred", pred_target="nearest")
-        pred_all = evaluate(model, samples, "pred", pred_target="own")
-        for setting, res in (("first", gt["first"]), ("second_gt", gt["second"]),
-                             ("second_pred", pred["second"]),
-                             ("second_pred_all", pred_all["second"])):  # fmt: skip
+        gt = evaluate(model, samples, "gt", return_rows=True)
+        pred = evaluate(model, samples, "pred", pred_target="nearest", return_rows=True)
+        pred_all = evaluate(model, samples, "pred", pred_target="own", return_rows=True)
+        for setting, res, per in (
+            ("first", gt["first"], gt["first_rows"]),
+            ("second_gt", gt["second"], gt["second_rows"]),
+            ("second_pred", pred["second"], pred["second_rows"]),
+            ("second_pred_all", pred_all["second"], pred_all["second_rows"]),
+        ):  # fmt: skip
             rows.append({"setting": setting, "split": split, "ap": res["ap"],
+                         "ap_ci95": object_bootstrap_ci(per),
                          "iou1": res["iou1"], "iou5": res["iou5"], "auc": res.get("auc"),
                          "aiou": res.get("aiou"), "mse": res.get("mse"),
                          "chance_ap": res.get("chance_ap"),
@@ -262,16 +267,18 @@ def cmd_eval_table2(args: argparse.Namespace) -> int:
         rows += label_agreement_rows(args.data, split)
     out = Path(args.json or ("out/table2.json" if args.quick else "results/table2.json"))
     write_json(str(out), {"command": command_line(), "checkpoint": str(ckpt), "rows": rows})
-    lines = ["| setting | split | AP | IoU@1% | IoU@5% | AUC | aIoU | MSE | chance AP | "
-             "paper AP / IoU@1% / IoU@5% |",
-             "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = ["| setting | split | AP | AP 95% CI | IoU@1% | IoU@5% | AUC | aIoU | MSE | "
+             "chance AP | paper AP / IoU@1% / IoU@5% |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
 
     def num(v) -> str:
         return "" if v is None else f"{v:.2f}" if abs(v) >= 0.005 or v == 0 else f"{v:.3f}"
 
     for r in rows:
         paper = " / ".join(f"{v:.2f}" for v in PAPER_TABLE2.get(r["setting"], ()))
-        cells = [num(r[k]) for k in ("ap", "iou1", "iou5", "auc", "aiou", "mse", "chance_ap")]
+        ci = r.get("ap_ci95")
+        cells = [num(r["ap"]), f"{ci[0]:.2f}-{ci[1]:.2f}" if ci else ""]
+        cells += [num(r[k]) for k in ("iou1", "iou5", "auc", "aiou", "mse", "chance_ap")]
         lines.append(f"| {r['setting']} | {r['split']} | {' | '.join(cells)} | {paper} |")
     lines += [""] + [f"- `{k}`: {v}" for k, v in TABLE2_SETTINGS.items()]
     halves = [f"{r['split']} {r['grasps_per_half']:.1f}" for r in rows
@@ -286,7 +293,9 @@ def cmd_eval_table2(args: argparse.Namespace) -> int:
         lines.append(f"- mean first_gap: {', '.join(gaps)}")
     lines += ["", "AP / IoU@k% / AUC / aIoU / MSE: bidex_affordance.metrics, means over the "
               "split's objects (second maps: over their samples); chance AP = the fraction of "
-              "ground-truth points >= 0.5, the AP of an uninformative map.",
+              "ground-truth points >= 0.5, the AP of an uninformative map. AP 95% CI: "
+              "percentile interval of the same mean when the split's objects are resampled "
+              "with replacement (2000 draws; objects, not pairs, are the independent unit).",
               f"Command: `{command_line()}`; checkpoint {ckpt}."]
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
@@ -302,6 +311,7 @@ def label_agreement_rows(data_dir: str, split: str) -> list[dict]:
     from bidex_affordance.evaluation import load_labels
     from bidex_affordance.metrics import (
         aggregate,
+        object_bootstrap_ci,
         second_neighbour_agreement,
         split_half_agreement,
     )
@@ -313,17 +323,19 @@ def label_agreement_rows(data_dir: str, split: str) -> list[dict]:
         points = np.asarray(load_object(oid).points, dtype=np.float32)
         res = split_half_agreement(points, keypoints, sigma)
         if res is not None:
-            halves.append({k: v for k, v in res.items() if k != "count"})
+            halves.append({k: v for k, v in res.items() if k != "count"} | {"object_id": oid})
         n_pairs += 2 * len(keypoints)
         res = second_neighbour_agreement(points, keypoints, sigma, return_rows=True)
         if res is not None:  # means over pairs, as the second_* rows take them
-            pair_rows += res["rows"]
+            pair_rows += [row | {"object_id": oid} for row in res["rows"]]
     first = aggregate(halves) if halves else {"count": 0}
     second = aggregate(pair_rows) if pair_rows else {"count": 0}
     return [{"setting": "first_split_half", "split": split,
-             **{k: first.get(k) for k in (*keys, "count", "grasps_per_half")}},
+             **{k: first.get(k) for k in (*keys, "count", "grasps_per_half")},
+             "ap_ci95": object_bootstrap_ci(halves)},
             {"setting": "second_neighbours", "split": split,
              **{k: second.get(k) for k in (*keys, "count")},
+             "ap_ci95": object_bootstrap_ci(pair_rows),
              "coverage": second["count"] / n_pairs if n_pairs else None}]  # fmt: skip
 
 

@@ -149,6 +149,27 @@ def aggregate(results: Iterable[dict], keys: Sequence[str] | None = None) -> dic
     return out
 
 
+def object_bootstrap_ci(rows: Sequence[dict], key: str = "ap", n_boot: int = 2000,
+                        level: float = 0.95, seed: int = 0) -> tuple[float, float] | None:
+    """Percentile interval of the mean of ``key`` over ``rows`` when whole objects are
+    resampled (rows carry ``object_id``; the rows of one object are not independent, so
+    objects, not rows, are the unit). The statistic is the same pooled mean as ``aggregate``
+    takes (NaN values dropped). None with fewer than two objects."""
+    vals = np.array([float(r.get(key, math.nan)) for r in rows], dtype=np.float64)
+    ids = np.array([str(r["object_id"]) for r in rows])
+    keep = np.isfinite(vals)
+    objects, cluster = np.unique(ids[keep], return_inverse=True)
+    if len(objects) < 2:
+        return None
+    sums = np.bincount(cluster, weights=vals[keep], minlength=len(objects))
+    counts = np.bincount(cluster, minlength=len(objects)).astype(np.float64)
+    draws = np.random.default_rng(seed).integers(0, len(objects), (n_boot, len(objects)))
+    means = sums[draws].sum(1) / counts[draws].sum(1)
+    alpha = (1.0 - level) / 2
+    lo, hi = np.quantile(means, [alpha, 1.0 - alpha])
+    return float(lo), float(hi)
+
+
 def split_half_agreement(points: np.ndarray, keypoints: np.ndarray, sigma: float,
                          repeats: int = 8, seed: int = 0) -> dict | None:  # fmt: skip
     """How far an object's first-hand target reproduces itself: its valid grasps (keypoint

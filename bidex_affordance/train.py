@@ -328,6 +328,8 @@ def evaluate(model: AffordanceNet, samples: Sequence[dict], conditioning: str = 
     object's sample whose first keypoint lies nearest to the predicted one (scored once per
     object; ``first_gap`` = that sample's first keypoint's distance from the predicted one, in
     bounding-box diagonals). In joint mode the second map does not depend on the conditioning.
+    With ``return_rows`` the per-object first rows and per-sample second rows come back too,
+    each with its ``object_id`` (for confidence intervals over objects).
     """
     if conditioning not in ("gt", "pred"):
         raise ValueError(f"conditioning must be 'gt' or 'pred', got {conditioning!r}")
@@ -338,16 +340,17 @@ def evaluate(model: AffordanceNet, samples: Sequence[dict], conditioning: str = 
     model.eval()
     first_rows, second_rows = [], []
     try:
-        for group in _groups(samples):
+        for number, group in enumerate(_groups(samples)):
             s0 = samples[group[0]]
+            tag = {"object_id": str(s0.get("object_id", f"object{number}"))}
             pts = torch.from_numpy(np.asarray(s0["points"], dtype=np.float32))[None]
             nrm = torch.from_numpy(np.asarray(s0["normals"], dtype=np.float32))[None]
             f = model.encode(pts, nrm)
             h1 = model.first_heatmap(f)[0]
-            first_rows.append(heatmap_metrics(h1.numpy(), np.asarray(s0["first_heatmap"])))
+            first_rows.append(heatmap_metrics(h1.numpy(), np.asarray(s0["first_heatmap"])) | tag)
             if conditioning == "pred":
                 ip = int(h1.argmax())
-                extra = {}
+                extra = dict(tag)
                 if pred_target == "nearest":
                     gt = np.array([int(samples[i]["first_index"]) for i in group])
                     d = np.linalg.norm(pts[0, gt].numpy() - pts[0, ip].numpy(), axis=1)
@@ -366,7 +369,7 @@ def evaluate(model: AffordanceNet, samples: Sequence[dict], conditioning: str = 
                 h2 = model.second_heatmap(f.expand(b, -1, -1), pts.expand(b, -1, -1),
                                           pts[0, fi]).numpy()
                 second_rows += [heatmap_metrics(h2[j], np.asarray(samples[i]["second_heatmap"]))
-                                for j, i in enumerate(part)]
+                                | tag for j, i in enumerate(part)]
     finally:
         model.train(was_training)
     out = {"conditioning": conditioning, "num_objects": len(first_rows),

@@ -63,6 +63,7 @@ def test_train_predict_eval_round_trip(tiny_dataset, tmp_path):
     assert all(("first_gap" in r) == (r["setting"] == "second_pred") for r in rows)
     assert {r["split"] for r in rows} == {"unseen"}
     assert all(0.0 <= r["ap"] <= 1.0 for r in rows)
+    assert all(r["ap_ci95"] is None for r in rows)  # one unseen object: no interval
     assert all(0.0 < r["chance_ap"] < 1.0 and r["count"] >= 1 for r in rows)
     assert "chance AP" in t2.with_suffix(".md").read_text()
 

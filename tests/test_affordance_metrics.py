@@ -10,6 +10,7 @@ from bidex_affordance.metrics import (
     aggregate,
     average_precision,
     heatmap_metrics,
+    object_bootstrap_ci,
     roc_auc,
     second_neighbour_agreement,
     split_half_agreement,
@@ -169,3 +170,21 @@ def test_second_neighbour_agreement_of_fixed_and_of_ambiguous_partners():
     assert second_neighbour_agreement(points, np.array([[3, 700]]), 0.1) is None
     far = np.argsort(points[:, 0])[[0, -1]]  # the two ends of the sphere along x
     assert second_neighbour_agreement(points, np.array([[far[0], 5], [far[1], 6]]), 0.1) is None
+
+
+def test_object_bootstrap_ci_resamples_objects_not_rows():
+    # two objects: one with many rows at 1.0, one with a single row at 0.0
+    rows = [{"object_id": "a", "ap": 1.0}] * 9 + [{"object_id": "b", "ap": 0.0}]
+    lo, hi = object_bootstrap_ci(rows, n_boot=4000)
+    # the pooled mean is 0.9; resampling objects gives means 0.0 (b, b), 0.9 (a, b), 1.0
+    assert lo == pytest.approx(0.0) and hi == pytest.approx(1.0)
+    # objects that agree give a tight interval around their mean; NaN values drop out
+    same = [{"object_id": str(k % 5), "ap": 0.5 + 0.01 * (k % 2)} for k in range(40)]
+    lo, hi = object_bootstrap_ci(same + [{"object_id": "x", "ap": math.nan}])
+    assert 0.5 <= lo <= hi <= 0.51
+    assert object_bootstrap_ci([{"object_id": "a", "ap": 0.3}] * 4) is None
+    # it is seeded: the same rows give the same interval
+    spread = [{"object_id": str(k), "ap": k / 10} for k in range(10)]
+    assert object_bootstrap_ci(spread) == object_bootstrap_ci(spread)
+    lo, hi = object_bootstrap_ci(spread)
+    assert lo < 0.45 < hi and hi - lo < 0.45
