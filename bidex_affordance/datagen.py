@@ -354,15 +354,17 @@ def run_datagen(out_dir: str | Path, config: DatagenConfig, object_ids: Sequence
         round_config = replace(config, candidates=target)
         desc = f"datagen {target}/{config.candidates}" if order == "breadth" else "datagen"
         _run_round(out, round_config, object_ids, workers, backend, address, progress,
-                   on_shard, deadline, desc)  # fmt: skip
+                   on_shard, deadline, desc, manifest_config=config)  # fmt: skip
     return write_manifest(out, config, object_ids)
 
 
 def _run_round(out: Path, config: DatagenConfig, object_ids: Sequence[str], workers: int,
                backend: str, address: str | None, progress: bool,
                on_shard: Callable[[dict], None] | None, deadline: float | None,
-               desc: str) -> None:  # fmt: skip
-    """Bring every shard of ``object_ids`` to ``config.candidates`` (see run_datagen)."""
+               desc: str, manifest_config: DatagenConfig) -> None:  # fmt: skip
+    """Bring every shard of ``object_ids`` to ``config.candidates`` (see run_datagen). The
+    manifest, rewritten after each object, speaks of the whole run's ``manifest_config``
+    (a breadth-first round's target is only a step toward it)."""
     todo = [oid for oid in object_ids if not shard_is_done(out, oid, config)]
     if not todo:
         return
@@ -375,7 +377,7 @@ def _run_round(out: Path, config: DatagenConfig, object_ids: Sequence[str], work
         bar.update(1)
         if header is None:  # nothing added before the deadline: the shard is as it was
             return
-        write_manifest(out, config, object_ids)
+        write_manifest(out, manifest_config, object_ids)
         bar.set_postfix(valid=header["n_valid"], refresh=False)
         if on_shard:
             on_shard(header)

@@ -295,9 +295,15 @@ def test_breadth_first_order_keeps_a_cut_run_balanced(tmp_path, monkeypatch, ord
 
     monkeypatch.setattr(synthesis, "synthesize", slow)
     ids = ["box/000", "tray/001"]
+    planned = []  # the manifest written after each object speaks of the whole run
+
+    def record(header):
+        planned.append(json.loads((tmp_path / "manifest.json").read_text())["config"])
+
     manifest = run_datagen(tmp_path, config, ids, workers=1, progress=False, deadline=25.0,
-                           order=order)  # fmt: skip
+                           order=order, on_shard=record)  # fmt: skip
     assert chunks == expected and manifest["n_candidates"] == 6
+    assert planned and all(c["candidates"] == 4 for c in planned)
     manifest = run_datagen(tmp_path, config, ids, workers=1, progress=False, order=order)
     assert manifest["objects_done"] == 2 and len(chunks) == 4
     with pytest.raises(ValueError, match="order"):
