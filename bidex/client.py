@@ -39,6 +39,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.signals import SignalHandlerOptions
 
 from bidex_common.pointcloud import NORMALS, XYZ, PointCloudError, unpack_msg
+from bidex_common.ros_node import loopback_only
 
 #: node -> topics it publishes, with their types
 PUBLISHED: dict[str, dict[str, str]] = {
@@ -196,6 +197,7 @@ class BidexClient:
 
     def __init__(self, node_name: str = "bidex_client", domain_id: int | None = None) -> None:
         self._ctx = Context()
+        loopback_only()
         rclpy.init(args=[], context=self._ctx, domain_id=domain_id,
                    signal_handler_options=SignalHandlerOptions.NO)  # fmt: skip
         self.node = Node(node_name, context=self._ctx)

@@ -540,14 +540,15 @@ class ExecutorNode(Node):
         t = time.perf_counter()
         k = self._choose(f, points)
         timings.append(("plan", time.perf_counter() - t))
-        resp.grasp = f.reachable[k]
+        chosen = f.reachable[k]  # the grasp that is reported is the grasp that is executed
+        resp.grasp = chosen
         solutions = list(f.arm_joint_solutions)[SOLUTION_SIZE * k: SOLUTION_SIZE * (k + 1)]
         if not req.execute:
             return
 
         # 6. execution, through the action (feedback times the phases)
         t = time.perf_counter()
-        goal = ExecuteGrasp.Goal(grasp=f.reachable[0], arm_joint_solutions=solutions,
+        goal = ExecuteGrasp.Goal(grasp=chosen, arm_joint_solutions=solutions,
                                  lift_height_m=0.0, hold_s=0.0)  # fmt: skip
         starts: dict[str, float] = {}
 

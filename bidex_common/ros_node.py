@@ -30,6 +30,13 @@ EXIT_BAD_PARAMETERS = 2
 POOL_JOIN_TIMEOUT_S = 5.0
 
 
+def loopback_only() -> None:
+    """Keep this process's DDS discovery on loopback, whatever the inherited environment
+    says (the project's network rule); rmw reads it when rclpy initialises a context, so call
+    this before ``rclpy.init``. Every ROS entry point of the project does."""
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+
 def declare_parameters(node: Node, parameters: Mapping[str, tuple[Any, str]]) -> dict[str, Any]:
     """Declare ``name -> (default, description)`` on ``node``; the values as given at launch."""
     for name, (default, text) in parameters.items():
@@ -53,6 +60,7 @@ def spin_node(make_node: Callable[[], Node], name: str, ready_line: str, *,
               argv: list[str] | None = None) -> int:  # fmt: skip
     """Run one node process to its end; the exit status (0, or 2 for bad parameters)."""
     faulthandler.enable()
+    loopback_only()
     rclpy.init(args=sys.argv if argv is None else argv)
     node = None
     executor = None

@@ -123,9 +123,14 @@ def transform_of(msg: TransformStamped) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 
     r, t = msg.transform.rotation, msg.transform.translation
+    quat, pos = np.array([r.x, r.y, r.z, r.w]), np.array([t.x, t.y, t.z])
+    if not (np.isfinite(quat).all() and np.isfinite(pos).all()):
+        raise ValueError("the transform is not finite")
+    if np.linalg.norm(quat) < 1e-6:
+        raise ValueError("the rotation quaternion is zero")
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat([r.x, r.y, r.z, r.w]).as_matrix()
-    T[:3, 3] = [t.x, t.y, t.z]
+    T[:3, :3] = Rotation.from_quat(quat).as_matrix()
+    T[:3, 3] = pos
     return T
 
 
@@ -208,7 +213,12 @@ class PerceptionNode(Node):
         self._arm_q = (time.monotonic(), q)
 
     def _on_extrinsic(self, msg: TransformStamped) -> None:
-        self.T_base_camera = transform_of(msg)
+        try:
+            transform = transform_of(msg)
+        except ValueError as exc:  # e.g. a zero quaternion: keep the last good extrinsic
+            self.get_logger().warning(f"ignored a bad /camera/extrinsic: {exc}")
+            return
+        self.T_base_camera = transform
         self.get_logger().info("camera-to-base extrinsic from /camera/extrinsic")
 
     def _throttled(self, reason: str) -> None:

@@ -82,7 +82,7 @@ from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
 from bidex_common.arm import SIDES  # noqa: E402
 from bidex_common.objects import ObjectError, UnknownObjectError, load_object  # noqa: E402
-from bidex_common.ros_node import declare_parameters, exit_process
+from bidex_common.ros_node import declare_parameters, exit_process, loopback_only
 from bidex_sim_bridge.robot_scene import resting_pose  # noqa: E402
 from bidex_sim_bridge.robot_sim import RobotSim  # noqa: E402
 
@@ -462,7 +462,12 @@ class SimNode(Node):
         return resp
 
     def _on_reset(self, req, resp):
-        self._in_render_thread(self.sim.reset)
+        try:
+            self._in_render_thread(self.sim.reset)
+        except Exception as exc:  # noqa: BLE001 - answer, do not take the simulation down
+            resp.success, resp.message = False, f"reset failed: {type(exc).__name__}: {exc}"
+            self.get_logger().error(resp.message)
+            return resp
         self._clear_ramps()
         self._anchor()
         resp.success, resp.message = True, "reset: arms home, hands open, object at its pose"
@@ -471,6 +476,7 @@ class SimNode(Node):
 
 def main(argv: list[str] | None = None) -> int:
     faulthandler.enable()  # a crash in C code prints every thread's stack (ros_node docstring)
+    loopback_only()
     rclpy.init(args=sys.argv if argv is None else argv)
     node = None
     try:

@@ -87,3 +87,49 @@ def test_exit_process_flushes_and_returns_the_status():
                           capture_output=True, text=True, timeout=120)  # fmt: skip
     assert proc.returncode == 3, proc.stderr[-2000:]
     assert proc.stdout.endswith("no newline, still written")
+
+
+def test_ros_entry_points_force_loopback_discovery_over_an_inherited_setting():
+    """The network rule holds even when the shell asks for SUBNET: loopback_only (called by
+    spin_node, the sim's main and the client before rclpy.init) and `import bidex.cli` set
+    the variable that rmw reads, at the C level where rmw reads it."""
+    code = textwrap.dedent("""
+        import ctypes, os
+        libc = ctypes.CDLL(None)
+        libc.getenv.restype = ctypes.c_char_p
+        key = b"ROS_AUTOMATIC_DISCOVERY_RANGE"
+        before = libc.getenv(key).decode()
+        from bidex_common.ros_node import loopback_only
+        loopback_only()
+        after = libc.getenv(key).decode()
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
+        import bidex.cli  # noqa: F401
+        print(before, after, libc.getenv(key).decode())
+    """)
+    env = ros_test_env(DOMAIN) | {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"}
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split() == ["SUBNET", "LOCALHOST", "LOCALHOST"]
+
+
+def test_a_bad_camera_extrinsic_is_refused_not_fatal():
+    code = textwrap.dedent("""
+        from geometry_msgs.msg import TransformStamped
+        from bidex_perception.node import transform_of
+        msg = TransformStamped()
+        msg.transform.rotation.w = 1.0
+        msg.transform.translation.x = 0.5
+        assert transform_of(msg)[0, 3] == 0.5
+        for field, value in (("w", 0.0), ("w", float("nan"))):
+            setattr(msg.transform.rotation, field, value)
+            try:
+                transform_of(msg)
+            except ValueError as exc:
+                print(exc)
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=ros_test_env(DOMAIN),
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.splitlines() == ["the rotation quaternion is zero",
+                                        "the transform is not finite"]  # fmt: skip
