@@ -415,7 +415,7 @@ class BidexClient:
     # ------------------------------------------------------------------ grasping
     def request_grasp(self, object_id: str = "", method: str = "", steps: int = 0,
                       n_candidates: int = 0, seed: int = 0, execute: bool = True,
-                      timeout: float = 300.0) -> GraspResult:  # fmt: skip
+                      timeout: float = 450.0) -> GraspResult:  # fmt: skip
         """Ask the graph for a grasp (``/bidex/grasp``): spawn ``object_id`` ("" = whatever
         is on the table), perceive, predict (keypoint methods), refine, filter by IK and, with
         ``execute``, run pre-grasp -> approach -> close -> lift -> hold. ``method`` "" and
@@ -546,7 +546,7 @@ def _main(argv: list[str] | None = None) -> int:
                 object_id=kw.get("object", ""), method=kw.get("method", ""),
                 steps=int(kw.get("steps", 0)), n_candidates=int(kw.get("n_candidates", 0)),
                 seed=int(kw.get("seed", 0)), execute=kw.get("execute", "1") not in ("0", "false"),
-                timeout=float(kw.get("timeout", 300.0)))  # fmt: skip
+                timeout=float(kw.get("timeout", 450.0)))  # fmt: skip
             out = r.to_dict()
             if kw.get("png"):
                 verdict = (f"SUCCESS: lifted {100 * r.lift_height_m:.1f} cm and held"

@@ -148,7 +148,7 @@ class RssSampler:
 
 
 def free_domain_id() -> int:
-    """A ROS_DOMAIN_ID for a private graph: 100 + pid mod 100 (tests use 150-199 and others)."""
+    """A ROS_DOMAIN_ID for a private graph: 100 + pid mod 50."""
     return 100 + os.getpid() % 50
 
 

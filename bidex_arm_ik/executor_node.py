@@ -153,7 +153,10 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "affordance_pairs": (16, "keypoint pairs asked of the affordance node when the request's "
                          "n_candidates is <= 0 (else one pair per candidate); refine cycles "
                          "them over its candidates"),
-    "refine_timeout_s": (90.0, "/refine/grasps must answer within this [s]"),
+    "affordance_max_pairs": (64, "never ask for more pairs than this (the affordance node's "
+                             "max_pairs): refine cycles them over more candidates"),
+    "refine_timeout_s": (130.0, "/refine/grasps must answer within this [s]; longer than the "
+                         "refine node's own request_timeout_s (120), so its reason comes back"),
     "ik_timeout_s": (30.0, "/ik_filter/filter must answer within this [s]"),
     "execute_timeout_s": (120.0, "the execution action must finish within this [s]"),
     "service_wait_s": (5.0, "a service not advertised within this is 'not available' [s]"),
@@ -509,8 +512,8 @@ class ExecutorNode(Node):
                 PredictAffordance.Request(
                     cloud=cloud, selection=str(p["affordance_selection"]),
                     temperature=float(p["affordance_temperature"]), seed=int(req.seed),
-                    num_pairs=int(req.n_candidates) if int(req.n_candidates) > 0
-                    else int(p["affordance_pairs"])),
+                    num_pairs=min(int(req.n_candidates), int(p["affordance_max_pairs"]))
+                    if int(req.n_candidates) > 0 else int(p["affordance_pairs"])),
                 float(p["affordance_timeout_s"]), "affordance")  # fmt: skip
             if not a.success:
                 raise StepFailure(f"affordance: {a.reason}")

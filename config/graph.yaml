@@ -106,7 +106,8 @@ executor:
     affordance_selection: "sample"  # softmax sampling: every candidate its own keypoint pair
     affordance_temperature: 0.05
     affordance_pairs: 16          # pairs when a request gives n_candidates <= 0
-    refine_timeout_s: 90.0
+    affordance_max_pairs: 64      # at most this many (the affordance node's max_pairs)
+    refine_timeout_s: 130.0       # > the refine node's request_timeout_s: its reason comes back
     ik_timeout_s: 30.0
     execute_timeout_s: 120.0
     service_wait_s: 5.0

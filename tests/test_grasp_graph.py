@@ -310,6 +310,16 @@ def test_grasp_request_without_execution_answers_with_a_grasp_or_a_clear_failure
         assert len(r["reason"]) > len("ik_filter: ") + 10
 
 
+def test_more_candidates_than_the_affordance_node_serves_pairs_for(graph, probe):
+    """65 candidates > the affordance node's max_pairs (64): the executor asks for 64 pairs
+    (refine cycles them) instead of failing the request in the affordance step."""
+    r = probe("grasp", timeout=120.0, object_id="", method="ours", execute=False, steps=1,
+              n_candidates=65)  # fmt: skip
+    assert "affordance" in r["timings"], (r, _log(graph, "executor"))
+    assert not r["reason"].startswith("affordance"), r["reason"]
+    assert "refine" in r["timings"] or r["reason"].startswith("refine"), r
+
+
 def test_execution_action_lifts_box000_with_a_validated_grasp(probe, stats):
     from bidex_arm_ik.execution import palm_poses_of, transform_grasp
     from bidex_arm_ik.reachability import ReachabilityChecker, flatten_solutions
