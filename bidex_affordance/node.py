@@ -195,36 +195,44 @@ class AffordanceNode(Node):
             t0 = time.perf_counter()
             try:
                 out = self._predict(req)
+                self._answer(req, resp, out)
             except (RequestError, ValueError) as exc:
                 return self._fail(resp, str(exc))
             except Exception as exc:  # noqa: BLE001 - the node must survive any bad request
                 return self._fail(resp, f"{type(exc).__name__}: {exc}", error=True)
-            stamp, base = req.cloud.header.stamp, str(self.p["base_frame"])
-            pts = out["points"]
-            first = np.clip(out["first_heatmap"], 0.0, 1.0)
-            second = np.clip(out["second_heatmap"], 0.0, 1.0)
-            first_ids, second_ids = out["first_indices"], out["second_indices"]
-            i1, i2 = int(first_ids[0]), int(second_ids[0])
-            kp = keypoints_to_points(pts[[i1, i2]])
-            resp.result = AffordanceResult(
-                header=header(base, stamp),
-                first_heatmap=numpy_to_cloud(pts, intensity=first, frame_id=base, stamp=stamp),
-                second_heatmap=numpy_to_cloud(pts, intensity=second, frame_id=base, stamp=stamp),
-                first_keypoint=kp[0], second_keypoint=kp[1], first_index=i1, second_index=i2,
-                first_keypoints=keypoints_to_points(pts[first_ids]),
-                second_keypoints=keypoints_to_points(pts[second_ids]),
-            )  # fmt: skip
-            resp.success = True
-            resp.reason = (f"{len(first_ids)} keypoint pair(s), the first #{i1} and #{i2} of "
-                           f"{len(pts)} points ({1e3 * out['seconds']:.0f} ms, "
-                           f"{out['selection']})")  # fmt: skip
             self.pub_first.publish(resp.result.first_heatmap)
             self.pub_second.publish(resp.result.second_heatmap)
-            self.pub_keypoints.publish(keypoints_pose_array(pts[[i1, i2]], base, stamp))
+            self.pub_keypoints.publish(keypoints_pose_array(out["keypoint_points"],
+                                                            str(self.p["base_frame"]),
+                                                            req.cloud.header.stamp))  # fmt: skip
             self.served += 1
             self.predict_s.append(time.perf_counter() - t0)
             del self.predict_s[:-1000]
             return resp
+
+    def _answer(self, req, resp, out: dict) -> None:
+        """Fill ``resp`` from a prediction (inside the request's try: a failure here is an
+        answer with a reason too)."""
+        stamp, base = req.cloud.header.stamp, str(self.p["base_frame"])
+        pts = out["points"]
+        first = np.clip(out["first_heatmap"], 0.0, 1.0)
+        second = np.clip(out["second_heatmap"], 0.0, 1.0)
+        first_ids, second_ids = out["first_indices"], out["second_indices"]
+        i1, i2 = int(first_ids[0]), int(second_ids[0])
+        kp = keypoints_to_points(pts[[i1, i2]])
+        resp.result = AffordanceResult(
+            header=header(base, stamp),
+            first_heatmap=numpy_to_cloud(pts, intensity=first, frame_id=base, stamp=stamp),
+            second_heatmap=numpy_to_cloud(pts, intensity=second, frame_id=base, stamp=stamp),
+            first_keypoint=kp[0], second_keypoint=kp[1], first_index=i1, second_index=i2,
+            first_keypoints=keypoints_to_points(pts[first_ids]),
+            second_keypoints=keypoints_to_points(pts[second_ids]),
+        )  # fmt: skip
+        resp.success = True
+        resp.reason = (f"{len(first_ids)} keypoint pair(s), the first #{i1} and #{i2} of "
+                       f"{len(pts)} points ({1e3 * out['seconds']:.0f} ms, "
+                       f"{out['selection']})")  # fmt: skip
+        out["keypoint_points"] = pts[[i1, i2]]
 
     def _fail(self, resp, reason: str, error: bool = False):
         self.failed += 1

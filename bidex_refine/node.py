@@ -195,12 +195,12 @@ class RefineNode(Node):
                 lambda: refine_cloud(pts, nrm, first, second, cfg,
                                      frame=str(self.p["base_frame"])),
                 float(self.p["request_timeout_s"]))  # fmt: skip
+            resp.grasps = grasps_to_msgs(res.grasps, res.energy, res.score, res.method,
+                                         stamp=req.cloud.header.stamp)  # fmt: skip
         except (RequestError, RefineError, ValueError) as exc:
             return self._fail(resp, str(exc))
         except Exception as exc:  # noqa: BLE001 - the node must survive any bad request
             return self._fail(resp, f"{type(exc).__name__}: {exc}", error=True)
-        resp.grasps = grasps_to_msgs(res.grasps, res.energy, res.score, res.method,
-                                     stamp=req.cloud.header.stamp)  # fmt: skip
         resp.success = True
         t = res.timings
         resp.reason = (f"{len(res)} grasps ranked from {res.n_candidates} candidates x "
