@@ -23,6 +23,7 @@ from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 
@@ -67,7 +68,7 @@ def spin_node(make_node: Callable[[], Node], name: str, ready_line: str, *,
     try:
         try:
             node = make_node()
-        except start_errors as exc:
+        except (*start_errors, ParameterException) as exc:  # e.g. a parameter of wrong type
             print(f"{name}: cannot start: {exc}", file=sys.stderr, flush=True)
             return EXIT_BAD_PARAMETERS
         warm_up = getattr(node, "warm_up", None)

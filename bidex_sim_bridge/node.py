@@ -67,6 +67,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 import rclpy  # noqa: E402
 from geometry_msgs.msg import PoseStamped, TransformStamped  # noqa: E402
+from rclpy.exceptions import ParameterException  # noqa: E402
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.qos import (  # noqa: E402
@@ -82,7 +83,12 @@ from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
 from bidex_common.arm import SIDES  # noqa: E402
 from bidex_common.objects import ObjectError, UnknownObjectError, load_object  # noqa: E402
-from bidex_common.ros_node import declare_parameters, exit_process, loopback_only
+from bidex_common.ros_node import (  # noqa: E402
+    EXIT_BAD_PARAMETERS,
+    declare_parameters,
+    exit_process,
+    loopback_only,
+)
 from bidex_sim_bridge.robot_scene import resting_pose  # noqa: E402
 from bidex_sim_bridge.robot_sim import RobotSim  # noqa: E402
 
@@ -480,7 +486,13 @@ def main(argv: list[str] | None = None) -> int:
     rclpy.init(args=sys.argv if argv is None else argv)
     node = None
     try:
-        node = SimNode()
+        try:
+            node = SimNode()
+        except (ValueError, KeyError, ObjectError, ParameterException) as exc:
+            # a bad parameter (an unknown object_id, a value of the wrong type): the reason
+            # and exit status 2, like every other node (bidex_common.ros_node.spin_node)
+            print(f"sim: cannot start: {exc}", file=sys.stderr, flush=True)
+            return EXIT_BAD_PARAMETERS
         deadline = time.monotonic() + 300.0  # the renderer is up and the first frame is out
         while not node.first_frame.wait(0.5) and rclpy.ok() and time.monotonic() < deadline:
             pass

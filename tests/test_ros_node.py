@@ -10,6 +10,7 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
 from ros_harness import ROOT, needs_ros_build, ros_test_env
 
 pytestmark = needs_ros_build
@@ -133,3 +134,15 @@ def test_a_bad_camera_extrinsic_is_refused_not_fatal():
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.splitlines() == ["the rotation quaternion is zero",
                                         "the transform is not finite"]  # fmt: skip
+
+
+@pytest.mark.parametrize("module, param", [
+    ("bidex_refine.node", "min_points:=many"),  # a string for an integer parameter
+    ("bidex_sim_bridge.node", "object_id:=nosuch/000"),  # an unknown object
+], ids=["wrong-type", "sim-unknown-object"])  # fmt: skip
+def test_a_bad_parameter_is_exit_status_2_with_the_reason(module, param):
+    proc = subprocess.run([sys.executable, "-m", module, "--ros-args", "-p", param], cwd=ROOT,
+                          env=ros_test_env(DOMAIN), capture_output=True, text=True,
+                          timeout=180)  # fmt: skip
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "cannot start:" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr[-2000:]
