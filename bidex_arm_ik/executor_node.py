@@ -92,8 +92,8 @@ from bidex_arm_ik.execution import (
 )
 from bidex_arm_ik.ik import homogeneous
 from bidex_arm_ik.reachability import SOLUTION_SIZE, ReachabilityChecker, unflatten_solutions
-from bidex_common.arm import SIDES, arm_joint_names
-from bidex_common.hand import finger_joint_names
+from bidex_common.arm import ARM_PREFIX, SIDES, arm_joint_names
+from bidex_common.hand import HAND_PREFIX, finger_joint_names
 from bidex_common.ros_msgs import (
     GraspError,
     PointCloudError,
@@ -107,9 +107,9 @@ from bidex_refine.methods import METHODS
 
 NODE_NAME = "executor"
 READY_LINE = f"BIDEX_READY {NODE_NAME}"
-#: joint names of the sim (bidex_sim_bridge.robot_scene: arm prefix right_/left_, hand rh_/lh_)
-ARM_JOINTS = {s: tuple(f"{s}_{n}" for n in arm_joint_names()) for s in SIDES}
-HAND_JOINTS = {s: tuple(f"{'rh' if s == 'right' else 'lh'}_{n}" for n in finger_joint_names(s))
+#: joint names of the sim's /joint_states (the robot model's prefixes + the MJCF names)
+ARM_JOINTS = {s: tuple(f"{ARM_PREFIX[s]}{n}" for n in arm_joint_names()) for s in SIDES}
+HAND_JOINTS = {s: tuple(f"{HAND_PREFIX[s]}{n}" for n in finger_joint_names(s))
                for s in SIDES}  # fmt: skip
 #: methods the graph serves, and which of them start from affordance keypoints
 SERVED_METHODS = tuple(m for m, c in METHODS.items() if c.init == "random"

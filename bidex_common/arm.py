@@ -30,7 +30,11 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-SIDES: tuple[str, str] = ("right", "left")
+from bidex_common.hand import SIDES
+
+#: prefix of each arm's joint, body and actuator names in the robot model (so in the sim's
+#: /joint_states): ``right_shoulder_pan_joint``
+ARM_PREFIX: dict[str, str] = {"right": "right_", "left": "left_"}
 
 
 @dataclass(frozen=True)

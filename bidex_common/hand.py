@@ -35,6 +35,8 @@ import mujoco
 import numpy as np
 
 SIDES: tuple[str, str] = ("right", "left")
+#: prefix of each hand's joint, body and actuator names in the robot model: ``rh_FFJ3``
+HAND_PREFIX: dict[str, str] = {"right": "rh_", "left": "lh_"}
 MIRROR = np.diag([-1.0, 1.0, 1.0])
 ROOT_BODY = "palm"
 N_FINGER_JOINTS = 22

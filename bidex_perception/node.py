@@ -41,7 +41,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profi
 from sensor_msgs.msg import CameraInfo, Image, JointState, PointCloud2, PointField
 from std_msgs.msg import Header
 
-from bidex_common.arm import SIDES, arm_joint_names
+from bidex_common.arm import ARM_PREFIX, SIDES, arm_joint_names
 from bidex_common.pointcloud import pack_cloud, to_msg
 from bidex_common.ros_node import declare_parameters, exit_process, spin_node, wait_idle
 from bidex_perception.calibration import load_extrinsic
@@ -158,7 +158,8 @@ class PerceptionNode(Node):
         self.stopping = False
         self.busy = threading.Lock()  # held while a frame is processed
         self.cloud_s: list[float] = []
-        self._arm_names = {s: tuple(f"{s}_{n}" for n in arm_joint_names()) for s in SIDES}
+        self._arm_names = {s: tuple(f"{ARM_PREFIX[s]}{n}" for n in arm_joint_names())
+                           for s in SIDES}  # fmt: skip
 
         io = MutuallyExclusiveCallbackGroup()
         work = MutuallyExclusiveCallbackGroup()

@@ -5,10 +5,10 @@ Frames. The MuJoCo world frame *is* the robot ``base`` frame of
 :class:`bidex_common.arm.DualArmLayout` (z up, x ahead, the table in front). Arms stand at the
 layout's base poses; each hand is welded to its flange with the layout's ``hand_mount(side)``.
 
-Names. Arm joints, bodies and actuators carry the prefix :data:`ARM_PREFIX` (``right_``,
-``left_``: ``right_shoulder_pan_joint``), hands :data:`bidex_sim_bridge.scene.HAND_PREFIX`
-(``rh_FFJ3``), the object is body ``object`` with free joint ``object_free``, the camera
-``rgbd``.
+Names. Arm joints, bodies and actuators carry the prefix
+:data:`bidex_common.arm.ARM_PREFIX` (``right_``, ``left_``: ``right_shoulder_pan_joint``),
+hands :data:`bidex_common.hand.HAND_PREFIX` (``rh_FFJ3``), the object is body ``object``
+with free joint ``object_free``, the camera ``rgbd``.
 
 Collisions (bit masks; a pair collides if either's contype meets the other's conaffinity):
 
@@ -45,6 +45,7 @@ import numpy as np
 
 from bidex_common.arm import (
     ARM_HOME_Q,
+    ARM_PREFIX,
     DEFAULT_LAYOUT,
     FLANGE_BODY,
     SIDES,
@@ -63,7 +64,6 @@ from bidex_sim_bridge.scene import (
     attach_hand,
 )
 
-ARM_PREFIX = {"right": "right_", "left": "left_"}
 TABLE_BITS = 8
 ARM_BITS = 16
 CAMERA_NAME = "rgbd"

@@ -12,11 +12,10 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from bidex_common.hand import SIDES, HandActuation, hand_spec
+from bidex_common.hand import HAND_PREFIX, SIDES, HandActuation, hand_spec
 
 OBJECT_BITS = 1
 HAND_BITS = {"right": 2, "left": 4}
-HAND_PREFIX = {"right": "rh_", "left": "lh_"}
 
 
 @dataclass(frozen=True)
