@@ -199,7 +199,10 @@ def _client_request(req: GraphRequest, domain: int, timeout: float) -> dict:
         return {"success": False, "reason": f"client got no answer within {timeout + 180:.0f} s"}
     out = proc.stdout.strip()
     start = out.find("{")
-    answer = json.loads(out[start:]) if start >= 0 else None
+    try:
+        answer = json.loads(out[start:]) if start >= 0 else None
+    except json.JSONDecodeError:  # a garbled answer is one failed request, not a failed run
+        answer = None
     if proc.returncode != 0 or answer is None:
         return {"success": False, "reason": f"client failed (exit {proc.returncode}): "
                 f"{proc.stderr.strip()[-1500:]}"}  # fmt: skip

@@ -249,6 +249,10 @@ class ExecutorNode(Node):
         if str(p["default_method"]) not in SERVED_METHODS:
             raise ValueError(f"default_method {p['default_method']!r} is not served; "
                              f"choose one of {', '.join(SERVED_METHODS)}")  # fmt: skip
+        if int(p["executor_threads"]) < 2:  # the blocking action callback needs a second one
+            raise ValueError(f"executor_threads must be >= 2, got {p['executor_threads']}: "
+                             "with one, the thread a moving robot blocks is the only one, and "
+                             "no timeout could fire")  # fmt: skip
         self.base_frame = str(p["base_frame"])
         self.checker = ReachabilityChecker()  # IK for the plan's waypoints and palm FK
         self._state_lock = threading.Lock()

@@ -139,7 +139,8 @@ def test_a_bad_camera_extrinsic_is_refused_not_fatal():
 @pytest.mark.parametrize("module, param", [
     ("bidex_refine.node", "min_points:=many"),  # a string for an integer parameter
     ("bidex_sim_bridge.node", "object_id:=nosuch/000"),  # an unknown object
-], ids=["wrong-type", "sim-unknown-object"])  # fmt: skip
+    ("bidex_arm_ik.executor_node", "executor_threads:=1"),  # no thread left for timeouts
+], ids=["wrong-type", "sim-unknown-object", "executor-one-thread"])  # fmt: skip
 def test_a_bad_parameter_is_exit_status_2_with_the_reason(module, param):
     proc = subprocess.run([sys.executable, "-m", module, "--ros-args", "-p", param], cwd=ROOT,
                           env=ros_test_env(DOMAIN), capture_output=True, text=True,
