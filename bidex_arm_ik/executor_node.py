@@ -76,9 +76,10 @@ from geometry_msgs.msg import PoseStamped
 from rclpy.action import ActionClient, ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.task import Future
 from sensor_msgs.msg import JointState, PointCloud2
+from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from bidex_affordance.inference import DEFAULT_SELECTION, DEFAULT_TEMPERATURE
@@ -173,6 +174,8 @@ PARAMETERS: dict[str, tuple[object, str]] = {
 }  # fmt: skip
 
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)  # fmt: skip
 #: how often a waiting request looks at its futures [s]: timeouts are seconds, and every
 #: wake-up of rclpy's Python executor costs CPU the refine node needs (a 50 ms poll made this
 #: node burn ~16 CPU-s during one 50 s request on 2 cores)
@@ -277,6 +280,9 @@ class ExecutorNode(Node):
                                  callback_group=io)  # fmt: skip
         self.create_subscription(PointCloud2, "/object/cloud", self._on_cloud,
                                  qos_profile_sensor_data, callback_group=io)  # fmt: skip
+        self._perception_status = ""  # the perception node's last word (/perception/status)
+        self.create_subscription(String, "/perception/status", self._on_perception_status,
+                                 LATCHED, callback_group=io)  # fmt: skip
         self.pub_cmd = self.create_publisher(JointTrajectory, "/arm_hand/command", RELIABLE)
         self.cli_spawn = self.create_client(SpawnObject, "/sim/spawn_object", callback_group=calls)
         self.cli_affordance = self.create_client(PredictAffordance, "/affordance/predict",
@@ -297,6 +303,9 @@ class ExecutorNode(Node):
         self.create_service(GraspRequest, "/bidex/grasp", self._on_grasp, callback_group=calls)
 
     # ------------------------------------------------------------------ state
+    def _on_perception_status(self, msg: String) -> None:
+        self._perception_status = msg.data
+
     def _on_joints(self, msg: JointState) -> None:
         with self._state_lock:
             self._joints.update(zip(msg.name, msg.position, strict=False))
@@ -494,8 +503,11 @@ class ExecutorNode(Node):
                 break
             if time.monotonic() >= deadline:
                 what = "after the spawn" if oid else f"of the last {p['cloud_max_age_s']} s"
+                said = self._perception_status
+                why = (f"the perception node says: {said}" if said
+                       else "no word from the perception node: is it up?")  # fmt: skip
                 raise StepFailure(f"perception: no /object/cloud {what} within "
-                                  f"{p['cloud_timeout_s']} s (is the perception node up?)")
+                                  f"{p['cloud_timeout_s']} s ({why})")
             await self._sleep(POLL_S)
         if cloud.header.frame_id != self.base_frame:
             raise StepFailure(f"perception: cloud in frame {cloud.header.frame_id!r}, not "

@@ -39,7 +39,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image, JointState, PointCloud2, PointField
-from std_msgs.msg import Header
+from std_msgs.msg import Header, String
 
 from bidex_common.arm import ARM_PREFIX, SIDES, arm_joint_names
 from bidex_common.pointcloud import pack_cloud, to_msg
@@ -176,6 +176,10 @@ class PerceptionNode(Node):
             self.create_subscription(TransformStamped, "/camera/extrinsic", self._on_extrinsic,
                                      LATCHED, callback_group=io)
         self.pub = self.create_publisher(PointCloud2, "/object/cloud", sd)
+        # why there is no cloud, for whoever waits for one (the executor puts it in its
+        # failure reason); latched, and only sent when it changes
+        self.pub_status = self.create_publisher(String, "/perception/status", LATCHED)
+        self._last_status = ""
         # processing runs when a frame arrives (a guard condition), never in the I/O group
         self._new_frame = self.create_guard_condition(self._process, callback_group=work)
         if float(p["status_period_s"]) > 0:
@@ -222,7 +226,13 @@ class PerceptionNode(Node):
         self.T_base_camera = transform
         self.get_logger().info("camera-to-base extrinsic from /camera/extrinsic")
 
+    def _report(self, status: str) -> None:
+        if status != self._last_status:
+            self._last_status = status
+            self.pub_status.publish(String(data=status))
+
     def _throttled(self, reason: str) -> None:
+        self._report(f"no cloud: {reason}")
         now = time.monotonic()
         key = reason.split(":")[0]
         if now - self._log_times.get(key, -1e9) >= float(self.p["log_throttle_s"]):
@@ -296,6 +306,7 @@ class PerceptionNode(Node):
                 return
             raise
         self.published += 1
+        self._report("publishing /object/cloud")
         self.cloud_s.append(time.perf_counter() - t0)
         del self.cloud_s[:-1000]
         if self.published == 1:

@@ -115,7 +115,8 @@ PROBE = """
                 "timings": {t.phase: t.seconds for t in r.timings}}
 
     def spawn(a):
-        r = bx.spawn_object(a["object_id"], (a["pos"], a["quat"]), timeout=a["timeout"])
+        pose = (a["pos"], a["quat"]) if "pos" in a else None  # None: resting at the centre
+        r = bx.spawn_object(a["object_id"], pose, timeout=a["timeout"])
         return {"success": r.success, "reason": r.reason}
 
     def pose(a):
@@ -213,6 +214,7 @@ EXPECTED_TOPICS = {
     "/joint_states": "sensor_msgs/msg/JointState",
     "/object/pose_gt": "geometry_msgs/msg/PoseStamped",
     "/object/cloud": "sensor_msgs/msg/PointCloud2",
+    "/perception/status": "std_msgs/msg/String",
     "/arm_hand/command": "trajectory_msgs/msg/JointTrajectory",
     "/affordance/first_heatmap": "sensor_msgs/msg/PointCloud2",
     "/affordance/second_heatmap": "sensor_msgs/msg/PointCloud2",
@@ -403,6 +405,20 @@ def _processes_in_domain(domain: int) -> list[int]:
         except OSError:
             continue
     return found
+
+
+def test_a_request_without_a_cloud_says_what_perception_sees(graph, probe):
+    """An empty table: perception publishes no cloud and says why on /perception/status; the
+    grasp request's failure passes that on instead of guessing the node is down."""
+    assert probe("spawn", timeout=60.0, object_id="")["success"]
+    time.sleep(3.0)  # past cloud_max_age_s (2 s): no cloud of the box counts any more
+    try:
+        r = probe("grasp", timeout=90.0, object_id="", method="bimangrasp", execute=False,
+                  **TINY)  # fmt: skip
+        assert not r["success"] and r["reason"].startswith("perception: no /object/cloud"), r
+        assert "the perception node says: no cloud:" in r["reason"], r["reason"]
+    finally:
+        assert probe("spawn", timeout=60.0, object_id="box/000")["success"]
 
 
 def test_shutdown_leaves_no_processes(graph, probe, stats):
