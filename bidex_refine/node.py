@@ -159,17 +159,20 @@ class RefineNode(Node):
             raise RequestError(f"bad cloud: {exc}") from exc
 
     def _in_worker(self, fn: Callable, timeout: float):
-        """``fn()`` in a daemon worker thread; its value or exception, or RequestError after
-        ``timeout`` seconds (the work then finishes in the background)."""
+        """``fn(should_stop)`` in a daemon worker thread; its value or exception, or
+        RequestError after ``timeout`` seconds. Then ``should_stop()`` turns true, and the
+        optimisation, which asks it before every step, stops within a step and frees the
+        worker for the next request."""
         t0 = time.monotonic()
         if not self._worker_free.acquire(timeout=timeout):
             raise RequestError(f"an earlier refinement is still running after {timeout:.0f} s")
         box: dict = {}
         done = threading.Event()
+        give_up = threading.Event()
 
         def work() -> None:
             try:
-                box["value"] = fn()
+                box["value"] = fn(give_up.is_set)
             except BaseException as exc:  # noqa: BLE001 - handed to the waiting callback
                 box["error"] = exc
             finally:
@@ -178,8 +181,9 @@ class RefineNode(Node):
 
         threading.Thread(target=work, name="refine-worker", daemon=True).start()
         if not done.wait(max(0.0, timeout - (time.monotonic() - t0))):
+            give_up.set()
             raise RequestError(f"refinement did not finish within {timeout:.0f} s "
-                               "(parameter request_timeout_s); it finishes in the background")
+                               "(parameter request_timeout_s); stopped")
         if "error" in box:
             raise box["error"]
         return box["value"]
@@ -192,8 +196,9 @@ class RefineNode(Node):
             first = points_to_keypoints(req.first_keypoints)
             second = points_to_keypoints(req.second_keypoints)
             res = self._in_worker(
-                lambda: refine_cloud(pts, nrm, first, second, cfg,
-                                     frame=str(self.p["base_frame"])),
+                lambda should_stop: refine_cloud(pts, nrm, first, second, cfg,
+                                                 frame=str(self.p["base_frame"]),
+                                                 should_stop=should_stop),
                 float(self.p["request_timeout_s"]))  # fmt: skip
             resp.grasps = grasps_to_msgs(res.grasps, res.energy, res.score, res.method,
                                          stamp=req.cloud.header.stamp)  # fmt: skip

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
@@ -55,11 +56,18 @@ class OptimizationResult:
     snapshots: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)
 
 
+class OptimizationStopped(RuntimeError):
+    """``optimize`` was asked to stop (its ``should_stop`` said so) before its last step."""
+
+
 def optimize(energy: GraspEnergy, pose: torch.Tensor, contact_idx: torch.Tensor, steps: int,
              config: AnnealingConfig = AnnealingConfig(), seed: int = 0,
              progress: bool = False, log_every: int = 0,
-             snapshot_steps: tuple[int, ...] = ()) -> OptimizationResult:  # fmt: skip
-    """Run ``steps`` iterations from ``pose``/``contact_idx``; returns the final state."""
+             snapshot_steps: tuple[int, ...] = (),
+             should_stop: Callable[[], bool] | None = None) -> OptimizationResult:  # fmt: skip
+    """Run ``steps`` iterations from ``pose``/``contact_idx``; returns the final state.
+    ``should_stop`` is asked before every step; when it says yes, OptimizationStopped is
+    raised (a caller that gave up waiting frees the CPU instead of finishing unseen work)."""
     if steps < 0:
         raise ValueError(f"steps must be >= 0, got {steps}")
     if pose.ndim != 3 or not torch.isfinite(pose).all():
@@ -101,6 +109,10 @@ def optimize(energy: GraspEnergy, pose: torch.Tensor, contact_idx: torch.Tensor,
 
         bar = tqdm(total=steps, desc="optimise", unit="step", leave=False, mininterval=0.5)
     for t in range(steps):
+        if should_stop is not None and should_stop():
+            if bar is not None:
+                bar.close()
+            raise OptimizationStopped(f"stopped after {t} of {steps} steps")
         step, temp = config.step_at(t), config.temperature_at(t)
         mu = config.rmsprop_decay
         ema = mu * ema + (1 - mu) * grad.square().mean(0)

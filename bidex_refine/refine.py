@@ -27,6 +27,7 @@ higher is better (every energy term is >= 0). Candidates with a non-finite energ
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -135,14 +136,17 @@ def refine_cloud(points, normals, first_keypoints=(), second_keypoints=(),
                  config: RefineConfig = RefineConfig(), frame: str = "base",
                  object_id: str = "cloud", object_model: ObjectModel | None = None,
                  geometry: CloudGeometry | None = None,
-                 layout: DualArmLayout = DEFAULT_LAYOUT) -> RefineResult:  # fmt: skip
+                 layout: DualArmLayout = DEFAULT_LAYOUT,
+                 should_stop: Callable[[], bool] | None = None) -> RefineResult:  # fmt: skip
     """Optimise ``config.n_candidates`` hand pairs on the cloud; ranked grasps in ``frame``.
 
     ``points`` (N, 3) and ``normals`` (N, 3) or None (estimated) are the object's cloud in
     ``frame``; keypoint methods need ``first_keypoints`` / ``second_keypoints`` (K, 3) in the
     same frame, random-init methods ignore them. ``object_model`` / ``geometry`` reuse an
     already built grid / cloud geometry (e.g. several requests on one cloud). Raises
-    :class:`RefineError` (a ValueError) for input that cannot be refined."""
+    :class:`RefineError` (a ValueError) for input that cannot be refined, and
+    :class:`~bidex_refine.optimizer.OptimizationStopped` when ``should_stop`` (asked before
+    every optimiser step) says to stop."""
     t0 = time.perf_counter()
     try:
         method = get_method(config.method)
@@ -201,7 +205,7 @@ def refine_cloud(points, normals, first_keypoints=(), second_keypoints=(),
     pose, idx = initial_state(hands, pos, rot, q, config.seed)
     t_opt = time.perf_counter()
     opt = optimize(GraspEnergy(obj, energy_config, hands), pose, idx, config.steps,
-                   method.annealing, seed=config.seed)  # fmt: skip
+                   method.annealing, seed=config.seed, should_stop=should_stop)  # fmt: skip
     optimize_s = time.perf_counter() - t_opt
     energy = opt.energy.sum(-1).numpy().astype(np.float64)
     order = np.argsort(np.where(np.isfinite(energy), energy, np.inf), kind="stable")

@@ -25,7 +25,7 @@ from bidex_refine.initializations import (
 )
 from bidex_refine.methods import METHODS, get_method
 from bidex_refine.object_model import ObjectModel
-from bidex_refine.optimizer import AnnealingConfig, optimize
+from bidex_refine.optimizer import AnnealingConfig, OptimizationStopped, optimize
 from bidex_sim_bridge.fixtures import box_asset
 
 
@@ -296,6 +296,21 @@ def test_metropolis_rejects_restore_the_whole_pair(box, box_model):
         res = (r.pose, r.contact_idx)
     e = torch.stack(energies)
     assert (e[1:] <= e[:-1] + 1e-6).all()  # monotone per pair
+
+
+def test_optimizer_stops_when_asked(box, box_model):
+    hands = HandPair()
+    pose, idx = initial_state(hands, *random_init(box, 2, seed=0), seed=0)
+    en = GraspEnergy(box_model, EnergyConfig(), hands)
+    asked = []
+
+    def after_three() -> bool:
+        asked.append(1)
+        return len(asked) > 3
+
+    with pytest.raises(OptimizationStopped, match="after 3 of 100 steps"):
+        optimize(en, pose, idx, 100, should_stop=after_three)
+    assert optimize(en, pose, idx, 3, should_stop=lambda: False).pose.shape == pose.shape
 
 
 def test_bad_optimizer_input_is_a_clear_error(box, box_model):

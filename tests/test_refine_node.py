@@ -189,3 +189,27 @@ def test_bad_request_fails_with_a_reason(node, probe, args, words):
     for w in words:
         assert w in r["reason"], (args, r["reason"])
     assert node.alive()
+
+
+def test_a_timed_out_refinement_stops_and_frees_the_node():
+    """With a 3 s request_timeout_s, a long request fails with the reason, and the
+    optimisation stops there: the next request is served at once, not refused as 'an earlier
+    refinement is still running'."""
+    env = ros_test_env(DOMAIN + 1)
+    n = NodeUnderTest("bidex_refine.node", "refine", env,
+                      {"grid_resolution": 40, "status_period_s": 0.0, "max_steps": 100000,
+                       "request_timeout_s": 3.0})  # fmt: skip
+    try:
+        n.wait_ready(120.0)
+        p = Probe(PROBE, env)
+        try:
+            slow = p("refine", timeout=TIMEOUT, steps=50000, n_candidates=8)
+            assert slow["answered"] and slow["success"] is False, slow
+            assert "did not finish within 3 s" in slow["reason"] and "stopped" in slow["reason"]
+            fast = p("refine", timeout=TIMEOUT, steps=2, n_candidates=2)
+            assert fast["answered"] and fast["success"] is True, fast
+        finally:
+            p.close()
+        assert n.alive()
+    finally:
+        n.stop_cleanly()
