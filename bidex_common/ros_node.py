@@ -22,7 +22,7 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 import rclpy
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
@@ -39,9 +39,21 @@ def loopback_only() -> None:
 
 
 def declare_parameters(node: Node, parameters: Mapping[str, tuple[Any, str]]) -> dict[str, Any]:
-    """Declare ``name -> (default, description)`` on ``node``; the values as given at launch."""
+    """Declare ``name -> (default, description)`` on ``node``; the values as given at launch.
+
+    The nodes read their parameters once, at start: a later ``ros2 param set`` of one of them
+    is refused with that reason (accepting it would change nothing, silently)."""
     for name, (default, text) in parameters.items():
         node.declare_parameter(name, default, ParameterDescriptor(description=text))
+
+    def refuse(changed) -> SetParametersResult:
+        ours = sorted(p.name for p in changed if p.name in parameters)
+        if ours:
+            return SetParametersResult(successful=False, reason=(
+                f"{', '.join(ours)}: read at start only; restart the node with the new value"))
+        return SetParametersResult(successful=True)
+
+    node.add_on_set_parameters_callback(refuse)
     return {name: node.get_parameter(name).value for name in parameters}
 
 

@@ -109,7 +109,20 @@ PROBE = """
                 "steps_param": pfut.result().values[0].integer_value if pfut.done() else None,
                 "success": fut.done() and fut.result().success}
 
-    HANDLERS = {"refine": refine, "responsive": responsive}
+    def set_param(a):
+        from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+        from rcl_interfaces.srv import SetParameters
+
+        cli = node.create_client(SetParameters, "/refine/set_parameters")
+        spin_until(cli.service_is_ready, 30.0)
+        value = ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=a["value"])
+        fut = cli.call_async(SetParameters.Request(
+            parameters=[Parameter(name=a["name"], value=value)]))
+        spin_until(fut.done, a["timeout"])
+        r = fut.result().results[0]
+        return {"successful": r.successful, "reason": r.reason}
+
+    HANDLERS = {"refine": refine, "responsive": responsive, "set_param": set_param}
 """
 
 
@@ -168,6 +181,13 @@ def test_node_answers_its_parameter_service_while_optimising(probe):
     assert r["param_s"] is not None and r["steps_param"] == 600
     assert not r["refine_done_before_param"], r  # it answered *during* the optimisation
     assert r["param_s"] < r["refine_s"] and r["success"]
+
+
+def test_a_parameter_change_at_run_time_is_refused_with_the_reason(probe):
+    r = probe("set_param", timeout=TIMEOUT, name="steps", value=50)
+    assert r["successful"] is False and "read at start only" in r["reason"], r
+    # and the node still serves with its start-up value
+    assert _answered(probe("refine", timeout=TIMEOUT))["success"] is True
 
 
 @pytest.mark.parametrize("args, words", [
