@@ -204,7 +204,7 @@ def generate_shard(object_id: str, config: DatagenConfig, out_dir: str | Path,
             state.grasps = new if state.grasps is None else BimanualGrasp.concatenate(
                 [state.grasps, new])  # fmt: skip
             state.keypoints = np.concatenate([state.keypoints, new_kp])
-        state.chunk_s.append(round(time.perf_counter() - t_chunk, 1))
+        state.chunk_s.append(round(time.perf_counter() - t_chunk, 3))
         header = write_shard(out_dir, asset, config, state.grasps, n_done, state.reasons,
                              state.wall_s + time.perf_counter() - t0, state.energy,
                              state.keypoints, state.chunk_s)  # fmt: skip

@@ -352,7 +352,8 @@ def test_plan_counts_the_chunks_left_and_prices_them_from_the_recorded_timings(t
     # box/000 has 1 of 3 chunks; tray/001 none
     assert plan["chunks_left"] == 2 + 3 and plan["objects_started"] == 1
     assert plan["candidates"] == 2 and plan["candidates_planned"] == 12
-    assert plan["cost_from"] == "chunk timings" and plan["s_per_chunk"] == header["chunk_s"][0]
+    assert plan["cost_from"] == "chunk timings"
+    assert plan["s_per_chunk"] == pytest.approx(header["chunk_s"][0], abs=0.05)
     assert plan["wall_hours_left"] == pytest.approx(5 * plan["s_per_chunk"] / 3600 / 2, abs=0.01)
     run_datagen(tmp_path, replace(config, candidates=4), ids[:1], workers=1, progress=False)
     header = json.loads(str(np.load(shard_path(tmp_path, "box/000"))["header"]))
