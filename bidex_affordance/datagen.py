@@ -439,6 +439,20 @@ def _run_ray(todo: Sequence[str], config: DatagenConfig, out: Path, threads: int
             ray.shutdown()
 
 
+def _read_shard_labels(path: Path) -> tuple[dict, np.ndarray | None, float]:
+    """(header, keypoint pairs or None for an object without valid grasps, sigma) of a shard;
+    ValueError naming the file when it cannot be read."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            header = json.loads(str(data["header"]))
+            if "keypoints" not in data.files:
+                return header, None, 0.0
+            return header, np.asarray(data["keypoints"], dtype=np.int64), float(data["sigma"])
+    except Exception as exc:  # zip, EOF, JSON, missing entry: say which file
+        raise ValueError(f"shard {path}: unreadable ({type(exc).__name__}: {exc}); "
+                         "delete it and rerun bidex datagen") from exc
+
+
 def load_samples(out_dir: str | Path, object_ids: Sequence[str] | None = None,
                  loader: Callable | None = None) -> list[dict]:  # fmt: skip
     """Training samples from the shards (finished or partial: a budgeted run toward more
@@ -457,15 +471,7 @@ def load_samples(out_dir: str | Path, object_ids: Sequence[str] | None = None,
     samples: list[dict] = []
     generations: dict[str, Path] = {}
     for path in paths:
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                header = json.loads(str(data["header"]))
-                keypoints, sigma = None, 0.0  # an object without valid grasps has no labels
-                if "keypoints" in data.files:
-                    keypoints, sigma = data["keypoints"], float(data["sigma"])
-        except Exception as exc:  # zip, EOF, JSON, missing entry: say which file
-            raise ValueError(f"shard {path}: unreadable ({type(exc).__name__}: {exc}); "
-                             "delete it and rerun bidex datagen") from exc
+        header, keypoints, sigma = _read_shard_labels(path)
         if object_ids is not None and header["object_id"] not in object_ids:
             continue
         generations.setdefault(generation_of(header.get("config", {})), path)
@@ -499,15 +505,7 @@ def shard_labels(out_dir: str | Path, asset) -> tuple[ObjectLabels, dict]:
     if not path.is_file():
         raise ValueError(f"no shard for {asset.id} under {out_dir} (bidex datagen --objects "
                          f"{asset.id} makes one)")  # fmt: skip
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            header = json.loads(str(data["header"]))
-            keypoints = sigma = None
-            if "keypoints" in data.files:
-                keypoints = np.asarray(data["keypoints"], dtype=np.int64)
-                sigma = float(data["sigma"])
-    except Exception as exc:  # zip, EOF, JSON, missing entry
-        raise ValueError(f"shard {path}: unreadable ({type(exc).__name__}: {exc})") from exc
+    header, keypoints, sigma = _read_shard_labels(path)
     if keypoints is None:
         raise ValueError(f"{asset.id}: none of its {header['n_candidates']} candidates is a "
                          f"validated grasp, so it has no labels ({path})")
