@@ -72,6 +72,10 @@ SENSOR_TOPICS = {"/camera/color/image_raw", "/camera/depth/image_raw",
                  "/camera/color/camera_info", "/object/cloud", "/affordance/first_heatmap",
                  "/affordance/second_heatmap"}  # fmt: skip
 #: the nodes of the whole grasp graph (bidex.launcher.DEFAULT_NODES)
+#: how long a client waits for /bidex/grasp [s]: longer than the executor's step timeouts
+#: together (spawn + cloud + affordance + refine + ik + plan + execute + cancel_wait = 445 s at
+#: the defaults), so the executor's reason comes back rather than the client's timeout
+GRASP_TIMEOUT_S = 480.0
 GRAPH_NODES = ("sim", "perception", "affordance", "refine", "ik_filter", "executor")
 #: phases of a grasp request, in order (GraspRequest timings; bidex_arm_ik.executor_node)
 REQUEST_STEPS = ("spawn", "perception", "affordance", "refine", "ik", "plan", "pre-grasp",
@@ -416,7 +420,7 @@ class BidexClient:
     # ------------------------------------------------------------------ grasping
     def request_grasp(self, object_id: str = "", method: str = "", steps: int = 0,
                       n_candidates: int = 0, seed: int = 0, execute: bool = True,
-                      timeout: float = 450.0) -> GraspResult:  # fmt: skip
+                      timeout: float = GRASP_TIMEOUT_S) -> GraspResult:  # fmt: skip
         """Ask the graph for a grasp (``/bidex/grasp``): spawn ``object_id`` ("" = whatever
         is on the table), perceive, predict (keypoint methods), refine, filter by IK and, with
         ``execute``, run pre-grasp -> approach -> close -> lift -> hold. ``method`` "" and
@@ -547,7 +551,7 @@ def _main(argv: list[str] | None = None) -> int:
                 object_id=kw.get("object", ""), method=kw.get("method", ""),
                 steps=int(kw.get("steps", 0)), n_candidates=int(kw.get("n_candidates", 0)),
                 seed=int(kw.get("seed", 0)), execute=kw.get("execute", "1") not in ("0", "false"),
-                timeout=float(kw.get("timeout", 450.0)))  # fmt: skip
+                timeout=float(kw.get("timeout", GRASP_TIMEOUT_S)))  # fmt: skip
             out = r.to_dict()
             if kw.get("png"):
                 verdict = (f"SUCCESS: lifted {100 * r.lift_height_m:.1f} cm and held"

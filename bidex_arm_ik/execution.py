@@ -535,14 +535,21 @@ def select_executable(grasps: BimanualGrasp, solutions: list, points,
                       config: ExecutionConfig = ExecutionConfig(),
                       layout: DualArmLayout = DEFAULT_LAYOUT,
                       start_q: Mapping[str, np.ndarray] | None = None,
+                      should_stop: Callable[[], bool] | None = None,
                       ) -> tuple[int | None, ExecutionPlan | None, list[str]]:  # fmt: skip
     """The first grasp (in the given order, e.g. ranked and IK-filtered) whose plan builds and
     keeps the arm links ``config.arm_object_margin_m`` clear of the object's ``points``:
-    (index, plan, one reason per grasp rejected before it); (None, None, reasons) if none."""
+    (index, plan, one reason per grasp rejected before it); (None, None, reasons) if none.
+
+    ``should_stop()`` (e.g. a deadline) is asked before each grasp: when it says stop, the
+    search ends there with (None, None, reasons), the last reason saying how far it got."""
     if len(solutions) != len(grasps):
         raise PlanError(f"{len(grasps)} grasps but {len(solutions)} arm solutions")
     reasons: list[str] = []
     for i in range(len(grasps)):
+        if should_stop is not None and should_stop():
+            reasons.append(f"stopped after {i} of {len(grasps)} grasps")
+            return None, None, reasons
         try:
             plan = build_plan(grasps, solutions[i], config, i, layout, start_q)
         except PlanError as exc:

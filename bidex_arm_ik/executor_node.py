@@ -32,7 +32,10 @@ available"); one that does not answer within its timeout fails it then ("refine 
 within 90 s"); one whose server disappears while the request waits (the node died) fails it
 as soon as discovery notices, or as soon as the node's new process shows up (a respawn: a new
 ``/rosout`` publisher of that node name), whichever comes first. One grasp request at a time:
-a second one meanwhile is answered "busy".
+a second one meanwhile is answered "busy", and so is one while the execution action runs (a
+goal sent to it directly). The plan step stops after ``plan_timeout_s``. An execution that
+outlasts ``execute_timeout_s`` is cancelled, and the request waits up to ``cancel_wait_s`` for
+the arms to stop before it answers; the reason says whether they did.
 
 Action ``/executor/execute_grasp`` (bidex_interfaces/ExecuteGrasp): goal = a base-frame
 ``grasp``, its 36 ``arm_joint_solutions`` (ik_filter's flattened layout), ``lift_height_m`` and
@@ -159,7 +162,11 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "refine_timeout_s": (130.0, "/refine/grasps must answer within this [s]; longer than the "
                          "refine node's own request_timeout_s (120), so its reason comes back"),
     "ik_timeout_s": (30.0, "/ik_filter/filter must answer within this [s]"),
+    "plan_timeout_s": (30.0, "the plan step stops looking for an executable grasp after this "
+                       "[s]"),
     "execute_timeout_s": (120.0, "the execution action must finish within this [s]"),
+    "cancel_wait_s": (15.0, "after an execute timeout, wait this long for the cancelled "
+                      "execution to stop the arms [s]"),
     "service_wait_s": (5.0, "a service not advertised within this is 'not available' [s]"),
     "server_gone_s": (3.0, "a server unseen this long during a call has died [s]"),
     "joint_state_timeout_s": (5.0, "execution needs /joint_states and /object/pose_gt this "
@@ -473,6 +480,9 @@ class ExecutorNode(Node):
 
     async def _grasp(self, req, resp, timings: list) -> None:
         p = self.p
+        if self._executing.locked():  # an action goal moves the arms (sent directly, or one
+            # that outlived its request's cancel): a spawn or a cloud now would meet moving arms
+            raise StepFailure("busy: the arms are executing a grasp (the execution action)")
         method = req.method.strip() or str(p["default_method"])
         if method not in SERVED_METHODS:
             raise StepFailure(f"request: unknown or unserved method {method!r}; the graph "
@@ -585,12 +595,12 @@ class ExecutorNode(Node):
             "execute: the action server did not accept the goal")  # fmt: skip
         if not handle.accepted:
             raise StepFailure("execute: goal rejected (another execution is running)")
+        result_future = handle.get_result_async()
         try:
-            result = await self._await_future(handle.get_result_async(), deadline,
+            result = await self._await_future(result_future, deadline,
                                               "execute: the execution did not finish")
-        except StepFailure:
-            handle.cancel_goal_async()
-            raise
+        except StepFailure as exc:
+            raise StepFailure(f"{exc}; {await self._cancel(handle, result_future)}") from exc
         end = time.perf_counter()
         seen = [ph for ph in PHASES if ph in starts]
         for k, ph in enumerate(seen):
@@ -600,6 +610,20 @@ class ExecutorNode(Node):
         resp.lift_height_m = float(result.result.lift_height_m)
         if not result.result.success:
             raise StepFailure(f"execute: {result.result.reason}")
+
+    async def _cancel(self, handle, result_future: Future) -> str:
+        """Cancel a running execution and wait (``cancel_wait_s``) until it has stopped, so the
+        request is not answered while the arms still move; says how it ended."""
+        handle.cancel_goal_async()
+        wait = float(self.p["cancel_wait_s"])
+        stop_by = time.monotonic() + wait
+        while not result_future.done() and time.monotonic() < stop_by:
+            await self._sleep(POLL_S)
+        if not result_future.done():
+            return (f"cancelled, but it had not stopped {wait:.0f} s later: the arms may still "
+                    "be moving (requests are refused until it ends)")
+        reason = result_future.result().result.reason
+        return f"cancelled; it stopped ({reason})" if reason else "cancelled; it stopped"
 
     def _choose(self, f, points: np.ndarray) -> int:
         """Index of the reachable grasp to execute (see step 5b); StepFailure if none."""
@@ -615,9 +639,15 @@ class ExecutorNode(Node):
             start = {s: self.latest_joints(ARM_JOINTS[s]) for s in SIDES}
         except StepFailure:
             start = None  # no joint states (yet): plan from home
+        limit = float(self.p["plan_timeout_s"])
+        stop_at = time.monotonic() + limit
         with self._ik_lock:
             k, _, reasons = select_executable(grasps, sols, points, self.exec_config,
-                                              start_q=start)  # fmt: skip
+                                              start_q=start,
+                                              should_stop=lambda: time.monotonic() > stop_at)
+        if k is None and reasons and reasons[-1].startswith("stopped"):
+            raise StepFailure(f"plan: no executable grasp found within {limit:.0f} s "
+                              f"({reasons[-1]})")  # fmt: skip
         if k is None:
             raise StepFailure(f"plan: none of {len(grasps)} reachable grasps keeps the arms off "
                               f"the object; {reasons[0]}")  # fmt: skip

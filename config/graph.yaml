@@ -109,7 +109,9 @@ executor:
     affordance_max_pairs: 64      # at most this many (the affordance node's max_pairs)
     refine_timeout_s: 130.0       # > the refine node's request_timeout_s: its reason comes back
     ik_timeout_s: 30.0
+    plan_timeout_s: 30.0
     execute_timeout_s: 120.0
+    cancel_wait_s: 15.0
     service_wait_s: 5.0
     server_gone_s: 3.0
     joint_state_timeout_s: 5.0

@@ -250,6 +250,12 @@ def test_arm_object_clearance_finds_a_link_through_the_points(clamp_sim, checker
     assert k is None and len(why) == 2 and "into the object" in why[0], why
     k, chosen, why = select_executable(two, [q, q], box)
     assert k == 0 and chosen is not None and why == []
+    # a deadline between grasps ends the search there and says how far it got
+    asked = []
+    k, chosen, why = select_executable(two, [q, q], inside,
+                                       should_stop=lambda: asked.append(1) or len(asked) > 1)
+    assert k is None and chosen is None and len(asked) == 2, (k, asked)
+    assert "into the object" in why[0] and why[-1] == "stopped after 1 of 2 grasps", why
     with pytest.raises(PlanError, match="2 grasps but 1 arm solutions"):
         select_executable(two, [q], box)
     with pytest.raises(PlanError, match="non-empty, finite"):

@@ -123,22 +123,29 @@ PROBE = """
         p = bx.get_object_pose(timeout=a["timeout"])
         return {"position": p.position.tolist()}
 
-    def execute(a):
+    def send_goal(a):
         g = BimanualGrasp(np.array([a["wrist_pos"]]), np.array([a["wrist_rot"]]),
                           np.array([a["joints"]]), np.array([0]), "base")
         goal = ExecuteGrasp.Goal(grasp=grasp_to_msg(g), arm_joint_solutions=a["solutions"])
         if not action.wait_for_server(timeout_sec=10.0):
-            return {"error_": "no action server"}
+            return None, "no action server"
         phases = []
         def fb(m):
             if not phases or phases[-1] != m.feedback.phase:
                 phases.append(m.feedback.phase)
-        t0 = time.monotonic()
         gf = action.send_goal_async(goal, feedback_callback=fb)
         spin_until(gf.done, 10.0)
-        handle = gf.result()
-        if not handle.accepted:
-            return {"error_": "goal rejected"}
+        if not gf.done() or not gf.result().accepted:
+            return None, "goal rejected"
+        pending["goal"], pending["phases"] = gf.result(), phases
+        return gf.result(), ""
+
+    def execute(a):
+        t0 = time.monotonic()
+        handle, why = send_goal(a)
+        if handle is None:
+            return {"error_": why}
+        phases = pending["phases"]
         rf = handle.get_result_async()
         spin_until(rf.done, a["timeout"])
         if not rf.done():
@@ -147,7 +154,26 @@ PROBE = """
         return {"success": r.success, "reason": r.reason, "lift_height_m": r.lift_height_m,
                 "phases": phases, "seconds": time.monotonic() - t0}
 
-    HANDLERS = {"graph": graph, "rate": rate, "heatmap": heatmap, "grasp": grasp,
+    def execute_start(a):
+        handle, why = send_goal(a)
+        if handle is None:
+            return {"error_": why}
+        spin_until(lambda: a["until_phase"] in pending["phases"], a["timeout"])
+        return {"phases": list(pending["phases"])}
+
+    def execute_cancel(a):
+        handle, t0 = pending["goal"], time.monotonic()
+        handle.cancel_goal_async()
+        rf = handle.get_result_async()
+        spin_until(rf.done, a["timeout"])
+        if not rf.done():
+            return {"error_": "no result after the cancel"}
+        r = rf.result()
+        return {"status": r.status, "success": r.result.success, "reason": r.result.reason,
+                "seconds": time.monotonic() - t0, "phases": list(pending["phases"])}
+
+    HANDLERS = {"execute_start": execute_start, "execute_cancel": execute_cancel,
+                "graph": graph, "rate": rate, "heatmap": heatmap, "grasp": grasp,
                 "grasp_start": grasp_start, "grasp_finish": grasp_finish, "spawn": spawn,
                 "pose": pose, "execute": execute}
 """
@@ -322,7 +348,9 @@ def test_more_candidates_than_the_affordance_node_serves_pairs_for(graph, probe)
     assert "refine" in r["timings"] or r["reason"].startswith("refine"), r
 
 
-def test_execution_action_lifts_box000_with_a_validated_grasp(probe, stats):
+def _spawn_fixture_grasp(probe) -> dict:
+    """Spawn the validated fixture grasp's object at its placement; the action goal's fields
+    for that grasp in the base frame, with its arm solutions."""
     from bidex_arm_ik.execution import palm_poses_of, transform_grasp
     from bidex_arm_ik.reachability import ReachabilityChecker, flatten_solutions
     from bidex_common.objects import load_object
@@ -333,14 +361,18 @@ def test_execution_action_lifts_box000_with_a_validated_grasp(probe, stats):
               quat=quat.tolist())  # fmt: skip
     assert s["success"], s["reason"]
     time.sleep(0.5)  # let it settle
-    start = probe("pose", timeout=10.0)["position"]
     gb = transform_grasp(g, T)
     palms = palm_poses_of(gb)
     reach = ReachabilityChecker().check_bimanual(palms["right"], palms["left"])
     assert reach.reachable, reach.reason
-    r = probe("execute", timeout=90.0, wrist_pos=gb.wrist_pos[0].tolist(),
-              wrist_rot=gb.wrist_rot[0].tolist(), joints=gb.joints[0].tolist(),
-              solutions=flatten_solutions([reach]).tolist())  # fmt: skip
+    return {"wrist_pos": gb.wrist_pos[0].tolist(), "wrist_rot": gb.wrist_rot[0].tolist(),
+            "joints": gb.joints[0].tolist(), "solutions": flatten_solutions([reach]).tolist()}
+
+
+def test_execution_action_lifts_box000_with_a_validated_grasp(probe, stats):
+    goal = _spawn_fixture_grasp(probe)
+    start = probe("pose", timeout=10.0)["position"]
+    r = probe("execute", timeout=90.0, **goal)
     stats["execute"] = r
     assert "error_" not in r, r
     assert r["phases"] == ["pre-grasp", "approach", "close", "lift", "hold"], r["phases"]
@@ -348,6 +380,27 @@ def test_execution_action_lifts_box000_with_a_validated_grasp(probe, stats):
     assert r["lift_height_m"] >= 0.10
     end = probe("pose", timeout=10.0)["position"]
     assert end[2] - start[2] >= 0.10  # still up, from the ground truth after the action
+
+
+def test_a_cancelled_execution_stops_and_grasp_requests_meanwhile_are_refused(probe, stats):
+    """What the executor relies on when an execution outlasts execute_timeout_s: a cancel
+    stops the arms between waypoints and ends the goal as cancelled; while the action runs, a
+    grasp request is refused (it would spawn an object under moving arms)."""
+    goal = _spawn_fixture_grasp(probe)
+    started = probe("execute_start", timeout=60.0, until_phase="pre-grasp", **goal)
+    assert "error_" not in started, started
+    assert started["phases"][:1] == ["pre-grasp"], started
+    busy = probe("grasp", timeout=30.0, object_id="box/000", method="bimangrasp",
+                 execute=False, **TINY)  # fmt: skip
+    assert busy["success"] is False, busy
+    assert busy["reason"].startswith("busy: the arms are executing"), busy["reason"]
+    r = probe("execute_cancel", timeout=30.0)
+    stats["cancel"] = r
+    assert "error_" not in r, r
+    assert r["status"] == 5, r  # action_msgs/GoalStatus STATUS_CANCELED
+    assert r["success"] is False and "cancelled" in r["reason"], r
+    assert "lift" not in r["phases"], r  # it stopped before lifting
+    assert r["seconds"] < 15.0, r  # within a waypoint (the executor's cancel_wait_s)
 
 
 def test_killing_refine_mid_request_fails_in_time_and_it_respawns(graph, probe, stats):

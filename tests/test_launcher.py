@@ -98,3 +98,19 @@ def test_graph_yaml_sets_only_declared_parameters_with_their_types_and_defaults(
                 continue
             assert v == pytest.approx(default) if kind == "float" else v == default, (
                 f"graph.yaml {node}.{k} = {v!r}, the node's default is {default!r}")
+
+
+@pytest.mark.skipif(not INSTALL.is_dir(), reason="ros_ws/install does not exist: run "
+                    "`bash scripts/setup_ros.sh .venv` first")  # fmt: skip
+def test_the_clients_grasp_timeout_outlasts_the_executors_steps():
+    """A client that gave up before the executor would report its own timeout, not the
+    executor's reason for the failed step."""
+    config = yaml.safe_load((ROOT / DEFAULT_CONFIG).read_text())
+    params = config["executor"]["ros__parameters"]
+    steps = sum(v for k, v in params.items()
+                if k.endswith("_timeout_s") and k != "joint_state_timeout_s")
+    steps += params["cancel_wait_s"]
+    from bidex.client import GRASP_TIMEOUT_S
+
+    assert steps > 400.0  # every step's timeout was counted
+    assert GRASP_TIMEOUT_S > steps, (GRASP_TIMEOUT_S, steps)
