@@ -148,8 +148,9 @@ class RssSampler:
 
 
 def free_domain_id() -> int:
-    """A ROS_DOMAIN_ID for a private graph: 100 + pid mod 50."""
-    return 100 + os.getpid() % 50
+    """A ROS_DOMAIN_ID for a private graph: 66 + pid mod 36 (66-101; the tests use 1-64, and
+    ids above 101 can meet Linux's ephemeral ports)."""
+    return 66 + os.getpid() % 36
 
 
 @dataclass(frozen=True)

@@ -104,11 +104,21 @@ def param_arg(name: str, value) -> str:
     return f"{name}:={text}"
 
 
-def domain_id(offset: int) -> int:
-    """A domain of the test module's own: ``offset`` + pid % 30 (offsets 10, 40, 70, ... keep
-    the modules of one pytest process apart; test_ros_graph and test_ros_interfaces use
-    100-199)."""
-    return offset + os.getpid() % 30
+#: each ROS test module's first domain id; :func:`domain_id` adds pid % DOMAIN_SPREAD, so the
+#: modules of one pytest process stay apart and two pytest processes rarely meet. All below
+#: 66: bidex.graph_cmds.free_domain_id (the commands' graphs) takes 66-101. Ids above 101 are
+#: left alone: on Linux their DDS ports can fall into the ephemeral port range (ROS 2 docs,
+#: "The ROS_DOMAIN_ID").
+DOMAIN_OFFSETS = {"test_affordance_node": 1, "test_refine_node": 9, "test_ik_filter_node": 17,
+                  "test_grasp_graph": 25, "test_ros_graph": 33, "test_ros_interfaces": 41,
+                  "test_ros_node": 49, "test_graph_lift": 57}  # fmt: skip
+DOMAIN_SPREAD = 8
+
+
+def domain_id(module: str) -> int:
+    """The ROS_DOMAIN_ID of test module ``module`` (a key of :data:`DOMAIN_OFFSETS`) in this
+    pytest process."""
+    return DOMAIN_OFFSETS[module] + os.getpid() % DOMAIN_SPREAD
 
 
 def ros_test_env(domain: int) -> dict[str, str]:

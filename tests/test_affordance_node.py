@@ -16,7 +16,7 @@ from ros_harness import NodeUnderTest, Probe, domain_id, needs_ros_build, ros_te
 
 pytestmark = needs_ros_build
 
-DOMAIN = domain_id(10)
+DOMAIN = domain_id("test_affordance_node")
 TIMEOUT = 30.0  # every request must be answered within this
 
 PROBE = """

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import json
 
-from ros_harness import needs_ros_build
+from ros_harness import domain_id, needs_ros_build
 
 from bidex.graph_cmds import (
     CHECKPOINT,
@@ -32,7 +32,7 @@ from bidex.graph_cmds import (
 
 pytestmark = needs_ros_build
 
-DOMAIN = 231  # its own: the other ROS test modules use 10-230
+DOMAIN = domain_id("test_graph_lift")
 LIFT_OBJECT = DEMO_OBJECT  # bucket/000, a seen instance (training split)
 SEEDS = (DEMO_SEED, 0, 5)  # the demo's request first
 EXECUTED_PHASES = ("pre-grasp", "approach", "close", "lift", "hold")

@@ -31,7 +31,7 @@ from ros_harness import Probe, domain_id, needs_ros_build, ros_test_env
 
 pytestmark = needs_ros_build
 
-DOMAIN = domain_id(200)  # 200-229: other ROS test modules use 10-199
+DOMAIN = domain_id("test_grasp_graph")
 TINY = {"steps": 10, "n_candidates": 4}
 REFINE_TIMEOUT_S = 40.0  # the executor's refine_timeout_s in this graph
 

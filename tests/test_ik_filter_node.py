@@ -24,7 +24,7 @@ from bidex_arm_ik.reachability import (
 )
 from bidex_common.arm import SIDES
 
-DOMAIN = domain_id(70)
+DOMAIN = domain_id("test_ik_filter_node")
 TIMEOUT = 30.0
 
 PROBE = """

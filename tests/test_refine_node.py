@@ -15,7 +15,7 @@ from ros_harness import NodeUnderTest, Probe, domain_id, needs_ros_build, ros_te
 
 pytestmark = needs_ros_build
 
-DOMAIN = domain_id(40)
+DOMAIN = domain_id("test_refine_node")
 TIMEOUT = 60.0  # every request must be answered within this
 
 PROBE = """

@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from ros_harness import ROOT, needs_ros_build
+from ros_harness import ROOT, domain_id, needs_ros_build
 
-DOMAIN = 150 + os.getpid() % 50
+DOMAIN = domain_id("test_ros_graph")
 OBJECT = "pot/003"  # config/graph.yaml's default object
 
 pytestmark = needs_ros_build

@@ -7,21 +7,20 @@ Skipped only when ros_ws/install does not exist (the ROS set-up has not been run
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import textwrap
 
 import pytest
-from ros_harness import ROOT, needs_ros_build, ros_test_env
+from ros_harness import ROOT, domain_id, needs_ros_build, ros_test_env
 
 pytestmark = needs_ros_build
 
 
 def ros_env() -> dict[str, str]:
     """The project's environment for a ROS child process (bidex.ros_env), in this module's
-    own domain (100-199)."""
-    return ros_test_env(100 + os.getpid() % 100)
+    own domain."""
+    return ros_test_env(domain_id("test_ros_interfaces"))
 
 
 def run_py(code: str, env: dict[str, str], timeout: float) -> subprocess.CompletedProcess:

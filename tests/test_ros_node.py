@@ -11,11 +11,11 @@ import sys
 import textwrap
 
 import pytest
-from ros_harness import ROOT, needs_ros_build, ros_test_env
+from ros_harness import ROOT, domain_id, needs_ros_build, ros_test_env
 
 pytestmark = needs_ros_build
 
-DOMAIN = 230  # its own: the other ROS test modules use 0-229 (ros_harness.domain_id)
+DOMAIN = domain_id("test_ros_node")
 POOL = r"""
 import threading, time, json, sys
 import rclpy
