@@ -44,6 +44,7 @@ def _split_ids(split: str) -> list[str]:
 
 
 DEFAULT_DDPM_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("ddpm.pt")
+JOINT_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("affordance_joint.pt")
 
 
 def cmd_train_ddpm(args: argparse.Namespace) -> int:
@@ -81,6 +82,30 @@ def cmd_train_ddpm(args: argparse.Namespace) -> int:
                       "num_grasps": n, "num_objects": len(dataset)}  # fmt: skip
         print(f"exported {save_ddpm(args.export, model, provenance)}")
     return 0
+
+
+def method_keypoints(method, asset, batch: int, seed: int, checkpoint: str | None = None,
+                     data: str = "data/affordance") -> np.ndarray:
+    """[batch, 2, 3] (right, left) start keypoints of a keypoint method, as `bidex eval`
+    starts it: softmax-sampled pairs of its model (``checkpoint``, default the shipped one of
+    that model) or, for the oracle, pairs drawn from the object's dataset labels."""
+    from bidex_affordance.inference import label_keypoint_pairs, model_keypoint_pairs
+
+    if method.keypoint_source == "labels":
+        from bidex_affordance.evaluation import load_label_pairs
+
+        labels = load_label_pairs(data, [asset.id])
+        if asset.id not in labels:
+            raise SystemExit(f"error: {method.name} starts from dataset labels, and {data} has "
+                             f"none for {asset.id} (bidex datagen --objects {asset.id})")
+        return label_keypoint_pairs(asset.points, labels[asset.id], batch, seed).keypoints
+    default = JOINT_CHECKPOINT if method.keypoint_source == "joint-model" else DEFAULT_CHECKPOINT
+    model, _ = _load_model(checkpoint or str(default))
+    try:
+        return model_keypoint_pairs(model, asset.points, asset.normals, batch,
+                                    seed=seed).keypoints  # fmt: skip
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from None
 
 
 def ddpm_init_poses(checkpoint: str | None, asset, batch: int, seed: int):

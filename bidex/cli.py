@@ -110,15 +110,13 @@ def cmd_synth(args: argparse.Namespace) -> int:
     if steps < 0 or args.batch <= 0:
         raise SystemExit(f"error: need --steps >= 0 and --batch > 0 (got {steps}, {args.batch})")
     keypoints = None
-    if method.init == "keypoints":
-        if not args.keypoints:
-            raise SystemExit(
-                f"error: method {method.name!r} starts from affordance keypoints; pass "
-                "--keypoints FILE (.npy, [B, 2, 3] right/left surface points). The trained "
-                "affordance model that predicts them is not part of this build yet."
-            )
-        keypoints = np.load(args.keypoints)
     asset = _load_asset(args.object, args.extent)
+    if method.init == "keypoints" and args.keypoints:
+        keypoints = np.load(args.keypoints)
+    elif method.init == "keypoints":
+        from bidex.affordance_cmds import method_keypoints
+
+        keypoints = method_keypoints(method, asset, args.batch, args.seed, args.checkpoint)
     init_poses = None
     if method.init == "poses":
         from bidex.affordance_cmds import ddpm_init_poses
@@ -257,7 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--render", metavar="PNG", help="draw a contact sheet of the listed objects")
     p.set_defaults(func=cmd_objects)
 
-    p = sub.add_parser("validate", help="validate stored grasps in MuJoCo (DESIGN.md section 5)")
+    p = sub.add_parser("validate", help="validate stored grasps in MuJoCo (six gravity "
+                       "directions, max penetration)")
     p.add_argument("grasps", help="grasp file (.npz written by bidex synth)")
     p.add_argument("--object", help="object id or mesh path (default: the file's object)")
     p.add_argument("--extent", type=float, help="largest extent in metres for a mesh path")
@@ -270,11 +269,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--extent", type=float, help="largest extent in metres for a mesh path")
     p.add_argument("--method", default="bimangrasp",
                    help="bimangrasp | uni2bim | ddpm | ours | ours-uni | ours-joint | oracle")
-    p.add_argument("--checkpoint", help="DDPM checkpoint for --method ddpm")
+    p.add_argument("--checkpoint", help="the method's model (default: ddpm models/ddpm.pt; ours, "
+                   "ours-uni, ours-normal models/affordance.pt; ours-joint "
+                   "models/affordance_joint.pt)")  # fmt: skip
     p.add_argument("--steps", type=int, default=None, help="optimiser iterations (method default)")
     p.add_argument("--batch", type=int, default=64, help="number of candidate pairs")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--keypoints", help=".npy [B, 2, 3] keypoints for keypoint-init methods")
+    p.add_argument("--keypoints", help=".npy [B, 2, 3] (right, left) keypoints for keypoint-init "
+                   "methods (default: predicted by the method's model; oracle: drawn from the "
+                   "object's dataset labels)")  # fmt: skip
     p.add_argument("--no-filter", action="store_true", help="validate every candidate")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--out", default="out/synth", help="folder for the .npz of candidates")

@@ -201,18 +201,16 @@ def load_label_pairs(data_dir: str | Path, object_ids: Sequence[str]) -> dict[st
 
 def load_labels(data_dir: str | Path, object_ids: Sequence[str]
                 ) -> dict[str, tuple[np.ndarray, float]]:  # fmt: skip
-    """(keypoint index pairs [G, 2], heatmap sigma) per labelled object (from the shards)."""
-    import json
+    """(keypoint index pairs [G, 2], heatmap sigma) per labelled object (from the shards):
+    objects without a shard or without a validated grasp are left out; an unreadable shard of
+    a wanted object is a ValueError naming the file."""
+    from bidex_affordance.datagen import _read_shard_labels, shard_path
 
     out: dict[str, tuple[np.ndarray, float]] = {}
-    wanted = set(object_ids)
-    for path in sorted((Path(data_dir) / "shards").glob("*.npz")):
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                header = json.loads(str(data["header"]))
-                if header["object_id"] in wanted and "keypoints" in data.files:
-                    out[header["object_id"]] = (np.asarray(data["keypoints"], dtype=np.int64),
-                                                float(data["sigma"]))  # fmt: skip
-        except Exception:  # a corrupt shard is datagen's to regenerate, not ours to trust
-            continue
+    for oid in dict.fromkeys(object_ids):
+        path = shard_path(Path(data_dir), oid)
+        if path.is_file():
+            _, keypoints, sigma = _read_shard_labels(path)
+            if keypoints is not None:
+                out[oid] = (keypoints, sigma)
     return out

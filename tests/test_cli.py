@@ -86,11 +86,31 @@ def test_synth_on_a_user_mesh_file(tmp_path):
     (["--object", "pot/999"], "pot/999"),
     (["--object", "box/000", "--batch", "0"], "batch"),
     (["--object", "box/000", "--method", "magic"], "unknown method"),
-    (["--object", "box/000", "--method", "ours"], "keypoints"),
+    (["--object", "box/000", "--method", "ours", "--checkpoint", "{garbage}"], "garbage.pt"),
+    (["--object", "box/000", "--method", "ours-joint", "--checkpoint", "{missing}"],
+     "no affordance checkpoint"),
 ])  # fmt: skip
 def test_synth_bad_input(argv, message, tmp_path):
+    (tmp_path / "garbage.pt").write_bytes(b"not a checkpoint")
+    argv = [a.format(garbage=tmp_path / "garbage.pt", missing=tmp_path / "none.pt") for a in argv]
     with pytest.raises(SystemExit, match=message):
         main(["synth", *argv, "--steps", "1", "--out", str(tmp_path)])
+
+
+@pytest.mark.parametrize("method", ["ours", "oracle"])
+def test_synth_of_a_keypoint_method_starts_from_its_own_keypoints(method, tmp_path):
+    """Without --keypoints: ours from the shipped model's pairs, the oracle from box/000's
+    committed dataset labels."""
+    from bidex_common.grasp import BimanualGrasp
+
+    js = tmp_path / "s.json"
+    assert main(["synth", "--object", "box/000", "--method", method, "--steps", "0",
+                 "--batch", "3", "--threads", "1", "--out", str(tmp_path),
+                 "--json", str(js)]) == 0  # fmt: skip
+    out = json.loads(js.read_text())
+    assert out["n_candidates"] == 3
+    grasps, _, _ = BimanualGrasp.load(out["grasps_file"])
+    assert np.isfinite(grasps.wrist_pos).all()
 
 
 def test_synth_with_hand_picked_keypoints(tmp_path):
