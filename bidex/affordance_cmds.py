@@ -13,19 +13,20 @@ import numpy as np
 # The checkpoint that predict and the ROS graph load by default (trained by `bidex train`).
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "models" / "affordance.pt"
 PAPER_TABLE2 = {"first": (0.71, 0.59, 0.62), "second_gt": (0.63, 0.64, 0.69),
-                "second_pred": (0.48, 0.52, 0.61),
-                "second_pred_all": (0.48, 0.52, 0.61)}  # fmt: skip
+                "second_pred": (0.48, 0.52, 0.61)}  # fmt: skip
 #: what each Table II row scores (written under the markdown table)
 TABLE2_SETTINGS = {
     "first_split_half": "no model: the first-hand target of one random half of an object's "
                         "valid grasps against that of the other half (the labels' own "
-                        "agreement; a noise ceiling for `first`)",
+                        "agreement; each half is a noisier density than the full target the "
+                        "model is scored against, so a model can exceed it)",
     "second_neighbours": "no model: for each labelled pair, the multi-centre map of the "
                          "second keypoints of other grasps whose first keypoint lies within "
                          "one sigma of its own, against the pair's second-hand map (how far "
                          "a first contact fixes its partner in the labels; a reference for "
                          "`second_gt`; coverage: the share of pairs with such a neighbour)",
-    "first": "the first-hand map against the object's multi-centre first-hand target",
+    "first": "the first-hand map against the object's multi-centre first-hand target (the "
+             "density of all its valid grasps' keypoints, scaled to a maximum of 1)",
     "second_gt": "the second map conditioned on each labelled first keypoint, against that "
                  "pair's second-hand map",
     "second_pred": "the second map conditioned on the model's argmax first keypoint, against "

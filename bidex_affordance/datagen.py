@@ -23,7 +23,13 @@ from pathlib import Path
 
 import numpy as np
 
-from bidex_affordance.labels import LabelConfig, ObjectLabels, gaussian_heatmap, label_object
+from bidex_affordance.labels import (
+    LabelConfig,
+    ObjectLabels,
+    first_hand_target,
+    gaussian_heatmap,
+    label_object,
+)
 from bidex_common.processes import die_with_parent
 
 DATASET_VERSION = 1
@@ -486,7 +492,7 @@ def load_samples(out_dir: str | Path, object_ids: Sequence[str] | None = None,
         pts = np.asarray(asset.points, dtype=np.float32)
         nrm = np.asarray(asset.normals, dtype=np.float32)
         _check_cloud(path, header, keypoints, np.asarray(asset.points))
-        first = gaussian_heatmap(pts, pts[keypoints.reshape(-1)], sigma)
+        first = first_hand_target(pts, keypoints, sigma)
         for right, left in keypoints:
             for f, s, side in ((right, left, "right"), (left, right, "left")):
                 samples.append({
@@ -511,5 +517,5 @@ def shard_labels(out_dir: str | Path, asset) -> tuple[ObjectLabels, dict]:
                          f"validated grasp, so it has no labels ({path})")
     _check_cloud(path, header, keypoints, np.asarray(asset.points))
     points = np.asarray(asset.points, dtype=np.float64)
-    first = gaussian_heatmap(points, points[keypoints.reshape(-1)], sigma)
-    return ObjectLabels(asset.id, keypoints, first, sigma), header
+    return ObjectLabels(asset.id, keypoints, first_hand_target(points, keypoints, sigma),
+                        sigma), header

@@ -7,7 +7,13 @@ object point: that index is the hand's keypoint x*_h.
 
 Heatmaps are Gaussians A(x_i) = exp(-|x_i - x*|^2 / (2 sigma^2)) with
 sigma = SIGMA_FACTOR x bbox diagonal. The first-hand target of an object aggregates all its
-keypoints (max over Gaussians: a multi-centre map). Which hand is "first": both orders of a
+keypoints into a multi-centre map: the sum of their Gaussians (a kernel density of where the
+valid grasps touch), scaled to a maximum of 1 (:func:`first_hand_target`). Not the max over
+the Gaussians: every keypoint then lifts its neighbourhood to 1 however rarely grasps touch
+there, so the map fills the object as grasps accumulate (on our shards, the share of points
+>= 0.5 went from 0.41 with a quarter of an object's grasps to 0.75 with all of its 224
+candidates' grasps; the density map's share was 0.16), and a model trained on it learns
+"anywhere". Which hand is "first": both orders of a
 valid pair are cooperative pairs, so every valid grasp yields two second-hand samples,
 (first = right keypoint, second = left) and (first = left, second = right); each sample keeps
 the physical side of its first hand.
@@ -90,6 +96,19 @@ def gaussian_heatmap(points: np.ndarray, centers: np.ndarray, sigma: float) -> n
     return np.exp(-d2 / (2 * sigma**2)).max(axis=0).astype(np.float32)
 
 
+def first_hand_target(points: np.ndarray, keypoints: np.ndarray, sigma: float) -> np.ndarray:
+    """The multi-centre first-hand target [N] of keypoint indices ``keypoints`` (any shape;
+    every entry a centre): the sum of their Gaussians divided by its maximum, so regions that
+    many valid grasps touch approach 1 and a rarely touched one stays low (see the module
+    docstring for why not the max)."""
+    centers = np.asarray(points)[np.asarray(keypoints, dtype=np.int64).reshape(-1)]
+    density = np.zeros(len(points), dtype=np.float64)
+    for i in range(0, len(centers), 64):  # 64 x N distances at a time
+        d2 = ((points[None, :, :] - centers[i:i + 64, None, :]) ** 2).sum(-1)
+        density += np.exp(-d2 / (2 * sigma**2)).sum(axis=0)
+    return (density / density.max()).astype(np.float32)
+
+
 @dataclass
 class ObjectLabels:
     """All labels of one object (aligned with its 8192 surface points)."""
@@ -121,8 +140,7 @@ def label_object(asset, grasps: BimanualGrasp, config: LabelConfig = LabelConfig
     points = np.asarray(asset.points, dtype=np.float64)
     kp = contact_keypoints(points, asset.bbox_diagonal, grasps, config)
     sigma = config.sigma_factor * asset.bbox_diagonal
-    first = gaussian_heatmap(points, points[kp.reshape(-1)], sigma)
-    return ObjectLabels(asset.id, kp, first, sigma)
+    return ObjectLabels(asset.id, kp, first_hand_target(points, kp, sigma), sigma)
 
 
 def render_labels(asset, labels: ObjectLabels, path: str, n_pairs: int = 3) -> str:

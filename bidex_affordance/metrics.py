@@ -175,11 +175,11 @@ def split_half_agreement(points: np.ndarray, keypoints: np.ndarray, sigma: float
     """How far an object's first-hand target reproduces itself: its valid grasps (keypoint
     index pairs [G, 2]) split at random into two disjoint halves, the multi-centre map of one
     half scored (:func:`heatmap_metrics`) against the map of the other, averaged over
-    ``repeats`` splits; None below 4 grasps. A model trained on such targets can only agree
-    with a new sample of grasps about as well as the labels agree with each other, so this
-    reads as a noise ceiling for the ``first`` row of Table II (an estimate: each half holds
-    half the grasps of the full target the model is scored against)."""
-    from bidex_affordance.labels import gaussian_heatmap
+    ``repeats`` splits; None below 4 grasps. It says how much an object's first-hand target
+    depends on which grasps were sampled: a reference for the ``first`` row of Table II, not
+    a ceiling, since each half is a noisier density than the full target the model is scored
+    against (a model pooling many objects can agree with the full target better)."""
+    from bidex_affordance.labels import first_hand_target
 
     keypoints = np.asarray(keypoints).reshape(-1, 2)
     if len(keypoints) < 4:
@@ -190,8 +190,8 @@ def split_half_agreement(points: np.ndarray, keypoints: np.ndarray, sigma: float
     for _ in range(repeats):
         order = rng.permutation(len(keypoints))
         a, b = keypoints[order[:half]], keypoints[order[half:2 * half]]
-        map_a = gaussian_heatmap(points, points[a.reshape(-1)], sigma)
-        map_b = gaussian_heatmap(points, points[b.reshape(-1)], sigma)
+        map_a = first_hand_target(points, a, sigma)
+        map_b = first_hand_target(points, b, sigma)
         scores.append(heatmap_metrics(map_a, map_b))
     return {**aggregate(scores), "count": 1, "grasps_per_half": half}
 

@@ -15,7 +15,12 @@ from bidex_affordance.datagen import (
     shard_path,
     write_shard,
 )
-from bidex_affordance.labels import contact_keypoints, gaussian_heatmap, label_object
+from bidex_affordance.labels import (
+    contact_keypoints,
+    first_hand_target,
+    gaussian_heatmap,
+    label_object,
+)
 from bidex_sim_bridge.fixtures import box_asset, palm_clamp
 
 
@@ -48,6 +53,21 @@ def test_keypoints_do_not_depend_on_the_labelling_batch():
             contact_keypoints(asset.points, asset.bbox_diagonal, grasps, batch=batch), one_batch)
 
 
+def test_first_hand_target_weighs_regions_by_how_often_grasps_touch_them():
+    asset = box_asset()
+    pts = np.asarray(asset.points, dtype=np.float64)
+    a, b = int(np.argmax(pts[:, 0])), int(np.argmin(pts[:, 0]))  # opposite faces
+    sigma = 0.02
+    often = np.array([[a, a]] * 5 + [[b, a]])  # side a touched by 11 hands, side b by 1
+    target = first_hand_target(pts, often, sigma)
+    assert target.max() == pytest.approx(1.0) and target[a] == pytest.approx(1.0)
+    assert target[b] == pytest.approx(1 / 11, abs=0.01)  # the max over Gaussians gives 1 here
+    assert gaussian_heatmap(pts, pts[often.reshape(-1)], sigma)[b] == pytest.approx(1.0)
+    # more grasps of the same distribution leave the map as it is: it does not fill the object
+    np.testing.assert_allclose(first_hand_target(pts, np.r_[often, often, often], sigma), target,
+                               rtol=1e-5, atol=1e-6)  # fmt: skip
+
+
 def test_label_object_both_hand_orders():
     asset = box_asset()
     labels = label_object(asset, palm_clamp(n=3))
@@ -55,7 +75,8 @@ def test_label_object_both_hand_orders():
     assert len(samples) == 6 and {s["first_side"] for s in samples} == {"right", "left"}
     s = samples[0]
     assert s["second_heatmap"][s["second_index"]] == pytest.approx(1.0)
-    assert labels.first_heatmap[labels.keypoints.ravel()].min() == pytest.approx(1.0)
+    assert labels.first_heatmap.max() == pytest.approx(1.0)
+    assert labels.first_heatmap[labels.keypoints.ravel()].min() > 0.9  # symmetric clamps
     with pytest.raises(ValueError, match="no valid grasps"):
         label_object(asset, palm_clamp(n=1)[np.array([], dtype=int)])
 
