@@ -71,11 +71,12 @@ SERVICES: dict[str, dict[str, str]] = {
 SENSOR_TOPICS = {"/camera/color/image_raw", "/camera/depth/image_raw",
                  "/camera/color/camera_info", "/object/cloud", "/affordance/first_heatmap",
                  "/affordance/second_heatmap"}  # fmt: skip
+#: how long a client waits for /bidex/grasp [s]: longer than the executor's waits together
+#: (the steps' timeouts, spawn + cloud + affordance + refine + ik + plan + execute +
+#: cancel_wait = 445 s, plus five service waits of 5 s and the 0.5 s settle = 470.5 s at the
+#: defaults), so the executor's reason comes back rather than the client's timeout
+GRASP_TIMEOUT_S = 540.0
 #: the nodes of the whole grasp graph (bidex.launcher.DEFAULT_NODES)
-#: how long a client waits for /bidex/grasp [s]: longer than the executor's step timeouts
-#: together (spawn + cloud + affordance + refine + ik + plan + execute + cancel_wait = 445 s at
-#: the defaults), so the executor's reason comes back rather than the client's timeout
-GRASP_TIMEOUT_S = 480.0
 GRAPH_NODES = ("sim", "perception", "affordance", "refine", "ik_filter", "executor")
 #: phases of a grasp request, in order (GraspRequest timings; bidex_arm_ik.executor_node)
 REQUEST_STEPS = ("spawn", "perception", "affordance", "refine", "ik", "plan", "pre-grasp",

@@ -33,9 +33,10 @@ within 90 s"); one whose server disappears while the request waits (the node die
 as soon as discovery notices, or as soon as the node's new process shows up (a respawn: a new
 ``/rosout`` publisher of that node name), whichever comes first. One grasp request at a time:
 a second one meanwhile is answered "busy", and so is one while the execution action runs (a
-goal sent to it directly). The plan step stops after ``plan_timeout_s``. An execution that
-outlasts ``execute_timeout_s`` is cancelled, and the request waits up to ``cancel_wait_s`` for
-the arms to stop before it answers; the reason says whether they did.
+goal sent to it directly); a goal sent directly while a grasp request runs is rejected. The
+plan step stops after ``plan_timeout_s``. An execution that outlasts ``execute_timeout_s`` is
+cancelled, and the request waits up to ``cancel_wait_s`` for the arms to stop before it
+answers; the reason says whether they did.
 
 Action ``/executor/execute_grasp`` (bidex_interfaces/ExecuteGrasp): goal = a base-frame
 ``grasp``, its 36 ``arm_joint_solutions`` (ik_filter's flattened layout), ``lift_height_m`` and
@@ -65,6 +66,7 @@ import threading
 import time
 
 import numpy as np
+from action_msgs.msg import GoalStatus
 from bidex_interfaces.action import ExecuteGrasp
 from bidex_interfaces.msg import PhaseTiming
 from bidex_interfaces.srv import (
@@ -274,7 +276,12 @@ class ExecutorNode(Node):
         self._cloud_stamp = -math.inf
         self._busy = threading.Lock()  # one grasp request at a time
         self._ik_lock = threading.Lock()  # the plans' IK (one Pinocchio data) in two threads
-        self._executing = threading.Lock()  # one execution at a time
+        # the execution action: one goal at a time, and none beside a grasp request's other
+        # steps (a spawn or a cloud while the arms move); _goal_active is set when a goal is
+        # accepted and cleared before its result goes out
+        self._goal_lock = threading.Lock()
+        self._goal_active = False
+        self._own_goal = False  # the running grasp request is sending its own goal
         self.served = 0
 
         calls = ReentrantCallbackGroup()
@@ -480,8 +487,8 @@ class ExecutorNode(Node):
 
     async def _grasp(self, req, resp, timings: list) -> None:
         p = self.p
-        if self._executing.locked():  # an action goal moves the arms (sent directly, or one
-            # that outlived its request's cancel): a spawn or a cloud now would meet moving arms
+        if self._goal_active:  # an action goal moves the arms (sent directly, or one that
+            # outlived its request's cancel): a spawn or a cloud now would meet moving arms
             raise StepFailure("busy: the arms are executing a grasp (the execution action)")
         method = req.method.strip() or str(p["default_method"])
         if method not in SERVED_METHODS:
@@ -590,9 +597,17 @@ class ExecutorNode(Node):
                 raise StepFailure("execute: action /executor/execute_grasp not available")
             await self._sleep(0.1)
         deadline = time.monotonic() + float(p["execute_timeout_s"])
-        handle = await self._await_future(
-            self.action_client.send_goal_async(goal, feedback_callback=feedback), deadline,
-            "execute: the action server did not accept the goal")  # fmt: skip
+        self._own_goal = True
+        sent = self.action_client.send_goal_async(goal, feedback_callback=feedback)
+        try:
+            handle = await self._await_future(
+                sent, deadline, "execute: the action server did not accept the goal")
+        except StepFailure:
+            # accepted later, it would move the arms after this request has answered
+            sent.add_done_callback(_cancel_if_accepted)
+            raise
+        finally:
+            self._own_goal = False
         if not handle.accepted:
             raise StepFailure("execute: goal rejected (another execution is running)")
         result_future = handle.get_result_async()
@@ -600,7 +615,10 @@ class ExecutorNode(Node):
             result = await self._await_future(result_future, deadline,
                                               "execute: the execution did not finish")
         except StepFailure as exc:
-            raise StepFailure(f"{exc}; {await self._cancel(handle, result_future)}") from exc
+            result, how = await self._cancel(handle, result_future)
+            if result is None or result.status != GoalStatus.STATUS_SUCCEEDED:
+                raise StepFailure(f"{exc}; {how}") from exc
+            # it finished between the deadline and the cancel: an ordinary result
         end = time.perf_counter()
         seen = [ph for ph in PHASES if ph in starts]
         for k, ph in enumerate(seen):
@@ -611,19 +629,22 @@ class ExecutorNode(Node):
         if not result.result.success:
             raise StepFailure(f"execute: {result.result.reason}")
 
-    async def _cancel(self, handle, result_future: Future) -> str:
+    async def _cancel(self, handle, result_future: Future):
         """Cancel a running execution and wait (``cancel_wait_s``) until it has stopped, so the
-        request is not answered while the arms still move; says how it ended."""
+        request is not answered while the arms still move: (its result, or None if it did not
+        stop in time; how it ended)."""
         handle.cancel_goal_async()
         wait = float(self.p["cancel_wait_s"])
         stop_by = time.monotonic() + wait
         while not result_future.done() and time.monotonic() < stop_by:
             await self._sleep(POLL_S)
-        if not result_future.done():
-            return (f"cancelled, but it had not stopped {wait:.0f} s later: the arms may still "
-                    "be moving (requests are refused until it ends)")
-        reason = result_future.result().result.reason
-        return f"cancelled; it stopped ({reason})" if reason else "cancelled; it stopped"
+        if not result_future.done() or result_future.exception() is not None:
+            return None, (f"cancelled, but it had not stopped {wait:.0f} s later: the arms may "
+                          "still be moving (requests are refused until it ends)")
+        result = result_future.result()
+        reason = result.result.reason
+        return result, (f"cancelled; it stopped ({reason})" if reason
+                        else "cancelled; it stopped")  # fmt: skip
 
     def _choose(self, f, points: np.ndarray) -> int:
         """Index of the reachable grasp to execute (see step 5b); StepFailure if none."""
@@ -658,14 +679,16 @@ class ExecutorNode(Node):
 
     # ------------------------------------------------------------------ the action
     def _on_goal(self, goal) -> GoalResponse:
-        return GoalResponse.REJECT if self._executing.locked() else GoalResponse.ACCEPT
+        with self._goal_lock:
+            if self._goal_active:  # one execution at a time
+                return GoalResponse.REJECT
+            if self._busy.locked() and not self._own_goal:  # a grasp request is spawning,
+                return GoalResponse.REJECT  # perceiving or refining: not under moving arms
+            self._goal_active = True
+            return GoalResponse.ACCEPT
 
     def _execute(self, goal_handle):
         result = ExecuteGrasp.Result()
-        if not self._executing.acquire(blocking=False):
-            result.success, result.reason = False, "another execution is running"
-            goal_handle.abort()
-            return result
         try:
             res = self._run(goal_handle)
             result.success, result.reason = res.success, res.reason
@@ -676,7 +699,8 @@ class ExecutorNode(Node):
             result.success, result.reason = False, f"internal error: {type(exc).__name__}: {exc}"
             self.get_logger().error(result.reason)
         finally:
-            self._executing.release()
+            with self._goal_lock:  # before the result goes out: a next request is welcome
+                self._goal_active = False
         if goal_handle.is_cancel_requested:
             goal_handle.canceled()
         elif result.success:
@@ -719,6 +743,13 @@ class ExecutorNode(Node):
 
         return run_plan(robot, plan, cfg, on_progress=progress,
                         should_stop=lambda: goal_handle.is_cancel_requested)  # fmt: skip
+
+
+def _cancel_if_accepted(sent: Future) -> None:
+    """Done-callback of a goal whose acceptance came too late for its request: cancel it."""
+    handle = sent.result() if sent.exception() is None else None
+    if handle is not None and handle.accepted:
+        handle.cancel_goal_async()
 
 
 def main(argv: list[str] | None = None) -> int:

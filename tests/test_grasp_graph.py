@@ -348,19 +348,20 @@ def test_more_candidates_than_the_affordance_node_serves_pairs_for(graph, probe)
     assert "refine" in r["timings"] or r["reason"].startswith("refine"), r
 
 
-def _spawn_fixture_grasp(probe) -> dict:
-    """Spawn the validated fixture grasp's object at its placement; the action goal's fields
-    for that grasp in the base frame, with its arm solutions."""
+def _spawn_fixture_grasp(probe, spawn: bool = True) -> dict:
+    """Spawn (unless not ``spawn``) the validated fixture grasp's object at its placement; the
+    action goal's fields for that grasp in the base frame, with its arm solutions."""
     from bidex_arm_ik.execution import palm_poses_of, transform_grasp
     from bidex_arm_ik.reachability import ReachabilityChecker, flatten_solutions
     from bidex_common.objects import load_object
 
     g, placement = fixture_grasp()
     T, quat = placed_pose(load_object(g.object_id), placement)
-    s = probe("spawn", timeout=60.0, object_id=g.object_id, pos=T[:3, 3].tolist(),
-              quat=quat.tolist())  # fmt: skip
-    assert s["success"], s["reason"]
-    time.sleep(0.5)  # let it settle
+    if spawn:
+        s = probe("spawn", timeout=60.0, object_id=g.object_id, pos=T[:3, 3].tolist(),
+                  quat=quat.tolist())  # fmt: skip
+        assert s["success"], s["reason"]
+        time.sleep(0.5)  # let it settle
     gb = transform_grasp(g, T)
     palms = palm_poses_of(gb)
     reach = ReachabilityChecker().check_bimanual(palms["right"], palms["left"])
@@ -389,12 +390,14 @@ def test_a_cancelled_execution_stops_and_grasp_requests_meanwhile_are_refused(pr
     goal = _spawn_fixture_grasp(probe)
     started = probe("execute_start", timeout=60.0, until_phase="pre-grasp", **goal)
     assert "error_" not in started, started
-    assert started["phases"][:1] == ["pre-grasp"], started
-    busy = probe("grasp", timeout=30.0, object_id="box/000", method="bimangrasp",
-                 execute=False, **TINY)  # fmt: skip
-    assert busy["success"] is False, busy
-    assert busy["reason"].startswith("busy: the arms are executing"), busy["reason"]
-    r = probe("execute_cancel", timeout=30.0)
+    try:
+        assert started["phases"][:1] == ["pre-grasp"], started
+        busy = probe("grasp", timeout=30.0, object_id="box/000", method="bimangrasp",
+                     execute=False, **TINY)  # fmt: skip
+        assert busy["success"] is False, busy
+        assert busy["reason"].startswith("busy: the arms are executing"), busy["reason"]
+    finally:  # stop the arms whatever happened, or the next tests would meet them moving
+        r = probe("execute_cancel", timeout=30.0)
     stats["cancel"] = r
     assert "error_" not in r, r
     assert r["status"] == 5, r  # action_msgs/GoalStatus STATUS_CANCELED
@@ -416,6 +419,11 @@ def test_killing_refine_mid_request_fails_in_time_and_it_respawns(graph, probe, 
         time.sleep(0.2)
     else:
         pytest.fail("the executor never called refine: " + "\n".join(graph.output("executor")))
+    # meanwhile the execution action takes no goal: the request's spawn and cloud would meet
+    # moving arms
+    direct = probe("execute_start", timeout=10.0, until_phase="pre-grasp",
+                   **_spawn_fixture_grasp(probe, spawn=False))  # fmt: skip
+    assert direct.get("error_") == "goal rejected", direct
     time.sleep(1.0)
     t_kill = time.monotonic()
     os.kill(old, signal.SIGKILL)

@@ -109,11 +109,14 @@ def test_the_clients_grasp_timeout_outlasts_the_executors_steps():
     params = config["executor"]["ros__parameters"]
     steps = sum(v for k, v in params.items()
                 if k.endswith("_timeout_s") and k != "joint_state_timeout_s")
-    steps += params["cancel_wait_s"]
+    steps += params["cancel_wait_s"] + params["settle_after_spawn_s"]
+    # each awaited server may take service_wait_s to show up: spawn, affordance, refine,
+    # ik_filter and the execution action
+    steps += 5 * params["service_wait_s"]
     from bidex.client import GRASP_TIMEOUT_S
 
-    assert steps > 400.0  # every step's timeout was counted
-    assert GRASP_TIMEOUT_S > steps, (GRASP_TIMEOUT_S, steps)
+    assert steps > 450.0  # every step's timeout was counted
+    assert GRASP_TIMEOUT_S > steps + 30.0, (GRASP_TIMEOUT_S, steps)  # + polling and a plan
 
 
 def test_domain_ids_stay_apart_and_in_the_linux_safe_range():
