@@ -95,12 +95,22 @@ def method_keypoints(method, asset, batch: int, seed: int, checkpoint: str | Non
     if method.keypoint_source == "labels":
         from bidex_affordance.evaluation import load_label_pairs
 
-        labels = load_label_pairs(data, [asset.id])
+        if checkpoint:
+            raise SystemExit(f"error: {method.name} starts from dataset labels; --checkpoint "
+                             "does not apply to it")  # fmt: skip
+        try:
+            labels = load_label_pairs(data, [asset.id])
+        except ValueError as exc:
+            raise SystemExit(f"error: {exc}") from None
         if asset.id not in labels:
             raise SystemExit(f"error: {method.name} starts from dataset labels, and {data} has "
                              f"none for {asset.id} (bidex datagen --objects {asset.id})")
         return label_keypoint_pairs(asset.points, labels[asset.id], batch, seed).keypoints
-    default = JOINT_CHECKPOINT if method.keypoint_source == "joint-model" else DEFAULT_CHECKPOINT
+    defaults = {"model": DEFAULT_CHECKPOINT, "joint-model": JOINT_CHECKPOINT}
+    if method.keypoint_source not in defaults:
+        raise SystemExit(f"error: {method.name} starts from keypoints of an unknown source "
+                         f"{method.keypoint_source!r}")  # fmt: skip
+    default = defaults[method.keypoint_source]
     model, _ = _load_model(checkpoint or str(default))
     try:
         return model_keypoint_pairs(model, asset.points, asset.normals, batch,

@@ -116,7 +116,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
     elif method.init == "keypoints":
         from bidex.affordance_cmds import method_keypoints
 
-        keypoints = method_keypoints(method, asset, args.batch, args.seed, args.checkpoint)
+        keypoints = method_keypoints(method, asset, args.batch, args.seed, args.checkpoint,
+                                     args.data)  # fmt: skip
     init_poses = None
     if method.init == "poses":
         from bidex.affordance_cmds import ddpm_init_poses
@@ -278,6 +279,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keypoints", help=".npy [B, 2, 3] (right, left) keypoints for keypoint-init "
                    "methods (default: predicted by the method's model; oracle: drawn from the "
                    "object's dataset labels)")  # fmt: skip
+    p.add_argument("--data", default="data/affordance",
+                   help="labelled dataset the oracle's keypoints come from")
     p.add_argument("--no-filter", action="store_true", help="validate every candidate")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--out", default="out/synth", help="folder for the .npz of candidates")

@@ -116,7 +116,10 @@ def _sources(args: argparse.Namespace, methods: tuple[str, ...], object_ids: lis
     # wrong-region test compares its start keypoints with the labelled pairs (a run without
     # them would record no wrong-region failures at all)
     if needs & {"model", "joint-model", "labels"}:
-        sources.labels = load_label_pairs(args.data, object_ids)
+        try:
+            sources.labels = load_label_pairs(args.data, object_ids)
+        except ValueError as exc:  # an unreadable shard: say which
+            raise SystemExit(f"error: {exc}") from None
         tags["labels"] = "labels"
     return sources, tags
 

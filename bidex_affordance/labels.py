@@ -102,6 +102,8 @@ def first_hand_target(points: np.ndarray, keypoints: np.ndarray, sigma: float) -
     many valid grasps touch approach 1 and a rarely touched one stays low (see the module
     docstring for why not the max)."""
     centers = np.asarray(points)[np.asarray(keypoints, dtype=np.int64).reshape(-1)]
+    if len(centers) == 0:
+        raise ValueError("a first-hand target needs at least one keypoint")
     density = np.zeros(len(points), dtype=np.float64)
     for i in range(0, len(centers), 64):  # 64 x N distances at a time
         d2 = ((points[None, :, :] - centers[i:i + 64, None, :]) ** 2).sum(-1)

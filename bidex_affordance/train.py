@@ -87,7 +87,26 @@ def check_samples(samples: Sequence[dict]) -> None:
 RESUMABLE_CHANGES = ("checkpoint_every", "log_every")
 
 
-def _changed_settings(extra: dict, cfg: TrainConfig, num_samples: int) -> list[str]:
+def samples_fingerprint(samples: Sequence[dict]) -> str:
+    """A hash of what training fits: each sample's object, keypoints and side, and every
+    distinct first-hand target (shared per object), so that a resumed run notices labels
+    that changed under it, e.g. a new first-hand target definition at the same count."""
+    import hashlib
+
+    h = hashlib.sha1()
+    seen: set[int] = set()
+    for s in samples:
+        h.update(f"{s.get('object_id')}|{s['first_index']}|{s.get('second_index')}|"
+                 f"{s.get('first_side')};".encode())
+        first = s["first_heatmap"]
+        if id(first) not in seen:
+            seen.add(id(first))
+            h.update(np.ascontiguousarray(first, dtype=np.float32).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _changed_settings(extra: dict, cfg: TrainConfig, num_samples: int,
+                      fingerprint: str) -> list[str]:  # fmt: skip
     """What differs between a train_state checkpoint's settings and this call's."""
     changed = []
     stored = extra.get("train_config")
@@ -97,6 +116,8 @@ def _changed_settings(extra: dict, cfg: TrainConfig, num_samples: int) -> list[s
                 changed.append(f"{key} {stored[key]!r} -> {value!r}")
     if "num_samples" in extra and int(extra["num_samples"]) != num_samples:
         changed.append(f"num_samples {extra['num_samples']} -> {num_samples}")
+    elif extra.get("samples_hash", fingerprint) != fingerprint:
+        changed.append(f"the training samples (labels) {extra['samples_hash']} -> {fingerprint}")
     return changed
 
 
@@ -219,12 +240,13 @@ def train(model: AffordanceNet, samples: Sequence[dict], config: TrainConfig | N
     tp = cfg.train_points or model.config.train_points
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step, history, elapsed = 0, [], 0.0
+    fingerprint = samples_fingerprint(samples)
     if resume and last.exists():
         ck_model, ck_config, extra = load_checkpoint(last)
         if ck_config != model.config:
             raise CheckpointError(f"checkpoint {last}: model config differs from the model "
                                   f"being trained ({ck_config} vs {model.config})")
-        changed = _changed_settings(extra, cfg, len(samples))
+        changed = _changed_settings(extra, cfg, len(samples), fingerprint)
         if changed:
             raise CheckpointError(f"checkpoint {last}: cannot resume a run with other settings "
                                   f"({'; '.join(changed)}); use the same ones, or start "
@@ -247,7 +269,7 @@ def train(model: AffordanceNet, samples: Sequence[dict], config: TrainConfig | N
             "kind": "train_state", "step": step, "total_steps": total,
             "epoch": step * cfg.batch_size / len(samples), "train_config": asdict(cfg),
             "optimizer": opt.state_dict(), "history": history, "command": command,
-            "num_samples": len(samples), "seconds": elapsed,
+            "num_samples": len(samples), "samples_hash": fingerprint, "seconds": elapsed,
         })
 
     model.train()

@@ -105,7 +105,8 @@ def param_arg(name: str, value) -> str:
 
 
 #: each ROS test module's first domain id; :func:`domain_id` adds pid % DOMAIN_SPREAD, so the
-#: modules of one pytest process stay apart and two pytest processes rarely meet. All below
+#: modules of one pytest process stay apart (two pytest processes running the same module at
+#: once share its domain with chance 1/8: run ROS tests one session at a time). All below
 #: 66: bidex.graph_cmds.free_domain_id (the commands' graphs) takes 66-101. Ids above 101 are
 #: left alone: on Linux their DDS ports can fall into the ephemeral port range (ROS 2 docs,
 #: "The ROS_DOMAIN_ID").

@@ -496,6 +496,10 @@ def test_train_resume_continues_exactly(tmp_path):
               progress=False)
     with pytest.raises(CheckpointError, match="num_samples 8 -> 6"):
         train(_tiny_model(), samples[:6], cfg, tmp_path / "b", progress=False)
+    # as many samples, other labels (a changed first-hand target): not the same run either
+    relabelled = [s | {"first_heatmap": np.sqrt(s["first_heatmap"])} for s in samples]
+    with pytest.raises(CheckpointError, match="training samples"):
+        train(_tiny_model(), relabelled, cfg, tmp_path / "b", progress=False)
     # the cadence of logs and checkpoints may change on resume
     assert train(_tiny_model(), samples, dataclasses.replace(cfg, log_every=1), tmp_path / "b",
                  progress=False)["start_step"] == 6  # fmt: skip

@@ -89,10 +89,14 @@ def test_synth_on_a_user_mesh_file(tmp_path):
     (["--object", "box/000", "--method", "ours", "--checkpoint", "{garbage}"], "garbage.pt"),
     (["--object", "box/000", "--method", "ours-joint", "--checkpoint", "{missing}"],
      "no affordance checkpoint"),
+    (["--object", "box/000", "--method", "oracle", "--data", "{tmp}"], "has none for box/000"),
+    (["--object", "box/000", "--method", "oracle", "--checkpoint", "{missing}"],
+     "does not apply"),
 ])  # fmt: skip
 def test_synth_bad_input(argv, message, tmp_path):
     (tmp_path / "garbage.pt").write_bytes(b"not a checkpoint")
-    argv = [a.format(garbage=tmp_path / "garbage.pt", missing=tmp_path / "none.pt") for a in argv]
+    argv = [a.format(garbage=tmp_path / "garbage.pt", missing=tmp_path / "none.pt", tmp=tmp_path)
+            for a in argv]  # fmt: skip
     with pytest.raises(SystemExit, match=message):
         main(["synth", *argv, "--steps", "1", "--out", str(tmp_path)])
 

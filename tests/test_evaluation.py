@@ -1,5 +1,7 @@
 """Keypoint pairing and failure-mode classification of the refinement evaluation."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -68,3 +70,23 @@ def test_aggregate_pools_counts():
     assert agg["n"] == 8 and agg["n_success"] == 4 and agg["success_rate"] == 0.5
     assert agg["diversity_m"] == pytest.approx(0.3)
     assert aggregate(recs, "m", 100) is None
+
+
+def test_label_pairs_are_read_from_the_objects_shards_and_a_bad_shard_is_named(tmp_path):
+    import shutil
+
+    from bidex_affordance.datagen import shard_path
+    from bidex_affordance.evaluation import load_label_pairs
+
+    src = shard_path(Path("data/affordance"), "box/000")
+    dst = shard_path(tmp_path, "box/000")
+    dst.parent.mkdir(parents=True)
+    shutil.copy(src, dst)
+    pairs = load_label_pairs(tmp_path, ["box/000", "box/000", "pot/999"])
+    assert list(pairs) == ["box/000"] and pairs["box/000"].shape[1] == 2
+    shutil.copy(src, shard_path(tmp_path, "tray/000"))  # a shard under another object's name
+    with pytest.raises(ValueError, match="holds 'box/000', not 'tray/000'"):
+        load_label_pairs(tmp_path, ["tray/000"])
+    dst.write_bytes(b"truncated")
+    with pytest.raises(ValueError, match="box_000.npz: unreadable"):
+        load_label_pairs(tmp_path, ["box/000"])
