@@ -66,3 +66,24 @@ def test_a_full_grasp_request_lifts_a_seen_object_and_holds_it():
     # every request before the winning one failed with a reason naming its step
     for t in tried[:-1]:
         assert not t["success"] and t["reason"].split(":")[0]
+
+
+def test_an_execution_past_its_timeout_is_cancelled_and_waited_for():
+    """The executor's own execute_timeout_s path, through the same graph and requests with an
+    execute_timeout_s of 3 s (the pre-grasp alone takes about 5 s): the executor cancels the
+    action, waits until the arms have stopped at the next waypoint, and its reason says both.
+    Requests go until one reaches the execution."""
+    lines: list[str] = []
+    run = requests_through_graph(
+        [GraphRequest(LIFT_OBJECT, "ours", seed=s) for s in SEEDS], domain_id=DOMAIN,
+        ready_timeout=180.0, request_timeout=240.0, log=lines.append,
+        parameters={"executor": {"execute_timeout_s": 3.0}},
+        until=lambda answer: answer.get("reason", "").startswith("execute"))  # fmt: skip
+    reasons = [a.get("reason", "") for a in run.answers]
+    print("\nexecute-timeout requests: " + json.dumps(reasons, indent=1))
+    assert run.node_exits == [], "a node died during the requests:\n" + "\n".join(lines[-80:])
+    executed = [r for r in reasons if r.startswith("execute")]
+    assert executed, f"no request reached the execution: {reasons}"
+    reason = executed[0]
+    assert "did not finish within 3.0 s" in reason, reason
+    assert "cancelled; it stopped" in reason and "cancelled)" in reason, reason
