@@ -166,7 +166,9 @@ def render_labels(asset, labels: ObjectLabels, path: str, n_pairs: int = 3) -> s
     for k, (title, heat, marks, first) in enumerate(panels):
         ax = fig.add_subplot(1, len(panels), k + 1, projection="3d")
         ax.scatter(*pts[show].T, c=heat[show], cmap="inferno", s=2, vmin=0, vmax=1)
-        ax.scatter(*pts[np.asarray(marks)].T, c="cyan", s=30, marker="o", edgecolors="k")
+        many = len(marks) > 30  # small, bare markers, or they hide the map under them
+        ax.scatter(*pts[np.asarray(marks)].T, c="cyan", s=4 if many else 30, marker="o",
+                   edgecolors="none" if many else "k", alpha=0.6 if many else 1.0)  # fmt: skip
         if first is not None:
             ax.scatter(*pts[[first]].T, c="lime", s=60, marker="^", edgecolors="k")
         ax.set_title(title, fontsize=9)
