@@ -445,7 +445,7 @@ def _run_ray(todo: Sequence[str], config: DatagenConfig, out: Path, threads: int
             ray.shutdown()
 
 
-def _read_shard_labels(path: Path) -> tuple[dict, np.ndarray | None, float]:
+def read_shard_labels(path: Path) -> tuple[dict, np.ndarray | None, float]:
     """(header, keypoint pairs or None for an object without valid grasps, sigma) of a shard;
     ValueError naming the file when it cannot be read."""
     try:
@@ -477,7 +477,7 @@ def load_samples(out_dir: str | Path, object_ids: Sequence[str] | None = None,
     samples: list[dict] = []
     generations: dict[str, Path] = {}
     for path in paths:
-        header, keypoints, sigma = _read_shard_labels(path)
+        header, keypoints, sigma = read_shard_labels(path)
         if object_ids is not None and header["object_id"] not in object_ids:
             continue
         generations.setdefault(generation_of(header.get("config", {})), path)
@@ -511,7 +511,7 @@ def shard_labels(out_dir: str | Path, asset) -> tuple[ObjectLabels, dict]:
     if not path.is_file():
         raise ValueError(f"no shard for {asset.id} under {out_dir} (bidex datagen --objects "
                          f"{asset.id} makes one)")  # fmt: skip
-    header, keypoints, sigma = _read_shard_labels(path)
+    header, keypoints, sigma = read_shard_labels(path)
     if keypoints is None:
         raise ValueError(f"{asset.id}: none of its {header['n_candidates']} candidates is a "
                          f"validated grasp, so it has no labels ({path})")

@@ -204,13 +204,13 @@ def load_labels(data_dir: str | Path, object_ids: Sequence[str]
     """(keypoint index pairs [G, 2], heatmap sigma) per labelled object (from the shards):
     objects without a shard or without a validated grasp are left out; an unreadable shard of
     a wanted object, or one of another object, is a ValueError naming the file."""
-    from bidex_affordance.datagen import _read_shard_labels, shard_path
+    from bidex_affordance.datagen import read_shard_labels, shard_path
 
     out: dict[str, tuple[np.ndarray, float]] = {}
     for oid in dict.fromkeys(object_ids):
         path = shard_path(Path(data_dir), oid)
         if path.is_file():
-            header, keypoints, sigma = _read_shard_labels(path)
+            header, keypoints, sigma = read_shard_labels(path)
             if header.get("object_id") != oid:
                 raise ValueError(f"shard {path} holds {header.get('object_id')!r}, not {oid!r}")
             if keypoints is not None:

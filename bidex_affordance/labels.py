@@ -91,9 +91,13 @@ def _keypoints(obj: torch.Tensor, hands: torch.Tensor, bbox_diagonal: float,
 
 def gaussian_heatmap(points: np.ndarray, centers: np.ndarray, sigma: float) -> np.ndarray:
     """max_k exp(-|x - c_k|^2 / 2 sigma^2) over centres [K, 3] -> [N] (K = 1: one Gaussian)."""
-    centers = np.atleast_2d(centers)
+    return _gaussians(points, np.atleast_2d(centers), sigma).max(axis=0).astype(np.float32)
+
+
+def _gaussians(points: np.ndarray, centers: np.ndarray, sigma: float) -> np.ndarray:
+    """exp(-|x - c_k|^2 / 2 sigma^2) of every point for every centre: [K, N]."""
     d2 = ((points[None, :, :] - centers[:, None, :]) ** 2).sum(-1)
-    return np.exp(-d2 / (2 * sigma**2)).max(axis=0).astype(np.float32)
+    return np.exp(-d2 / (2 * sigma**2))
 
 
 def first_hand_target(points: np.ndarray, keypoints: np.ndarray, sigma: float) -> np.ndarray:
@@ -106,8 +110,7 @@ def first_hand_target(points: np.ndarray, keypoints: np.ndarray, sigma: float) -
         raise ValueError("a first-hand target needs at least one keypoint")
     density = np.zeros(len(points), dtype=np.float64)
     for i in range(0, len(centers), 64):  # 64 x N distances at a time
-        d2 = ((points[None, :, :] - centers[i:i + 64, None, :]) ** 2).sum(-1)
-        density += np.exp(-d2 / (2 * sigma**2)).sum(axis=0)
+        density += _gaussians(points, centers[i:i + 64], sigma).sum(axis=0)
     return (density / density.max()).astype(np.float32)
 
 
