@@ -379,12 +379,18 @@ def _run_round(out: Path, config: DatagenConfig, object_ids: Sequence[str], work
     bar = tqdm(total=len(object_ids), initial=len(object_ids) - len(todo), desc=desc,
                unit="object", disable=not progress)  # fmt: skip
 
+    postfix: dict[str, int] = {}
+
     def done(header: dict | None) -> None:
-        bar.update(1)
-        if header is None:  # nothing added before the deadline: the shard is as it was
+        if header is None:  # nothing added before the deadline: the shard is as it was;
+            # not counted as done, so a spent budget does not read "110/110"
+            postfix["untouched"] = postfix.get("untouched", 0) + 1
+            bar.set_postfix(postfix)
             return
+        bar.update(1)
         write_manifest(out, manifest_config, object_ids)
-        bar.set_postfix(valid=header["n_valid"], refresh=False)
+        postfix["valid"] = header["n_valid"]
+        bar.set_postfix(postfix, refresh=False)
         if on_shard:
             on_shard(header)
 
