@@ -5,8 +5,8 @@ processes, real DDS on loopback, a domain of its own), asks the executor for one
 (``/bidex/grasp`` with execute) through :class:`bidex.client.BidexClient` in a client process,
 and reports the latency of every step (spawn, perception, affordance, refine, ik, the five
 execution phases, total) as the executor measured it, the client's wall time, the graph's
-start-up time and the peak RSS of all its processes together (DESIGN.md section 9: <= 60 s per
-request, <= 6 GiB RSS).
+start-up time and the peak RSS of all its processes together (the project's budgets: <= 60 s
+per request, <= 6 GiB RSS).
 
 ``bidex trials`` is the sim trial protocol of issue 6 section 6, after the paper's real-robot
 study: N objects (seen and unseen) x M trials, each trial a random object pose on the table
@@ -24,8 +24,9 @@ nothing pushed before the fingers close -- actuation, lift >= 10 cm and still he
 :func:`bidex_arm_ik.execution.build_plan` / :func:`~bidex_arm_ik.execution.run_plan`) on an
 in-process :class:`bidex_sim_bridge.robot_sim.RobotSim`: over DDS each trial would add the
 sim's real-time execution (~12 s) and the message transport, not a different computation. The
-JSON says so (``pipeline``). Rows follow DESIGN.md section 4 (``results/sim_trials.json``:
-rows ``{method, trials, successes}``) plus the per-stage failure counts and every trial.
+JSON says so (``pipeline``). Rows follow the project's results contract
+(``results/sim_trials.json``: rows ``{method, trials, successes}``) plus the per-stage
+failure counts and every trial.
 """
 
 from __future__ import annotations
@@ -576,7 +577,7 @@ def _pose_in_worker(cfg: TrialConfig, k: int, oid: str, trial: int) -> list[dict
 
 
 def run_trials(cfg: TrialConfig, log=print) -> dict:
-    """Every object x trial x method; the DESIGN.md section 4 rows plus per-trial records.
+    """Every object x trial x method; the results-contract rows plus per-trial records.
 
     With ``cfg.workers > 1`` the (object, trial) poses are spread over a process pool (one
     torch thread per worker); records come back in the same order as a serial run."""
@@ -632,7 +633,7 @@ def run_trials(cfg: TrialConfig, log=print) -> dict:
 
 
 def trial_rows(records: list[dict], methods: tuple[str, ...], model_error: str = "") -> list[dict]:
-    """DESIGN.md section 4 rows: per method trials, successes and failures by stage."""
+    """Results-contract rows ``{method, trials, successes}``, plus failures by stage."""
     rows = []
     for m in methods:
         if _needs_keypoints(m) and model_error:

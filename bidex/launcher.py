@@ -50,7 +50,7 @@ NODE_MODULES: dict[str, str] = {
     "ik_filter": "bidex_arm_ik.ik_filter_node",
     "executor": "bidex_arm_ik.executor_node",
 }
-#: the whole grasp graph (DESIGN.md section 6)
+#: the whole grasp graph (README, "The grasp graph")
 DEFAULT_NODES = ("sim", "perception", "affordance", "refine", "ik_filter", "executor")
 DEFAULT_CONFIG = "config/graph.yaml"
 READY_PREFIX = "BIDEX_READY"

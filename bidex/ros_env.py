@@ -10,7 +10,7 @@ The custom interfaces (``bidex_interfaces``) are built into ``ros_ws/install`` b
 in front of the inherited ones, the ``set`` values replace them, and on top of that
 
 - ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` always (nothing in this project may send traffic
-  off the loopback interface; DESIGN.md section 6) and ``ROS_STATIC_PEERS`` removed;
+  off the loopback interface) and ``ROS_STATIC_PEERS`` removed;
 - ``ROS_DOMAIN_ID`` = the given domain id (default: the inherited one, else 0);
 - the repository root on ``PYTHONPATH`` (``python -m bidex_sim_bridge.node`` from any cwd),
   ``PYTHONUNBUFFERED=1`` (prefixed logs line by line) and ``MUJOCO_GL=egl`` unless set;

@@ -1,4 +1,4 @@
-"""The MuJoCo grasp validation protocol (DESIGN.md section 5).
+"""The MuJoCo grasp validation protocol (README, "How the pieces are built").
 
 Per grasp: both palms float, welded (compliantly) to mocap targets at the wrist poses; the
 44 finger joints start at the grasp joints and are servoed to them plus a small pre-squeeze

@@ -1,4 +1,4 @@
-"""Dependencies point down (DESIGN.md section 2): checked on the source, so a test can fail."""
+"""Dependencies point down (README, "Layout"): checked on the source, so a test can fail."""
 
 import ast
 from pathlib import Path

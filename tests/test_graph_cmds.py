@@ -1,5 +1,6 @@
 """``bidex trials`` (the sim trial protocol, in-process through the nodes' library functions)
-on a tiny budget: the JSON contract (DESIGN.md section 4), paired poses, per-stage reasons."""
+on a tiny budget: the JSON rows ``{method, trials, successes}``, paired poses, per-stage
+reasons."""
 
 from __future__ import annotations
 
