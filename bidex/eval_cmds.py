@@ -40,6 +40,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="joint-ablation checkpoint for ours-joint")  # fmt: skip
     p.add_argument("--ddpm-checkpoint", default="models/ddpm.pt", help="DDPM prior for ddpm")
     p.add_argument("--methods", help="comma-separated subset of the table's methods")
+    p.add_argument("--temperature", type=float, default=None,
+                   help="softmax temperature of the model methods' keypoint sampling "
+                        "(default: the model's); its records are tagged with it, never mixed "
+                        "with the default's: give them their own --results")  # fmt: skip
     p.add_argument("--candidates", type=int, default=10, help="pairs per object and method")
     p.add_argument("--per-category", type=int, default=1,
                    help="seen/unseen instances per category (novel: 4 per category)")  # fmt: skip
@@ -98,6 +102,10 @@ def _sources(args: argparse.Namespace, methods: tuple[str, ...], object_ids: lis
     from bidex_refine.methods import get_method
 
     sources, tags = InitSources(), {}
+    if args.temperature is not None:
+        if not args.temperature > 0:
+            raise SystemExit(f"error: --temperature must be positive, got {args.temperature}")
+        sources.temperature = args.temperature
     needs = {get_method(m).keypoint_source or get_method(m).init for m in methods}
     if "model" in needs:
         path = Path(args.checkpoint) if args.checkpoint else DEFAULT_CHECKPOINT
@@ -157,6 +165,9 @@ def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[st
     if args.quick:
         sources = _untrained_sources(sources, methods)
         tags = {k: "untrained" for k in ("model", "joint-model", "poses")} | tags
+    if args.temperature is not None:  # another start distribution: records of its own
+        for key in ("model", "joint-model"):
+            tags[key] = f"{tags.get(key, '')}@T{sources.temperature:g}"
     settings = EvalSettings(candidates=2 if args.quick else args.candidates,
                             threads=args.threads)  # fmt: skip
     # what a current record of each method carries: its init source and its config hash

@@ -120,3 +120,30 @@ def test_failure_modes_of_ours_do_not_depend_on_the_table_that_ran_it(tiny_datas
     modes = ours_modes(alone)
     assert modes == ours_modes(with_oracle)
     assert sum(m["wrong_region"] for m in modes.values()) > 0  # untrained keypoints land far
+
+
+def test_a_sampling_temperature_reaches_the_starts_and_tags_its_records(
+        tiny_dataset, tmp_path, monkeypatch):  # fmt: skip
+    import bidex_affordance.evaluation as evaluation
+
+    used = []
+    real = evaluation.model_keypoint_pairs
+
+    def spy(model, points, normals, n, selection, temperature, seed):
+        used.append(temperature)
+        return real(model, points, normals, n, selection, temperature, seed)
+
+    monkeypatch.setattr(evaluation, "model_keypoint_pairs", spy)
+    store = tmp_path / "eval_records.json"
+    args = _args(tiny_dataset, tmp_path, "--objects", "box/010", "--methods", "ours")
+    assert main(["eval", "table1", *args]) == 0
+    assert main(["eval", "table1", *args, "--temperature", "2"]) == 0
+    assert used == [evaluation.InitSources.temperature, 2.0]
+    sources = {r["source"] for r in json.loads(store.read_text())["records"]}
+    assert sources == {"untrained@T2"}  # they replaced the default's (one store, one config)
+    assert main(["eval", "table1", *args, "--temperature", "2"]) == 0
+    assert len(used) == 2  # its records exist: nothing ran again
+    assert main(["eval", "table1", *args]) == 0  # not taken for the default's records
+    assert len(used) == 3
+    with pytest.raises(SystemExit, match="--temperature must be positive"):
+        main(["eval", "table1", *args, "--temperature", "0"])
