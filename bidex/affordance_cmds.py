@@ -375,6 +375,106 @@ def label_agreement_rows(data_dir: str, split: str) -> list[dict]:
              "coverage": second["count"] / n_pairs if n_pairs else None}]  # fmt: skip
 
 
+LABEL_CURVE_GRASPS = (4, 8, 16, 32, 64, 96, 128)  # grasps per half
+
+
+def cmd_eval_labels(args: argparse.Namespace) -> int:
+    """``bidex eval labels``: how far an object's first-hand target reproduces itself as its
+    number of validated grasps grows. Per split and k (grasps per half), the split-half AP
+    (:func:`bidex_affordance.metrics.split_half_agreement` with ``grasps=k``) over the objects
+    with at least 2k grasps, and over one fixed set (the objects that reach the largest k
+    that at least 5 of them reach), so the curve is not a change of objects. It says whether
+    more candidates per object would sharpen the labels (and the Table II targets)."""
+    from bidex.cli import command_line, write_json
+    from bidex_affordance.evaluation import load_labels
+    from bidex_affordance.metrics import aggregate, object_bootstrap_ci, split_half_agreement
+    from bidex_common.objects import load_object
+
+    splits = [s for s in args.splits.split(",") if s]
+    rows, grasps_of = [], {}
+    for split in splits:
+        try:
+            labels = load_labels(args.data, _split_ids(split))
+        except ValueError as exc:  # an unreadable shard: say which
+            raise SystemExit(f"error: {exc}") from None
+        per_k: dict[int, list[dict]] = {k: [] for k in LABEL_CURVE_GRASPS}
+        for oid, (keypoints, sigma) in labels.items():
+            points = np.asarray(load_object(oid).points, dtype=np.float32)
+            grasps_of[oid] = len(keypoints)
+            for k in LABEL_CURVE_GRASPS:
+                res = split_half_agreement(points, keypoints, sigma, grasps=k)
+                if res is not None:
+                    per_k[k].append({key: res[key] for key in ("ap", "iou1", "iou5",
+                                                               "chance_ap")}
+                                    | {"object_id": oid})  # fmt: skip
+        reach = [k for k in LABEL_CURVE_GRASPS if len(per_k[k]) >= 5]
+        fixed = {r["object_id"] for r in per_k[reach[-1]]} if reach else set()
+        for k in LABEL_CURVE_GRASPS:
+            if not per_k[k]:
+                continue
+            mean = aggregate(per_k[k])
+            same = [r for r in per_k[k] if r["object_id"] in fixed]
+            rows.append({"split": split, "grasps_per_half": k, "objects": mean["count"],
+                         "ap": mean["ap"], "ap_ci95": object_bootstrap_ci(per_k[k]),
+                         "iou1": mean["iou1"], "iou5": mean["iou5"],
+                         "chance_ap": mean["chance_ap"],
+                         "fixed_objects": len(same),
+                         "fixed_ap": aggregate(same)["ap"] if same else None})  # fmt: skip
+    if not rows:
+        raise SystemExit(f"error: no object with >= {2 * LABEL_CURVE_GRASPS[0]} validated "
+                         f"grasps under {args.data} (run bidex datagen)")
+    out = Path(args.json or ("out/label_curve.json" if args.quick else
+                             "results/label_curve.json"))  # fmt: skip
+    write_json(str(out), {"command": command_line(), "rows": rows,
+                          "grasps_per_object": grasps_of})  # fmt: skip
+    lines = ["| split | grasps per half | objects | AP | AP 95% CI | IoU@1% | IoU@5% | "
+             "chance AP | fixed set: objects / AP |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        ci = r["ap_ci95"]
+        fixed = (f"{r['fixed_objects']} / {r['fixed_ap']:.2f}" if r["fixed_objects"] else "")
+        lines.append(f"| {r['split']} | {r['grasps_per_half']} | {r['objects']} | {r['ap']:.2f} | "
+                     f"{f'{ci[0]:.2f}-{ci[1]:.2f}' if ci else ''} | {r['iou1']:.2f} | "
+                     f"{r['iou5']:.2f} | {r['chance_ap']:.2f} | {fixed} |")  # fmt: skip
+    lines += ["", "The first-hand target (the density of an object's first-hand keypoints) of "
+              "k random validated grasps scored against that of k others of the same object "
+              "(AP with the second thresholded at 0.5; 8 random splits per object); means over "
+              "the objects with >= 2k grasps, and over the fixed set of objects that reach the "
+              "split's largest k (>= 5 objects).", f"Command: `{command_line()}`."]
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    _plot_label_curve(rows, out.with_suffix(".png"))
+    return 0
+
+
+def _plot_label_curve(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for split in dict.fromkeys(r["split"] for r in rows):
+        mine = [r for r in rows if r["split"] == split]
+        line, = ax.plot([r["grasps_per_half"] for r in mine], [r["ap"] for r in mine], "o-",
+                        label=f"{split} (objects with >= 2k grasps)")  # fmt: skip
+        fixed = [r for r in mine if r["fixed_objects"]]
+        if fixed:
+            ax.plot([r["grasps_per_half"] for r in fixed], [r["fixed_ap"] for r in fixed], "--",
+                    color=line.get_color(),
+                    label=f"{split}, fixed {fixed[0]['fixed_objects']} objects")  # fmt: skip
+    ax.set_xscale("log", base=2)
+    ax.set_xlabel("validated grasps per half (k)")
+    ax.set_ylabel("split-half AP, first-hand target")
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    print(f"wrote {path}")
+
+
 def bench_predict(args: argparse.Namespace) -> dict:
     """Latency of one 8192-point inference including FPS (weights do not change the cost:
     an untrained model of the shipped architecture is used when no checkpoint exists)."""

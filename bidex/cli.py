@@ -220,6 +220,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     if args.table == "table2":
         return affordance_cmds.cmd_eval_table2(args)
+    if args.table == "labels":
+        return affordance_cmds.cmd_eval_labels(args)
     return eval_cmds.COMMANDS[args.table](args)
 
 
@@ -359,10 +361,12 @@ def build_parser() -> argparse.ArgumentParser:
     from bidex import eval_cmds
 
     p = sub.add_parser("eval", help="reproduce the paper's tables")
-    p.add_argument("table", choices=["table1", "table2", "steps", "table3"])
+    p.add_argument("table", choices=["table1", "table2", "steps", "table3", "labels"],
+                   help="labels: the first-hand target's split-half agreement vs grasps per "
+                        "object (no model)")  # fmt: skip
     p.add_argument("--data", default="data/affordance", help="labelled dataset (bidex datagen)")
     p.add_argument("--checkpoint", help=f"affordance checkpoint (default {aff.DEFAULT_CHECKPOINT})")
-    p.add_argument("--json", metavar="PATH", help="table2: output JSON")
+    p.add_argument("--json", metavar="PATH", help="table2, labels: output JSON")
     p.add_argument("--quick", action="store_true", help="tiny end-to-end run (smoke test)")
     eval_cmds.add_arguments(p)
     p.set_defaults(func=cmd_eval)

@@ -171,21 +171,25 @@ def object_bootstrap_ci(rows: Sequence[dict], key: str = "ap", n_boot: int = 200
 
 
 def split_half_agreement(points: np.ndarray, keypoints: np.ndarray, sigma: float,
-                         repeats: int = 8, seed: int = 0) -> dict | None:  # fmt: skip
+                         repeats: int = 8, seed: int = 0, grasps: int | None = None
+                         ) -> dict | None:  # fmt: skip
     """How far an object's first-hand target reproduces itself: its valid grasps (keypoint
     index pairs [G, 2]) split at random into two disjoint halves, the multi-centre map of one
     half scored (:func:`heatmap_metrics`) against the map of the other, averaged over
     ``repeats`` splits; None below 4 grasps. It says how much an object's first-hand target
     depends on which grasps were sampled: a reference for the ``first`` row of Table II, not
     a ceiling, since each half is a noisier density than the full target the model is scored
-    against (a model pooling many objects can agree with the full target better)."""
+    against (a model pooling many objects can agree with the full target better).
+
+    ``grasps``: halves of exactly that many grasps (None when the object has fewer than
+    twice as many), so objects with different numbers of grasps can be compared."""
     from bidex_affordance.labels import first_hand_target
 
     keypoints = np.asarray(keypoints).reshape(-1, 2)
-    if len(keypoints) < 4:
+    half = len(keypoints) // 2 if grasps is None else grasps
+    if half < 2 or len(keypoints) < 2 * half:
         return None
     rng = np.random.default_rng(seed)
-    half = len(keypoints) // 2
     scores = []
     for _ in range(repeats):
         order = rng.permutation(len(keypoints))

@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from bidex.cli import main
@@ -115,3 +116,30 @@ def test_ddpm_baseline_trains_samples_and_refines(tiny_dataset, tmp_path):
     with pytest.raises(SystemExit, match="no DDPM checkpoint"):
         main(["synth", "--object", "box/000", "--method", "ddpm", "--checkpoint",
               str(tmp_path / "missing.pt"), "--steps", "1", "--out", str(tmp_path)])  # fmt: skip
+
+
+def test_eval_labels_curve_of_consistent_and_of_scattered_labels(tmp_path):
+    """20 grasps on the same two points reproduce themselves at every k; 20 scattered ones
+    do not. Objects with fewer than 2k grasps leave the k rows; no usable shard is an error."""
+    data = tmp_path / "data"
+    gen = np.random.default_rng(0)
+    for oid, keypoints in (("box/000", np.tile([[5, 4000]], (20, 1))),
+                           ("tray/000", gen.integers(0, 8192, (20, 2))),
+                           ("pot/000", np.tile([[7, 70]], (9, 1)))):  # fmt: skip
+        asset = load_object(oid)
+        write_shard(data, asset, DatagenConfig(steps=0, candidates=len(keypoints)),
+                    palm_clamp(n=len(keypoints)), len(keypoints), {}, 0.0,
+                    keypoints=keypoints)  # fmt: skip
+    out = tmp_path / "curve.json"
+    assert main(["eval", "labels", "--data", str(data), "--splits", "seen",
+                 "--json", str(out)]) == 0  # fmt: skip
+    curve = json.loads(out.read_text())
+    rows = {r["grasps_per_half"]: r for r in curve["rows"]}
+    assert sorted(rows) == [4, 8]  # 16 per half needs 32 grasps
+    assert rows[4]["objects"] == 3 and rows[8]["objects"] == 2  # pot/000: 9 grasps
+    assert curve["grasps_per_object"] == {"box/000": 20, "pot/000": 9, "tray/000": 20}
+    assert 0.4 < rows[8]["ap"] < 0.9  # box/000's 1.0 averaged with tray/000's disagreement
+    assert out.with_suffix(".png").stat().st_size > 5000
+    with pytest.raises(SystemExit, match="no object with >= 8 validated grasps"):
+        main(["eval", "labels", "--data", str(tmp_path / "none"), "--splits", "seen",
+              "--json", str(out)])  # fmt: skip

@@ -154,6 +154,22 @@ def test_split_half_agreement_of_consistent_and_of_scattered_labels():
     assert split_half_agreement(points, np.array([[1, 2], [3, 4], [5, 6]]), 0.1) is None
 
 
+def test_split_half_agreement_rises_with_the_grasps_per_half():
+    """Grasps spread over a few regions: small halves miss some regions, large ones do not."""
+    gen = np.random.default_rng(1)
+    points = gen.normal(size=(2000, 3))
+    points /= np.linalg.norm(points, axis=1, keepdims=True)
+    centres = points[[0, 500, 1000, 1500, 1800]]
+    near = [np.flatnonzero(np.linalg.norm(points - c, axis=1) < 0.1) for c in centres]
+    keypoints = np.array([[gen.choice(near[gen.integers(5)]), gen.choice(near[gen.integers(5)])]
+                          for _ in range(80)])  # fmt: skip
+    curve = [split_half_agreement(points, keypoints, 0.1, repeats=32, grasps=k)["ap"]
+             for k in (2, 10, 40)]  # fmt: skip
+    assert curve[0] < curve[1] < curve[2] and curve[2] > 0.7, curve
+    assert split_half_agreement(points, keypoints, 0.1, grasps=3)["grasps_per_half"] == 3
+    assert split_half_agreement(points, keypoints, 0.1, grasps=41) is None  # 80 < 2 x 41
+
+
 def test_second_neighbour_agreement_of_fixed_and_of_ambiguous_partners():
     gen = np.random.default_rng(0)
     points = gen.normal(size=(2000, 3))
