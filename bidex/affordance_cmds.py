@@ -344,19 +344,16 @@ def label_agreement_rows(data_dir: str, split: str) -> list[dict]:
     with at least 4 valid grasps) and ``second_neighbours``
     (:func:`bidex_affordance.metrics.second_neighbour_agreement`, means over the pairs that
     have a neighbour, like the ``second_*`` rows)."""
-    from bidex_affordance.evaluation import load_labels
     from bidex_affordance.metrics import (
         aggregate,
         object_bootstrap_ci,
         second_neighbour_agreement,
         split_half_agreement,
     )
-    from bidex_common.objects import load_object
 
     keys = ("ap", "iou1", "iou5", "auc", "aiou", "mse", "chance_ap")
     halves, pair_rows, n_pairs = [], [], 0
-    for oid, (keypoints, sigma) in load_labels(data_dir, _split_ids(split)).items():
-        points = np.asarray(load_object(oid).points, dtype=np.float32)
+    for oid, points, keypoints, sigma in labelled_objects(data_dir, split):
         res = split_half_agreement(points, keypoints, sigma)
         if res is not None:
             halves.append({k: v for k, v in res.items() if k != "count"} | {"object_id": oid})
@@ -376,70 +373,91 @@ def label_agreement_rows(data_dir: str, split: str) -> list[dict]:
 
 
 LABEL_CURVE_GRASPS = (4, 8, 16, 32, 64, 96, 128)  # grasps per half
+LABEL_CURVE_FIXED_MIN = 5  # objects the fixed set of a split's curve needs
+
+
+def labelled_objects(data_dir: str, split: str):
+    """(object id, its 8192 points, keypoint index pairs [G, 2], sigma) of every labelled
+    object of ``split``; SystemExit naming the file for an unreadable shard."""
+    from bidex_affordance.evaluation import load_labels
+    from bidex_common.objects import load_object
+
+    try:
+        labels = load_labels(data_dir, _split_ids(split))
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    for oid, (keypoints, sigma) in labels.items():
+        yield oid, np.asarray(load_object(oid).points, dtype=np.float32), keypoints, sigma
 
 
 def cmd_eval_labels(args: argparse.Namespace) -> int:
     """``bidex eval labels``: how far an object's first-hand target reproduces itself as its
     number of validated grasps grows. Per split and k (grasps per half), the split-half AP
-    (:func:`bidex_affordance.metrics.split_half_agreement` with ``grasps=k``) over the objects
-    with at least 2k grasps, and over one fixed set (the objects that reach the largest k
-    that at least 5 of them reach), so the curve is not a change of objects. It says whether
-    more candidates per object would sharpen the labels (and the Table II targets)."""
+    (:func:`bidex_affordance.metrics.split_half_agreement` with ``per_half=k``) over the
+    objects with at least 2k grasps; and, for every k up to k* (the largest k that at least
+    LABEL_CURVE_FIXED_MIN objects reach), over one fixed set, the objects that reach k*, so
+    that part of the curve is not a change of objects. It says whether more candidates per
+    object would sharpen the labels (and the Table II targets). No model is involved."""
     from bidex.cli import command_line, write_json
-    from bidex_affordance.evaluation import load_labels
     from bidex_affordance.metrics import aggregate, object_bootstrap_ci, split_half_agreement
-    from bidex_common.objects import load_object
+    from bidex_common.objects import list_objects
 
     splits = [s for s in args.splits.split(",") if s]
-    rows, grasps_of = [], {}
+    known = {o.split for o in list_objects(None)}
+    if not splits or set(splits) - known:
+        raise SystemExit(f"error: --splits {args.splits!r}: choose from {sorted(known)}")
+    repeats = 8
+    rows, grasps_per_object = [], {}
     for split in splits:
-        try:
-            labels = load_labels(args.data, _split_ids(split))
-        except ValueError as exc:  # an unreadable shard: say which
-            raise SystemExit(f"error: {exc}") from None
         per_k: dict[int, list[dict]] = {k: [] for k in LABEL_CURVE_GRASPS}
-        for oid, (keypoints, sigma) in labels.items():
-            points = np.asarray(load_object(oid).points, dtype=np.float32)
-            grasps_of[oid] = len(keypoints)
+        for oid, points, keypoints, sigma in labelled_objects(args.data, split):
+            grasps_per_object[oid] = len(keypoints)
             for k in LABEL_CURVE_GRASPS:
-                res = split_half_agreement(points, keypoints, sigma, grasps=k)
+                res = split_half_agreement(points, keypoints, sigma, repeats, per_half=k)
                 if res is not None:
-                    per_k[k].append({key: res[key] for key in ("ap", "iou1", "iou5",
-                                                               "chance_ap")}
-                                    | {"object_id": oid})  # fmt: skip
-        reach = [k for k in LABEL_CURVE_GRASPS if len(per_k[k]) >= 5]
-        fixed = {r["object_id"] for r in per_k[reach[-1]]} if reach else set()
+                    keep = {key: res[key] for key in ("ap", "iou1", "iou5", "chance_ap")}
+                    per_k[k].append(keep | {"object_id": oid})
+        if not per_k[LABEL_CURVE_GRASPS[0]]:
+            print(f"no {split} object with >= {2 * LABEL_CURVE_GRASPS[0]} validated grasps "
+                  f"under {args.data}; skipping")  # fmt: skip
+            continue
+        enough = [k for k in LABEL_CURVE_GRASPS if len(per_k[k]) >= LABEL_CURVE_FIXED_MIN]
+        fixed_k = enough[-1] if enough else 0
+        fixed_set = {r["object_id"] for r in per_k[fixed_k]} if fixed_k else set()
         for k in LABEL_CURVE_GRASPS:
             if not per_k[k]:
                 continue
             mean = aggregate(per_k[k])
-            same = [r for r in per_k[k] if r["object_id"] in fixed]
+            # every object that reaches fixed_k reaches each smaller k: the same set
+            fixed_rows = [r for r in per_k[k] if r["object_id"] in fixed_set] if k <= fixed_k \
+                else []  # fmt: skip
             rows.append({"split": split, "grasps_per_half": k, "objects": mean["count"],
                          "ap": mean["ap"], "ap_ci95": object_bootstrap_ci(per_k[k]),
                          "iou1": mean["iou1"], "iou5": mean["iou5"],
                          "chance_ap": mean["chance_ap"],
-                         "fixed_objects": len(same),
-                         "fixed_ap": aggregate(same)["ap"] if same else None})  # fmt: skip
+                         "fixed_objects": len(fixed_rows),
+                         "fixed_ap": aggregate(fixed_rows)["ap"] if fixed_rows else None})
     if not rows:
         raise SystemExit(f"error: no object with >= {2 * LABEL_CURVE_GRASPS[0]} validated "
                          f"grasps under {args.data} (run bidex datagen)")
     out = Path(args.json or ("out/label_curve.json" if args.quick else
                              "results/label_curve.json"))  # fmt: skip
     write_json(str(out), {"command": command_line(), "rows": rows,
-                          "grasps_per_object": grasps_of})  # fmt: skip
+                          "grasps_per_object": grasps_per_object})  # fmt: skip
     lines = ["| split | grasps per half | objects | AP | AP 95% CI | IoU@1% | IoU@5% | "
              "chance AP | fixed set: objects / AP |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         ci = r["ap_ci95"]
-        fixed = (f"{r['fixed_objects']} / {r['fixed_ap']:.2f}" if r["fixed_objects"] else "")
+        fixed_cell = f"{r['fixed_objects']} / {r['fixed_ap']:.2f}" if r["fixed_objects"] else ""
         lines.append(f"| {r['split']} | {r['grasps_per_half']} | {r['objects']} | {r['ap']:.2f} | "
                      f"{f'{ci[0]:.2f}-{ci[1]:.2f}' if ci else ''} | {r['iou1']:.2f} | "
-                     f"{r['iou5']:.2f} | {r['chance_ap']:.2f} | {fixed} |")  # fmt: skip
+                     f"{r['iou5']:.2f} | {r['chance_ap']:.2f} | {fixed_cell} |")  # fmt: skip
     lines += ["", "The first-hand target (the density of an object's first-hand keypoints) of "
               "k random validated grasps scored against that of k others of the same object "
-              "(AP with the second thresholded at 0.5; 8 random splits per object); means over "
-              "the objects with >= 2k grasps, and over the fixed set of objects that reach the "
-              "split's largest k (>= 5 objects).", f"Command: `{command_line()}`."]
+              f"(AP with the second thresholded at 0.5; {repeats} random splits per object); "
+              "means over the objects with >= 2k grasps, and, up to the largest k that at "
+              f"least {LABEL_CURVE_FIXED_MIN} objects of the split reach, over the fixed set of "
+              "those objects.", f"Command: `{command_line()}`."]
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     _plot_label_curve(rows, out.with_suffix(".png"))

@@ -367,7 +367,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", default="data/affordance", help="labelled dataset (bidex datagen)")
     p.add_argument("--checkpoint", help=f"affordance checkpoint (default {aff.DEFAULT_CHECKPOINT})")
     p.add_argument("--json", metavar="PATH", help="table2, labels: output JSON")
-    p.add_argument("--quick", action="store_true", help="tiny end-to-end run (smoke test)")
+    p.add_argument("--quick", action="store_true",
+                   help="tiny end-to-end run (smoke test); output under out/")
     eval_cmds.add_arguments(p)
     p.set_defaults(func=cmd_eval)
 

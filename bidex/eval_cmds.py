@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import time
 from pathlib import Path
 
@@ -42,12 +43,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--methods", help="comma-separated subset of the table's methods")
     p.add_argument("--temperature", type=float, default=None,
                    help="softmax temperature of the model methods' keypoint sampling "
-                        "(default: the model's); its records are tagged with it, never mixed "
-                        "with the default's: give them their own --results")  # fmt: skip
+                        "(default: the model's DEFAULT_TEMPERATURE, 0.05; not the optimiser's); "
+                        "its records are tagged with it, never mixed with the default's: give "
+                        "them their own --results")  # fmt: skip
     p.add_argument("--candidates", type=int, default=10, help="pairs per object and method")
     p.add_argument("--per-category", type=int, default=1,
                    help="seen/unseen instances per category (novel: 4 per category)")  # fmt: skip
-    p.add_argument("--splits", default="seen,unseen,novel")
+    p.add_argument("--splits", default="seen,unseen,novel",
+                   help="table1/steps/table3: the splits to draw objects from; labels: the "
+                        "splits to score (table2 always scores unseen and novel)")  # fmt: skip
     p.add_argument("--objects", nargs="+", help="explicit object ids (instead of --splits)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--baseline-steps", type=int, default=10000,
@@ -103,8 +107,9 @@ def _sources(args: argparse.Namespace, methods: tuple[str, ...], object_ids: lis
 
     sources, tags = InitSources(), {}
     if args.temperature is not None:
-        if not args.temperature > 0:
-            raise SystemExit(f"error: --temperature must be positive, got {args.temperature}")
+        if not (math.isfinite(args.temperature) and args.temperature > 0):
+            raise SystemExit("error: --temperature must be positive and finite, "
+                             f"got {args.temperature}")
         sources.temperature = args.temperature
     needs = {get_method(m).keypoint_source or get_method(m).init for m in methods}
     if "model" in needs:
@@ -167,7 +172,7 @@ def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[st
         tags = {k: "untrained" for k in ("model", "joint-model", "poses")} | tags
     if args.temperature is not None:  # another start distribution: records of its own
         for key in ("model", "joint-model"):
-            tags[key] = f"{tags.get(key, '')}@T{sources.temperature:g}"
+            tags[key] = f"{tags.get(key, '')}@T{sources.temperature!r}"
     settings = EvalSettings(candidates=2 if args.quick else args.candidates,
                             threads=args.threads)  # fmt: skip
     # what a current record of each method carries: its init source and its config hash

@@ -382,12 +382,16 @@ def _run_round(out: Path, config: DatagenConfig, object_ids: Sequence[str], work
     postfix: dict[str, int] = {}
 
     def done(header: dict | None) -> None:
-        if header is None:  # nothing added before the deadline: the shard is as it was;
-            # not counted as done, so a spent budget does not read "110/110"
+        # the bar counts the objects that reached this round's target; the budget's leftovers
+        # are counted apart, so a spent budget does not read "110/110"
+        if header is None:  # nothing added before the deadline: the shard is as it was
             postfix["untouched"] = postfix.get("untouched", 0) + 1
             bar.set_postfix(postfix)
             return
-        bar.update(1)
+        if header["n_candidates"] >= config.candidates:
+            bar.update(1)
+        else:  # the deadline fell between two of its chunks
+            postfix["partial"] = postfix.get("partial", 0) + 1
         write_manifest(out, manifest_config, object_ids)
         postfix["valid"] = header["n_valid"]
         bar.set_postfix(postfix, refresh=False)

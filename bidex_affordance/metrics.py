@@ -171,7 +171,7 @@ def object_bootstrap_ci(rows: Sequence[dict], key: str = "ap", n_boot: int = 200
 
 
 def split_half_agreement(points: np.ndarray, keypoints: np.ndarray, sigma: float,
-                         repeats: int = 8, seed: int = 0, grasps: int | None = None
+                         repeats: int = 8, seed: int = 0, per_half: int | None = None
                          ) -> dict | None:  # fmt: skip
     """How far an object's first-hand target reproduces itself: its valid grasps (keypoint
     index pairs [G, 2]) split at random into two disjoint halves, the multi-centre map of one
@@ -181,12 +181,15 @@ def split_half_agreement(points: np.ndarray, keypoints: np.ndarray, sigma: float
     a ceiling, since each half is a noisier density than the full target the model is scored
     against (a model pooling many objects can agree with the full target better).
 
-    ``grasps``: halves of exactly that many grasps (None when the object has fewer than
-    twice as many), so objects with different numbers of grasps can be compared."""
+    ``per_half``: halves of exactly that many grasps (>= 2; None when the object has fewer
+    than twice as many), so objects with different numbers of grasps can be compared. With
+    one seed the halves of different ``per_half`` are drawn from the same permutations."""
     from bidex_affordance.labels import first_hand_target
 
     keypoints = np.asarray(keypoints).reshape(-1, 2)
-    half = len(keypoints) // 2 if grasps is None else grasps
+    if per_half is not None and per_half < 2:
+        raise ValueError(f"per_half must be >= 2, got {per_half}")
+    half = len(keypoints) // 2 if per_half is None else per_half
     if half < 2 or len(keypoints) < 2 * half:
         return None
     rng = np.random.default_rng(seed)

@@ -119,15 +119,16 @@ def test_ddpm_baseline_trains_samples_and_refines(tiny_dataset, tmp_path):
 
 
 def test_eval_labels_curve_of_consistent_and_of_scattered_labels(tmp_path):
-    """20 grasps on the same two points reproduce themselves at every k; 20 scattered ones
-    do not. Objects with fewer than 2k grasps leave the k rows; no usable shard is an error."""
+    """Grasps on the same two points reproduce themselves at every k, scattered ones do not;
+    objects with fewer than 2k grasps leave the k rows, and the fixed set stays one set."""
     data = tmp_path / "data"
     gen = np.random.default_rng(0)
-    for oid, keypoints in (("box/000", np.tile([[5, 4000]], (20, 1))),
-                           ("tray/000", gen.integers(0, 8192, (20, 2))),
-                           ("pot/000", np.tile([[7, 70]], (9, 1)))):  # fmt: skip
-        asset = load_object(oid)
-        write_shard(data, asset, DatagenConfig(steps=0, candidates=len(keypoints)),
+    same = np.tile([[5, 4000]], (20, 1))
+    shards = {"box/000": same, "tray/000": gen.integers(0, 8192, (20, 2)), "pot/000": same,
+              "jug/000": same, "crate/000": same, "basin/000": np.tile([[9, 90]], (40, 1)),
+              "bucket/000": same[:9]}  # fmt: skip
+    for oid, keypoints in shards.items():
+        write_shard(data, load_object(oid), DatagenConfig(steps=0, candidates=len(keypoints)),
                     palm_clamp(n=len(keypoints)), len(keypoints), {}, 0.0,
                     keypoints=keypoints)  # fmt: skip
     out = tmp_path / "curve.json"
@@ -135,11 +136,16 @@ def test_eval_labels_curve_of_consistent_and_of_scattered_labels(tmp_path):
                  "--json", str(out)]) == 0  # fmt: skip
     curve = json.loads(out.read_text())
     rows = {r["grasps_per_half"]: r for r in curve["rows"]}
-    assert sorted(rows) == [4, 8]  # 16 per half needs 32 grasps
-    assert rows[4]["objects"] == 3 and rows[8]["objects"] == 2  # pot/000: 9 grasps
-    assert curve["grasps_per_object"] == {"box/000": 20, "pot/000": 9, "tray/000": 20}
-    assert 0.4 < rows[8]["ap"] < 0.9  # box/000's 1.0 averaged with tray/000's disagreement
+    assert sorted(rows) == [4, 8, 16]  # 32 per half needs 64 grasps
+    assert [rows[k]["objects"] for k in (4, 8, 16)] == [7, 6, 1]
+    # the fixed set: the 6 objects that reach k = 8, the largest k with >= 5 objects
+    assert [rows[k]["fixed_objects"] for k in (4, 8, 16)] == [6, 6, 0]
+    assert rows[16]["fixed_ap"] is None and rows[16]["ap"] == pytest.approx(1.0)
+    assert rows[8]["ap"] < rows[8]["fixed_ap"] + 1e-9 < 1.0  # tray/000's disagreement
+    assert curve["grasps_per_object"]["bucket/000"] == 9
     assert out.with_suffix(".png").stat().st_size > 5000
     with pytest.raises(SystemExit, match="no object with >= 8 validated grasps"):
         main(["eval", "labels", "--data", str(tmp_path / "none"), "--splits", "seen",
               "--json", str(out)])  # fmt: skip
+    with pytest.raises(SystemExit, match="--splits 'seen,nope'"):
+        main(["eval", "labels", "--data", str(data), "--splits", "seen,nope"])

@@ -163,11 +163,13 @@ def test_split_half_agreement_rises_with_the_grasps_per_half():
     near = [np.flatnonzero(np.linalg.norm(points - c, axis=1) < 0.1) for c in centres]
     keypoints = np.array([[gen.choice(near[gen.integers(5)]), gen.choice(near[gen.integers(5)])]
                           for _ in range(80)])  # fmt: skip
-    curve = [split_half_agreement(points, keypoints, 0.1, repeats=32, grasps=k)["ap"]
+    curve = [split_half_agreement(points, keypoints, 0.1, repeats=32, per_half=k)["ap"]
              for k in (2, 10, 40)]  # fmt: skip
     assert curve[0] < curve[1] < curve[2] and curve[2] > 0.7, curve
-    assert split_half_agreement(points, keypoints, 0.1, grasps=3)["grasps_per_half"] == 3
-    assert split_half_agreement(points, keypoints, 0.1, grasps=41) is None  # 80 < 2 x 41
+    assert split_half_agreement(points, keypoints, 0.1, per_half=3)["grasps_per_half"] == 3
+    assert split_half_agreement(points, keypoints, 0.1, per_half=41) is None  # 80 < 2 x 41
+    with pytest.raises(ValueError, match="per_half must be >= 2"):
+        split_half_agreement(points, keypoints, 0.1, per_half=1)
 
 
 def test_second_neighbour_agreement_of_fixed_and_of_ambiguous_partners():

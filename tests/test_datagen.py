@@ -259,7 +259,7 @@ def test_a_shard_with_valid_grasps_keeps_energies_and_resumes_with_its_keypoints
 def test_a_deadline_stops_between_chunks_and_a_rerun_continues(tmp_path, monkeypatch,
                                                                  capsys):  # fmt: skip
     """No chunk starts after the deadline; the chunk in progress is kept, objects not yet
-    started get no shard (and the progress bar does not count them as done), and a run
+    started get no shard (the progress bar counts neither as done), and a run
     without a deadline completes the partial shard."""
     import bidex_affordance.datagen as datagen
     import bidex_affordance.synthesis as synthesis
@@ -281,7 +281,7 @@ def test_a_deadline_stops_between_chunks_and_a_rerun_continues(tmp_path, monkeyp
                            progress=True, deadline=5.0, on_shard=reported.append)  # fmt: skip
     assert seeds == [0]  # box/000's first chunk started before the deadline, nothing after
     bar = capsys.readouterr().err.split("\r")[-1]
-    assert " 1/2 " in bar and "untouched=1" in bar, bar
+    assert " 0/2 " in bar and "untouched=1" in bar and "partial=1" in bar, bar
     assert manifest["objects_partial"] == 1 and manifest["objects_done"] == 0
     assert manifest["n_candidates"] == 2 and not shard_path(tmp_path, "tray/001").exists()
     assert [(h["object_id"], h["n_candidates"]) for h in reported] == [("box/000", 2)]

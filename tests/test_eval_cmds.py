@@ -140,10 +140,12 @@ def test_a_sampling_temperature_reaches_the_starts_and_tags_its_records(
     assert main(["eval", "table1", *args, "--temperature", "2"]) == 0
     assert used == [evaluation.InitSources.temperature, 2.0]
     sources = {r["source"] for r in json.loads(store.read_text())["records"]}
-    assert sources == {"untrained@T2"}  # they replaced the default's (one store, one config)
+    assert sources == {"untrained@T2.0"}  # they replaced the default's (one store, one config)
     assert main(["eval", "table1", *args, "--temperature", "2"]) == 0
     assert len(used) == 2  # its records exist: nothing ran again
     assert main(["eval", "table1", *args]) == 0  # not taken for the default's records
     assert len(used) == 3
     with pytest.raises(SystemExit, match="--temperature must be positive"):
         main(["eval", "table1", *args, "--temperature", "0"])
+    with pytest.raises(SystemExit, match="--temperature must be positive"):
+        main(["eval", "table1", *args, "--temperature", "inf"])
