@@ -399,7 +399,12 @@ def cmd_eval_labels(args: argparse.Namespace) -> int:
     that part of the curve is not a change of objects. It says whether more candidates per
     object would sharpen the labels (and the Table II targets). No model is involved."""
     from bidex.cli import command_line, write_json
-    from bidex_affordance.metrics import aggregate, object_bootstrap_ci, split_half_agreement
+    from bidex_affordance.metrics import (
+        aggregate,
+        held_out_agreement,
+        object_bootstrap_ci,
+        split_half_agreement,
+    )
     from bidex_common.objects import list_objects
 
     splits = [s for s in args.splits.split(",") if s]
@@ -416,7 +421,9 @@ def cmd_eval_labels(args: argparse.Namespace) -> int:
                 res = split_half_agreement(points, keypoints, sigma, repeats, per_half=k)
                 if res is not None:
                     keep = {key: res[key] for key in ("ap", "iou1", "iou5", "chance_ap")}
-                    per_k[k].append(keep | {"object_id": oid})
+                    rest = held_out_agreement(points, keypoints, sigma, k, repeats)
+                    per_k[k].append(keep | {"rest_ap": rest["ap"], "object_id": oid,
+                                            "rest_grasps": rest["predictor_grasps"]})
         if not per_k[LABEL_CURVE_GRASPS[0]]:
             print(f"no {split} object with >= {2 * LABEL_CURVE_GRASPS[0]} validated grasps "
                   f"under {args.data}; skipping")  # fmt: skip
@@ -434,7 +441,8 @@ def cmd_eval_labels(args: argparse.Namespace) -> int:
             rows.append({"split": split, "grasps_per_half": k, "objects": mean["count"],
                          "ap": mean["ap"], "ap_ci95": object_bootstrap_ci(per_k[k]),
                          "iou1": mean["iou1"], "iou5": mean["iou5"],
-                         "chance_ap": mean["chance_ap"],
+                         "chance_ap": mean["chance_ap"], "rest_ap": mean["rest_ap"],
+                         "rest_grasps": mean["rest_grasps"],
                          "fixed_objects": len(fixed_rows),
                          "fixed_ap": aggregate(fixed_rows)["ap"] if fixed_rows else None})
     if not rows:
@@ -444,20 +452,26 @@ def cmd_eval_labels(args: argparse.Namespace) -> int:
                              "results/label_curve.json"))  # fmt: skip
     write_json(str(out), {"command": command_line(), "rows": rows,
                           "grasps_per_object": grasps_per_object})  # fmt: skip
-    lines = ["| split | grasps per half | objects | AP | AP 95% CI | IoU@1% | IoU@5% | "
-             "chance AP | fixed set: objects / AP |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| split | grasps per half (k) | objects | AP | AP 95% CI | IoU@1% | IoU@5% | "
+             "chance AP | fixed set: objects / AP | the rest vs k: AP (mean grasps) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         ci = r["ap_ci95"]
         fixed_cell = f"{r['fixed_objects']} / {r['fixed_ap']:.2f}" if r["fixed_objects"] else ""
         lines.append(f"| {r['split']} | {r['grasps_per_half']} | {r['objects']} | {r['ap']:.2f} | "
                      f"{f'{ci[0]:.2f}-{ci[1]:.2f}' if ci else ''} | {r['iou1']:.2f} | "
-                     f"{r['iou5']:.2f} | {r['chance_ap']:.2f} | {fixed_cell} |")  # fmt: skip
+                     f"{r['iou5']:.2f} | {r['chance_ap']:.2f} | {fixed_cell} | "
+                     f"{r['rest_ap']:.2f} ({r['rest_grasps']:.0f}) |")  # fmt: skip
     lines += ["", "The first-hand target (the density of an object's first-hand keypoints) of "
               "k random validated grasps scored against that of k others of the same object "
               f"(AP with the second thresholded at 0.5; {repeats} random splits per object); "
               "means over the objects with >= 2k grasps, and, up to the largest k that at "
               f"least {LABEL_CURVE_FIXED_MIN} objects of the split reach, over the fixed set of "
-              "those objects.", f"Command: `{command_line()}`."]
+              "those objects. The rest vs k: the target of all of an object's other grasps "
+              "scored against the target of k grasps (held_out_agreement): with many other "
+              "grasps, about what a model that knew the object's grasp density would score "
+              "against a target of k grasps (Table II's unseen targets hold about 60).",
+              f"Command: `{command_line()}`."]
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     _plot_label_curve(rows, out.with_suffix(".png"))

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from bidex.cli import command_line, write_json
 
-# FACTS.md section A (the paper, Isaac Gym validator, 1,024 candidates per object).
+# The paper's Table I (its Isaac Gym validator, 1,024 candidates per object).
 PAPER_TABLE1 = {  # method: (seen, unseen, lamp, basket, steps)
     "uni2bim": (4.7, 4.3, None, None, "10K"),
     "bimangrasp": (14.5, 13.9, 14.8, 18.6, "10K"),

@@ -22,7 +22,7 @@ in front of the inherited ones, the ``set`` values replace them, and on top of t
   still adds its own localhost-peer discovery and transports on top of it;
 - ``_ROS_WHEELS_BOOTSTRAP_COMPLETE`` removed, so the child runs the ROS wheels' bootstrapper
   itself: it re-executes the interpreter once (same pid) with the wheels' library folders on
-  ``LD_LIBRARY_PATH`` (FACTS.md section F).
+  ``LD_LIBRARY_PATH`` (how the PyPI ROS 2 wheels find their libraries).
 
 Without ``env.json`` (an install tree built by hand) the same values are derived from the
 install tree's layout, as ``ros_ws/install/env.sh`` does.

@@ -1,4 +1,4 @@
-"""Heatmap metrics per object (3D AffordanceNet protocol, FACTS.md section E; paper Table II).
+"""Heatmap metrics per object (the 3D AffordanceNet protocol; paper Table II).
 
 For one object, ``pred`` are the predicted per-point scores in [0, 1] and ``target`` the soft
 ground-truth heatmap; the ground truth is binarised at ``target >= 0.5``.
@@ -184,23 +184,50 @@ def split_half_agreement(points: np.ndarray, keypoints: np.ndarray, sigma: float
     ``per_half``: halves of exactly that many grasps (>= 2; None when the object has fewer
     than twice as many), so objects with different numbers of grasps can be compared. With
     one seed the halves of different ``per_half`` are drawn from the same permutations."""
-    from bidex_affordance.labels import first_hand_target
-
     keypoints = np.asarray(keypoints).reshape(-1, 2)
     if per_half is not None and per_half < 2:
         raise ValueError(f"per_half must be >= 2, got {per_half}")
     half = len(keypoints) // 2 if per_half is None else per_half
     if half < 2 or len(keypoints) < 2 * half:
         return None
+    scores = _target_agreement(points, keypoints, sigma, half, half, repeats, seed)
+    return {**aggregate(scores), "count": 1, "grasps_per_half": half}
+
+
+def held_out_agreement(points: np.ndarray, keypoints: np.ndarray, sigma: float,
+                       target_grasps: int, repeats: int = 8, seed: int = 0) -> dict | None:
+    """The first-hand target of ``target_grasps`` random valid grasps of an object, scored
+    against as a prediction: the target of all its *other* grasps (keypoint index pairs
+    [G, 2]); None when G < 2 x target_grasps. With many other grasps the prediction is close
+    to the object's grasp density itself, so this approximates what a model that knew that
+    density could score against a target of ``target_grasps`` grasps (an estimate of the
+    ceiling that sampling noise in the target puts on the ``first`` row of Table II)."""
+    keypoints = np.asarray(keypoints).reshape(-1, 2)
+    if target_grasps < 2:
+        raise ValueError(f"target_grasps must be >= 2, got {target_grasps}")
+    if len(keypoints) < 2 * target_grasps:
+        return None
+    rest = len(keypoints) - target_grasps
+    scores = _target_agreement(points, keypoints, sigma, target_grasps, rest, repeats, seed)
+    return {**aggregate(scores), "count": 1, "target_grasps": target_grasps,
+            "predictor_grasps": rest}  # fmt: skip
+
+
+def _target_agreement(points: np.ndarray, keypoints: np.ndarray, sigma: float, n_target: int,
+                      n_pred: int, repeats: int, seed: int) -> list[dict]:  # fmt: skip
+    """heatmap_metrics of the first-hand target of n_pred random grasps (the prediction)
+    against that of n_target others, once per random split."""
+    from bidex_affordance.labels import first_hand_target
+
     rng = np.random.default_rng(seed)
     scores = []
     for _ in range(repeats):
         order = rng.permutation(len(keypoints))
-        a, b = keypoints[order[:half]], keypoints[order[half:2 * half]]
-        map_a = first_hand_target(points, a, sigma)
-        map_b = first_hand_target(points, b, sigma)
-        scores.append(heatmap_metrics(map_a, map_b))
-    return {**aggregate(scores), "count": 1, "grasps_per_half": half}
+        pred = keypoints[order[:n_pred]]
+        target = keypoints[order[n_pred:n_pred + n_target]]
+        scores.append(heatmap_metrics(first_hand_target(points, pred, sigma),
+                                      first_hand_target(points, target, sigma)))  # fmt: skip
+    return scores
 
 
 def second_neighbour_agreement(points: np.ndarray, keypoints: np.ndarray, sigma: float,

@@ -5,7 +5,7 @@ evenly), so the same code serves bimanual optimisation (accept/reject a pair on 
 and independent single-hand optimisation (Uni2Bim: accept/reject each hand on its own row,
 with force closure computed per hand and no hand-hand term).
 
-Units: distances in metres. Defaults follow FACTS.md section B (BimanGrasp):
+Units: distances in metres. Defaults follow BimanGrasp's weights:
 E = E_fc + 100 E_dis + 125 E_pen + 10 E_spen + 10 E_hand_hand + 1 E_joints (+ 0.5 E_vew).
 
 Optional (off by default, ``w_table = 0``): E_table, the hands' penetration below the plane

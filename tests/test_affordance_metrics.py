@@ -1,4 +1,4 @@
-"""Heatmap metrics (FACTS.md section E): hand-made cases and brute-force references."""
+"""Heatmap metrics (3D AffordanceNet protocol): hand-made cases and brute-force references."""
 
 import math
 
@@ -10,6 +10,7 @@ from bidex_affordance.metrics import (
     aggregate,
     average_precision,
     heatmap_metrics,
+    held_out_agreement,
     object_bootstrap_ci,
     roc_auc,
     second_neighbour_agreement,
@@ -170,6 +171,14 @@ def test_split_half_agreement_rises_with_the_grasps_per_half():
     assert split_half_agreement(points, keypoints, 0.1, per_half=41) is None  # 80 < 2 x 41
     with pytest.raises(ValueError, match="per_half must be >= 2"):
         split_half_agreement(points, keypoints, 0.1, per_half=1)
+    # the rest of the grasps predict a k-grasp target better than k other grasps do
+    for k in (2, 10):
+        rest = held_out_agreement(points, keypoints, 0.1, k, repeats=32)
+        half = split_half_agreement(points, keypoints, 0.1, repeats=32, per_half=k)
+        assert rest["ap"] > half["ap"] and rest["predictor_grasps"] == 80 - k
+    assert held_out_agreement(points, keypoints, 0.1, 41) is None
+    with pytest.raises(ValueError, match="target_grasps must be >= 2"):
+        held_out_agreement(points, keypoints, 0.1, 1)
 
 
 def test_second_neighbour_agreement_of_fixed_and_of_ambiguous_partners():
