@@ -282,7 +282,8 @@ def test_shutdown_leaves_no_processes(graph, probe, stats):
     stats["shutdown_s"] = round(time.monotonic() - t0, 2)
     stats["exit_codes"] = codes
     assert set(codes) == {"sim", "perception"}
-    assert all(c in (0, -signal.SIGINT, 130) for c in codes.values()), codes  # SIGINT sufficed
+    assert all(c in (0, -signal.SIGINT, 130) for c in codes.values()), (  # SIGINT sufficed
+        codes, graph.test_lines[-30:])  # the nodes' last output says why one failed
     for pid in pids:
         assert not Path(f"/proc/{pid}").exists(), f"pid {pid} still exists"
         with pytest.raises(ProcessLookupError):
