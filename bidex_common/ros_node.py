@@ -93,6 +93,9 @@ def spin_node(make_node: Callable[[], Node], name: str, ready_line: str, *,
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception as exc:
+        if not ended_by_shutdown(name, exc):
+            raise
     finally:
         if node is not None and before_stop is not None:
             before_stop(node)
@@ -104,6 +107,21 @@ def spin_node(make_node: Callable[[], Node], name: str, ready_line: str, *,
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def ended_by_shutdown(name: str, exc: Exception) -> bool:
+    """Whether ``exc`` is rclpy's shutdown race rather than a failure (then say so on stderr).
+
+    rclpy's signal handler shuts the context down from another thread. When that lands between
+    the executor's ``ok()`` check and its wait, rcl raises on the dead context ("failed to
+    initialize wait set: the given context is not valid"), and so can a callback that was
+    publishing; the process was told to stop, so it stops normally. With the context still
+    live, the exception is a real failure and the caller re-raises it."""
+    if rclpy.ok():
+        return False
+    print(f"{name}: stopped during shutdown ({type(exc).__name__}: {exc})", file=sys.stderr,
+          flush=True)  # fmt: skip
+    return True
 
 
 def stop_thread_pool(executor: MultiThreadedExecutor,

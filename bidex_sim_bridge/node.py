@@ -86,6 +86,7 @@ from bidex_common.objects import ObjectError, UnknownObjectError, load_object  #
 from bidex_common.ros_node import (  # noqa: E402
     EXIT_BAD_PARAMETERS,
     declare_parameters,
+    ended_by_shutdown,
     exit_process,
     loopback_only,
 )
@@ -504,6 +505,9 @@ def main(argv: list[str] | None = None) -> int:
             executor.spin_once(timeout_sec=0.5)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception as exc:
+        if not ended_by_shutdown("sim", exc):
+            raise
     finally:
         if node is not None:
             node.stop_render_thread()  # a frame in progress finishes; the renderer closes

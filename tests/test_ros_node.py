@@ -1,6 +1,7 @@
 """bidex_common/ros_node.py, the life cycle the node processes share: the executor's worker
 pool is stopped and joined before a node is destroyed (rclpy's own shutdown does not wait for
-running callbacks), and a node process ends through ``exit_process`` with its status and its
+running callbacks), rclpy's shutdown race ends a node normally while a live failure still fails
+it, and a node process ends through ``exit_process`` with its status and its
 output flushed. The checks run in child processes with the ROS environment (bidex.ros_env).
 Skipped when ros_ws/install does not exist."""
 
@@ -88,6 +89,66 @@ def test_exit_process_flushes_and_returns_the_status():
                           capture_output=True, text=True, timeout=120)  # fmt: skip
     assert proc.returncode == 3, proc.stderr[-2000:]
     assert proc.stdout.endswith("no newline, still written")
+
+
+SPIN = r"""
+import sys
+import rclpy
+import rclpy.context
+from bidex_common.ros_node import spin_node
+
+MODE = sys.argv[1]
+# rclpy's signal handler shuts the context down from another thread. When that lands between
+# MultiThreadedExecutor.spin's ok() check and its wait, rcl is handed a dead context. "race"
+# makes it land there every time: ok() answers True once more after the shutdown.
+real_ok = rclpy.context.Context.ok
+lie = {"armed": False, "left": 1}
+
+def ok(self):
+    value = real_ok(self)
+    if not value and lie["armed"] and lie["left"] > 0:
+        lie["left"] -= 1
+        return True
+    return value
+
+rclpy.context.Context.ok = ok
+
+def make():
+    node = rclpy.create_node("spin_probe")
+    def tick():
+        if MODE == "race":
+            lie["armed"] = True
+            rclpy.shutdown()  # what the signal handler's deferred shutdown does
+        else:
+            raise RuntimeError("a callback failed while the node ran")
+    node.create_timer(0.05, tick)
+    return node
+
+print("returned", spin_node(make, "spin_probe", "spin_probe ready", before_stop=None),
+      flush=True)
+"""
+
+
+def run_spin(mode: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", SPIN, mode], cwd=ROOT,
+                          env=ros_test_env(DOMAIN), capture_output=True, text=True,
+                          timeout=120)  # fmt: skip
+
+
+def test_the_shutdown_race_ends_the_node_with_status_0():
+    """The race made perception exit 1 once at the end of a full test run: rclpy raised
+    RCLError out of spin() and spin_node let it escape."""
+    proc = run_spin("race")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "returned 0" in proc.stdout
+    assert "stopped during shutdown (RCLError: failed to initialize wait set" in proc.stderr
+
+
+def test_a_failure_while_the_context_is_live_still_fails_the_node():
+    proc = run_spin("fail")
+    assert proc.returncode == 1
+    assert "RuntimeError: a callback failed while the node ran" in proc.stderr
+    assert "returned" not in proc.stdout and "stopped during shutdown" not in proc.stderr
 
 
 def test_ros_entry_points_force_loopback_discovery_over_an_inherited_setting():
