@@ -9,7 +9,9 @@ its callbacks; what was the same in all of them lives here once:
 - :func:`spin_node`: ``rclpy.init``; build the node (a bad parameter is an exit status 2 with
   the reason on stderr, not a traceback); ``warm_up()`` if the node has one; print the ready
   line the launcher waits for; spin a MultiThreadedExecutor; on Ctrl-C or an external
-  shutdown let ``before_stop`` wait for a request in progress, then shut down in order.
+  shutdown let ``before_stop`` wait for a request in progress, then shut down in order;
+- :func:`ended_by_shutdown`: rclpy's shutdown race (an error raised on the context the signal
+  handler just shut down) is a normal stop, status 0, not a crash.
 """
 
 from __future__ import annotations
