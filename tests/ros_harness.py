@@ -180,8 +180,20 @@ class NodeUnderTest:
             try:
                 self.proc.wait(timeout=timeout)
             except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
+                # Stuck after SIGINT: SIGABRT first, so that faulthandler (which every node
+                # enables) writes each thread's stack into the output the failure shows.
+                self.lines.append(f"[harness] no exit {timeout:.0f} s after SIGINT: SIGABRT")
+                os.kill(self.proc.pid, signal.SIGABRT)
+                try:
+                    self.proc.wait(timeout=5)
+                except subprocess.TimeoutExpired:
+                    pass
+                try:
+                    os.killpg(self.proc.pid, signal.SIGKILL)  # what is left of its group
+                except ProcessLookupError:
+                    pass
                 self.proc.wait(timeout=5)
+                time.sleep(0.5)  # the reader thread takes in the last lines
         return self.proc.returncode
 
 
