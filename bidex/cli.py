@@ -10,6 +10,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bidex.paths import repo_path
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # the network rule: never off loopback
 
@@ -272,16 +274,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--extent", type=float, help="largest extent in metres for a mesh path")
     p.add_argument("--method", default="bimangrasp",
                    help="bimangrasp | uni2bim | ddpm | ours | ours-uni | ours-joint | oracle")
-    p.add_argument("--checkpoint", help="the method's model (default: ddpm models/ddpm.pt; ours, "
-                   "ours-uni, ours-normal models/affordance.pt; ours-joint "
-                   "models/affordance_joint.pt)")  # fmt: skip
+    p.add_argument("--checkpoint", type=repo_path,
+                   help="the method's model (default: ddpm models/ddpm.pt; ours, ours-uni, "
+                        "ours-normal models/affordance.pt; ours-joint "
+                        "models/affordance_joint.pt)")  # fmt: skip
     p.add_argument("--steps", type=int, default=None, help="optimiser iterations (method default)")
     p.add_argument("--batch", type=int, default=64, help="number of candidate pairs")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--keypoints", help=".npy [B, 2, 3] (right, left) keypoints for keypoint-init "
                    "methods (default: predicted by the method's model; oracle: drawn from the "
                    "object's dataset labels)")  # fmt: skip
-    p.add_argument("--data", default="data/affordance",
+    p.add_argument("--data", default="data/affordance", type=repo_path,
                    help="labelled dataset the oracle's keypoints come from")
     p.add_argument("--no-filter", action="store_true", help="validate every candidate")
     p.add_argument("--threads", type=int, default=2)
@@ -324,7 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="train the affordance model (or the DDPM baseline)")
     p.add_argument("--model", choices=["affordance", "ddpm"], default="affordance")
-    p.add_argument("--data", default="data/affordance")
+    p.add_argument("--data", default="data/affordance", type=repo_path)
     p.add_argument("--out", default=None,
                    help="default out/affordance_train (joint: out/affordance_train_joint) "
                         "or out/ddpm_train")  # fmt: skip
@@ -339,7 +342,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("labels", help="an object's affordance labels (dataset shard) to PNG")
     p.add_argument("--object", required=True, help="a library object id")
-    p.add_argument("--data", default="data/affordance", help="labelled dataset (bidex datagen)")
+    p.add_argument("--data", default="data/affordance", type=repo_path,
+                   help="labelled dataset (bidex datagen)")
     p.add_argument("--png", metavar="PATH", help="default out/labels_<object>.png")
     p.add_argument("--pairs", type=int, default=3, help="(first, second) pairs to draw")
     p.add_argument("--json", metavar="PATH")
@@ -348,7 +352,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("predict", help="affordance heatmaps + keypoints for one object")
     p.add_argument("--object", required=True)
     p.add_argument("--extent", type=float)
-    p.add_argument("--checkpoint", help=f"default {aff.DEFAULT_CHECKPOINT}")
+    p.add_argument("--checkpoint", type=repo_path, help=f"default {aff.DEFAULT_CHECKPOINT}")
     p.add_argument("--selection", choices=["argmax", "sample"], default="argmax")
     p.add_argument("--temperature", type=float, default=None,
                    help="softmax temperature of --selection sample (default: the model's "
@@ -364,8 +368,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("table", choices=["table1", "table2", "steps", "table3", "labels"],
                    help="labels: the first-hand target's split-half agreement vs grasps per "
                         "object (no model)")  # fmt: skip
-    p.add_argument("--data", default="data/affordance", help="labelled dataset (bidex datagen)")
-    p.add_argument("--checkpoint", help=f"affordance checkpoint (default {aff.DEFAULT_CHECKPOINT})")
+    p.add_argument("--data", default="data/affordance", type=repo_path,
+                   help="labelled dataset (bidex datagen)")
+    p.add_argument("--checkpoint", type=repo_path,
+                   help=f"affordance checkpoint (default {aff.DEFAULT_CHECKPOINT})")
     p.add_argument("--json", metavar="PATH", help="table2, labels: output JSON")
     p.add_argument("--quick", action="store_true",
                    help="tiny end-to-end run (smoke test); output under out/")

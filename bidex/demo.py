@@ -56,10 +56,10 @@ def run_graph(args: argparse.Namespace) -> int:
     from bidex.cli import command_line, write_json
     from bidex.graph_cmds import (
         GraphRequest,
-        checkpoint_path,
         choose_method,
         requests_through_graph,
     )
+    from bidex.paths import repo_path
     from bidex_common.objects import UnknownObjectError, load_object
 
     t0 = time.perf_counter()
@@ -78,7 +78,7 @@ def run_graph(args: argparse.Namespace) -> int:
           f"launching the ROS 2 graph, then one grasp request ({method}, {budget})")
     png = out / "demo.png"
     title = f"bidex demo: {asset.id}, {method}"
-    params = {"affordance": {"checkpoint": str(checkpoint_path(args.checkpoint))}}
+    params = {"affordance": {"checkpoint": str(repo_path(args.checkpoint))}}
     request = GraphRequest(asset.id, method, steps, n, args.seed, execute=True, png=str(png),
                            title=title)  # fmt: skip
     run = requests_through_graph([request], domain_id=args.domain_id,

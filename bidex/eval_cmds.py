@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 from bidex.cli import command_line, write_json
+from bidex.paths import repo_path
 
 # The paper's Table I (its Isaac Gym validator, 1,024 candidates per object).
 PAPER_TABLE1 = {  # method: (seen, unseen, lamp, basket, steps)
@@ -37,9 +38,10 @@ GROUPS = ("seen", "unseen", "lamp", "basket")  # Table I columns
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--joint-checkpoint", default="models/affordance_joint.pt",
+    p.add_argument("--joint-checkpoint", default="models/affordance_joint.pt", type=repo_path,
                    help="joint-ablation checkpoint for ours-joint")  # fmt: skip
-    p.add_argument("--ddpm-checkpoint", default="models/ddpm.pt", help="DDPM prior for ddpm")
+    p.add_argument("--ddpm-checkpoint", default="models/ddpm.pt", type=repo_path,
+                   help="DDPM prior for ddpm")
     p.add_argument("--methods", help="comma-separated subset of the table's methods")
     p.add_argument("--temperature", type=float, default=None,
                    help="softmax temperature of the model methods' keypoint sampling "

@@ -46,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bidex.ros_env import ROOT
+from bidex.paths import ROOT, repo_path
 
 #: the demo's grasp request (`make demo`, `bidex bench graph`): a seen instance and a seed whose
 #: single attempt lifts it through the graph -- of seeds 0-4, 0 and 1 did (README)
@@ -57,11 +57,6 @@ TRIAL_OBJECTS = ("box/000", "pot/000", "bucket/000", "basin/001", "kettle/000",
                  "bucket/010", "basin/010", "jug/010", "kettle/010")  # fmt: skip
 QUICK_OBJECTS = ("box/000", "bucket/010")
 CHECKPOINT = "models/affordance.pt"
-
-
-def checkpoint_path(path: str | os.PathLike = CHECKPOINT) -> Path:
-    p = Path(path).expanduser()
-    return p if p.is_absolute() or p.exists() else ROOT / p
 
 
 # ----------------------------------------------------------------------------- the graph
@@ -280,7 +275,7 @@ def choose_method(method: str, checkpoint: str | os.PathLike = CHECKPOINT,
     from bidex_refine.methods import METHODS
 
     if method in METHODS and METHODS[method].init == "keypoints":
-        path = checkpoint_path(checkpoint)
+        path = repo_path(checkpoint)
         if not path.is_file():
             note = (f"no trained affordance checkpoint at {path} (`bidex datagen` then "
                     f"`bidex train` make one): method {method} needs it; falling back to "
@@ -421,7 +416,7 @@ class TrialRunner:
         if any(_needs_keypoints(m) for m in cfg.methods):
             from bidex_affordance.checkpoint import CheckpointError, load_checkpoint
 
-            path = checkpoint_path(cfg.checkpoint)
+            path = repo_path(cfg.checkpoint)
             if not path.is_file():
                 self.model_error = f"no trained affordance checkpoint at {path}"
             else:

@@ -38,7 +38,8 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bidex.ros_env import ROOT, ros_env
+from bidex.paths import ROOT, repo_path
+from bidex.ros_env import ros_env
 from bidex_common.processes import die_with_parent
 
 #: node name -> Python module run with ``python -m``
@@ -325,9 +326,7 @@ def node_argv(name: str, config: str | Path | None, parameters: Mapping | None =
 def _resolve_config(config: str | Path | None) -> Path | None:
     if not config:
         return None
-    p = Path(config).expanduser()
-    if not p.is_absolute() and not p.exists():
-        p = ROOT / p
+    p = repo_path(config)
     if not p.is_file():
         raise LaunchError(f"config file {config} not found")
     import yaml

@@ -38,7 +38,8 @@ import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from bidex.paths import ROOT
+
 INSTALL = ROOT / "ros_ws" / "install"
 #: DDS domain ids that are safe on Linux with Fast DDS's port mapping (ROS 2 docs: 0-101;
 #: 215-232 are also usable but collide with nothing here either way).

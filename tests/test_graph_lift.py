@@ -26,9 +26,9 @@ from bidex.graph_cmds import (
     DEMO_OBJECT,
     DEMO_SEED,
     GraphRequest,
-    checkpoint_path,
     requests_through_graph,
 )
+from bidex.paths import repo_path
 
 pytestmark = needs_ros_build
 
@@ -39,7 +39,7 @@ EXECUTED_PHASES = ("pre-grasp", "approach", "close", "lift", "hold")
 
 
 def test_a_full_grasp_request_lifts_a_seen_object_and_holds_it():
-    assert checkpoint_path(CHECKPOINT).is_file(), "the shipped affordance checkpoint is missing"
+    assert repo_path(CHECKPOINT).is_file(), "the shipped affordance checkpoint is missing"
     lines: list[str] = []
     run = requests_through_graph(
         [GraphRequest(LIFT_OBJECT, "ours", seed=s) for s in SEEDS], domain_id=DOMAIN,
