@@ -144,9 +144,11 @@ class RssSampler:
 
 
 def free_domain_id() -> int:
-    """A ROS_DOMAIN_ID for a private graph: 66 + pid mod 36 (66-101; the tests use 1-64, and
-    ids above 101 can meet Linux's ephemeral ports)."""
-    return 66 + os.getpid() % 36
+    """A ROS_DOMAIN_ID for a private graph: 66 + a slot of 36 that no other live process holds
+    (66-101; the tests use 1-64, and ids above 101 can meet Linux's ephemeral ports)."""
+    from bidex.ros_env import claim_slot
+
+    return 66 + claim_slot("graph", 36)
 
 
 @dataclass(frozen=True)

@@ -134,6 +134,35 @@ def _derive_spec(install: Path) -> dict[str, dict[str, str]]:
     }  # fmt: skip
 
 
+#: the lock files of the slots this process holds (open for its lifetime: the lock is the
+#: open file, and the kernel drops it when the process ends, however it ends)
+_HELD_SLOTS: dict[str, tuple[int, object]] = {}
+
+
+def claim_slot(group: str, slots: int) -> int:
+    """A slot in ``0 .. slots - 1`` of ``group`` that no other live process holds, kept for
+    this process's lifetime (the same answer on every call), so two test sessions or two
+    commands running at once get different ROS domains. Each slot is an exclusive ``flock``
+    on a file in the temp folder; the search starts at pid % slots. With every slot held the
+    answer is pid % slots, as before there were locks, and a shared domain is possible."""
+    import fcntl
+
+    if group in _HELD_SLOTS:
+        return _HELD_SLOTS[group][0]
+    start = os.getpid() % slots
+    for k in range(slots):
+        slot = (start + k) % slots
+        handle = open(Path(tempfile.gettempdir()) / f"bidex_slot_{group}_{slot}.lock", "a")
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            handle.close()
+            continue
+        _HELD_SLOTS[group] = (slot, handle)
+        return slot
+    return start
+
+
 def fastdds_profile_path() -> Path:
     """:data:`FASTDDS_PROFILE` written (once, atomically) to a content-named temp file."""
     digest = hashlib.sha1(FASTDDS_PROFILE.encode()).hexdigest()[:10]

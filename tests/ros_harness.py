@@ -104,9 +104,9 @@ def param_arg(name: str, value) -> str:
     return f"{name}:={text}"
 
 
-#: each ROS test module's first domain id; :func:`domain_id` adds pid % DOMAIN_SPREAD, so the
-#: modules of one pytest process stay apart (two pytest processes running the same module at
-#: once share its domain with chance 1/8: run ROS tests one session at a time). All below
+#: each ROS test module's first domain id; :func:`domain_id` adds this pytest process's slot
+#: (bidex.ros_env.claim_slot: one of DOMAIN_SPREAD that no other live process holds), so the
+#: modules of one session stay apart and up to 8 sessions at once never share a domain. All below
 #: 66: bidex.graph_cmds.free_domain_id (the commands' graphs) takes 66-101. Ids above 101 are
 #: left alone: on Linux their DDS ports can fall into the ephemeral port range (ROS 2 docs,
 #: "The ROS_DOMAIN_ID").
@@ -119,7 +119,9 @@ DOMAIN_SPREAD = 8
 def domain_id(module: str) -> int:
     """The ROS_DOMAIN_ID of test module ``module`` (a key of :data:`DOMAIN_OFFSETS`) in this
     pytest process."""
-    return DOMAIN_OFFSETS[module] + os.getpid() % DOMAIN_SPREAD
+    from bidex.ros_env import claim_slot
+
+    return DOMAIN_OFFSETS[module] + claim_slot("tests", DOMAIN_SPREAD)
 
 
 def ros_test_env(domain: int) -> dict[str, str]:

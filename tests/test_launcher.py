@@ -13,6 +13,8 @@ import importlib.util
 import json
 import subprocess
 import sys
+import tempfile
+from pathlib import Path
 
 import pytest
 import yaml
@@ -134,3 +136,41 @@ def test_domain_ids_stay_apart_and_in_the_linux_safe_range():
     used = {p.stem for p in (ROOT / "tests").glob("test_*.py")
             if "domain_id(" in p.read_text() and p.stem != "test_launcher"}  # fmt: skip
     assert used == set(DOMAIN_OFFSETS), used ^ set(DOMAIN_OFFSETS)
+
+
+_HOLD_A_SLOT = """
+import sys
+from bidex.ros_env import claim_slot
+print(claim_slot(sys.argv[1], int(sys.argv[2])), flush=True)
+sys.stdin.read()  # hold it until the test closes our stdin
+"""
+
+
+def test_processes_running_at_once_claim_different_domain_slots():
+    """Two test sessions (or two `bidex bench graph`) at once must not share a ROS domain,
+    whatever their pids; a slot is free again once its holder has exited."""
+    import uuid
+
+    group = f"test_{uuid.uuid4().hex[:8]}"
+
+    def holder(slots: int) -> tuple[subprocess.Popen, int]:
+        proc = subprocess.Popen([sys.executable, "-c", _HOLD_A_SLOT, group, str(slots)],
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                text=True)  # fmt: skip
+        return proc, int(proc.stdout.readline())
+
+    procs = [holder(3) for _ in range(3)]
+    try:
+        assert sorted(slot for _, slot in procs) == [0, 1, 2]
+        first, first_slot = procs.pop(0)
+        first.stdin.close()
+        first.wait(timeout=30)
+        again, again_slot = holder(3)
+        procs.append((again, again_slot))
+        assert again_slot == first_slot
+    finally:
+        for proc, _ in procs:
+            proc.stdin.close()
+            proc.wait(timeout=30)
+        for path in Path(tempfile.gettempdir()).glob(f"bidex_slot_{group}_*.lock"):
+            path.unlink()
