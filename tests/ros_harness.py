@@ -9,7 +9,10 @@ test_*_node.py files).
   line out) whose handlers come from the test module; :data:`PROBE_PRELUDE` gives them an
   rclpy node (``node``), ``call(srv_type, name, request, timeout)`` (spins until the answer
   or the timeout; returns (response or None, seconds)) and ``collect(msg_type, topic, qos)``
-  (a list that fills with received messages while the probe spins).
+  (a list that fills with received messages while the probe spins); another ``prelude`` can
+  stand in for it (test_ros_graph's gives ``bidex.client``).
+- :func:`running_node` and :func:`running_probe` wrap both for a module-scoped fixture, and
+  :func:`answered` checks that a probe's service call came back in time.
 
 The test process itself need not have the ROS environment.
 """
@@ -26,6 +29,8 @@ import tempfile
 import textwrap
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -75,6 +80,10 @@ PROBE_PRELUDE = """
         inbox = []
         node.create_subscription(msg_type, topic, inbox.append, qos)
         return inbox
+
+    def close_probe():
+        node.destroy_node()
+        rclpy.try_shutdown()
 """
 
 PROBE_LOOP = """
@@ -88,8 +97,7 @@ PROBE_LOOP = """
             out = {"ok": False, "error": f"{type(exc).__name__}: {exc}",
                    "trace": traceback.format_exc()[-2000:]}
         print("REPLY " + json.dumps(out), flush=True)
-    node.destroy_node()
-    rclpy.try_shutdown()
+    close_probe()
 """
 
 
@@ -200,11 +208,11 @@ class NodeUnderTest:
 
 
 class Probe:
-    """A client process running ``PROBE_PRELUDE + code + PROBE_LOOP``; ``code`` must define
-    ``HANDLERS = {cmd: fn(args) -> dict}``."""
+    """A client process running ``prelude + code + PROBE_LOOP``; ``code`` must define
+    ``HANDLERS = {cmd: fn(args) -> dict}``, and the prelude ``close_probe()``."""
 
-    def __init__(self, code: str, env: dict[str, str]) -> None:
-        src = (textwrap.dedent(PROBE_PRELUDE) + textwrap.dedent(code)
+    def __init__(self, code: str, env: dict[str, str], prelude: str = PROBE_PRELUDE) -> None:
+        src = (textwrap.dedent(prelude) + textwrap.dedent(code)
                + textwrap.dedent(PROBE_LOOP))  # fmt: skip
         self.err = tempfile.TemporaryFile(mode="w+")
         self.proc = subprocess.Popen([sys.executable, "-c", src], env=env, cwd=ROOT, text=True,
@@ -251,3 +259,32 @@ class Probe:
                 self.proc.kill()
                 self.proc.wait(timeout=5)
         self.err.close()
+
+
+@contextmanager
+def running_node(module: str, name: str, domain: int, params: dict[str, object] | None = None,
+                 ready_timeout: float = 120.0) -> Iterator[NodeUnderTest]:  # fmt: skip
+    """A ready node in ``domain``, stopped cleanly (checked) at the end."""
+    node = NodeUnderTest(module, name, ros_test_env(domain), params)
+    try:
+        node.wait_ready(ready_timeout)
+        yield node
+    finally:
+        node.stop_cleanly()
+
+
+@contextmanager
+def running_probe(code: str, domain: int) -> Iterator[Probe]:
+    probe = Probe(code, ros_test_env(domain))
+    try:
+        yield probe
+    finally:
+        probe.close()
+
+
+def answered(reply: dict, timeout: float) -> dict:
+    """``reply`` of a probe handler that calls a service: it must have been answered, within
+    ``timeout`` seconds."""
+    assert reply["answered"], f"no answer within {timeout} s"
+    assert reply["seconds"] < timeout
+    return reply

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from ros_harness import NodeUnderTest, Probe, domain_id, needs_ros_build, ros_test_env
+from ros_harness import answered, domain_id, needs_ros_build, running_node, running_probe
 
 pytestmark = needs_ros_build
 
@@ -120,26 +120,19 @@ def checkpoint(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def node(checkpoint):
-    n = NodeUnderTest("bidex_affordance.node", "affordance", ros_test_env(DOMAIN),
-                      {"checkpoint": str(checkpoint), "status_period_s": 0.0})
-    try:
-        n.wait_ready(120.0)
+    with running_node("bidex_affordance.node", "affordance", DOMAIN,
+                      {"checkpoint": str(checkpoint), "status_period_s": 0.0}) as n:  # fmt: skip
         yield n
-    finally:
-        n.stop_cleanly()
 
 
 @pytest.fixture(scope="module")
 def probe(node):
-    p = Probe(PROBE, ros_test_env(DOMAIN))
-    yield p
-    p.close()
+    with running_probe(PROBE, DOMAIN) as p:
+        yield p
 
 
 def _answered(r: dict) -> dict:
-    assert r["answered"], f"no answer within {TIMEOUT} s"
-    assert r["seconds"] < TIMEOUT
-    return r
+    return answered(r, TIMEOUT)
 
 
 def test_missing_checkpoint_fails_with_the_path_and_the_node_stays_up(node, probe, checkpoint):

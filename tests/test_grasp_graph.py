@@ -27,7 +27,7 @@ import time
 import numpy as np
 import pytest
 from grasp_fixtures import fixture_grasp, placed_pose
-from ros_harness import Probe, domain_id, needs_ros_build, ros_test_env
+from ros_harness import domain_id, needs_ros_build, running_probe
 
 pytestmark = needs_ros_build
 
@@ -229,9 +229,8 @@ def graph(tmp_path_factory, stats):
 
 @pytest.fixture(scope="module")
 def probe(graph):
-    p = Probe(PROBE, ros_test_env(DOMAIN))
-    yield p
-    p.close()
+    with running_probe(PROBE, DOMAIN) as p:
+        yield p
 
 
 EXPECTED_TOPICS = {

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 import pytest
-from ros_harness import NodeUnderTest, Probe, domain_id, needs_ros_build, ros_test_env
+from ros_harness import answered, domain_id, needs_ros_build, running_node, running_probe
 
 from bidex_arm_ik.reachability import (
     PHASES,
@@ -104,26 +104,19 @@ def test_flatten_and_unflatten_are_inverse_with_the_documented_order():
 
 @pytest.fixture(scope="module")
 def node():
-    n = NodeUnderTest("bidex_arm_ik.ik_filter_node", "ik_filter", ros_test_env(DOMAIN),
-                      {"status_period_s": 0.0})
-    try:
-        n.wait_ready(120.0)
+    with running_node("bidex_arm_ik.ik_filter_node", "ik_filter", DOMAIN,
+                      {"status_period_s": 0.0}) as n:  # fmt: skip
         yield n
-    finally:
-        n.stop_cleanly()
 
 
 @pytest.fixture(scope="module")
 def probe(node):
-    p = Probe(PROBE, ros_test_env(DOMAIN))
-    yield p
-    p.close()
+    with running_probe(PROBE, DOMAIN) as p:
+        yield p
 
 
 def _answered(r: dict) -> dict:
-    assert r["answered"], f"no answer within {TIMEOUT} s"
-    assert r["seconds"] < TIMEOUT
-    return r
+    return answered(r, TIMEOUT)
 
 
 @needs_ros_build

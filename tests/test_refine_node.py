@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from ros_harness import NodeUnderTest, Probe, domain_id, needs_ros_build, ros_test_env
+from ros_harness import answered, domain_id, needs_ros_build, running_node, running_probe
 
 pytestmark = needs_ros_build
 
@@ -128,26 +128,19 @@ PROBE = """
 
 @pytest.fixture(scope="module")
 def node():
-    n = NodeUnderTest("bidex_refine.node", "refine", ros_test_env(DOMAIN),
-                      {"grid_resolution": 40, "status_period_s": 0.0, "max_steps": 5000})
-    try:
-        n.wait_ready(120.0)
+    with running_node("bidex_refine.node", "refine", DOMAIN,
+                      {"grid_resolution": 40, "status_period_s": 0.0, "max_steps": 5000}) as n:
         yield n
-    finally:
-        n.stop_cleanly()
 
 
 @pytest.fixture(scope="module")
 def probe(node):
-    p = Probe(PROBE, ros_test_env(DOMAIN))
-    yield p
-    p.close()
+    with running_probe(PROBE, DOMAIN) as p:
+        yield p
 
 
 def _answered(r: dict) -> dict:
-    assert r["answered"], f"no answer within {TIMEOUT} s"
-    assert r["seconds"] < TIMEOUT
-    return r
+    return answered(r, TIMEOUT)
 
 
 def test_keypoint_refinement_returns_ranked_base_frame_grasps(probe):
@@ -215,21 +208,13 @@ def test_a_timed_out_refinement_stops_and_frees_the_node():
     """With a 3 s request_timeout_s, a long request fails with the reason, and the
     optimisation stops there: the next request is served at once, not refused as 'an earlier
     refinement is still running'."""
-    env = ros_test_env(DOMAIN + 1)
-    n = NodeUnderTest("bidex_refine.node", "refine", env,
-                      {"grid_resolution": 40, "status_period_s": 0.0, "max_steps": 100000,
-                       "request_timeout_s": 3.0})  # fmt: skip
-    try:
-        n.wait_ready(120.0)
-        p = Probe(PROBE, env)
-        try:
+    params = {"grid_resolution": 40, "status_period_s": 0.0, "max_steps": 100000,
+              "request_timeout_s": 3.0}  # fmt: skip
+    with running_node("bidex_refine.node", "refine", DOMAIN + 1, params) as n:
+        with running_probe(PROBE, DOMAIN + 1) as p:
             slow = p("refine", timeout=TIMEOUT, steps=50000, n_candidates=8)
             assert slow["answered"] and slow["success"] is False, slow
             assert "did not finish within 3 s" in slow["reason"] and "stopped" in slow["reason"]
             fast = p("refine", timeout=TIMEOUT, steps=2, n_candidates=2)
             assert fast["answered"] and fast["success"] is True, fast
-        finally:
-            p.close()
         assert n.alive()
-    finally:
-        n.stop_cleanly()

@@ -10,32 +10,29 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import signal
-import subprocess
-import sys
-import tempfile
-import textwrap
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from ros_harness import ROOT, domain_id, needs_ros_build
+from ros_harness import Probe, domain_id, needs_ros_build
 
 DOMAIN = domain_id("test_ros_graph")
 OBJECT = "pot/003"  # config/graph.yaml's default object
 
 pytestmark = needs_ros_build
 
-PROBE = """
+CLIENT_PRELUDE = """
     import json, sys, time
     import numpy as np
     from bidex.client import BidexClient
 
     bx = BidexClient("bidex_test_probe")
+    close_probe = bx.close
+"""
 
+PROBE = """
     def cloud(a):
         c = bx.get_object_cloud(timeout=a.get("timeout", 30.0), newer_than=a.get("newer_than"))
         p = bx.get_object_pose(timeout=10.0)
@@ -49,85 +46,22 @@ PROBE = """
                 "centroid": c.points.mean(0).tolist(), "pose": p.position.tolist(),
                 "pose_frame": p.frame_id}
 
-    def handle(a):
-        cmd = a["cmd"]
-        if cmd == "graph":
-            g = bx.wait_for_graph(timeout=a["timeout"])
-            return {"waited_s": g.waited_s, "nodes": g.nodes, "topics": g.topics,
-                    "services": g.services}
-        if cmd == "rate":
-            r = bx.topic_rate(a["topic"], a["duration"])
-            return {"count": r.count, "hz": r.hz}
-        if cmd == "cloud":
-            return cloud(a)
-        if cmd == "spawn":
-            r = bx.spawn_object(a["object_id"], timeout=a.get("timeout", 60.0))
-            return {"success": r.success, "reason": r.reason, "seconds": r.seconds}
-        if cmd == "now":
-            return {"now": bx.now_s()}
-        raise ValueError(f"unknown command {cmd!r}")
+    def graph(a):
+        g = bx.wait_for_graph(timeout=a["timeout"])
+        return {"waited_s": g.waited_s, "nodes": g.nodes, "topics": g.topics,
+                "services": g.services}
 
-    print("REPLY " + json.dumps({"ok": True, "ready": True}), flush=True)
-    for line in sys.stdin:
-        try:
-            out = {"ok": True, **handle(json.loads(line))}
-        except Exception as exc:
-            out = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
-        print("REPLY " + json.dumps(out), flush=True)
-    bx.close()
+    def rate(a):
+        r = bx.topic_rate(a["topic"], a["duration"])
+        return {"count": r.count, "hz": r.hz}
+
+    def spawn(a):
+        r = bx.spawn_object(a["object_id"], timeout=a.get("timeout", 60.0))
+        return {"success": r.success, "reason": r.reason, "seconds": r.seconds}
+
+    HANDLERS = {"graph": graph, "rate": rate, "cloud": cloud, "spawn": spawn,
+                "now": lambda a: {"now": bx.now_s()}}
 """
-
-
-class Probe:
-    """A client process speaking JSON lines: one request in, one ``REPLY {...}`` line out."""
-
-    def __init__(self, env: dict[str, str]) -> None:
-        self.err = tempfile.TemporaryFile(mode="w+")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-c", textwrap.dedent(PROBE)], env=env, cwd=ROOT, text=True,
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.err, bufsize=1,
-        )  # fmt: skip
-        self.replies: queue.Queue = queue.Queue()
-        threading.Thread(target=self._read, daemon=True).start()
-        self._get(60.0)  # ready
-
-    def _read(self) -> None:
-        for line in self.proc.stdout:
-            if line.startswith("REPLY "):
-                self.replies.put(json.loads(line[len("REPLY "):]))
-        self.replies.put(None)
-
-    def _get(self, timeout: float) -> dict:
-        try:
-            reply = self.replies.get(timeout=timeout)
-        except queue.Empty:
-            msg = f"probe gave no answer within {timeout} s{self.stderr()}"
-            raise AssertionError(msg) from None
-        if reply is None:
-            raise AssertionError(f"probe exited ({self.proc.poll()}){self.stderr()}")
-        return reply
-
-    def stderr(self) -> str:
-        self.err.seek(0)
-        tail = self.err.read()[-3000:]
-        return f"; probe stderr:\n{tail}" if tail else ""
-
-    def __call__(self, cmd: str, timeout: float = 60.0, **args) -> dict:
-        self.proc.stdin.write(json.dumps({"cmd": cmd, "timeout": timeout, **args}) + "\n")
-        self.proc.stdin.flush()
-        reply = self._get(timeout + 30.0)
-        assert reply["ok"], reply["error"]
-        return reply
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.stdin.close()
-            try:
-                self.proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=5)
-        self.err.close()
 
 
 def _rss_mb(pid: int | None) -> float | None:
@@ -184,7 +118,7 @@ def graph(stats):
 def probe(graph):
     from bidex.ros_env import ros_env
 
-    p = Probe(ros_env(DOMAIN))
+    p = Probe(PROBE, ros_env(DOMAIN), prelude=CLIENT_PRELUDE)
     yield p
     p.close()
 
