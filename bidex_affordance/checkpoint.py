@@ -125,18 +125,22 @@ def load_checkpoint(path: str | os.PathLike) -> tuple[AffordanceNet, AffordanceC
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"checkpoint {path}: invalid model config: {exc}") from exc
     model = AffordanceNet(config)
-    state = payload["state_dict"]
+    load_weights(model, payload["state_dict"], f"checkpoint {path}", f"{config.mode} model")
+    return model, config, payload["extra"]
+
+
+def load_weights(model: torch.nn.Module, state: object, what: str, kind: str) -> None:
+    """Load ``state`` into ``model`` (strictly: every key, every shape; finite weights only)
+    and put it in eval mode, or raise CheckpointError starting with ``what`` (the file)."""
     if not isinstance(state, dict):
-        raise CheckpointError(f"checkpoint {path}: state_dict is not a dict")
+        raise CheckpointError(f"{what}: state_dict is not a dict")
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as exc:
         msg = str(exc).replace("\n", " ").replace("\t", "")
-        raise CheckpointError(f"checkpoint {path}: weights do not match its config "
-                              f"({config.mode} model): {msg}") from exc
+        raise CheckpointError(f"{what}: weights do not match its config ({kind}): {msg}") from exc
     bad = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
     if bad:
-        raise CheckpointError(f"checkpoint {path}: non-finite weights in {bad[:3]}")
+        raise CheckpointError(f"{what}: non-finite weights in {bad[:3]}")
     model.eval()
-    return model, config, payload["extra"]
 

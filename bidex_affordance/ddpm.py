@@ -65,7 +65,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from bidex_affordance.checkpoint import CheckpointError, atomic_torch_save
+from bidex_affordance.checkpoint import CheckpointError, atomic_torch_save, load_weights
 from bidex_affordance.model import farthest_point_sample
 from bidex_common.hand import SIDES, finger_joint_limits
 
@@ -550,18 +550,7 @@ def load_ddpm(path: str | os.PathLike) -> tuple[GraspDiffusion, DDPMConfig, dict
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"DDPM checkpoint {path}: invalid model config: {exc}") from exc
     model = GraspDiffusion(config)
-    state = payload["state_dict"]
-    if not isinstance(state, dict):
-        raise CheckpointError(f"DDPM checkpoint {path}: state_dict is not a dict")
-    try:
-        model.load_state_dict(state, strict=True)
-    except RuntimeError as exc:
-        msg = str(exc).replace("\n", " ").replace("\t", "")
-        raise CheckpointError(f"DDPM checkpoint {path}: weights do not match its config: "
-                              f"{msg}") from exc  # fmt: skip
-    bad = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
-    if bad:
-        raise CheckpointError(f"DDPM checkpoint {path}: non-finite weights in {bad[:3]}")
+    load_weights(model, payload["state_dict"], f"DDPM checkpoint {path}", "grasp prior")
     stats = payload["stats"]
     try:
         mean = torch.as_tensor(stats["mean"]).float().reshape(POSE_DIM)
@@ -575,7 +564,6 @@ def load_ddpm(path: str | os.PathLike) -> tuple[GraspDiffusion, DDPMConfig, dict
     if not (torch.equal(mean, model.pose_mean) and torch.equal(std, model.pose_std)):
         raise CheckpointError(f"DDPM checkpoint {path}: stored stats differ from the model's "
                               "pose_mean/pose_std buffers")  # fmt: skip
-    model.eval()
     return model, config, {"mean": mean.numpy(), "std": std.numpy()}
 
 
