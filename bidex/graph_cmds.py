@@ -144,11 +144,11 @@ class RssSampler:
 
 
 def free_domain_id() -> int:
-    """A ROS_DOMAIN_ID for a private graph: 66 + a slot of 36 that no other live process holds
-    (66-101; the tests use 1-64, and ids above 101 can meet Linux's ephemeral ports)."""
+    """A ROS_DOMAIN_ID for a private graph: 74 + a slot of 28 that no other live process holds
+    (74-101; the tests use 1-72, and ids above 101 can meet Linux's ephemeral ports)."""
     from bidex.ros_env import claim_slot
 
-    return 66 + claim_slot("graph", 36)
+    return 74 + claim_slot("graph", 28)
 
 
 @dataclass(frozen=True)

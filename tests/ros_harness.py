@@ -114,22 +114,29 @@ def param_arg(name: str, value) -> str:
 
 #: each ROS test module's first domain id; :func:`domain_id` adds this pytest process's slot
 #: (bidex.ros_env.claim_slot: one of DOMAIN_SPREAD that no other live process holds), so the
-#: modules of one session stay apart and up to 8 sessions at once never share a domain. All below
-#: 66: bidex.graph_cmds.free_domain_id (the commands' graphs) takes 66-101. Ids above 101 are
+#: modules of one session stay apart and up to 8 sessions at once never share a domain. A module
+#: has DOMAIN_RANGES[module] ranges of DOMAIN_SPREAD ids (default 1). All below 74:
+#: bidex.graph_cmds.free_domain_id (the commands' graphs) takes 74-101. Ids above 101 are
 #: left alone: on Linux their DDS ports can fall into the ephemeral port range (ROS 2 docs,
 #: "The ROS_DOMAIN_ID").
-DOMAIN_OFFSETS = {"test_affordance_node": 1, "test_refine_node": 9, "test_ik_filter_node": 17,
-                  "test_grasp_graph": 25, "test_ros_graph": 33, "test_ros_interfaces": 41,
-                  "test_ros_node": 49, "test_graph_lift": 57}  # fmt: skip
+DOMAIN_OFFSETS = {"test_affordance_node": 1, "test_refine_node": 9, "test_ik_filter_node": 25,
+                  "test_grasp_graph": 33, "test_ros_graph": 41, "test_ros_interfaces": 49,
+                  "test_ros_node": 57, "test_graph_lift": 65}  # fmt: skip
+DOMAIN_RANGES = {"test_refine_node": 2}  # its timed-out-request test runs a second node
 DOMAIN_SPREAD = 8
 
 
-def domain_id(module: str) -> int:
+def domain_id(module: str, graph: int = 0) -> int:
     """The ROS_DOMAIN_ID of test module ``module`` (a key of :data:`DOMAIN_OFFSETS`) in this
-    pytest process."""
+    pytest process; ``graph`` picks one of the module's :data:`DOMAIN_RANGES` ranges (a module
+    that runs a second graph beside its first gets a range for it, not ``DOMAIN + 1``, which
+    is the next session's id or the next module's)."""
     from bidex.ros_env import claim_slot
 
-    return DOMAIN_OFFSETS[module] + claim_slot("tests", DOMAIN_SPREAD)
+    ranges = DOMAIN_RANGES.get(module, 1)
+    if not 0 <= graph < ranges:
+        raise ValueError(f"{module} has {ranges} domain range(s), not {graph + 1}")
+    return DOMAIN_OFFSETS[module] + graph * DOMAIN_SPREAD + claim_slot("tests", DOMAIN_SPREAD)
 
 
 def ros_test_env(domain: int) -> dict[str, str]:

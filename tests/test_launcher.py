@@ -124,15 +124,21 @@ def test_the_clients_grasp_timeout_outlasts_the_executors_steps():
 def test_domain_ids_stay_apart_and_in_the_linux_safe_range():
     """Each ROS test module has a range of its own below the commands' range, and all ids
     are <= 101 (above, DDS ports can fall into Linux's ephemeral port range)."""
-    from ros_harness import DOMAIN_OFFSETS, DOMAIN_SPREAD
+    from ros_harness import DOMAIN_OFFSETS, DOMAIN_RANGES, DOMAIN_SPREAD, domain_id
 
     from bidex.graph_cmds import free_domain_id
 
-    ranges = sorted((o, o + DOMAIN_SPREAD - 1) for o in DOMAIN_OFFSETS.values())
+    ranges = sorted((o, o + DOMAIN_RANGES.get(m, 1) * DOMAIN_SPREAD - 1)
+                    for m, o in DOMAIN_OFFSETS.items())  # fmt: skip
     assert ranges[0][0] >= 1  # 0 is the users' default domain
     for (_, hi), (lo, _) in zip(ranges, ranges[1:], strict=False):
         assert hi < lo, ranges
-    assert ranges[-1][1] < 66 <= free_domain_id() <= 101
+    assert ranges[-1][1] < 74 <= free_domain_id() <= 101
+    assert set(DOMAIN_RANGES) <= set(DOMAIN_OFFSETS)
+    second, first = domain_id("test_refine_node", 1), DOMAIN_OFFSETS["test_refine_node"]
+    assert first + DOMAIN_SPREAD <= second < DOMAIN_OFFSETS["test_ik_filter_node"]
+    with pytest.raises(ValueError, match="1 domain range"):
+        domain_id("test_ik_filter_node", 1)
     used = {p.stem for p in (ROOT / "tests").glob("test_*.py")
             if "domain_id(" in p.read_text() and p.stem != "test_launcher"}  # fmt: skip
     assert used == set(DOMAIN_OFFSETS), used ^ set(DOMAIN_OFFSETS)

@@ -16,6 +16,7 @@ from ros_harness import answered, domain_id, needs_ros_build, running_node, runn
 pytestmark = needs_ros_build
 
 DOMAIN = domain_id("test_refine_node")
+SECOND_DOMAIN = domain_id("test_refine_node", 1)  # the timed-out-request test's own node
 TIMEOUT = 60.0  # every request must be answered within this
 
 PROBE = """
@@ -210,8 +211,8 @@ def test_a_timed_out_refinement_stops_and_frees_the_node():
     refinement is still running'."""
     params = {"grid_resolution": 40, "status_period_s": 0.0, "max_steps": 100000,
               "request_timeout_s": 3.0}  # fmt: skip
-    with running_node("bidex_refine.node", "refine", DOMAIN + 1, params) as n:
-        with running_probe(PROBE, DOMAIN + 1) as p:
+    with running_node("bidex_refine.node", "refine", SECOND_DOMAIN, params) as n:
+        with running_probe(PROBE, SECOND_DOMAIN) as p:
             slow = p("refine", timeout=TIMEOUT, steps=50000, n_candidates=8)
             assert slow["answered"] and slow["success"] is False, slow
             assert "did not finish within 3 s" in slow["reason"] and "stopped" in slow["reason"]
