@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bidex_affordance import SECOND_TARGETS  # noqa: F401 (the CLI's choices)
+
 # The checkpoint that predict and the ROS graph load by default (trained by `bidex train`).
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "models" / "affordance.pt"
 PAPER_TABLE2 = {"first": (0.71, 0.59, 0.62), "second_gt": (0.63, 0.64, 0.69),
@@ -145,11 +147,12 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.model == "ddpm":
         return cmd_train_ddpm(args)
     torch.set_num_threads(args.threads)
-    samples = load_samples(args.data, _split_ids("seen"))
+    samples = load_samples(args.data, _split_ids("seen"), second_target=args.second_target)
     if not samples:
         raise SystemExit(f"error: no training samples under {args.data} (run bidex datagen)")
     print(f"training the {args.mode} model on {len(samples)} samples from "
-          f"{len({s['object_id'] for s in samples})} seen objects")  # fmt: skip
+          f"{len({s['object_id'] for s in samples})} seen objects "
+          f"(second-hand target: {args.second_target})")  # fmt: skip
     model = AffordanceNet(AffordanceConfig(mode=args.mode))
     steps = 4000 if args.steps is None else args.steps
     # one default folder per mode: a joint run must not resume or overwrite a sequential one
@@ -169,6 +172,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         # small and `bidex predict` / the ROS graph load it like any checkpoint.
         provenance = {"kind": "export", "command": command_line(), "step": result["step"],
                       "num_samples": len(samples), "final_loss": result["loss"],
+                      "second_target": args.second_target,
                       "objects": sorted({s["object_id"] for s in samples})}  # fmt: skip
         print(f"exported {save_checkpoint(args.export, model, model.config, provenance)}")
     return 0
@@ -279,7 +283,7 @@ def cmd_eval_table2(args: argparse.Namespace) -> int:
     model, ckpt = _load_model(args.checkpoint)
     rows = []
     for split in ("unseen", "novel"):
-        samples = load_samples(args.data, _split_ids(split))
+        samples = load_samples(args.data, _split_ids(split), second_target=args.second_target)
         if not samples:
             print(f"no labelled {split} objects under {args.data}; skipping")
             continue
@@ -302,7 +306,8 @@ def cmd_eval_table2(args: argparse.Namespace) -> int:
                 rows[-1]["first_gap"] = res["first_gap"]
         rows += label_agreement_rows(args.data, split)
     out = Path(args.json or ("out/table2.json" if args.quick else "results/table2.json"))
-    write_json(str(out), {"command": command_line(), "checkpoint": str(ckpt), "rows": rows})
+    write_json(str(out), {"command": command_line(), "checkpoint": str(ckpt),
+                          "second_target": args.second_target, "rows": rows})  # fmt: skip
     lines = ["| setting | split | AP | AP 95% CI | IoU@1% | IoU@5% | AUC | aIoU | MSE | "
              "chance AP | paper AP / IoU@1% / IoU@5% |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
@@ -332,6 +337,9 @@ def cmd_eval_table2(args: argparse.Namespace) -> int:
               "ground-truth points >= 0.5, the AP of an uninformative map. AP 95% CI: "
               "percentile interval of the same mean when the split's objects are resampled "
               "with replacement (2000 draws; objects, not pairs, are the independent unit).",
+              f"Second-hand target of the second_gt / second_pred rows: "
+              f"{args.second_target} (bidex_affordance.labels.second_hand_targets); the "
+              "second_neighbours row always scores the pair targets.",
               f"Command: `{command_line()}`; checkpoint {ckpt}."]
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -338,6 +338,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fresh", action="store_true", help="ignore an existing last.pt")
     p.add_argument("--train-points", type=int, help="points per cloud in training (default 2048)")
     p.add_argument("--export", metavar="PT", help="also write weights-only checkpoint (shipping)")
+    p.add_argument("--second-target", choices=aff.SECOND_TARGETS, default="pair",
+                   help="second-hand target: pair (the grasp's own partner) or compatible "
+                        "(the partners of every first contact within one sigma)")  # fmt: skip
     p.set_defaults(func=aff.cmd_train)
 
     p = sub.add_parser("labels", help="an object's affordance labels (dataset shard) to PNG")
@@ -373,6 +376,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", type=repo_path,
                    help=f"affordance checkpoint (default {aff.DEFAULT_CHECKPOINT})")
     p.add_argument("--json", metavar="PATH", help="table2, labels: output JSON")
+    p.add_argument("--second-target", choices=aff.SECOND_TARGETS, default="pair",
+                   help="table2: the second-hand target the second_* rows score against "
+                        "(see bidex train --second-target)")  # fmt: skip
     p.add_argument("--quick", action="store_true",
                    help="tiny end-to-end run (smoke test); output under out/")
     eval_cmds.add_arguments(p)

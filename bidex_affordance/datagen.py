@@ -27,7 +27,6 @@ from bidex_affordance.labels import (
     LabelConfig,
     ObjectLabels,
     first_hand_target,
-    gaussian_heatmap,
     label_object,
 )
 from bidex_common.processes import die_with_parent
@@ -470,11 +469,13 @@ def read_shard_labels(path: Path) -> tuple[dict, np.ndarray | None, float]:
 
 
 def load_samples(out_dir: str | Path, object_ids: Sequence[str] | None = None,
-                 loader: Callable | None = None) -> list[dict]:  # fmt: skip
+                 loader: Callable | None = None, second_target: str = "pair"
+                 ) -> list[dict]:  # fmt: skip
     """Training samples from the shards (finished or partial: a budgeted run toward more
     candidates trains on what it has): per (valid grasp, hand order) one dict with
     points, normals, first_heatmap (the object's multi-centre map), first_index,
-    second_heatmap, first_side, object_id. ``loader`` maps an id to its ObjectAsset.
+    second_heatmap (of ``second_target``, :data:`bidex_affordance.labels.SECOND_TARGETS`),
+    first_side, object_id. ``loader`` maps an id to its ObjectAsset.
 
     ValueError, naming the file, for an unreadable shard, shards of more than one dataset
     generation (labels of different synthesis settings must not be mixed silently), or
@@ -503,14 +504,10 @@ def load_samples(out_dir: str | Path, object_ids: Sequence[str] | None = None,
         nrm = np.asarray(asset.normals, dtype=np.float32)
         _check_cloud(path, header, keypoints, np.asarray(asset.points))
         first = first_hand_target(pts, keypoints, sigma)
-        for right, left in keypoints:
-            for f, s, side in ((right, left, "right"), (left, right, "left")):
-                samples.append({
-                    "object_id": header["object_id"], "points": pts, "normals": nrm,
-                    "first_heatmap": first, "first_index": int(f), "first_side": side,
-                    "second_index": int(s),
-                    "second_heatmap": gaussian_heatmap(pts, pts[s], sigma),
-                })  # fmt: skip
+        labels = ObjectLabels(header["object_id"], keypoints, first, sigma)
+        samples += [{"object_id": header["object_id"], "points": pts, "normals": nrm,
+                     "first_heatmap": first, "second_target": second_target, **pair}
+                    for pair in labels.second_samples(pts, second_target)]  # fmt: skip
     return samples
 
 

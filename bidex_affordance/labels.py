@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from bidex_affordance import SECOND_TARGETS
 from bidex_common.grasp import BimanualGrasp
 from bidex_common.hand import SIDES
 from bidex_common.hand_kinematics import hand_kinematics
@@ -114,6 +115,45 @@ def first_hand_target(points: np.ndarray, keypoints: np.ndarray, sigma: float) -
     return (density / density.max()).astype(np.float32)
 
 
+# Second-hand targets (SECOND_TARGETS): "pair", one Gaussian at the pair's own second
+# keypoint (the paper's "compatible second-hand heatmap" read as that grasp's partner);
+# "compatible", the multi-centre map of the second keypoints of every pair whose first keypoint
+# lies within COMPATIBLE_RADIUS sigma of this one (the partners the labels allow for it).
+COMPATIBLE_RADIUS = 1.0  # in sigma, as the second_neighbours reference of Table II
+
+
+def ordered_pairs(keypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """(first indices [2G], second indices [2G], first sides) of the keypoint index pairs
+    [G, 2] (right, left): both hand orders of every grasp, (right, left) then (left, right),
+    grasp after grasp -- the order of every second-hand sample list."""
+    keypoints = np.asarray(keypoints, dtype=np.int64).reshape(-1, 2)
+    first = keypoints.reshape(-1)
+    second = keypoints[:, ::-1].reshape(-1)
+    return first, second, ["right", "left"] * len(keypoints)
+
+
+def second_hand_targets(points: np.ndarray, keypoints: np.ndarray, sigma: float,
+                        kind: str = "pair", radius: float = COMPATIBLE_RADIUS
+                        ) -> np.ndarray:  # fmt: skip
+    """Second-hand targets [2G, N] of every ordered pair of :func:`ordered_pairs`.
+    ``kind="pair"``: one Gaussian at the pair's second keypoint. ``kind="compatible"``: the
+    pairs whose first keypoint lies within ``radius * sigma`` of this pair's (itself
+    included) each add a Gaussian at their second keypoint, and the sum is scaled to a
+    maximum of 1, as the first-hand target is; a first contact that the labels complete in
+    several places gets all of them, weighted by how often."""
+    if kind not in SECOND_TARGETS:
+        raise ValueError(f"second-hand target {kind!r}: choose from {SECOND_TARGETS}")
+    points = np.asarray(points, dtype=np.float32)
+    first, second, _ = ordered_pairs(keypoints)
+    own = _gaussians(points, points[second], sigma).astype(np.float32)  # [2G, N]
+    if kind == "pair":
+        return own
+    xyz = points[first]
+    near = (np.linalg.norm(xyz[:, None] - xyz[None], axis=-1) <= radius * sigma)
+    density = near.astype(np.float32) @ own  # row i: sum over i's compatible pairs
+    return density / density.max(axis=1, keepdims=True)
+
+
 @dataclass
 class ObjectLabels:
     """All labels of one object (aligned with its 8192 surface points)."""
@@ -123,18 +163,13 @@ class ObjectLabels:
     first_heatmap: np.ndarray  # [N] multi-centre first-hand target
     sigma: float
 
-    def second_samples(self, points: np.ndarray) -> list[dict]:
-        """(first keypoint, compatible second heatmap) pairs, both hand orders."""
-        samples = []
-        for right, left in self.keypoints:
-            for first, second, side in ((right, left, "right"), (left, right, "left")):
-                samples.append({
-                    "first_index": int(first),
-                    "second_index": int(second),
-                    "first_side": side,
-                    "second_heatmap": gaussian_heatmap(points, points[second], self.sigma),
-                })  # fmt: skip
-        return samples
+    def second_samples(self, points: np.ndarray, kind: str = "pair") -> list[dict]:
+        """(first keypoint, second-hand target of ``kind``) pairs, both hand orders."""
+        first, second, sides = ordered_pairs(self.keypoints)
+        targets = second_hand_targets(points, self.keypoints, self.sigma, kind)
+        rows = zip(first, second, sides, targets, strict=True)
+        return [{"first_index": int(f), "second_index": int(s), "first_side": side,
+                 "second_heatmap": t} for f, s, side, t in rows]
 
 
 def label_object(asset, grasps: BimanualGrasp, config: LabelConfig = LabelConfig()

@@ -2,9 +2,11 @@
 
 Samples are dicts of numpy arrays: ``points`` [N, 3] (metres), ``normals`` [N, 3],
 ``first_heatmap`` [N] (multi-centre target in [0, 1]), ``first_index`` (a first-hand keypoint,
-an index into the points), ``second_heatmap`` [N] (the compatible second-hand map for that first
-keypoint) and optionally ``object_id`` (samples of one object share it and its cloud;
-evaluation then encodes each object once and scores its first map once).
+an index into the points), ``second_heatmap`` [N] (the second-hand target for that first
+keypoint, of the kind ``second_target`` names, "pair" when absent:
+:func:`bidex_affordance.labels.second_hand_targets`) and optionally ``object_id`` (samples
+of one object share it and its cloud; evaluation then encodes each object once and scores its
+first map once).
 
 Training, per step: ``batch_size`` samples (epoch-wise shuffled), each subsampled to
 ``train_points`` random points that always keep the first keypoint (its coordinate is the
@@ -87,17 +89,25 @@ def check_samples(samples: Sequence[dict]) -> None:
 RESUMABLE_CHANGES = ("checkpoint_every", "log_every")
 
 
+def _target_tag(sample: dict) -> str:
+    # "pair" samples hash as they did before the second-target choice existed, so runs
+    # started then still resume
+    kind = sample.get("second_target", "pair")
+    return "" if kind == "pair" else f"|{kind}"
+
+
 def samples_fingerprint(samples: Sequence[dict]) -> str:
-    """A hash of what training fits: each sample's object, keypoints and side, and every
-    distinct first-hand target (shared per object), so that a resumed run notices labels
-    that changed under it, e.g. a new first-hand target definition at the same count."""
+    """A hash of what training fits: each sample's object, keypoints, side and second-hand
+    target kind, and every distinct first-hand target (shared per object), so that a resumed
+    run notices labels that changed under it, e.g. a new first-hand target definition at the
+    same count."""
     import hashlib
 
     h = hashlib.sha1()
     seen: set[int] = set()
     for s in samples:
         h.update(f"{s.get('object_id')}|{s['first_index']}|{s.get('second_index')}|"
-                 f"{s.get('first_side')};".encode())
+                 f"{s.get('first_side')}{_target_tag(s)};".encode())
         first = s["first_heatmap"]
         if id(first) not in seen:
             seen.add(id(first))

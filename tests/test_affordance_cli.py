@@ -67,6 +67,18 @@ def test_train_predict_eval_round_trip(tiny_dataset, tmp_path):
     assert all(r["ap_ci95"] is None for r in rows)  # one unseen object: no interval
     assert all(0.0 < r["chance_ap"] < 1.0 and r["count"] >= 1 for r in rows)
     assert "chance AP" in t2.with_suffix(".md").read_text()
+    assert json.loads(t2.read_text())["second_target"] == "pair"
+    # the second rows against the compatible targets: at least as broad, so chance is not lower
+    assert main(["eval", "table2", "--data", str(tiny_dataset), "--checkpoint", str(ckpt),
+                 "--second-target", "compatible", "--json", str(t2)]) == 0  # fmt: skip
+    compatible = json.loads(t2.read_text())
+    assert compatible["second_target"] == "compatible"
+    assert "target of the second_gt / second_pred rows: compatible" in \
+        t2.with_suffix(".md").read_text()
+    chance = {(r["setting"], r["split"]): r["chance_ap"] for r in rows}
+    for r in compatible["rows"]:
+        if r["setting"] == "second_gt":
+            assert r["chance_ap"] >= chance[("second_gt", r["split"])] - 1e-9
 
 
 def test_predict_without_a_checkpoint_or_with_a_corrupt_one(tmp_path):

@@ -500,6 +500,10 @@ def test_train_resume_continues_exactly(tmp_path):
     relabelled = [s | {"first_heatmap": np.sqrt(s["first_heatmap"])} for s in samples]
     with pytest.raises(CheckpointError, match="training samples"):
         train(_tiny_model(), relabelled, cfg, tmp_path / "b", progress=False)
+    # nor can the same pairs with the other second-hand target definition
+    compatible = [s | {"second_target": "compatible"} for s in samples]
+    with pytest.raises(CheckpointError, match="training samples"):
+        train(_tiny_model(), compatible, cfg, tmp_path / "b", progress=False)
     # the cadence of logs and checkpoints may change on resume
     assert train(_tiny_model(), samples, dataclasses.replace(cfg, log_every=1), tmp_path / "b",
                  progress=False)["start_step"] == 6  # fmt: skip

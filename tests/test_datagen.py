@@ -20,6 +20,7 @@ from bidex_affordance.labels import (
     first_hand_target,
     gaussian_heatmap,
     label_object,
+    second_hand_targets,
 )
 from bidex_sim_bridge.fixtures import box_asset, palm_clamp
 
@@ -81,6 +82,33 @@ def test_label_object_both_hand_orders():
         label_object(asset, palm_clamp(n=1)[np.array([], dtype=int)])
 
 
+def test_compatible_second_targets_gather_the_partners_of_nearby_first_contacts():
+    asset = box_asset()
+    pts = np.asarray(asset.points, dtype=np.float64)
+    a, b, c = int(np.argmax(pts[:, 0])), int(np.argmin(pts[:, 0])), int(np.argmax(pts[:, 1]))
+    sigma = 0.02
+    # first contact a is completed at b twice and at c once; b and c are far from a
+    keypoints = np.array([[a, b], [a, b], [a, c]])
+    pair = second_hand_targets(pts, keypoints, sigma, "pair")
+    compatible = second_hand_targets(pts, keypoints, sigma, "compatible")
+    assert pair.shape == compatible.shape == (6, 8192)
+    np.testing.assert_allclose(pair[4], gaussian_heatmap(pts, pts[c], sigma), atol=1e-6)
+    # rows 0, 2, 4 are the (a -> partner) orders: all three see both partners, b the stronger
+    for row in (0, 2, 4):
+        assert compatible[row, b] == pytest.approx(1.0)
+        assert compatible[row, c] == pytest.approx(0.5, abs=0.01)
+    # from b, only a completes it: the compatible map of (b -> a) is the pair map
+    np.testing.assert_allclose(compatible[1], pair[1], atol=1e-6)
+    # a pair-only sample list is what it was; an unknown kind is refused
+    labels = label_object(asset, palm_clamp(n=2))
+    for sample, row in zip(labels.second_samples(pts, "pair"),
+                           second_hand_targets(pts, labels.keypoints, labels.sigma),
+                           strict=True):  # fmt: skip
+        np.testing.assert_array_equal(sample["second_heatmap"], row)
+    with pytest.raises(ValueError, match="choose from"):
+        second_hand_targets(pts, keypoints, sigma, "nearest")
+
+
 def test_datagen_is_resumable_and_writes_a_manifest(tmp_path):
     config = DatagenConfig(steps=20, candidates=4, chunk=2)
     ids = ["box/000", "tray/001"]
@@ -119,6 +147,11 @@ def test_shards_with_valid_grasps_load_as_training_samples(tmp_path):
         assert s["second_heatmap"][s["second_index"]] == pytest.approx(1.0)
         assert s["points"][s["first_index"]][0] == pytest.approx(
             0.08 if s["first_side"] == "right" else -0.08, abs=1e-3)  # fmt: skip
+    compatible = load_samples(tmp_path, loader=lambda oid: asset, second_target="compatible")
+    assert [s["second_target"] for s in compatible] == ["compatible"] * 6
+    # three identical clamps: every first contact's partners are one place, its own
+    for s, t in zip(samples, compatible, strict=True):
+        np.testing.assert_allclose(t["second_heatmap"], s["second_heatmap"], atol=1e-5)
     # an object whose candidates all failed contributes a shard but no samples
     write_shard(tmp_path, box_asset(), DatagenConfig(steps=1), None, 3, {"penetration": 3}, 0)
     assert load_samples(tmp_path, loader=lambda oid: asset) == []
