@@ -240,7 +240,8 @@ def cmd_labels(args: argparse.Namespace) -> int:
           f"{len(np.unique(labels.keypoints))} distinct keypoints")  # fmt: skip
     png = args.png or f"out/labels_{asset.id.replace('/', '_')}.png"
     Path(png).parent.mkdir(parents=True, exist_ok=True)
-    print(f"rendered {render_labels(asset, labels, png, n_pairs=args.pairs)}")
+    render_labels(asset, labels, png, n_pairs=args.pairs, second_target=args.second_target)
+    print(f"rendered {png}")
     write_json(args.json, {"object": asset.id, "data": str(args.data), "png": png,
                            "n_candidates": header["n_candidates"], "n_valid": n_valid,
                            "sigma": labels.sigma, "keypoints": labels.keypoints})  # fmt: skip

@@ -349,6 +349,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="labelled dataset (bidex datagen)")
     p.add_argument("--png", metavar="PATH", help="default out/labels_<object>.png")
     p.add_argument("--pairs", type=int, default=3, help="(first, second) pairs to draw")
+    p.add_argument("--second-target", choices=aff.SECOND_TARGETS, default="pair",
+                   help="the second-hand target to draw (see bidex train --second-target)")
     p.add_argument("--json", metavar="PATH")
     p.set_defaults(func=aff.cmd_labels)
 

@@ -183,9 +183,11 @@ def label_object(asset, grasps: BimanualGrasp, config: LabelConfig = LabelConfig
     return ObjectLabels(asset.id, kp, first_hand_target(points, kp, sigma), sigma)
 
 
-def render_labels(asset, labels: ObjectLabels, path: str, n_pairs: int = 3) -> str:
+def render_labels(asset, labels: ObjectLabels, path: str, n_pairs: int = 3,
+                  second_target: str = "pair") -> str:  # fmt: skip
     """PNG: object points coloured by the first-hand target, and a few (first, second)
-    pairs coloured by the second-hand map, keypoints marked."""
+    pairs coloured by their second-hand target of kind ``second_target``, keypoints marked
+    (the pair's own second keypoint in cyan)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -194,12 +196,13 @@ def render_labels(asset, labels: ObjectLabels, path: str, n_pairs: int = 3) -> s
     pts = np.asarray(asset.points)
     rng = np.random.default_rng(0)
     show = rng.choice(len(pts), size=min(3000, len(pts)), replace=False)
-    samples = labels.second_samples(pts)[: 2 * n_pairs : 2]
+    samples = labels.second_samples(pts, second_target)[: 2 * n_pairs : 2]
     fig = plt.figure(figsize=(4 * (1 + len(samples)), 4))
     panels = [("first-hand target (all keypoints)", labels.first_heatmap, labels.keypoints.ravel(),
                None)]  # fmt: skip
     for s in samples:
-        panels.append((f"second | first ({s['first_side']} hand)", s["second_heatmap"],
+        panels.append((f"second ({second_target}) | first ({s['first_side']} hand)",
+                       s["second_heatmap"],
                        [s["second_index"]], s["first_index"]))  # fmt: skip
     for k, (title, heat, marks, first) in enumerate(panels):
         ax = fig.add_subplot(1, len(panels), k + 1, projection="3d")

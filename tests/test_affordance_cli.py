@@ -99,6 +99,10 @@ def test_labels_renders_a_shard_and_says_why_it_cannot(tiny_dataset, tmp_path, c
     assert png.stat().st_size > 5000
     record = json.loads(js.read_text())
     assert record["n_valid"] == 4 and len(record["keypoints"]) == 4
+    compatible_png = tmp_path / "compatible.png"
+    assert main(["labels", "--object", "box/010", "--data", str(tiny_dataset), "--png",
+                 str(compatible_png), "--second-target", "compatible"]) == 0  # fmt: skip
+    assert compatible_png.stat().st_size > 5000
     with pytest.raises(SystemExit, match="no shard for tray/000"):
         main(["labels", "--object", "tray/000", "--data", str(tiny_dataset)])
     with pytest.raises(SystemExit, match="unknown object"):
