@@ -16,7 +16,10 @@ candidates' grasps; the density map's share was 0.16), and a model trained on it
 "anywhere". Which hand is "first": both orders of a
 valid pair are cooperative pairs, so every valid grasp yields two second-hand samples,
 (first = right keypoint, second = left) and (first = left, second = right); each sample keeps
-the physical side of its first hand.
+the physical side of its first hand. A sample's second-hand target is one Gaussian at its own
+partner ("pair", the default) or the density of the partners of every pair whose first keypoint
+lies within one sigma of its own ("compatible"; :func:`second_hand_targets`): the labels
+complete one first contact in several places, and a pair target asks a model to guess which.
 """
 
 from __future__ import annotations
