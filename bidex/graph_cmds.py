@@ -49,9 +49,10 @@ import numpy as np
 from bidex.paths import ROOT, repo_path
 
 #: the demo's grasp request (`make demo`, `bidex bench graph`): a seen instance and a seed whose
-#: single attempt lifts it through the graph -- of seeds 0-4, 0 and 1 did (README)
+#: single attempt lifts it through the graph -- of seeds 0-4, 0 and 3 did with the shipped
+#: checkpoint (README)
 DEMO_OBJECT = "bucket/000"
-DEMO_SEED = 1
+DEMO_SEED = 0
 #: seen (000, 001 instances) and unseen (010) objects of the trial protocol
 TRIAL_OBJECTS = ("box/000", "pot/000", "bucket/000", "basin/001", "kettle/000",
                  "bucket/010", "basin/010", "jug/010", "kettle/010")  # fmt: skip
