@@ -8,8 +8,10 @@ its callbacks; what was the same in all of them lives here once:
   ``ros2 param describe`` documents it) and return the values as a dict;
 - :func:`spin_node`: ``rclpy.init``; build the node (a bad parameter is an exit status 2 with
   the reason on stderr, not a traceback); ``warm_up()`` if the node has one; print the ready
-  line the launcher waits for; spin a MultiThreadedExecutor; on Ctrl-C or an external
-  shutdown let ``before_stop`` wait for a request in progress, then shut down in order;
+  line the launcher waits for; spin a MultiThreadedExecutor (:func:`spin_until_shutdown`: its
+  waits are bounded, so a lost wake-up cannot keep it from seeing the shutdown); on Ctrl-C or
+  an external shutdown let ``before_stop`` wait for a request in progress, then shut down in
+  order;
 - :func:`ended_by_shutdown`: rclpy's shutdown race (an error raised on the context the signal
   handler just shut down) is a normal stop, status 0, not a crash.
 """
@@ -31,6 +33,8 @@ from rclpy.node import Node
 
 EXIT_BAD_PARAMETERS = 2
 POOL_JOIN_TIMEOUT_S = 5.0
+#: the longest one wait of a node's executor lasts before the context is checked again
+SPIN_POLL_S = 0.5
 
 
 def loopback_only() -> None:
@@ -92,7 +96,7 @@ def spin_node(make_node: Callable[[], Node], name: str, ready_line: str, *,
                                          else threads)  # fmt: skip
         executor.add_node(node)
         print(ready_line, flush=True)
-        executor.spin()
+        spin_until_shutdown(executor)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception as exc:
@@ -111,14 +115,31 @@ def spin_node(make_node: Callable[[], Node], name: str, ready_line: str, *,
     return 0
 
 
+def spin_until_shutdown(executor: MultiThreadedExecutor, poll_s: float = SPIN_POLL_S) -> None:
+    """``executor.spin()`` with every wait bounded to ``poll_s``, until the context is shut down.
+
+    ``spin()`` waits without a timeout, and a node stops only when something wakes that wait:
+    rclpy's SIGINT handler does (its guard condition), and the main thread then raises the
+    pending KeyboardInterrupt. Twice in the project's CI history a node hung after SIGINT with
+    its main thread in that wait (refine at stop 15; affordance at stop 18, aborted by the test
+    harness 15 s later); it was not reproduced, so the cause is not known. A bounded wait
+    returns to Python every ``poll_s``, where a pending KeyboardInterrupt is raised and a dead
+    context ends the loop, so a lost wake-up cannot keep a node alive; an idle node pays one
+    empty wake-up per ``poll_s``."""
+    context = executor.context
+    while context.ok():
+        executor.spin_once(timeout_sec=poll_s)
+
+
 def ended_by_shutdown(name: str, exc: Exception) -> bool:
     """Whether ``exc`` is rclpy's shutdown race rather than a failure (then say so on stderr).
 
     rclpy's signal handler shuts the context down from another thread. When that lands between
     the executor's ``ok()`` check and its wait, rcl raises on the dead context ("failed to
-    initialize wait set: the given context is not valid"), and so can a callback that was
-    publishing; the process was told to stop, so it stops normally. With the context still
-    live, the exception is a real failure and the caller re-raises it."""
+    create timer" for the wait's timeout, or "failed to initialize wait set": "the given
+    context is not valid"), and so can a callback that was publishing; the process was told to
+    stop, so it stops normally. With the context still live, the exception is a real failure
+    and the caller re-raises it."""
     if rclpy.ok():
         return False
     print(f"{name}: stopped during shutdown ({type(exc).__name__}: {exc})", file=sys.stderr,

@@ -141,7 +141,9 @@ def test_the_shutdown_race_ends_the_node_with_status_0():
     proc = run_spin("race")
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "returned 0" in proc.stdout
-    assert "stopped during shutdown (RCLError: failed to initialize wait set" in proc.stderr
+    # rcl refuses the dead context where the wait starts: its timeout timer, or the wait set
+    assert "stopped during shutdown (RCLError: failed to " in proc.stderr
+    assert "the given context is not valid" in proc.stderr
 
 
 def test_a_failure_while_the_context_is_live_still_fails_the_node():
