@@ -10,8 +10,6 @@ from pathlib import Path
 
 import numpy as np
 
-from bidex_affordance import SECOND_TARGETS  # noqa: F401 (the CLI's choices)
-
 # The checkpoint that predict and the ROS graph load by default (trained by `bidex train`).
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "models" / "affordance.pt"
 PAPER_TABLE2 = {"first": (0.71, 0.59, 0.62), "second_gt": (0.63, 0.64, 0.69),

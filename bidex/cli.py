@@ -324,6 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_datagen)
 
     from bidex import affordance_cmds as aff
+    from bidex_affordance import SECOND_TARGETS
 
     p = sub.add_parser("train", help="train the affordance model (or the DDPM baseline)")
     p.add_argument("--model", choices=["affordance", "ddpm"], default="affordance")
@@ -338,7 +339,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fresh", action="store_true", help="ignore an existing last.pt")
     p.add_argument("--train-points", type=int, help="points per cloud in training (default 2048)")
     p.add_argument("--export", metavar="PT", help="also write weights-only checkpoint (shipping)")
-    p.add_argument("--second-target", choices=aff.SECOND_TARGETS, default="pair",
+    p.add_argument("--second-target", choices=SECOND_TARGETS, default="pair",
                    help="second-hand target: pair (the grasp's own partner) or compatible "
                         "(the partners of every first contact within one sigma)")  # fmt: skip
     p.set_defaults(func=aff.cmd_train)
@@ -349,7 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="labelled dataset (bidex datagen)")
     p.add_argument("--png", metavar="PATH", help="default out/labels_<object>.png")
     p.add_argument("--pairs", type=int, default=3, help="(first, second) pairs to draw")
-    p.add_argument("--second-target", choices=aff.SECOND_TARGETS, default="pair",
+    p.add_argument("--second-target", choices=SECOND_TARGETS, default="pair",
                    help="the second-hand target to draw (see bidex train --second-target)")
     p.add_argument("--json", metavar="PATH")
     p.set_defaults(func=aff.cmd_labels)
@@ -378,7 +379,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", type=repo_path,
                    help=f"affordance checkpoint (default {aff.DEFAULT_CHECKPOINT})")
     p.add_argument("--json", metavar="PATH", help="table2, labels: output JSON")
-    p.add_argument("--second-target", choices=aff.SECOND_TARGETS, default="pair",
+    p.add_argument("--second-target", choices=SECOND_TARGETS, default="pair",
                    help="table2: the second-hand target the second_* rows score against "
                         "(see bidex train --second-target)")  # fmt: skip
     p.add_argument("--quick", action="store_true",
