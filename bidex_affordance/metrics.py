@@ -244,12 +244,10 @@ def second_neighbour_agreement(points: np.ndarray, keypoints: np.ndarray, sigma:
     pair used. Means over the pairs that have a neighbour (``count``); ``coverage`` = their
     share of all pairs; ``rows``, with ``return_rows``, the per-pair scores; None when no
     pair has one."""
-    from bidex_affordance.labels import gaussian_heatmap
+    from bidex_affordance.labels import gaussian_heatmap, ordered_pairs
 
-    keypoints = np.asarray(keypoints, dtype=np.int64).reshape(-1, 2)
-    first = np.r_[keypoints[:, 0], keypoints[:, 1]]
-    second = np.r_[keypoints[:, 1], keypoints[:, 0]]
-    grasp = np.r_[np.arange(len(keypoints)), np.arange(len(keypoints))]
+    first, second, _ = ordered_pairs(keypoints)
+    grasp = np.repeat(np.arange(len(first) // 2), 2)  # both orders of a grasp are adjacent
     xyz = np.asarray(points)[first]
     near = np.linalg.norm(xyz[:, None] - xyz[None], axis=-1) <= radius * sigma
     near &= grasp[:, None] != grasp[None]  # the pair's own grasp (either order) is no evidence
