@@ -49,7 +49,7 @@ import numpy as np
 from bidex.paths import ROOT, repo_path
 
 #: the demo's grasp request (`make demo`, `bidex bench graph`): a seen instance and a seed whose
-#: single attempt lifts it through the graph -- of seeds 0-4, 0 and 3 did with the shipped
+#: single attempt lifts it through the graph -- of seeds 0-4, all but 3 did with the shipped
 #: checkpoint (README)
 DEMO_OBJECT = "bucket/000"
 DEMO_SEED = 0

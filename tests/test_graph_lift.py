@@ -8,8 +8,8 @@ simulator's ground truth: lifted >= 10 cm and still held after the hold.
 
 The graph is deterministic for a given object and request seed (a resting object, one torch
 thread per node), and a single grasp attempt holds or not like a real one does: `ours` lifted
-bucket/000 with 2 of the 5 seeds 0-4 (0 and 3; `bidex bench graph --seeds 0-4`, README). So
-the test sends the demo's request (seed 0), then those of seeds 3 and 5, one after another,
+bucket/000 with 4 of the 5 seeds 0-4 (all but 3; `bidex bench graph --seeds 0-4`, README). So
+the test sends the demo's request (seed 0), then those of seeds 1 and 2, one after another,
 and stops at the first that lifts; it fails when none does.
 
 Skipped only when ros_ws/install does not exist.
@@ -34,7 +34,7 @@ pytestmark = needs_ros_build
 
 DOMAIN = domain_id("test_graph_lift")
 LIFT_OBJECT = DEMO_OBJECT  # bucket/000, a seen instance (training split)
-SEEDS = (DEMO_SEED, 3, 5)  # the demo's request first
+SEEDS = (DEMO_SEED, 1, 2)  # the demo's request first
 EXECUTED_PHASES = ("pre-grasp", "approach", "close", "lift", "hold")
 
 
