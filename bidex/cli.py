@@ -3,43 +3,16 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 from bidex.paths import repo_path
+from bidex.provenance import command_line, write_json  # noqa: F401  (re-exported)
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # the network rule: never off loopback
-
-
-def write_json(path: str | None, payload: Any) -> None:
-    """Write ``payload`` to ``path`` atomically (if a path was given)."""
-    if not path:
-        return
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(target.name + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=2, default=_json_default) + "\n")
-    tmp.replace(target)
-    print(f"wrote {target}")
-
-
-def _json_default(obj: Any) -> Any:
-    import numpy as np
-
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    raise TypeError(f"not JSON serialisable: {type(obj)}")
-
-
-def command_line() -> str:
-    return "bidex " + " ".join(sys.argv[1:])
 
 
 # --- objects ---------------------------------------------------------------------------------
