@@ -4,8 +4,11 @@ All three commands share ``<results>/eval_records.json``: one record per (method
 budget), computed by :func:`bidex_affordance.evaluation.run_object` (one optimisation per
 method and object with snapshots at every budget). A command runs only the records it lacks,
 saves after every object (an interrupted run resumes), then prints and writes its table.
-Records of model-initialised methods carry the checkpoint's hash and are recomputed when the
-checkpoint changes.
+A record is reused only while what produced it is unchanged: it carries the method's
+configuration hash (``method_config``), its start source (``source``: the checkpoint's name
+and hash, or ``labels``) and a ``fingerprint`` of the code that computes records
+(:data:`RECORD_CODE`), the validation protocol's version, the full checkpoint sha256 and the
+dataset manifest's sha256. A change to any of them makes the record stale, and it is run again.
 """
 
 from __future__ import annotations
@@ -15,10 +18,11 @@ import hashlib
 import json
 import math
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
-from bidex.cli import command_line, write_json
 from bidex.paths import repo_path
+from bidex.provenance import command_line, files_sha256, protocol_version, sha256_file, write_result
 
 # The paper's Table I (its Isaac Gym validator, 1,024 candidates per object).
 PAPER_TABLE1 = {  # method: (seen, unseen, lamp, basket, steps)
@@ -35,6 +39,15 @@ BASELINES = ("bimangrasp", "uni2bim")
 TABLE1_METHODS = ("uni2bim", "bimangrasp", "ddpm", "ours-joint", "ours-uni", "ours",
                   "ours-normal")
 GROUPS = ("seen", "unseen", "lamp", "basket")  # Table I columns
+#: the source files whose code turns a method configuration into an evaluation record (starts,
+#: energy, optimiser, hands, validator, labels): records are stale once any of them changes
+RECORD_CODE = (
+    "bidex_refine/energy.py", "bidex_refine/optimizer.py", "bidex_refine/initializations.py",
+    "bidex_refine/hand_pair.py", "bidex_refine/object_model.py",
+    "bidex_common/hand_kinematics.py", "bidex_sim_bridge/validator.py",
+    "bidex_sim_bridge/scene.py", "bidex_affordance/labels.py", "bidex_affordance/evaluation.py",
+    "bidex_affordance/inference.py",
+)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -66,8 +79,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def file_tag(path: str | Path) -> str:
     """``name:hash`` of a checkpoint file: what a result was computed with."""
-    path = Path(path)
-    return f"{path.name}:{hashlib.sha256(path.read_bytes()).hexdigest()[:12]}"
+    return f"{Path(path).name}:{sha256_file(path)[:12]}"
+
+
+def record_fingerprint(code_sha: str, protocol: str, source_sha: str | None,
+                       manifest_sha: str | None) -> str:  # fmt: skip
+    """The hash a current record carries beside its method config: of the record code
+    (:func:`bidex.provenance.files_sha256` over RECORD_CODE), the validation protocol's
+    version, the start source's checkpoint sha256 and the dataset manifest's sha256."""
+    text = json.dumps([code_sha, protocol, source_sha, manifest_sha])
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def _objects(args: argparse.Namespace) -> list[tuple[str, str]]:
@@ -101,13 +122,14 @@ def _objects(args: argparse.Namespace) -> list[tuple[str, str]]:
 
 
 def _sources(args: argparse.Namespace, methods: tuple[str, ...], object_ids: list[str]):
-    """Load what the requested methods need; returns (InitSources, {method: source tag})."""
+    """Load what the requested methods need; returns (InitSources, {source: tag},
+    {source: checkpoint path})."""
     from bidex.affordance_cmds import DEFAULT_CHECKPOINT
     from bidex_affordance.checkpoint import load_checkpoint
     from bidex_affordance.evaluation import InitSources, load_label_pairs
     from bidex_refine.methods import get_method
 
-    sources, tags = InitSources(), {}
+    sources, tags, files = InitSources(), {}, {}
     if args.temperature is not None:
         if not (math.isfinite(args.temperature) and args.temperature > 0):
             raise SystemExit("error: --temperature must be positive and finite, "
@@ -118,15 +140,16 @@ def _sources(args: argparse.Namespace, methods: tuple[str, ...], object_ids: lis
         path = Path(args.checkpoint) if args.checkpoint else DEFAULT_CHECKPOINT
         if path.exists():
             sources.model = load_checkpoint(path)[0]
-            tags["model"] = file_tag(path)
+            tags["model"], files["model"] = file_tag(path), path
     if "joint-model" in needs and Path(args.joint_checkpoint).exists():
         sources.joint_model = load_checkpoint(args.joint_checkpoint)[0]
         tags["joint-model"] = file_tag(args.joint_checkpoint)
+        files["joint-model"] = Path(args.joint_checkpoint)
     if "poses" in needs and Path(args.ddpm_checkpoint).exists():
         from bidex_affordance.ddpm import load_ddpm
 
         sources.ddpm = load_ddpm(args.ddpm_checkpoint)[0]
-        tags["poses"] = file_tag(args.ddpm_checkpoint)
+        tags["poses"], files["poses"] = file_tag(args.ddpm_checkpoint), Path(args.ddpm_checkpoint)
     # the labels start `oracle`, and every keypoint method's failures need them: the
     # wrong-region test compares its start keypoints with the labelled pairs (a run without
     # them would record no wrong-region failures at all)
@@ -136,7 +159,7 @@ def _sources(args: argparse.Namespace, methods: tuple[str, ...], object_ids: lis
         except ValueError as exc:  # an unreadable shard: say which
             raise SystemExit(f"error: {exc}") from None
         tags["labels"] = "labels"
-    return sources, tags
+    return sources, tags, files
 
 
 def _untrained_sources(sources, methods: tuple[str, ...]):
@@ -155,8 +178,20 @@ def _untrained_sources(sources, methods: tuple[str, ...]):
     return sources
 
 
+@dataclass
+class Collected:
+    """What :func:`collect` found: the current records of the chosen objects, the methods it
+    skipped (and why), the results folder, and the checkpoints and dataset manifest read."""
+
+    records: list[dict]
+    skipped: dict[str, str]
+    results: Path
+    checkpoints: list[Path] = field(default_factory=list)
+    data_manifest: Path | None = None
+
+
 def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[str, tuple]
-            ) -> tuple[list[dict], dict[str, str], Path]:  # fmt: skip
+            ) -> Collected:  # fmt: skip
     """Records for ``methods`` on the chosen objects (running what is missing)."""
     from tqdm import tqdm
 
@@ -168,7 +203,7 @@ def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[st
     store = results / "eval_records.json"
     records: list[dict] = json.loads(store.read_text())["records"] if store.exists() else []
     objects = _objects(args)
-    sources, tags = _sources(args, methods, [o for o, _ in objects])
+    sources, tags, files = _sources(args, methods, [o for o, _ in objects])
     if args.quick:
         sources = _untrained_sources(sources, methods)
         tags = {k: "untrained" for k in ("model", "joint-model", "poses")} | tags
@@ -177,14 +212,24 @@ def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[st
             tags[key] = f"{tags.get(key, '')}@T{sources.temperature!r}"
     settings = EvalSettings(candidates=2 if args.quick else args.candidates,
                             threads=args.threads)  # fmt: skip
-    # what a current record of each method carries: its init source and its config hash
+    # what a current record of each method carries: its init source, its config hash and the
+    # fingerprint of the code, protocol, checkpoint and labels that computed it
+    code_sha, protocol = files_sha256(RECORD_CODE), protocol_version()
+    manifest = Path(args.data) / "manifest.json"
+    manifest_sha = sha256_file(manifest) if "labels" in tags and manifest.is_file() else None
+    checksums = {key: sha256_file(path) for key, path in files.items()}
     stamp = {}
     for method in methods:
         m = get_method(method)
-        stamp[method] = (tags.get(m.keypoint_source or m.init, ""), method_fingerprint(m))
+        source = m.keypoint_source or m.init
+        labels_sha = manifest_sha if source in ("model", "joint-model", "labels") else None
+        stamp[method] = (tags.get(source, ""), method_fingerprint(m),
+                         record_fingerprint(code_sha, protocol, checksums.get(source),
+                                            labels_sha))  # fmt: skip
 
     def current(r: dict) -> bool:
-        return (r.get("source"), r.get("method_config")) == stamp[r["method"]]
+        return (r.get("source"), r.get("method_config"), r.get("fingerprint")) == \
+            stamp[r["method"]]  # fmt: skip
 
     skipped: dict[str, str] = {}
     todo = []
@@ -214,9 +259,9 @@ def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[st
     t0 = time.perf_counter()
     for method, oid, split in tqdm(todo, desc="eval", unit="run"):
         new = run_object(method, load_object(oid), budgets[method], settings, sources, split)
-        tag, config = stamp[method]
-        records = _store_records(store, [dict(r, source=tag, method_config=config)
-                                         for r in new])  # fmt: skip
+        tag, config, fingerprint = stamp[method]
+        records = _store_records(store, [dict(r, source=tag, method_config=config,
+                                              fingerprint=fingerprint) for r in new])  # fmt: skip
     print(f"{len(todo)} method x object runs in {time.perf_counter() - t0:.0f} s "
           f"({len(records)} records in {store})")  # fmt: skip
     for method, why in skipped.items():
@@ -224,7 +269,8 @@ def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[st
     wanted = {o for o, _ in objects}
     keep = [r for r in records
             if r["object"] in wanted and r["method"] in stamp and current(r)]  # fmt: skip
-    return keep, skipped, results
+    return Collected(keep, skipped, results, sorted(set(files.values())),
+                     manifest if manifest_sha else None)  # fmt: skip
 
 
 def _store_records(store: Path, new: list[dict]) -> list[dict]:
@@ -238,7 +284,7 @@ def _store_records(store: Path, new: list[dict]) -> list[dict]:
         old = json.loads(store.read_text())["records"] if store.exists() else []
         replaced = {(r["method"], r["object"]) for r in new}
         records = [r for r in old if (r["method"], r["object"]) not in replaced] + new
-        write_json(str(store), {"command": command_line(), "records": records})
+        write_result(store, {"records": records})
     return records
 
 
@@ -280,7 +326,8 @@ def _methods(args: argparse.Namespace, default: tuple[str, ...]) -> tuple[str, .
 def cmd_table1(args: argparse.Namespace) -> int:
     methods = _methods(args, TABLE1_METHODS)
     budgets = {m: _budgets(args, m in BASELINES) for m in methods}
-    records, skipped, results = collect(args, methods, budgets)
+    got = collect(args, methods, budgets)
+    records = got.records
     header = "| method | steps | " + " | ".join(GROUPS) + " | diversity (m) | paper (s/u/l/b) |"
     rows, lines = [], [header, "|---" * (len(GROUPS) + 4) + "|"]
     for method in methods:
@@ -298,13 +345,14 @@ def cmd_table1(args: argparse.Namespace) -> int:
             div_s = f"{sum(div) / len(div):.3f}" if div else "—"
             cells_s = " | ".join(_cell(cells[g]) for g in GROUPS)
             lines.append(f"| {method} | {steps} | {cells_s} | {div_s} | {paper_s} |")
-    return _write_table(args, results, "table1", rows, lines, skipped)
+    return _write_table(args, got, "table1", rows, lines)
 
 
 def cmd_steps(args: argparse.Namespace) -> int:
     methods = _methods(args, ("bimangrasp", "ours"))
     budgets = {m: _budgets(args, m in BASELINES) for m in methods}
-    records, skipped, results = collect(args, methods, budgets)
+    got = collect(args, methods, budgets)
+    records, results = got.records, got.results
     rows = []
     for method in methods:
         for steps in budgets[method]:
@@ -318,13 +366,14 @@ def cmd_steps(args: argparse.Namespace) -> int:
 
     png = results / "steps.png"
     plot_success_vs_steps(rows, png, "success vs steps (Fig. 3, MuJoCo protocol)")
-    return _write_table(args, results, "steps", rows, lines, skipped, {"plot": str(png)})
+    return _write_table(args, got, "steps", rows, lines, {"plot": str(png)})
 
 
 def cmd_table3(args: argparse.Namespace) -> int:
     methods = _methods(args, ("bimangrasp", "ours", "oracle", "oracle-normal"))
     budgets = {m: _budgets(args, m in BASELINES, include_small=False) for m in methods}
-    records, skipped, results = collect(args, methods, budgets)
+    got = collect(args, methods, budgets)
+    records = got.records
     from bidex_affordance.evaluation import FAILURE_MODES, aggregate
 
     rows, lines = [], ["| method | steps | success (unseen) | paper |", "|---|---|---|---|"]
@@ -347,18 +396,18 @@ def cmd_table3(args: argparse.Namespace) -> int:
                          f"{100 * PAPER_FAILURE_RATIO[m] / 10:.0f}% |")  # fmt: skip
     extra = {"failure_modes_ours": modes,
              "failure_mode_rules": "see bidex_affordance/evaluation.py module docstring"}
-    return _write_table(args, results, "table3", rows, lines, skipped, extra)
+    return _write_table(args, got, "table3", rows, lines, extra)
 
 
-def _write_table(args, results: Path, name: str, rows: list, lines: list[str],
-                 skipped: dict, extra: dict | None = None) -> int:  # fmt: skip
-    payload = {"command": command_line(), "candidates_per_object": args.candidates,
-               "quick": bool(args.quick), "rows": rows, "skipped": skipped, **(extra or {})}
-    write_json(str(results / f"{name}.json"), payload)
+def _write_table(args: argparse.Namespace, got: Collected, name: str, rows: list,
+                 lines: list[str], extra: dict | None = None) -> int:  # fmt: skip
+    payload = {"candidates_per_object": args.candidates, "quick": bool(args.quick),
+               "rows": rows, "skipped": got.skipped, **(extra or {})}  # fmt: skip
+    write_result(got.results / f"{name}.json", payload, got.checkpoints, got.data_manifest)
     md = [f"`{command_line()}`", ""] + lines
-    if skipped:
-        md += ["", "Not run: " + "; ".join(f"{k} ({v})" for k, v in skipped.items())]
-    (results / f"{name}.md").write_text("\n".join(md) + "\n")
+    if got.skipped:
+        md += ["", "Not run: " + "; ".join(f"{k} ({v})" for k, v in got.skipped.items())]
+    (got.results / f"{name}.md").write_text("\n".join(md) + "\n")
     print("\n".join(lines))
     return 0
 

@@ -66,6 +66,19 @@ def sha256_file(path: str | os.PathLike) -> str:
     return digest.hexdigest()
 
 
+def files_sha256(paths: Iterable[str | os.PathLike]) -> str:
+    """One sha256 over several files, each as its checkout-relative name and its bytes (a
+    missing file counts as its name alone, so deleting one changes the digest too)."""
+    digest = hashlib.sha256()
+    for path in paths:
+        full = ROOT / path
+        digest.update(repo_relative(full).encode() + b"\0")
+        if full.is_file():
+            digest.update(full.read_bytes())
+        digest.update(b"\0")
+    return digest.hexdigest()
+
+
 def repo_relative(path: str | os.PathLike) -> str:
     """``path`` relative to the checkout when it lies inside it, else as given.
 
@@ -135,3 +148,11 @@ def provenance(checkpoints: Iterable[str | os.PathLike | None] = (),
         "protocol_version": protocol if protocol is not None else protocol_version(),
         "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
     }
+
+
+def write_result(path: str | os.PathLike | None, payload: dict[str, Any],
+                 checkpoints: Iterable[str | os.PathLike | None] = (),
+                 data_manifest: str | os.PathLike | None = None) -> None:  # fmt: skip
+    """Write a results file: ``payload`` with its ``command`` and ``provenance`` block."""
+    block = provenance(checkpoints, data_manifest)
+    write_json(path, {"command": block["command"], **payload, "provenance": block})

@@ -30,23 +30,25 @@ def test_table3_then_table1_and_steps_share_records(tiny_dataset, tmp_path):
     t3 = json.loads((tmp_path / "table3.json").read_text())
     by_method = {r["method"]: r for r in t3["rows"]}
     assert set(by_method) == {"bimangrasp", "ours", "oracle", "oracle-normal"}
-    for row in by_method.values():
-        assert row["unseen"]["n"] == 2 and 0 <= row["unseen"]["n_success"] <= 2
+    records = json.loads((tmp_path / "eval_records.json").read_text())["records"]
+    for method, row in by_method.items():
+        # the table is a view of the stored records: the row pools exactly the method's record
+        (record,) = [r for r in records if r["method"] == method and r["steps"] == row["steps"]]
+        assert row["unseen"]["n"] == record["n"] == 2
+        assert row["unseen"]["n_success"] == record["n_success"]
     modes = t3["failure_modes_ours"]
     n_failed = 2 - by_method["ours"]["unseen"]["n_success"]
     assert sum(modes.values()) == n_failed  # every failure gets exactly one mode
     assert (tmp_path / "table3.md").read_text().count("|") > 10
 
-    records = json.loads((tmp_path / "eval_records.json").read_text())["records"]
-    n_before = len(records)
-    # steps reuses table3's bimangrasp/ours records of box/010 and only adds box/000 runs
-    # plus the small budgets
+    # steps needs the same budgets of bimangrasp and ours on box/010 (--quick): it reuses
+    # table3's records as they are and runs nothing
     assert main(["eval", "steps", *_args(tiny_dataset, tmp_path, "--objects", "box/010")]) == 0
     steps = json.loads((tmp_path / "steps.json").read_text())
-    assert {(r["method"], r["steps"]) for r in steps["rows"]} >= {("ours", 5), ("ours", 10)}
+    assert {(r["method"], r["steps"]) for r in steps["rows"]} == {
+        ("ours", 5), ("ours", 10), ("bimangrasp", 5), ("bimangrasp", 20)}
     assert (tmp_path / "steps.png").stat().st_size > 5000
-    records = json.loads((tmp_path / "eval_records.json").read_text())["records"]
-    assert len(records) >= n_before
+    assert json.loads((tmp_path / "eval_records.json").read_text())["records"] == records
 
     assert main(["eval", "table1", *_args(tiny_dataset, tmp_path, "--objects", "box/000",
                                           "box/010", "--methods", "bimangrasp,ours")]) == 0
@@ -149,3 +151,57 @@ def test_a_sampling_temperature_reaches_the_starts_and_tags_its_records(
         main(["eval", "table1", *args, "--temperature", "0"])
     with pytest.raises(SystemExit, match="--temperature must be positive"):
         main(["eval", "table1", *args, "--temperature", "inf"])
+
+
+def test_a_change_to_the_record_code_or_protocol_invalidates_records(
+        tiny_dataset, tmp_path, monkeypatch):  # fmt: skip
+    import bidex.eval_cmds as eval_cmds
+
+    code = tmp_path / "energy_stand_in.py"  # one more file of the record code, edited below
+    code.write_text("WEIGHT = 1.0\n")
+    monkeypatch.setattr(eval_cmds, "RECORD_CODE", (*eval_cmds.RECORD_CODE, str(code)))
+    store, table = tmp_path / "eval_records.json", tmp_path / "table1.json"
+    args = _args(tiny_dataset, tmp_path, "--objects", "box/010", "--methods", "bimangrasp")
+
+    def fingerprints() -> set[str]:
+        return {r["fingerprint"] for r in json.loads(store.read_text())["records"]}
+
+    assert main(["eval", "table1", *args]) == 0
+    first = fingerprints()
+    assert len(first) == 1
+    assert main(["eval", "table1", *args, "--no-run"]) == 0  # unchanged: the records count
+    assert json.loads(table.read_text())["skipped"] == {}
+
+    code.write_text("WEIGHT = 2.0\n")
+    assert main(["eval", "table1", *args, "--no-run"]) == 0
+    t1 = json.loads(table.read_text())
+    assert "--no-run" in t1["skipped"]["bimangrasp"]  # stale: not tabulated
+    assert next(r for r in t1["rows"] if r["method"] == "bimangrasp")["groups"]["unseen"] is None
+    assert main(["eval", "table1", *args]) == 0  # runs them again
+    second = fingerprints()
+    assert len(second) == 1 and second != first
+
+    monkeypatch.setattr(eval_cmds, "protocol_version", lambda: "protocol-under-test")
+    assert main(["eval", "table1", *args, "--no-run"]) == 0
+    assert "--no-run" in json.loads(table.read_text())["skipped"]["bimangrasp"]
+
+
+def test_the_fingerprint_covers_checkpoint_and_labels():
+    from bidex.eval_cmds import record_fingerprint
+
+    base = record_fingerprint("code", "1", "ckpt-a", "manifest-a")
+    assert base == record_fingerprint("code", "1", "ckpt-a", "manifest-a")
+    assert len({base, record_fingerprint("code", "1", "ckpt-b", "manifest-a"),
+                record_fingerprint("code", "1", "ckpt-a", "manifest-b"),
+                record_fingerprint("code", "2", "ckpt-a", "manifest-a"),
+                record_fingerprint("code2", "1", "ckpt-a", "manifest-a")}) == 5
+
+
+def test_tables_and_the_record_store_carry_provenance(tiny_dataset, tmp_path):
+    args = _args(tiny_dataset, tmp_path, "--objects", "box/010", "--methods", "bimangrasp")
+    assert main(["eval", "table1", *args]) == 0
+    for name in ("table1.json", "eval_records.json"):
+        block = json.loads((tmp_path / name).read_text())["provenance"]
+        assert block["command"].startswith("bidex ")
+        assert set(block) >= {"commit", "dirty", "checkpoints", "data_manifest_sha256",
+                              "protocol_version", "created"}  # fmt: skip
