@@ -51,7 +51,7 @@ JOINT_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("affordance_joint.pt")
 def cmd_train_ddpm(args: argparse.Namespace) -> int:
     import torch
 
-    from bidex.cli import command_line
+    from bidex.provenance import command_line
     from bidex_affordance.ddpm import (
         DDPMConfig,
         DDPMTrainConfig,
@@ -136,7 +136,7 @@ def ddpm_init_poses(checkpoint: str | None, asset, batch: int, seed: int):
 def cmd_train(args: argparse.Namespace) -> int:
     import torch
 
-    from bidex.cli import command_line
+    from bidex.provenance import command_line
     from bidex_affordance.checkpoint import CheckpointError
     from bidex_affordance.datagen import load_samples
     from bidex_affordance.model import AffordanceConfig, AffordanceNet
@@ -194,7 +194,8 @@ def _load_model(path: str | None):
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
-    from bidex.cli import _load_asset, write_json
+    from bidex.cli import _load_asset
+    from bidex.provenance import write_json
 
     model, ckpt = _load_model(args.checkpoint)
     asset = _load_asset(args.object, args.extent)
@@ -223,7 +224,8 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
 def cmd_labels(args: argparse.Namespace) -> int:
     """Print an object's labels (from its dataset shard) and render them to PNG."""
-    from bidex.cli import _load_asset, write_json
+    from bidex.cli import _load_asset
+    from bidex.provenance import write_json
     from bidex_affordance.datagen import shard_labels
     from bidex_affordance.labels import render_labels
 
@@ -274,7 +276,7 @@ def render_prediction(asset, out: dict, path: str) -> None:
 
 
 def cmd_eval_table2(args: argparse.Namespace) -> int:
-    from bidex.cli import command_line, write_json
+    from bidex.provenance import command_line, repo_relative, write_result
     from bidex_affordance.datagen import load_samples
     from bidex_affordance.metrics import object_bootstrap_ci
     from bidex_affordance.train import evaluate
@@ -305,8 +307,8 @@ def cmd_eval_table2(args: argparse.Namespace) -> int:
                 rows[-1]["first_gap"] = res["first_gap"]
         rows += label_agreement_rows(args.data, split)
     out = Path(args.json or ("out/table2.json" if args.quick else "results/table2.json"))
-    write_json(str(out), {"command": command_line(), "checkpoint": str(ckpt),
-                          "second_target": args.second_target, "rows": rows})  # fmt: skip
+    write_result(out, {"checkpoint": repo_relative(ckpt), "second_target": args.second_target,
+                       "rows": rows}, [ckpt], Path(args.data) / "manifest.json")  # fmt: skip
     lines = ["| setting | split | AP | AP 95% CI | IoU@1% | IoU@5% | AUC | aIoU | MSE | "
              "chance AP | paper AP / IoU@1% / IoU@5% |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
@@ -339,7 +341,7 @@ def cmd_eval_table2(args: argparse.Namespace) -> int:
               f"Second-hand target of the second_gt / second_pred rows: "
               f"{args.second_target} (bidex_affordance.labels.second_hand_targets); the "
               "second_neighbours row always scores the pair targets.",
-              f"Command: `{command_line()}`; checkpoint {ckpt}."]
+              f"Command: `{command_line()}`; checkpoint {repo_relative(ckpt)}."]
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
@@ -405,7 +407,7 @@ def cmd_eval_labels(args: argparse.Namespace) -> int:
     LABEL_CURVE_FIXED_MIN objects reach), over one fixed set, the objects that reach k*, so
     that part of the curve is not a change of objects. It says whether more candidates per
     object would sharpen the labels (and the Table II targets). No model is involved."""
-    from bidex.cli import command_line, write_json
+    from bidex.provenance import command_line, write_result
     from bidex_affordance.metrics import (
         aggregate,
         held_out_agreement,
@@ -457,8 +459,8 @@ def cmd_eval_labels(args: argparse.Namespace) -> int:
                          f"grasps under {args.data} (run bidex datagen)")
     out = Path(args.json or ("out/label_curve.json" if args.quick else
                              "results/label_curve.json"))  # fmt: skip
-    write_json(str(out), {"command": command_line(), "rows": rows,
-                          "grasps_per_object": grasps_per_object})  # fmt: skip
+    write_result(out, {"rows": rows, "grasps_per_object": grasps_per_object}, [],
+                 Path(args.data) / "manifest.json")  # fmt: skip
     lines = ["| split | grasps per half (k) | objects | AP | AP 95% CI | IoU@1% | IoU@5% | "
              "chance AP | fixed set: objects / AP | the rest vs k: AP (mean grasps) |",
              "|---|---|---|---|---|---|---|---|---|---|"]

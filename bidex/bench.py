@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bidex.cli import command_line, write_json
+from bidex.paths import repo_path
+from bidex.provenance import write_result
 
 
 def _machine() -> dict:
@@ -174,7 +175,7 @@ def bench_synth(args: argparse.Namespace) -> dict:
                     "reasons": v.summary()["failure_reasons"],
                 })  # fmt: skip
             if args.json:  # partial results survive an interrupted run
-                write_json(args.json, {"command": command_line(), "complete": False, **out})
+                write_result(args.json, {"complete": False, **out})
         for k in checkpoints:
             s, n = counts[k]
             rate = s / n if n else 0.0
@@ -198,12 +199,13 @@ def merge_synth(paths: list[str], json_out: str, png: str) -> None:
     for p in paths:
         data = json.loads(Path(p).read_text())
         merged["sources"].append({"file": p, "command": data.get("command"),
-                                  "wall_s": data.get("wall_s")})  # fmt: skip
+                                  "wall_s": data.get("wall_s"),
+                                  "provenance": data.get("provenance")})  # fmt: skip
         for key in ("step_time", "success_vs_steps", "summary"):
             merged[key] += data.get(key, [])
     plot_success_vs_steps(merged["summary"], Path(png))
     merged["plot"] = png
-    write_json(json_out, merged)
+    write_result(json_out, merged)
 
 
 def plot_success_vs_steps(summary: list[dict], path: Path,
@@ -246,11 +248,25 @@ def run(args: argparse.Namespace) -> int:
           "graph": bench_graph}[args.what]  # fmt: skip
     t0 = time.perf_counter()
     result = fn(args)
-    payload = {"command": command_line(), "complete": True, "machine": _machine(),
+    payload = {"complete": True, "machine": _machine(),
                "wall_s": round(time.perf_counter() - t0, 1), **result}  # fmt: skip
     default = Path("out" if args.quick else "results") / f"bench_{args.what}.json"
-    write_json(args.json or str(default), payload)
+    write_result(args.json or str(default), payload, bench_checkpoints(args.what))
     return 0
+
+
+def bench_checkpoints(what: str) -> list[Path]:
+    """The model files a benchmark reads: predict and graph load the shipped affordance model
+    (the graph through config/graph.yaml, whose default is graph_cmds.CHECKPOINT)."""
+    if what == "predict":
+        from bidex.affordance_cmds import DEFAULT_CHECKPOINT
+
+        return [DEFAULT_CHECKPOINT]
+    if what == "graph":
+        from bidex.graph_cmds import CHECKPOINT
+
+        return [repo_path(CHECKPOINT)]
+    return []
 
 
 __all__ = ["run", "np"]

@@ -1,12 +1,13 @@
 """train -> predict -> eval table2 through the CLI on a tiny hand-labelled dataset."""
 
+import hashlib
 import json
 
 import numpy as np
 import pytest
 
 from bidex.cli import main
-from bidex_affordance.datagen import DatagenConfig, write_shard
+from bidex_affordance.datagen import DatagenConfig, write_manifest, write_shard
 from bidex_common.objects import load_object
 from bidex_sim_bridge.fixtures import palm_clamp
 
@@ -20,6 +21,7 @@ def tiny_dataset(tmp_path_factory):
         size = tuple(asset.mesh.extents)
         write_shard(root, asset, DatagenConfig(steps=0, candidates=n),
                     palm_clamp(n=n, size=size), n, {"success": n}, 0.0)  # fmt: skip
+    write_manifest(root, DatagenConfig(steps=0, candidates=4), ["box/000", "box/010"])
     return root
 
 
@@ -57,7 +59,10 @@ def test_train_predict_eval_round_trip(tiny_dataset, tmp_path):
     (labels,) = [r for r in rows if r["setting"] == "first_split_half"]
     assert labels["count"] == 1 and labels["grasps_per_half"] == 2 and 0 <= labels["ap"] <= 1
     (partners,) = [r for r in rows if r["setting"] == "second_neighbours"]
-    assert 0 <= partners["coverage"] <= 1 and partners["count"] >= 0
+    # the four palm clamps of box/010 share their keypoints: every one of the 8 ordered pairs
+    # has neighbours, and the neighbours' second map is the pair's own
+    assert partners["coverage"] == 1.0 and partners["count"] == 8
+    assert partners["ap"] == pytest.approx(1.0)
     rows = [r for r in rows if r is not labels and r is not partners]
     assert {r["setting"] for r in rows} == {"first", "second_gt", "second_pred",
                                             "second_pred_all"}  # fmt: skip
@@ -68,6 +73,11 @@ def test_train_predict_eval_round_trip(tiny_dataset, tmp_path):
     assert all(0.0 < r["chance_ap"] < 1.0 and r["count"] >= 1 for r in rows)
     assert "chance AP" in t2.with_suffix(".md").read_text()
     assert json.loads(t2.read_text())["second_target"] == "pair"
+    # provenance: the checkpoint (outside the checkout: its path as given) and its sha256
+    block = json.loads(t2.read_text())["provenance"]
+    assert block["checkpoints"] == {str(ckpt): hashlib.sha256(ckpt.read_bytes()).hexdigest()}
+    manifest = (tiny_dataset / "manifest.json").read_bytes()
+    assert block["data_manifest_sha256"] == hashlib.sha256(manifest).hexdigest()
     # the second rows against the compatible targets: at least as broad, so chance is not lower
     assert main(["eval", "table2", "--data", str(tiny_dataset), "--checkpoint", str(ckpt),
                  "--second-target", "compatible", "--json", str(t2)]) == 0  # fmt: skip
