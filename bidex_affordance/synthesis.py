@@ -94,6 +94,7 @@ class SynthResult:
             "rotation_deg": self.validation.rotation_deg,
             "max_penetration_mm": self.validation.max_penetration_mm,
             "hand_hand_penetration_mm": self.validation.hand_hand_penetration_mm,
+            "self_penetration_mm": self.validation.self_penetration_mm,
             "reason": np.array(self.validation.reason, dtype="U64"),
         })  # fmt: skip
         meta = {"method": self.method, "steps": self.steps, "config": config,

@@ -264,3 +264,45 @@ def finger_joint_names(side: str = "right") -> tuple[str, ...]:
 def finger_joint_limits(side: str = "right") -> np.ndarray:
     """(22, 2) lower/upper limits in radians, read from the compiled model."""
     return hand_model(side).jnt_range.copy()
+
+
+#: Finger groups of a hand's bodies: collisions are checked between groups, not inside one
+#: finger (whose neighbouring links overlap at their joints by construction).
+FINGER_GROUPS: tuple[str, ...] = ("palm", "ff", "mf", "rf", "lf", "th")
+
+
+def finger_group(body_name: str) -> str:
+    """The finger group of a hand body (``ffproximal`` -> ``ff``, ``palm`` -> ``palm``)."""
+    head = body_name[:2]
+    return head if head in FINGER_GROUPS else "palm"
+
+
+def _collision_geoms(m: mujoco.MjModel) -> list[int]:
+    return [g for g in range(m.ngeom) if m.geom_contype[g] or m.geom_conaffinity[g]]
+
+
+@functools.lru_cache(maxsize=2)
+def rest_overlaps(side: str = "right") -> tuple[tuple[str, str, float], ...]:
+    """Pairs of bodies of different finger groups whose collision geoms overlap with every
+    joint at zero (the model's rest pose): ``(body_a, body_b, depth_m)``, names sorted.
+
+    These overlaps are how the model is built (a proximal phalanx's capsule starts inside the
+    palm box, the little-finger metacarpal lies inside the palm), not a self-collision of a
+    grasp; validation excludes exactly these pairs. Measured, never typed: a change of the
+    hand model that adds an overlap shows up here (and in the test that lists them)."""
+    m = hand_model(side)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    geoms = _collision_geoms(m)
+    fromto = np.zeros(6)
+    worst: dict[tuple[str, str], float] = {}
+    for i, a in enumerate(geoms):
+        for b in geoms[i + 1:]:
+            na, nb = m.body(m.geom_bodyid[a]).name, m.body(m.geom_bodyid[b]).name
+            if finger_group(na) == finger_group(nb):
+                continue
+            dist = mujoco.mj_geomDistance(m, d, a, b, 0.01, fromto)
+            if dist < 0:
+                key = tuple(sorted((na, nb)))
+                worst[key] = max(worst.get(key, 0.0), -dist)  # type: ignore[index]
+    return tuple((a, b, round(depth, 6)) for (a, b), depth in sorted(worst.items()))

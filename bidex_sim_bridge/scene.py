@@ -1,8 +1,11 @@
 """MuJoCo scene building (model construction only; simulation lives elsewhere).
 
 Collision filtering by bit masks: the object collides with both hands, the hands collide
-with each other, and no hand collides with itself (as in the source model, which relies on
-a few explicit pairs for that -- our synthesis energy handles self-penetration instead).
+with each other, and the finger groups of one hand (palm, ff, mf, rf, lf, th) collide with
+each other, so that fingers cannot pass through each other or the palm while holding. Links
+of one finger do not collide (neighbouring links overlap at their joints by construction),
+and the body pairs that overlap at the model's rest pose (:func:`bidex_common.hand.
+rest_overlaps`) are excluded explicitly.
 """
 
 from __future__ import annotations
@@ -12,10 +15,24 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from bidex_common.hand import HAND_PREFIX, SIDES, HandActuation, hand_spec
+from bidex_common.hand import (
+    FINGER_GROUPS,
+    HAND_PREFIX,
+    SIDES,
+    HandActuation,
+    finger_group,
+    hand_spec,
+    rest_overlaps,
+)
 
 OBJECT_BITS = 1
-HAND_BITS = {"right": 2, "left": 4}
+HAND_BITS = {"right": 2, "left": 4}  # every geom of that hand carries its hand's bit
+# One bit per finger group and hand, above the bits other scenes use (table 8, arms 16).
+_GROUP_BIT0 = 32
+FINGER_BITS = {
+    side: {g: _GROUP_BIT0 << (len(FINGER_GROUPS) * h + k) for k, g in enumerate(FINGER_GROUPS)}
+    for h, side in enumerate(SIDES)
+}
 
 
 @dataclass(frozen=True)
@@ -80,14 +97,22 @@ def attach_hand(spec: mujoco.MjSpec, side: str, parent, contact: ContactParams,
     weld it to a mocap target); otherwise it is rigidly fixed to ``parent``."""
     hspec = hand_spec(side, actuation)
     other = HAND_BITS["left" if side == "right" else "right"]
-    for geom in hspec.geoms:
-        if geom.contype == 0 and geom.conaffinity == 0:
-            continue  # visual
-        geom.contype = HAND_BITS[side]
-        geom.conaffinity = OBJECT_BITS | other
-        geom.friction = [contact.friction, 0.005, 0.0001]
-        geom.solref = list(contact.solref)
-        geom.solimp = list(contact.solimp)
+    groups = FINGER_BITS[side]
+    all_groups = sum(groups.values())
+    for body in hspec.bodies:
+        own = groups[finger_group(body.name)]
+        for geom in body.geoms:
+            if geom.contype == 0 and geom.conaffinity == 0:
+                continue  # visual
+            geom.contype = HAND_BITS[side] | own
+            # the object, the other hand, and this hand's other finger groups
+            geom.conaffinity = OBJECT_BITS | other | (all_groups & ~own)
+            geom.friction = [contact.friction, 0.005, 0.0001]
+            geom.solref = list(contact.solref)
+            geom.solimp = list(contact.solimp)
+    prefix = HAND_PREFIX[side]
+    for body_a, body_b, _ in rest_overlaps(side):
+        spec.add_exclude(bodyname1=prefix + body_a, bodyname2=prefix + body_b)
     palm = hspec.body("palm")
     if floating:
         palm.add_freejoint(name="wrist_free")

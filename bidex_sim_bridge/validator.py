@@ -5,8 +5,14 @@ Per grasp: both palms float, welded (compliantly) to mocap targets at the wrist 
 in the flexion direction; the object (real hollow-object mass) is free. From that same
 start the world's gravity points along +x, -x, +y, -y, +z, -z in turn, each held for
 ``hold_s``. A grasp succeeds iff in every direction the object never moves more than 2 cm
-nor turns more than 15 degrees during the hold, and the hand-object penetration at the start
-is below 1 mm.
+nor turns more than 15 degrees during the hold, and at the start the hand-object, hand-hand
+and within-hand (finger-finger, finger-palm) penetrations are each below 1 mm. Within a hand
+the overlaps that the model has at rest (:func:`bidex_common.hand.rest_overlaps`) are
+excluded; every other pair of finger groups collides during the hold too (see ``scene.py``),
+so fingers cannot slide through each other while holding.
+
+``PROTOCOL_VERSION`` names this protocol; every results file records it. Version 1 did not
+check or simulate within-hand collisions.
 
 Taking the maximum displacement over the hold (not only the end value) is stricter than
 "at the end" and is what lets us stop a rollout early. Directions run stage by stage over
@@ -29,6 +35,7 @@ from bidex_common.hand import SIDES, HandActuation, finger_joint_limits
 from bidex_common.rotations import matrix_to_quat_np
 from bidex_sim_bridge.scene import ContactParams, ValidationScene, build_validation_scene
 
+PROTOCOL_VERSION = "2"
 DIRECTIONS: tuple[str, ...] = ("+x", "-x", "+y", "-y", "+z", "-z")
 _DIR_VECTORS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1.0]])
 _STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
@@ -45,6 +52,7 @@ class ValidationConfig:
     max_rotation_deg: float = 15.0
     max_penetration_m: float = 0.001
     max_hand_hand_penetration_m: float = 0.001
+    max_self_penetration_m: float = 0.001  # within one hand, rest overlaps excluded
     # Pre-squeeze added to every flexion joint target: with kp = 6 N m/rad that is 0.3 N m
     # per joint, ~12 N at a fingertip (a firm human pinch), on top of the grasp pose.
     squeeze_rad: float = 0.05
@@ -65,7 +73,9 @@ class ValidationResult:
     direction_ok: np.ndarray  # (B, 6) bool (False where not run)
     max_penetration_mm: np.ndarray  # (B,) hand-object, at the start
     hand_hand_penetration_mm: np.ndarray  # (B,)
-    reason: list[str]  # "" on success, else penetration | hand_collision | slip:<dir> | invalid:..
+    self_penetration_mm: np.ndarray  # (B,) deepest within-hand overlap of either hand
+    # "" on success, else penetration | hand_collision | self_collision | slip:<dir> | invalid:..
+    reason: list[str]
     wall_s: float = 0.0
 
     def __len__(self) -> int:
@@ -99,6 +109,7 @@ class ValidationResult:
                 "reason": self.reason[b],
                 "max_penetration_mm": _num(self.max_penetration_mm[b]),
                 "hand_hand_penetration_mm": _num(self.hand_hand_penetration_mm[b]),
+                "self_penetration_mm": _num(self.self_penetration_mm[b]),
                 "directions": {
                     d: {"translation_m": _num(self.translation_m[b, k]),
                         "rotation_deg": _num(self.rotation_deg[b, k])}
@@ -141,8 +152,9 @@ class GraspValidator:
 
     # --- set-up ----------------------------------------------------------------------------
     def _initial(self, grasps: BimanualGrasp) -> tuple[np.ndarray, np.ndarray, np.ndarray,
-                                                        np.ndarray]:  # fmt: skip
-        """Initial states, control vectors and start penetrations for valid grasps."""
+                                                        np.ndarray, np.ndarray]:  # fmt: skip
+        """Initial states, control vectors and start penetrations (hand-object, hand-hand,
+        within-hand) for valid grasps."""
         m, d, sc = self.model, self._datas[0], self.scene
         b = len(grasps)
         quats = matrix_to_quat_np(grasps.wrist_rot)  # (B, 2, 4)
@@ -150,6 +162,7 @@ class GraspValidator:
         controls = np.empty((b, m.nu + 7 * m.nmocap))
         pen = np.zeros(b)
         hand_pen = np.zeros(b)
+        self_pen = np.zeros(b)
         for i in range(b):  # MuJoCo set-up per grasp: a C call each, no simulation
             mujoco.mj_resetData(m, d)
             d.qpos[sc.object_qpos] = [0, 0, 0, 1, 0, 0, 0]
@@ -170,11 +183,13 @@ class GraspValidator:
                     pen[i] = max(pen[i], depth)
                 elif h1 >= 0 and h2 >= 0 and h1 != h2:
                     hand_pen[i] = max(hand_pen[i], depth)
+                elif h1 >= 0 and h1 == h2:  # rest overlaps are excluded in the scene
+                    self_pen[i] = max(self_pen[i], depth)
             mujoco.mj_getState(m, d, states[i], _STATE_SPEC)
             controls[i, : m.nu] = d.ctrl
             controls[i, m.nu : m.nu + 3 * m.nmocap] = d.mocap_pos.ravel()
             controls[i, m.nu + 3 * m.nmocap :] = d.mocap_quat.ravel()
-        return states, controls, pen, hand_pen
+        return states, controls, pen, hand_pen, self_pen
 
     # --- protocol --------------------------------------------------------------------------
     def validate(self, grasps: BimanualGrasp, on_invalid: str = "mark",
@@ -202,17 +217,20 @@ class GraspValidator:
         ok_dir = np.zeros((b, 6), dtype=bool)
         pen_mm = np.full(b, np.nan)
         hand_mm = np.full(b, np.nan)
+        self_mm = np.full(b, np.nan)
         valid = np.array([r == "" for r in reason], dtype=bool)
         idx = np.flatnonzero(valid)
         if idx.size:
-            states, controls, pen, hand_pen = self._initial(grasps[idx])
-            pen_mm[idx], hand_mm[idx] = pen * 1e3, hand_pen * 1e3
+            states, controls, pen, hand_pen, self_pen = self._initial(grasps[idx])
+            pen_mm[idx], hand_mm[idx], self_mm[idx] = pen * 1e3, hand_pen * 1e3, self_pen * 1e3
             alive = np.ones(idx.size, dtype=bool)
             for k, i in enumerate(idx):
                 if pen[k] >= self.config.max_penetration_m:
                     reason[i], alive[k] = "penetration", False
                 elif hand_pen[k] >= self.config.max_hand_hand_penetration_m:
                     reason[i], alive[k] = "hand_collision", False
+                elif self_pen[k] >= self.config.max_self_penetration_m:
+                    reason[i], alive[k] = "self_collision", False
             for dk, dname in enumerate(DIRECTIONS):
                 run = np.flatnonzero(alive)
                 if run.size == 0:
@@ -224,7 +242,7 @@ class GraspValidator:
                     reason[idx[k]] = f"slip:{dname}"
                 alive[run[fail]] = False
         success = np.array([r == "" for r in reason], dtype=bool)
-        return ValidationResult(success, trans, rot, ok_dir, pen_mm, hand_mm, reason,
+        return ValidationResult(success, trans, rot, ok_dir, pen_mm, hand_mm, self_mm, reason,
                                 time.perf_counter() - t0)  # fmt: skip
 
     def _hold(self, states: np.ndarray, controls: np.ndarray, direction: int

@@ -38,7 +38,7 @@ def test_hands_far_from_the_object_fail_all_directions():
 
 
 def _initial_for(v, grasps):
-    states, controls, _, _ = v._initial(grasps)
+    states, controls, *_ = v._initial(grasps)
     return states, controls
 
 
@@ -114,3 +114,66 @@ def test_grasp_file_round_trip(tmp_path):
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
     with pytest.raises(GraspError, match="bad.npz"):
         BimanualGrasp.load(tmp_path / "bad.npz")
+
+
+# --- within-hand collisions (protocol version 2) -------------------------------------------
+
+
+def test_rest_overlaps_of_the_hand_model_are_exactly_these():
+    """The only within-hand overlaps the validator forgives; a new one must fail this test."""
+    from bidex_common.hand import rest_overlaps
+
+    for side in ("right", "left"):
+        pairs = {(a, b): depth for a, b, depth in rest_overlaps(side)}
+        assert set(pairs) == {("ffproximal", "palm"), ("lfmetacarpal", "palm"),
+                              ("palm", "rfproximal"), ("palm", "thproximal")}, side
+        assert pairs[("palm", "thproximal")] == pytest.approx(0.0151, abs=1e-4)
+
+
+def test_fingers_through_each_other_fail_as_self_collision(validator):
+    """Index and middle finger abducted into each other: the palms still hold the box (so a
+    validator blind to within-hand overlap accepts it), but the fingers overlap by ~16 mm."""
+    g = clamp()
+    g.joints[0, :, 0] = 0.349  # FFJ3 toward the middle finger
+    g.joints[0, :, 4] = -0.349  # MFJ3 toward the index finger
+    res = validator.validate(g)
+    assert res.reason == ["self_collision"]
+    assert res.self_penetration_mm[0] > 10.0
+    forgiving = GraspValidator(box_asset(), ValidationConfig(max_self_penetration_m=1.0))
+    assert forgiving.validate(g).reason == [""]  # the hold itself is fine
+
+
+def test_rest_pose_has_no_self_penetration(validator):
+    res = validator.validate(clamp())
+    assert res.self_penetration_mm[0] == 0.0
+    assert res.rows()[0]["self_penetration_mm"] == 0.0
+
+
+def test_finger_groups_collide_during_the_hold():
+    """Two fingers of one hand are separate collision groups in the scene; links of one
+    finger and the rest overlaps are not."""
+    import mujoco
+
+    v = GraspValidator(box_asset())
+    m = v.model
+
+    def geom(name):
+        return m.geom(name).id
+
+    def collide(a, b):
+        ga, gb = geom(a), geom(b)
+        bits = (m.geom_contype[ga] & m.geom_conaffinity[gb]) or (
+            m.geom_contype[gb] & m.geom_conaffinity[ga])
+        ba, bb = m.geom_bodyid[ga], m.geom_bodyid[gb]
+        excluded = any({m.body(int(m.exclude_signature[k] >> 16)).id,
+                        m.body(int(m.exclude_signature[k] & 0xFFFF)).id} == {ba, bb}
+                       for k in range(m.nexclude))
+        return bool(bits) and not excluded
+
+    assert mujoco.mjtGeom(m.geom_type[geom("rh_C_ffdistal")]) == mujoco.mjtGeom.mjGEOM_CAPSULE
+    assert collide("rh_C_ffdistal", "rh_C_mfdistal")
+    assert collide("rh_C_thdistal", "rh_C_ffmiddle")
+    assert collide("rh_C_thdistal", "rh_C_palm0")
+    assert not collide("rh_C_ffproximal", "rh_C_ffmiddle")  # one finger
+    assert not collide("rh_C_ffproximal", "rh_C_palm0")  # a rest overlap
+    assert collide("rh_C_ffdistal", "lh_C_ffdistal")  # hand-hand
