@@ -45,7 +45,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -118,6 +118,51 @@ class ExecutionConfig:
                 f"ExecutionConfig: need 0 < success_lift_m ({self.success_lift_m}) <= "
                 f"lift_height_m ({self.lift_height_m})"
             )
+
+
+@dataclass(frozen=True)
+class GoalLimits:
+    """Bounds of the per-goal overrides an execution request may carry (everything else comes
+    from :class:`ExecutionConfig`): a goal outside them is refused before anything moves."""
+
+    max_hold_s: float = 30.0
+    max_lift_height_m: float = 0.4
+
+    def __post_init__(self) -> None:
+        for name in ("max_hold_s", "max_lift_height_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"GoalLimits.{name} must be finite and > 0, got {value}")
+
+
+def _bounded(name: str, value: float, upper: float, unit: str) -> float:
+    """``value`` as a float if finite and in [0, upper] (0 = "the configured default"), else
+    PlanError naming the field."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise PlanError(f"goal field {name} must be a number, got {type(value).__name__}") from None
+    if not math.isfinite(v):
+        raise PlanError(f"goal field {name} must be finite, got {v}")
+    if not 0.0 <= v <= upper:
+        raise PlanError(f"goal field {name} = {v:g} {unit} is out of range [0, {upper:g}] {unit} "
+                        "(0 = the executor's default)")  # fmt: skip
+    return v
+
+
+def config_for_goal(config: ExecutionConfig, lift_height_m: float, hold_s: float,
+                    limits: GoalLimits = GoalLimits()) -> ExecutionConfig:  # fmt: skip
+    """``config`` with a goal's ``lift_height_m`` / ``hold_s`` overrides (0 = keep), each
+    checked finite and within ``limits`` first (PlanError naming the field)."""
+    lift = _bounded("lift_height_m", lift_height_m, limits.max_lift_height_m, "m")
+    hold = _bounded("hold_s", hold_s, limits.max_hold_s, "s")
+    over: dict[str, float] = {}
+    if lift > 0:
+        over["lift_height_m"] = lift
+        over["success_lift_m"] = min(config.success_lift_m, lift)
+    if hold > 0:
+        over["hold_s"] = hold
+    return replace(config, **over) if over else config
 
 
 @dataclass
@@ -651,13 +696,22 @@ def _palm_frame(palms: dict[str, np.ndarray]) -> np.ndarray:
     return 0.5 * (palms["right"] + palms["left"])
 
 
+#: the longest single wait of a hold: ``should_stop`` is asked at least this often
+WAIT_STEP_S = 0.1
+
+
 def run_plan(robot: Robot, plan: ExecutionPlan, config: ExecutionConfig = ExecutionConfig(),
              on_progress: Callable[[str, float], None] | None = None,
-             should_stop: Callable[[], bool] | None = None) -> ExecutionResult:  # fmt: skip
+             should_stop: Callable[[], bool] | None = None,
+             wait_step_s: float = WAIT_STEP_S) -> ExecutionResult:  # fmt: skip
     """Execute ``plan`` on ``robot``; see the module docstring for the checks.
 
     ``on_progress(phase, fraction)`` is called at the start of each phase (0.0) and after each
-    waypoint; ``should_stop()`` (e.g. a cancelled action goal) aborts between waypoints."""
+    waypoint; ``should_stop()`` (e.g. a cancelled action goal or a deadline) is asked before and
+    after every waypoint and, inside a wait (the hold), every ``wait_step_s``: the run ends
+    "<phase>: cancelled" at the first yes. A robot whose ``move`` takes wall time should end
+    the move early itself when asked (the executor node's does)."""
+    stop = should_stop or (lambda: False)
     t_start = time.perf_counter()
     sim_time = getattr(robot, "sim_time", None)
     start = np.asarray(robot.object_position(), dtype=float).copy()
@@ -709,14 +763,19 @@ def run_plan(robot: Robot, plan: ExecutionPlan, config: ExecutionConfig = Execut
         if phase.name == "hold":
             rel0 = np.asarray(robot.object_position()) - _palm_frame(robot.palm_positions())
         for k, wp in enumerate(phase.waypoints):
-            if should_stop is not None and should_stop():
+            if stop():
                 return finish(f"{phase.name}: cancelled", phase.name)
             if wp.arms:
                 targets.update({s: np.asarray(v, dtype=float) for s, v in wp.arms.items()})
             if wp.arms is None and wp.hands is None:
-                robot.wait(wp.duration_s)
+                left = wp.duration_s  # a loop of short waits, so a cancel lands within one
+                while left > 1e-9 and not stop():
+                    robot.wait(min(wait_step_s, left))
+                    left -= wait_step_s
             else:
                 robot.move(wp.arms, wp.hands, wp.duration_s, config.settle_s)
+            if stop():
+                return finish(f"{phase.name}: cancelled", phase.name)
             max_lift = max(max_lift, state()[2])
             if on_progress:
                 on_progress(phase.name, (k + 1) / len(phase.waypoints))

@@ -35,6 +35,8 @@ EXIT_BAD_PARAMETERS = 2
 POOL_JOIN_TIMEOUT_S = 5.0
 #: the longest one wait of a node's executor lasts before the context is checked again
 SPIN_POLL_S = 0.5
+SIM_TIME_REFUSED = ("use_sim_time: refused, nothing in this graph publishes /clock (the sim "
+                    "node runs in wall time); request timeouts run on a steady clock")
 
 
 def loopback_only() -> None:
@@ -48,7 +50,12 @@ def declare_parameters(node: Node, parameters: Mapping[str, tuple[Any, str]]) ->
     """Declare ``name -> (default, description)`` on ``node``; the values as given at launch.
 
     The nodes read their parameters once, at start: a later ``ros2 param set`` of one of them
-    is refused with that reason (accepting it would change nothing, silently)."""
+    is refused with that reason (accepting it would change nothing, silently). ``use_sim_time``
+    true is refused too, at start (ValueError) and later: nothing in this graph publishes
+    ``/clock``, so every ROS-clock wait would freeze (the nodes' timeouts run on steady
+    clocks, but their message stamps and timers would stop)."""
+    if node.get_parameter("use_sim_time").value:
+        raise ValueError(SIM_TIME_REFUSED)
     for name, (default, text) in parameters.items():
         node.declare_parameter(name, default, ParameterDescriptor(description=text))
 
@@ -57,6 +64,8 @@ def declare_parameters(node: Node, parameters: Mapping[str, tuple[Any, str]]) ->
         if ours:
             return SetParametersResult(successful=False, reason=(
                 f"{', '.join(ours)}: read at start only; restart the node with the new value"))
+        if any(p.name == "use_sim_time" and p.value for p in changed):
+            return SetParametersResult(successful=False, reason=SIM_TIME_REFUSED)
         return SetParametersResult(successful=True)
 
     node.add_on_set_parameters_callback(refuse)

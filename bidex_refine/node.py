@@ -15,21 +15,26 @@ response's ``grasps`` are ranked best first (lowest optimiser energy), wrist pos
 frame, ``energy``, ``score`` = 1 / (1 + energy) and ``method`` filled, finger joint names from
 the hand model. ``success=false`` with a ``reason`` for an empty cloud, NaN/inf points, missing
 fields, a cloud in another frame, too few points, missing or off-object keypoints, an unknown
-method, a budget over ``max_steps`` / ``max_candidates``, or an optimisation that does not
-finish within ``request_timeout_s``.
+method, a budget over ``max_steps`` / ``max_candidates``, a negative seed, or an optimisation
+that does not finish within the request's ``timeout_s`` (<= 0 or above it:
+``request_timeout_s``). Work whose requester is gone stops: a request naming its
+``requester`` (a fully qualified node name) is stopped within ``WATCH_S`` once that node's
+process is seen to leave or to be replaced by a new one (a respawn after it died); quoted
+request strings are bounded (:func:`bidex_common.text.quote`).
 
 Threads: the service sits in its own MutuallyExclusive callback group (one optimisation at a
 time: two would only halve each other's CPU), and the optimisation itself runs in a daemon
 worker thread that the callback waits on with the timeout, so the other callback groups (the
 parameter services, the status timer) keep being served by the MultiThreadedExecutor while it
-runs, and Ctrl-C never waits for an optimisation to end. The optimiser has no cancellation
-point: after a timeout it runs to its end in the background and the next request waits for it.
+runs, and Ctrl-C never waits for an optimisation to end. The optimiser asks a stop flag
+before every step: after a timeout or a requester's end it stops within one step.
 
 Prints ``BIDEX_READY refine`` once set up and warmed up (the launcher waits for it).
 """
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -47,11 +52,14 @@ from bidex_common.ros_msgs import (
     points_to_keypoints,
 )
 from bidex_common.ros_node import declare_parameters, exit_process, spin_node
+from bidex_common.text import clip, quote
 from bidex_refine.methods import METHODS
 from bidex_refine.refine import HAND_ASSIGNMENTS, RefineConfig, RefineError, refine_cloud
 
 NODE_NAME = "refine"
 READY_LINE = f"BIDEX_READY {NODE_NAME}"
+#: how often a running job looks whether its requester is still there [s]
+WATCH_S = 0.5
 
 PARAMETERS: dict[str, tuple[object, str]] = {
     "method": ("ours", f"method when the request names none ({', '.join(sorted(METHODS))}; "
@@ -139,7 +147,10 @@ class RefineNode(Node):
         p = self.p
         method = req.method.strip() or self.defaults.method
         if method not in METHODS:
-            raise RequestError(f"unknown method {method!r}; known: {', '.join(sorted(METHODS))}")
+            raise RequestError(f"unknown method {quote(method)}; known: "
+                               f"{', '.join(sorted(METHODS))}")  # fmt: skip
+        if req.seed < 0:
+            raise RequestError(f"seed must be >= 0, got {req.seed}")
         steps = int(req.steps) if req.steps > 0 else self.defaults.steps
         n = int(req.n_candidates) if req.n_candidates > 0 else self.defaults.n_candidates
         if steps > int(p["max_steps"]):
@@ -158,12 +169,33 @@ class RefineNode(Node):
         except PointCloudError as exc:
             raise RequestError(f"bad cloud: {exc}") from exc
 
-    def _in_worker(self, fn: Callable, timeout: float):
+    def _requester_gone(self, requester: str, known: set) -> str:
+        """Why the node that sent the running request is gone ("" while it is there): its
+        process's /rosout publisher has left, or a new process of that name has come (it was
+        restarted: the old one, whose answer this would be, died)."""
+        if not requester or not known:
+            return ""
+        now = self._rosout_gids(requester)
+        if now - known:
+            return f"the requester {clip(requester)} was restarted"
+        if not now & known:
+            return f"the requester {clip(requester)} went away"
+        return ""
+
+    def _rosout_gids(self, requester: str) -> set:
+        ns, _, name = requester.rpartition("/")
+        ns = ns or "/"
+        return {tuple(i.endpoint_gid) for i in self.get_publishers_info_by_topic("/rosout")
+                if i.node_name == name and i.node_namespace == ns}  # fmt: skip
+
+    def _in_worker(self, fn: Callable, timeout: float, requester: str = ""):
         """``fn(should_stop)`` in a daemon worker thread; its value or exception, or
-        RequestError after ``timeout`` seconds. Then ``should_stop()`` turns true, and the
+        RequestError after ``timeout`` seconds or once the node ``requester`` (a fully
+        qualified name, "" = none watched) is gone. Then ``should_stop()`` turns true, and the
         optimisation, which asks it before every step, stops within a step and frees the
         worker for the next request."""
         t0 = time.monotonic()
+        known = self._rosout_gids(requester) if requester else set()
         if not self._worker_free.acquire(timeout=timeout):
             raise RequestError(f"an earlier refinement is still running after {timeout:.0f} s")
         box: dict = {}
@@ -180,10 +212,17 @@ class RefineNode(Node):
                 done.set()
 
         threading.Thread(target=work, name="refine-worker", daemon=True).start()
-        if not done.wait(max(0.0, timeout - (time.monotonic() - t0))):
-            give_up.set()
-            raise RequestError(f"refinement did not finish within {timeout:.0f} s "
-                               "(parameter request_timeout_s); stopped")
+        while not done.wait(max(0.0, min(WATCH_S, timeout - (time.monotonic() - t0)))):
+            gone = self._requester_gone(requester, known)
+            if gone:
+                give_up.set()
+                raise RequestError(f"refinement stopped after {time.monotonic() - t0:.0f} s: "
+                                   f"{gone}")  # fmt: skip
+            if time.monotonic() - t0 >= timeout:
+                give_up.set()
+                raise RequestError(f"refinement did not finish within {timeout:.0f} s "
+                                   "(the request's timeout_s, at most request_timeout_s); "
+                                   "stopped")  # fmt: skip
         if "error" in box:
             raise box["error"]
         return box["value"]
@@ -195,11 +234,15 @@ class RefineNode(Node):
             pts, nrm = self._cloud(req.cloud)
             first = points_to_keypoints(req.first_keypoints)
             second = points_to_keypoints(req.second_keypoints)
+            limit = float(self.p["request_timeout_s"])
+            wait = float(req.timeout_s)
+            if not math.isfinite(wait):
+                raise RequestError(f"timeout_s must be finite, got {wait}")
             res = self._in_worker(
                 lambda should_stop: refine_cloud(pts, nrm, first, second, cfg,
                                                  frame=str(self.p["base_frame"]),
                                                  should_stop=should_stop),
-                float(self.p["request_timeout_s"]))  # fmt: skip
+                min(wait, limit) if wait > 0 else limit, req.requester.strip())  # fmt: skip
             resp.grasps = grasps_to_msgs(res.grasps, res.energy, res.score, res.method,
                                          stamp=req.cloud.header.stamp)  # fmt: skip
         except (RequestError, RefineError, ValueError) as exc:

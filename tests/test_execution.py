@@ -279,3 +279,85 @@ def test_hand_hand_clearance_flags_hands_in_one_place(clamp_sim, checker):
         "right": q["right"]["grasp"], "left": r.q})])], plan.palm_poses, 0.15, 2.0)
     d, where = hand_hand_clearance(clash)
     assert d < -0.05 and where == "pre-grasp 1/1", (d, where)
+
+
+# ------------------------------------------------------------------ bounded goals, cancel
+
+
+class _ClockRobot:
+    """A :class:`bidex_arm_ik.execution.Robot` that only counts time: nothing moves (no
+    physics); ``wait`` adds to a virtual clock, each call logged."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+        self.waits: list[float] = []
+
+    def move(self, arms, hands, duration_s, settle_s):
+        self.t += duration_s
+
+    def wait(self, seconds):
+        self.waits.append(seconds)
+        self.t += seconds
+
+    def object_position(self):
+        return np.zeros(3)
+
+    def palm_positions(self):
+        return {s: np.zeros(3) for s in SIDES}
+
+    def arm_q(self, side):
+        return np.zeros(6)
+
+
+def _hold_only_plan(hold_s: float):
+    from bidex_arm_ik.execution import ExecutionPlan, Phase, Waypoint
+
+    return ExecutionPlan([Phase("hold", [Waypoint(hold_s)])], {}, 0.15, hold_s)
+
+
+def test_a_long_hold_is_short_waits_and_a_cancel_lands_within_one():
+    """The hold is a loop of waits of at most wait_step_s, asking should_stop between them:
+    an hour-long hold cancelled after 0.35 s of it ends there (one wait of an hour before)."""
+    from bidex_arm_ik.execution import run_plan
+
+    robot = _ClockRobot()
+    res = run_plan(robot, _hold_only_plan(3600.0), ExecutionConfig(),
+                   should_stop=lambda: robot.t >= 0.35, wait_step_s=0.1)  # fmt: skip
+    assert not res.success and res.reason == "hold: cancelled", res.reason
+    assert max(robot.waits) <= 0.1 + 1e-12
+    assert robot.t < 0.35 + 0.1 + 1e-9
+
+
+def test_a_finished_hold_waits_its_whole_duration_in_steps():
+    from bidex_arm_ik.execution import run_plan
+
+    robot = _ClockRobot()
+    run_plan(robot, _hold_only_plan(0.45), ExecutionConfig(), wait_step_s=0.1)
+    assert robot.waits == pytest.approx([0.1, 0.1, 0.1, 0.1, 0.05])
+
+
+@pytest.mark.parametrize("field, value, words", [
+    ("hold_s", 1e9, ("hold_s", "out of range")),
+    ("hold_s", math.inf, ("hold_s", "finite")),
+    ("hold_s", math.nan, ("hold_s", "finite")),
+    ("hold_s", -1.0, ("hold_s", "out of range")),
+    ("lift_height_m", 5.0, ("lift_height_m", "out of range")),
+    ("lift_height_m", -math.inf, ("lift_height_m", "finite")),
+])  # fmt: skip
+def test_goal_overrides_out_of_bounds_are_refused_naming_the_field(field, value, words):
+    from bidex_arm_ik.execution import config_for_goal
+
+    kwargs = {"lift_height_m": 0.0, "hold_s": 0.0, field: value}
+    with pytest.raises(PlanError) as err:
+        config_for_goal(ExecutionConfig(), **kwargs)
+    for w in words:
+        assert w in str(err.value), str(err.value)
+
+
+def test_goal_overrides_in_bounds_replace_the_defaults():
+    from bidex_arm_ik.execution import config_for_goal
+
+    base = ExecutionConfig()
+    assert config_for_goal(base, 0.0, 0.0) == base
+    cfg = config_for_goal(base, 0.05, 4.0)
+    assert (cfg.lift_height_m, cfg.success_lift_m, cfg.hold_s) == (0.05, 0.05, 4.0)

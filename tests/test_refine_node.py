@@ -69,7 +69,8 @@ PROBE = """
             cloud=cloud(a.get("case", "good")), first_keypoints=keypoints_to_points(kp[0]),
             second_keypoints=keypoints_to_points(kp[1]), method=a.get("method", "ours"),
             steps=a.get("steps", 20), n_candidates=a.get("n_candidates", 4),
-            seed=a.get("seed", 0))
+            seed=a.get("seed", 0), timeout_s=a.get("timeout_s", 0.0),
+            requester=a.get("requester", ""))
 
     def refine(a):
         resp, dt = call(RefineGrasps, "/refine/grasps", request(a), a["timeout"])
@@ -123,7 +124,27 @@ PROBE = """
         r = fut.result().results[0]
         return {"successful": r.successful, "reason": r.reason}
 
-    HANDLERS = {"refine": refine, "responsive": responsive, "set_param": set_param}
+    def abandon(a):
+        # a request whose requester (a second node of this process) goes away after
+        # after_s: the refine node must stop the job and answer at once
+        doomed = rclpy.create_node("doomed_requester")
+        spin_until(lambda: False, 2.0)  # the refine node discovers it (its /rosout writer)
+        cli = node.create_client(RefineGrasps, "/refine/grasps")
+        spin_until(cli.service_is_ready, 30.0)
+        t0 = time.monotonic()
+        fut = cli.call_async(request({**a, "requester": doomed.get_fully_qualified_name()}))
+        spin_until(fut.done, a["after_s"])
+        doomed.destroy_node()
+        t_gone = time.monotonic()
+        spin_until(fut.done, a["timeout"])
+        if not fut.done():
+            return {"answered": False, "seconds": time.monotonic() - t0}
+        return {"answered": True, "seconds": time.monotonic() - t0,
+                "after_gone_s": time.monotonic() - t_gone, "success": fut.result().success,
+                "reason": fut.result().reason}
+
+    HANDLERS = {"refine": refine, "responsive": responsive, "set_param": set_param,
+                "abandon": abandon}
 """
 
 
@@ -196,13 +217,34 @@ def test_a_parameter_change_at_run_time_is_refused_with_the_reason(probe):
     ({"method": "nope"}, ["unknown method 'nope'"]),
     ({"method": "ddpm"}, ["ddpm", "prior"]),
     ({"steps": 100000}, ["max_steps"]),
+    ({"seed": -3}, ["seed must be >= 0"]),
+    ({"method": "x" * 5000}, ["unknown method 'xxxx", "(5000 characters)"]),
 ])  # fmt: skip
 def test_bad_request_fails_with_a_reason(node, probe, args, words):
     r = _answered(probe("refine", timeout=TIMEOUT, **args))
     assert r["success"] is False and r["n"] == 0
     for w in words:
         assert w in r["reason"], (args, r["reason"])
+    assert len(r["reason"]) < 400  # a quoted request string is bounded
     assert node.alive()
+
+
+def test_the_requests_own_timeout_stops_the_job(probe):
+    """``timeout_s`` in the request (the requester's own wait): the job stops then, not at
+    the node's request_timeout_s (120 s), and the node serves the next request."""
+    slow = _answered(probe("refine", timeout=TIMEOUT, steps=5000, n_candidates=16,
+                           timeout_s=2.0))  # fmt: skip
+    assert slow["success"] is False and "did not finish within 2 s" in slow["reason"], slow
+    assert slow["seconds"] < 10.0
+    assert _answered(probe("refine", timeout=TIMEOUT, steps=2, n_candidates=2))["success"]
+
+
+def test_a_job_whose_requester_goes_away_stops(probe):
+    r = probe("abandon", timeout=TIMEOUT, after_s=2.0, steps=5000, n_candidates=16)
+    assert r["answered"], r
+    assert r["success"] is False and "went away" in r["reason"], r
+    assert r["after_gone_s"] < 5.0, r
+    assert _answered(probe("refine", timeout=TIMEOUT, steps=2, n_candidates=2))["success"]
 
 
 def test_a_timed_out_refinement_stops_and_frees_the_node():

@@ -90,9 +90,10 @@ def test_types_import_and_serialize():
     assert f["RefineGrasps.Response"] == ["grasps", "reason", "success"]
     assert "arm_joint_solutions" in f["FilterReachable.Response"]
     assert f["GraspRequest.Request"] == sorted(
-        ["object_id", "method", "steps", "n_candidates", "seed", "execute"]
+        ["object_id", "object_extent", "method", "steps", "n_candidates", "seed", "execute"]
     )
-    assert f["SpawnObject.Request"] == {"object_id": "string", "pose": "geometry_msgs/Pose"}
+    assert f["SpawnObject.Request"] == {"object_id": "string", "extent": "double",
+                                        "pose": "geometry_msgs/Pose"}  # fmt: skip
     assert f["ExecuteGrasp.Goal"] == sorted(
         ["grasp", "arm_joint_solutions", "lift_height_m", "hold_s"]
     )

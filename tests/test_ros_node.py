@@ -210,3 +210,47 @@ def test_a_bad_parameter_is_exit_status_2_with_the_reason(module, param):
                           timeout=180)  # fmt: skip
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert "cannot start:" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+
+
+SIM_TIME = r"""
+import json, sys
+import rclpy
+from rclpy.parameter import Parameter
+from bidex_common.ros_node import declare_parameters
+
+rclpy.init()
+out = {}
+node = rclpy.create_node("sim_time_probe")
+declare_parameters(node, {"timeout_s": (5.0, "a timeout")})
+r = node.set_parameters([Parameter("use_sim_time", Parameter.Type.BOOL, True)])[0]
+out["set_true"] = [r.successful, r.reason]
+out["clock_is_ros_time_now"] = node.get_parameter("use_sim_time").value
+r = node.set_parameters([Parameter("use_sim_time", Parameter.Type.BOOL, False)])[0]
+out["set_false"] = [r.successful, r.reason]
+started = rclpy.create_node("sim_time_probe2",
+                            parameter_overrides=[Parameter("use_sim_time", value=True)])
+try:
+    declare_parameters(started, {"timeout_s": (5.0, "a timeout")})
+    out["start"] = "accepted"
+except ValueError as exc:
+    out["start"] = str(exc)
+print(json.dumps(out), flush=True)
+rclpy.try_shutdown()
+"""
+
+
+def test_use_sim_time_is_refused_at_start_and_later():
+    """Nothing publishes /clock in this graph: with use_sim_time set, every ROS-clock wait of a
+    node would freeze, so the shared parameter code refuses it (``ros2 param set ...
+    use_sim_time true`` gets the reason) and a node started with it does not start."""
+    import json
+
+    proc = subprocess.run([sys.executable, "-c", SIM_TIME], cwd=ROOT, env=ros_test_env(DOMAIN),
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    assert lines, proc.stdout[-2000:] + proc.stderr[-2000:]
+    out = json.loads(lines[-1])
+    assert out["set_true"][0] is False and "/clock" in out["set_true"][1], out
+    assert out["clock_is_ros_time_now"] is False
+    assert out["set_false"] == [True, ""], out
+    assert out["start"].startswith("use_sim_time: refused"), out
