@@ -377,6 +377,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="small sizes (smoke test)")
     p.set_defaults(func=cmd_bench)
 
+    from bidex import report
+
+    p = sub.add_parser("report", help="docs/results.md (and the README's headline figures) "
+                       "from results/*.json")
+    report.add_arguments(p)
+    p.set_defaults(func=report.cmd_report)
+
     from bidex import demo, graph_cmds
 
     p = sub.add_parser("demo", help="the main job on built-in defaults")
