@@ -28,9 +28,18 @@ TABLE1_GROUPS = ("seen", "unseen", "lamp", "basket")
 Results = dict[str, dict[str, Any]]  # file name (without .json) -> its content
 
 
-def load_results(results_dir: Path = RESULTS_DIR) -> Results:
-    """Every ``*.json`` under ``results_dir``, by stem, in name order."""
-    return {p.stem: json.loads(p.read_text()) for p in sorted(results_dir.glob("*.json"))}
+def load_results(results_dir: Path = RESULTS_DIR, tracked_only: bool = False) -> Results:
+    """Every ``*.json`` under ``results_dir``, by stem, in name order; ``tracked_only``: only
+    those git tracks (what a fresh clone holds; files still being written are left out)."""
+    paths = sorted(results_dir.glob("*.json"))
+    if tracked_only:
+        import subprocess
+
+        listed = subprocess.run(["git", "ls-files", "--", "*.json"], cwd=results_dir,
+                                capture_output=True, text=True, check=True).stdout.split()
+        tracked = {(results_dir / name).resolve() for name in listed}
+        paths = [p for p in paths if p.resolve() in tracked]
+    return {p.stem: json.loads(p.read_text()) for p in paths}
 
 
 # --- formatting --------------------------------------------------------------------------------
@@ -217,7 +226,8 @@ def _provenance_line(data: dict) -> str:
             f"{manifest}; validation protocol {block.get('protocol_version') or '—'}; "
             f"created {block.get('created') or '—'}.")  # fmt: skip
     if block.get("reconstructed"):
-        line += (" **Reconstructed** after the fact: " + block.get("note", "")).rstrip()
+        line += (" **Reconstructed** after the fact (its `note` says what was not recorded; "
+                 f"last committed {block.get('commit_date') or '—'}).")
     return line
 
 
@@ -319,7 +329,7 @@ def build_report(results: Results) -> str:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    results = load_results(Path(args.results))
+    results = load_results(Path(args.results), args.tracked)
     page = build_report(results)
     out = Path(args.out)
     readme = README_PATH.read_text() if README_PATH.exists() else None
@@ -342,6 +352,8 @@ def cmd_report(args: argparse.Namespace) -> int:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--results", default=str(RESULTS_DIR), help="folder of results JSON")
     p.add_argument("--out", default=str(REPORT_PATH), help="the page to write")
+    p.add_argument("--tracked", action="store_true",
+                   help="only the results files git tracks (what a fresh clone holds)")
     p.add_argument("--check", action="store_true",
                    help="write nothing; exit 1 if the page or the README's headline figures "
                         "differ from what the results give")  # fmt: skip
