@@ -51,6 +51,10 @@ def cmd_validate(args: argparse.Namespace) -> int:
     from bidex_common.grasp import BimanualGrasp, GraspError
     from bidex_sim_bridge.validator import ValidationConfig, validate_grasps
 
+    if args.dataset:
+        return _validate_dataset(args)
+    if not args.grasps:
+        raise SystemExit("error: give a grasp file, or --dataset DIR")
     try:
         grasps, _, header = BimanualGrasp.load(args.grasps)
     except (GraspError, FileNotFoundError) as exc:
@@ -64,6 +68,32 @@ def cmd_validate(args: argparse.Namespace) -> int:
     for k, v in summary.items():
         print(f"{k:>16}: {v}")
     write_json(args.json, {**summary, "command": command_line(), "grasps": res.rows()})
+    return 0
+
+
+def _validate_dataset(args: argparse.Namespace) -> int:
+    """Re-judge a dataset's stored grasps under the current protocol (resumable)."""
+    from bidex_affordance.revalidate import revalidate_dataset
+    from bidex_sim_bridge.validator import PROTOCOL_VERSION
+
+    try:
+        records = revalidate_dataset(args.dataset, workers=args.workers, object_ids=args.objects)
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    before = sum(r["n_before"] for r in records)
+    after = sum(r["n_after"] for r in records)
+    reasons: dict[str, int] = {}
+    for r in records:
+        for k, n in r.get("reasons", {}).items():
+            key = k.split(":")[0]
+            reasons[key] = reasons.get(key, 0) + n
+    summary = {"dataset": str(args.dataset), "protocol_version": PROTOCOL_VERSION,
+               "objects": len(records), "grasps_before": before, "grasps_after": after,
+               "kept": round(after / before, 4) if before else None,
+               "failure_reasons": dict(sorted(reasons.items()))}
+    for k, v in summary.items():
+        print(f"{k:>16}: {v}")
+    write_json(args.json, {**summary, "command": command_line(), "objects": records})
     return 0
 
 
@@ -235,7 +265,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("validate", help="validate stored grasps in MuJoCo (six gravity "
                        "directions, max penetration)")
-    p.add_argument("grasps", help="grasp file (.npz written by bidex synth)")
+    p.add_argument("grasps", nargs="?", help="grasp file (.npz written by bidex synth)")
+    p.add_argument("--dataset", type=repo_path, metavar="DIR",
+                   help="re-judge every stored grasp of a dataset (bidex datagen) under the "
+                   "current protocol; survivors are written back, resumable")
+    p.add_argument("--objects", nargs="+", help="--dataset: only these object ids")
+    p.add_argument("--workers", type=int, default=2, help="--dataset: processes")
     p.add_argument("--object", help="object id or mesh path (default: the file's object)")
     p.add_argument("--extent", type=float, help="largest extent in metres for a mesh path")
     p.add_argument("--threads", type=int, default=2)

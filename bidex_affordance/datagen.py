@@ -30,6 +30,7 @@ from bidex_affordance.labels import (
     label_object,
 )
 from bidex_common.processes import die_with_parent
+from bidex_sim_bridge.validator import PROTOCOL_VERSION
 
 DATASET_VERSION = 1
 
@@ -138,6 +139,11 @@ def _resume_point(out_dir: Path, object_id: str, config: DatagenConfig) -> _Shar
     header = _read_shard_header(path)
     if not _same_generation(header, config) or header["n_candidates"] % config.chunk:
         return _ShardState()
+    if str(header.get("protocol_version", "1")) != PROTOCOL_VERSION:
+        # extending it would mix grasps judged under two protocols in one shard
+        raise ValueError(f"{path}: its grasps were validated under protocol "
+                         f"{header.get('protocol_version', '1')}, this validator is "
+                         f"{PROTOCOL_VERSION}; run `bidex validate --dataset {out_dir}` first")
     state = _ShardState(reasons=dict(header["reasons"]), wall_s=float(header["wall_s"]),
                         chunk_s=list(header.get("chunk_s", [])))  # fmt: skip
     with np.load(path, allow_pickle=False) as d:
@@ -235,7 +241,8 @@ def write_shard(out_dir: str | Path, asset, config: DatagenConfig, valid_grasps,
     header = {"version": DATASET_VERSION, "object_id": object_id, "config_hash": config.hash(),
               "config": config.to_dict(), "n_candidates": n_candidates, "n_valid": n_valid,
               "reasons": reasons, "wall_s": round(wall_s, 1),
-              "points_hash": points_fingerprint(asset.points)}  # fmt: skip
+              "points_hash": points_fingerprint(asset.points),
+              "protocol_version": PROTOCOL_VERSION}  # fmt: skip
     if chunk_s is not None:
         header["chunk_s"] = [float(t) for t in chunk_s]
     arrays: dict[str, np.ndarray] = {}
