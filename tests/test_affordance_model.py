@@ -327,20 +327,19 @@ def test_predict_rejects_bad_input():
         model.predict(pts, nrm, first_index=100)
 
 
-def test_predict_8192_deterministic_sampling_and_latency():
+def test_predict_8192_deterministic_sampling_and_its_reported_time():
+    """Latency is measured by `bidex bench predict`, not asserted here (the machine is
+    shared); the ``seconds`` predict reports must be the time of the call itself."""
     torch.manual_seed(0)
     model = AffordanceNet()  # default size, full 8192-point cloud
     pts, nrm = _sphere(8192)
     model.train()
     a = model.predict(pts, nrm)
     assert model.training  # mode restored
-    times = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        b = model.predict(pts, nrm)
-        times.append(time.perf_counter() - t0)
-    print(f"\npredict() on 8192 points incl. FPS, {torch.get_num_threads()} thread(s): "
-          f"median {np.median(times) * 1e3:.0f} ms ({[round(t * 1e3) for t in times]} ms)")
+    t0 = time.perf_counter()
+    b = model.predict(pts, nrm)
+    wall = time.perf_counter() - t0
+    assert 0 < b["seconds"] <= wall
     assert a["first_heatmap"].shape == a["second_heatmap"].shape == (8192,)
     assert a["first_heatmap"].dtype == np.float32
     assert 0 <= a["first_heatmap"].min() and a["second_heatmap"].max() <= 1

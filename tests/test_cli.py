@@ -101,11 +101,30 @@ def test_synth_bad_input(argv, message, tmp_path):
         main(["synth", *argv, "--steps", "1", "--out", str(tmp_path)])
 
 
+def _start_positions(grasps_file: str) -> np.ndarray:
+    """Wrist positions [B, 2, 3] of a --steps 0 synth run: its starts, unrefined."""
+    from bidex_common.grasp import BimanualGrasp
+
+    grasps, _, _ = BimanualGrasp.load(grasps_file)
+    return np.asarray(grasps.wrist_pos, dtype=float)
+
+
+def _expected_starts(method_name: str, keypoints: np.ndarray, seed: int = 0) -> np.ndarray:
+    from bidex_common.objects import load_object
+    from bidex_refine.initializations import keypoint_init
+    from bidex_refine.methods import get_method
+
+    method = get_method(method_name)
+    return keypoint_init(load_object("box/000"), keypoints, seed, method.init_config)[0]
+
+
 @pytest.mark.parametrize("method", ["ours", "oracle"])
 def test_synth_of_a_keypoint_method_starts_from_its_own_keypoints(method, tmp_path):
     """Without --keypoints: ours from the shipped model's pairs, the oracle from box/000's
-    committed dataset labels."""
-    from bidex_common.grasp import BimanualGrasp
+    committed dataset labels; the starts are keypoint_init of exactly those keypoints."""
+    from bidex.affordance_cmds import method_keypoints
+    from bidex_common.objects import load_object
+    from bidex_refine.methods import get_method
 
     js = tmp_path / "s.json"
     assert main(["synth", "--object", "box/000", "--method", method, "--steps", "0",
@@ -113,8 +132,12 @@ def test_synth_of_a_keypoint_method_starts_from_its_own_keypoints(method, tmp_pa
                  "--json", str(js)]) == 0  # fmt: skip
     out = json.loads(js.read_text())
     assert out["n_candidates"] == 3
-    grasps, _, _ = BimanualGrasp.load(out["grasps_file"])
-    assert np.isfinite(grasps.wrist_pos).all()
+    keypoints = method_keypoints(get_method(method), load_object("box/000"), 3, 0)
+    started = _start_positions(out["grasps_file"])
+    np.testing.assert_allclose(started, _expected_starts(method, keypoints), atol=1e-5)
+    # and not any keypoints: the pairs of another seed start elsewhere
+    other = method_keypoints(get_method(method), load_object("box/000"), 3, 1)
+    assert not np.allclose(started, _expected_starts(method, other), atol=1e-3)
 
 
 def test_synth_with_hand_picked_keypoints(tmp_path):
@@ -123,9 +146,19 @@ def test_synth_with_hand_picked_keypoints(tmp_path):
     np.save(path, kp)
     js = tmp_path / "s.json"
     assert main(["synth", "--object", "box/000", "--method", "oracle", "--keypoints", str(path),
-                 "--steps", "20", "--batch", "3", "--out", str(tmp_path),
+                 "--steps", "0", "--batch", "3", "--out", str(tmp_path),
                  "--json", str(js)]) == 0  # fmt: skip
-    assert json.loads(js.read_text())["n_candidates"] == 3
+    out = json.loads(js.read_text())
+    assert out["n_candidates"] == 3
+    started = _start_positions(out["grasps_file"])
+    np.testing.assert_allclose(started, _expected_starts("oracle", kp), atol=1e-5)
+    # the right hand starts on the +x keypoint's side, the left on the -x side
+    assert (started[:, 0, 0] > 0).all() and (started[:, 1, 0] < 0).all()
+    # the given keypoints, not the labels': the labels' pairs start elsewhere
+    assert main(["synth", "--object", "box/000", "--method", "oracle", "--steps", "0",
+                 "--batch", "3", "--out", str(tmp_path), "--json", str(js)]) == 0  # fmt: skip
+    assert not np.allclose(_start_positions(json.loads(js.read_text())["grasps_file"]),
+                           started, atol=1e-3)  # fmt: skip
 
 
 def test_demo_quick_writes_report_and_picture(tmp_path):
