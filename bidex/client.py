@@ -383,10 +383,12 @@ class BidexClient:
             return None, f"{name} failed: {fut.exception()}"
         return fut.result(), ""
 
-    def spawn_object(self, object_id: str, pose=None, timeout: float = 60.0) -> ServiceResult:
-        """Rebuild the sim's world with ``object_id`` (library id or mesh path; "" = empty
-        table). ``pose``: None (resting at the table centre), ``(x, y)`` (resting there),
-        ``(x, y, yaw)``, or ``(position (3,), quat_wxyz (4,))`` (that exact pose)."""
+    def spawn_object(self, object_id: str, pose=None, timeout: float = 60.0,
+                     extent: float = 0.0) -> ServiceResult:  # fmt: skip
+        """Rebuild the sim's world with ``object_id`` (library id, or a mesh file under the
+        sim's ``mesh_dirs`` scaled to ``extent`` metres; "" = empty table). ``pose``: None
+        (resting at the table centre), ``(x, y)`` (resting there), ``(x, y, yaw)``, or
+        ``(position (3,), quat_wxyz (4,))`` (that exact pose, inside the workspace)."""
         try:
             from bidex_interfaces.srv import SpawnObject
         except ImportError as exc:
@@ -394,7 +396,7 @@ class BidexClient:
                 "bidex_interfaces is not importable: run this process in the ROS environment "
                 "(`eval \"$(python -m bidex.ros_env)\"`, see bidex/ros_env.py)") from exc
 
-        req = SpawnObject.Request(object_id=str(object_id))
+        req = SpawnObject.Request(object_id=str(object_id), extent=float(extent))
         if pose is not None:
             pos, quat = _pose_args(pose)
             req.pose.position.x, req.pose.position.y, req.pose.position.z = pos
@@ -421,11 +423,13 @@ class BidexClient:
     # ------------------------------------------------------------------ grasping
     def request_grasp(self, object_id: str = "", method: str = "", steps: int = 0,
                       n_candidates: int = 0, seed: int = 0, execute: bool = True,
-                      timeout: float = GRASP_TIMEOUT_S) -> GraspResult:  # fmt: skip
+                      timeout: float = GRASP_TIMEOUT_S,
+                      object_extent: float = 0.0) -> GraspResult:  # fmt: skip
         """Ask the graph for a grasp (``/bidex/grasp``): spawn ``object_id`` ("" = whatever
         is on the table), perceive, predict (keypoint methods), refine, filter by IK and, with
         ``execute``, run pre-grasp -> approach -> close -> lift -> hold. ``method`` "" and
-        ``steps``/``n_candidates`` 0 take the nodes' defaults. Never raises for a failed
+        ``steps``/``n_candidates`` 0 take the nodes' defaults; ``object_extent`` [m] scales a
+        mesh file (0 = the sim's ``object_extent``). Never raises for a failed
         grasp or an absent or silent service: ``success`` False and the ``reason``."""
         for name, v in (("steps", steps), ("n_candidates", n_candidates)):
             if int(v) < 0:
@@ -434,7 +438,8 @@ class BidexClient:
 
         from bidex_common.ros_msgs import msg_to_grasp
 
-        req = GraspRequest.Request(object_id=str(object_id), method=str(method),
+        req = GraspRequest.Request(object_id=str(object_id), object_extent=float(object_extent),
+                                   method=str(method),
                                    steps=int(steps), n_candidates=int(n_candidates),
                                    seed=int(seed), execute=bool(execute))  # fmt: skip
         t0 = time.monotonic()
@@ -538,8 +543,9 @@ def _main(argv: list[str] | None = None) -> int:
             r = bx.topic_rate(rest[0], float(rest[1]) if len(rest) > 1 else 3.0)
             out = {"topic": r.topic, "count": r.count, "hz": round(r.hz, 2)}
         elif cmd == "spawn" and rest:
-            pose = [float(v) for v in rest[1:]] or None
-            r = bx.spawn_object(rest[0], pose)
+            kw = dict(a.split("=", 1) for a in rest[1:] if "=" in a)
+            pose = [float(v) for v in rest[1:] if "=" not in v] or None
+            r = bx.spawn_object(rest[0], pose, extent=float(kw.get("extent", 0.0)))
             out = {"success": r.success, "reason": r.reason}
         elif cmd == "reset":
             r = bx.reset()
@@ -550,6 +556,7 @@ def _main(argv: list[str] | None = None) -> int:
                 bx.wait_for_graph(timeout=float(kw["wait"]), nodes=GRAPH_NODES)
             r = bx.request_grasp(
                 object_id=kw.get("object", ""), method=kw.get("method", ""),
+                object_extent=float(kw.get("extent", 0.0)),
                 steps=int(kw.get("steps", 0)), n_candidates=int(kw.get("n_candidates", 0)),
                 seed=int(kw.get("seed", 0)), execute=kw.get("execute", "1") not in ("0", "false"),
                 timeout=float(kw.get("timeout", GRASP_TIMEOUT_S)))  # fmt: skip

@@ -9,17 +9,20 @@ The custom interfaces (``bidex_interfaces``) are built into ``ros_ws/install`` b
 :func:`ros_env` turns that into the environment of a child process: the ``prepend`` paths go
 in front of the inherited ones, the ``set`` values replace them, and on top of that
 
-- ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` always (nothing in this project may send traffic
-  off the loopback interface) and ``ROS_STATIC_PEERS`` removed;
+- nothing in this project may send traffic off the loopback interface, or listen beyond it:
+  ``FASTRTPS_DEFAULT_PROFILES_FILE`` and ``FASTDDS_DEFAULT_PROFILES_FILE`` = :data:`FASTDDS_PROFILE`
+  (unless a profile is already set), which allows only shared memory and UDPv4 on 127.0.0.1
+  (``interfaceWhiteList``, ``useBuiltinTransports`` false, loopback initial peers, no
+  multicast), with ``ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT`` so that rmw_fastrtps keeps
+  it (:func:`discovery_range`); with another profile ``LOCALHOST``. ``ROS_STATIC_PEERS``
+  removed;
 - ``ROS_DOMAIN_ID`` = the given domain id (default: the inherited one, else 0);
 - the repository root on ``PYTHONPATH`` (``python -m bidex_sim_bridge.node`` from any cwd),
   ``PYTHONUNBUFFERED=1`` (prefixed logs line by line) and ``MUJOCO_GL=egl`` unless set;
-- ``FASTRTPS_DEFAULT_PROFILES_FILE`` = :data:`FASTDDS_PROFILE` (unless already set): a Fast DDS
-  shared-memory transport with a 16 MiB segment. rmw_fastrtps with the LOCALHOST range gives
-  each process a 512 KiB SHM segment, too small for the 1.2 MB depth images: on a loaded
-  machine 40-90 % of the best-effort (sensor-data QoS) images were lost; with the bigger
-  segment none were (measured here). The profile adds no network transport; rmw_fastrtps
-  still adds its own localhost-peer discovery and transports on top of it;
+- the profile's shared-memory transport has a 16 MiB segment: rmw_fastrtps's own (LOCALHOST
+  range) is 512 KiB, too small for the 1.2 MB depth images: on a loaded machine 40-90 % of
+  the best-effort (sensor-data QoS) images were lost; with the bigger segment none were
+  (measured here);
 - ``_ROS_WHEELS_BOOTSTRAP_COMPLETE`` removed, so the child runs the ROS wheels' bootstrapper
   itself: it re-executes the interpreter once (same pid) with the wheels' library folders on
   ``LD_LIBRARY_PATH`` (how the PyPI ROS 2 wheels find their libraries).
@@ -45,8 +48,15 @@ INSTALL = ROOT / "ros_ws" / "install"
 #: 215-232 are also usable but collide with nothing here either way).
 MAX_DOMAIN_ID = 232
 SHM_SEGMENT_BYTES = 16 * 1024 * 1024
+#: participants (processes) per domain the loopback discovery reaches: initial peers are
+#: 127.0.0.1 at the first this-many participant ports (Fast DDS's default is 4)
+MAX_PARTICIPANTS = 32
+#: the transport id that marks the profile as this project's loopback-only one
+#: (bidex_common.ros_node.LOOPBACK_TRANSPORT_ID reads the same word)
+LOOPBACK_TRANSPORT_ID = "bidex_udp_loopback"
 FASTDDS_PROFILE = f"""<?xml version="1.0" encoding="UTF-8" ?>
-<!-- BiDex (bidex/ros_env.py): a large shared-memory segment for the camera images. -->
+<!-- BiDex (bidex/ros_env.py): loopback only (UDPv4 on 127.0.0.1 alone, for sending and
+     receiving) and a large shared-memory segment for the camera images. -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
     <transport_descriptor>
@@ -54,13 +64,30 @@ FASTDDS_PROFILE = f"""<?xml version="1.0" encoding="UTF-8" ?>
       <type>SHM</type>
       <segment_size>{SHM_SEGMENT_BYTES}</segment_size>
     </transport_descriptor>
+    <transport_descriptor>
+      <transport_id>{LOOPBACK_TRANSPORT_ID}</transport_id>
+      <type>UDPv4</type>
+      <interfaceWhiteList>
+        <address>127.0.0.1</address>
+      </interfaceWhiteList>
+      <maxInitialPeersRange>{MAX_PARTICIPANTS}</maxInitialPeersRange>
+    </transport_descriptor>
   </transport_descriptors>
   <participant profile_name="bidex_default" is_default_profile="true">
     <rtps>
       <userTransports>
         <transport_id>bidex_shm</transport_id>
+        <transport_id>{LOOPBACK_TRANSPORT_ID}</transport_id>
       </userTransports>
       <useBuiltinTransports>false</useBuiltinTransports>
+      <builtin>
+        <initialPeersList>
+          <locator><udpv4><address>127.0.0.1</address></udpv4></locator>
+        </initialPeersList>
+        <metatrafficUnicastLocatorList>
+          <locator><udpv4><address>127.0.0.1</address></udpv4></locator>
+        </metatrafficUnicastLocatorList>
+      </builtin>
     </rtps>
   </participant>
 </profiles>
@@ -174,6 +201,30 @@ def fastdds_profile_path() -> Path:
     return path
 
 
+def is_loopback_profile(path: str | os.PathLike | None) -> bool:
+    """Whether ``path`` is this project's loopback-only Fast DDS profile (its transport id)."""
+    if not path:
+        return False
+    try:
+        text = Path(path).read_text()
+    except (OSError, UnicodeDecodeError):
+        return False
+    return (f"<transport_id>{LOOPBACK_TRANSPORT_ID}</transport_id>" in text
+            and "<useBuiltinTransports>false</useBuiltinTransports>" in text)  # fmt: skip
+
+
+def discovery_range(profile: str | os.PathLike | None) -> str:
+    """``ROS_AUTOMATIC_DISCOVERY_RANGE`` for a process with Fast DDS profile ``profile``.
+
+    ``LOCALHOST`` keeps discovery on loopback, but rmw_fastrtps then adds a UDP transport of
+    its own without an interface allow-list, whose sockets bind 0.0.0.0 and the outward
+    interface's address (found with ``ss -uanp``). With this project's profile, which allows
+    only 127.0.0.1 (and shared memory) and discovers through loopback initial peers with no
+    multicast, ``SYSTEM_DEFAULT`` tells rmw to leave the profile's transports alone: nothing
+    is bound beyond loopback. Any other profile (or none): ``LOCALHOST``."""
+    return "SYSTEM_DEFAULT" if is_loopback_profile(profile) else "LOCALHOST"
+
+
 def _prepend(value: str, old: str | None) -> str:
     parts = [p for p in value.split(os.pathsep) if p]
     rest = [p for p in (old or "").split(os.pathsep) if p and p not in parts]
@@ -192,7 +243,6 @@ def ros_env(
         env[key] = _prepend(value, env.get(key))
     env.update(spec["set"])
     env["PYTHONPATH"] = _prepend(str(ROOT), env.get("PYTHONPATH"))
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env.pop("ROS_STATIC_PEERS", None)
     env.pop("ROS_LOCALHOST_ONLY", None)  # deprecated in Jazzy; the range above replaces it
     env["ROS_DOMAIN_ID"] = str(
@@ -200,6 +250,9 @@ def ros_env(
     )
     if not env.get("FASTRTPS_DEFAULT_PROFILES_FILE"):
         env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(fastdds_profile_path())
+    # Fast DDS 2 reads the first name, Fast DDS 3 the second: both name the same file
+    env["FASTDDS_DEFAULT_PROFILES_FILE"] = env["FASTRTPS_DEFAULT_PROFILES_FILE"]
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = discovery_range(env["FASTRTPS_DEFAULT_PROFILES_FILE"])
     env["PYTHONUNBUFFERED"] = "1"
     env.setdefault("MUJOCO_GL", "egl")
     env.pop("_ROS_WHEELS_BOOTSTRAP_COMPLETE", None)
@@ -219,7 +272,7 @@ def _main(argv: list[str] | None = None) -> int:
     env = ros_env(int(args[0]) if args else None)
     keys = ("PYTHONPATH", "LD_LIBRARY_PATH", "AMENT_PREFIX_PATH",
             "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID",
-            "FASTRTPS_DEFAULT_PROFILES_FILE")  # fmt: skip
+            "FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")  # fmt: skip
     for k in keys:
         print(f"export {k}={shlex.quote(env[k])}")
     print("unset ROS_STATIC_PEERS ROS_LOCALHOST_ONLY _ROS_WHEELS_BOOTSTRAP_COMPLETE")

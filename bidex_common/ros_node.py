@@ -39,11 +39,29 @@ SIM_TIME_REFUSED = ("use_sim_time: refused, nothing in this graph publishes /clo
                     "node runs in wall time); request timeouts run on a steady clock")
 
 
+#: the transport id of the project's loopback-only Fast DDS profile (bidex.ros_env writes it)
+LOOPBACK_TRANSPORT_ID = "bidex_udp_loopback"
+
+
 def loopback_only() -> None:
-    """Keep this process's DDS discovery on loopback, whatever the inherited environment
-    says (the project's network rule); rmw reads it when rclpy initialises a context, so call
-    this before ``rclpy.init``. Every ROS entry point of the project does."""
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    """Keep this process's DDS traffic on loopback, whatever the inherited environment says
+    (the project's network rule); rmw reads it when rclpy initialises a context, so call this
+    before ``rclpy.init``. Every ROS entry point of the project does.
+
+    With the project's Fast DDS profile in effect (``FASTRTPS_DEFAULT_PROFILES_FILE``, written
+    by bidex.ros_env: UDPv4 on 127.0.0.1 only, shared memory, loopback peers, no multicast)
+    the discovery range is ``SYSTEM_DEFAULT``, so that rmw keeps the profile's transports
+    (with ``LOCALHOST`` it adds a UDP transport of its own whose sockets bind 0.0.0.0);
+    without it ``LOCALHOST``."""
+    path = os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE", "")
+    try:
+        with open(path) as f:
+            text = f.read() if path else ""
+    except (OSError, UnicodeDecodeError):
+        text = ""
+    ours = (f"<transport_id>{LOOPBACK_TRANSPORT_ID}</transport_id>" in text
+            and "<useBuiltinTransports>false</useBuiltinTransports>" in text)  # fmt: skip
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SYSTEM_DEFAULT" if ours else "LOCALHOST"
 
 
 def declare_parameters(node: Node, parameters: Mapping[str, tuple[Any, str]]) -> dict[str, Any]:

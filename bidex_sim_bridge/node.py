@@ -35,10 +35,14 @@ jump. Unknown names, a length mismatch or NaN reject the whole message (logged).
 Services (reliable):
 
 - ``~/spawn_object`` (bidex_interfaces/SpawnObject): rebuild the world with ``object_id`` (a
-  library id, or a mesh path scaled to ``object_extent``; empty = an empty table) at
-  ``pose``: position all zero = resting at the table centre (0.55, 0); z == 0 = resting on
-  the table at (x, y) turned by the quaternion's yaw; else that exact pose. An unknown id or
-  a bad mesh answers ``success: false`` with the reason and keeps the old world.
+  library id, or a mesh file scaled to the request's ``extent``, else ``object_extent``;
+  empty = an empty table) at ``pose``: position all zero = resting at the table centre
+  (0.55, 0); z == 0 = resting on the table at (x, y) turned by the quaternion's yaw; else
+  that exact pose, which must lie inside the layout's workspace box. A mesh path is opened
+  only when it lies under one of the ``mesh_dirs`` (default none: library ids only); no other
+  request string ever reaches the filesystem. An unknown id, a path outside them, a bad mesh
+  or a pose out of bounds answers ``success: false`` with the reason (quoting at most 80
+  characters of the id) and keeps the old world.
 - ``~/reset`` (std_srvs/Trigger): arms home, hands open, the object back at its spawn pose.
 
 Parameters (all declared with descriptions; see ``config/graph.yaml``): ``object_id``,
@@ -83,6 +87,8 @@ from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
 from bidex_common.arm import SIDES  # noqa: E402
 from bidex_common.objects import ObjectError, UnknownObjectError, load_object  # noqa: E402
+from bidex_common.objects.library import all_ids  # noqa: E402
+from bidex_common.objects.user import MESH_SUFFIXES  # noqa: E402
 from bidex_common.ros_node import (  # noqa: E402
     EXIT_BAD_PARAMETERS,
     declare_parameters,
@@ -90,10 +96,20 @@ from bidex_common.ros_node import (  # noqa: E402
     exit_process,
     loopback_only,
 )
+from bidex_common.text import clip, quote  # noqa: E402
 from bidex_sim_bridge.robot_scene import resting_pose  # noqa: E402
 from bidex_sim_bridge.robot_sim import RobotSim  # noqa: E402
 
 NODE_NAME = "sim"
+_LIBRARY_IDS: frozenset[str] = frozenset()
+
+
+def _library_ids() -> frozenset[str]:
+    global _LIBRARY_IDS
+    if not _LIBRARY_IDS:
+        _LIBRARY_IDS = frozenset(all_ids())
+    return _LIBRARY_IDS
+
 READY_LINE = f"BIDEX_READY {NODE_NAME}"
 
 #: name -> (default, description)
@@ -101,6 +117,9 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "object_id": ("pot/003", "object at start: library id (bidex objects) or mesh path; "
                   "empty = an empty table"),
     "object_extent": (0.0, "largest extent [m] a mesh path is scaled to (0 = the library's)"),
+    "mesh_dirs": ("", "directories (separated by ':') whose mesh files a spawn request may "
+                  "name; empty = none, library ids only"),
+    "max_object_id_chars": (256, "spawn requests with a longer object_id are refused"),
     "seed": (0, "seed of the depth noise and the extrinsic error draw"),
     "physics_rate_hz": (100.0, "physics timer rate; each tick steps as many 2 ms steps as the "
                         "realtime factor asks"),
@@ -382,7 +401,7 @@ class SimNode(Node):
         names, q = list(msg.joint_names), np.asarray(last.positions, dtype=float)
         unknown = [n for n in names if n not in self._joint_index]
         if unknown or len(names) != len(q) or not len(q) or not np.isfinite(q).all():
-            why = (f"unknown joints {unknown[:4]}" if unknown else
+            why = (f"unknown joints {[clip(n) for n in unknown[:4]]}" if unknown else
                    f"{len(names)} names but {len(q)} positions" if len(names) != len(q) else
                    "no joints" if not len(q) else "NaN or inf positions")  # fmt: skip
             log.warning(f"command rejected: {why}")
@@ -429,6 +448,15 @@ class SimNode(Node):
             return None
         if not pos.any():
             return None  # the library default: resting at the table centre
+        layout = self.sim.scene.layout
+        lo, hi = np.asarray(layout.workspace_lo), np.asarray(layout.workspace_hi)
+        if p.z == 0.0:  # resting on the table: only x, y count
+            lo, hi, pos_checked = lo[:2], hi[:2], pos[:2]
+        else:
+            pos_checked = pos
+        if not ((pos_checked >= lo) & (pos_checked <= hi)).all():
+            raise ValueError(f"pose position {np.array2string(pos, precision=3)} m is outside "
+                             f"the workspace box {lo.tolist()} .. {hi.tolist()} m")
         norm = float(np.linalg.norm(quat))
         if norm < 1e-9:
             raise ValueError("pose orientation is a zero quaternion")
@@ -440,20 +468,50 @@ class SimNode(Node):
                                 layout=self.sim.scene.layout)  # fmt: skip
         return pos, quat
 
+    def _spawn_source(self, oid: str) -> str:
+        """What ``load_object`` may open for request id ``oid``: the library id itself, or a
+        mesh path resolved inside one of ``mesh_dirs``; ValueError otherwise. Nothing here
+        touches the filesystem before the id is known to be a library id or a path under an
+        allowed directory."""
+        limit = int(self.p["max_object_id_chars"])
+        if len(oid) > limit:
+            raise ValueError(f"object_id is {len(oid)} characters long (at most {limit})")
+        if any(ord(c) < 32 or ord(c) == 127 for c in oid):
+            raise ValueError("object_id holds control characters")
+        if oid in _library_ids():
+            return oid
+        if not oid.lower().endswith(MESH_SUFFIXES):
+            raise UnknownObjectError(f"unknown object id (not a library id such as 'pot/003', "
+                                     f"nor a mesh file: {', '.join(MESH_SUFFIXES)})")
+        dirs = [d for d in str(self.p["mesh_dirs"]).split(os.pathsep) if d.strip()]
+        if not dirs:
+            raise ValueError("mesh files are not served: the sim node's mesh_dirs parameter is "
+                             "empty (library ids only)")  # fmt: skip
+        lexical = os.path.abspath(oid)  # no filesystem access yet
+        for d in dirs:
+            root = os.path.abspath(d)
+            if os.path.commonpath([root, lexical]) == root:
+                real, real_root = os.path.realpath(lexical), os.path.realpath(root)
+                if os.path.commonpath([real_root, real]) == real_root:  # no symlink way out
+                    return real
+        raise ValueError(f"mesh path outside the allowed mesh_dirs ({len(dirs)} configured)")
+
     def _on_spawn(self, req, resp):
         oid = req.object_id.strip()
+        shown = quote(oid)
         t0 = time.perf_counter()
         try:
-            asset = load_object(oid, self.extent) if oid else None
+            extent = float(req.extent) or self.extent
+            asset = load_object(self._spawn_source(oid), extent) if oid else None
             pose = self._pose_request(asset, req.pose)
             self._in_render_thread(lambda: self.sim.spawn(asset, pose))
         except (UnknownObjectError, ObjectError, ValueError, KeyError, OSError) as exc:
-            resp.success, resp.reason = False, f"cannot spawn {oid!r}: {exc}"
+            resp.success, resp.reason = False, f"cannot spawn {shown}: {clip(exc, 300)}"
             self.get_logger().warning(resp.reason)
             return resp
         except Exception as exc:  # noqa: BLE001 - the node must survive any bad request
             resp.success = False
-            resp.reason = f"cannot spawn {oid!r}: {type(exc).__name__}: {exc}"
+            resp.reason = f"cannot spawn {shown}: {type(exc).__name__}: {clip(exc, 300)}"
             self.get_logger().error(resp.reason)
             return resp
         self._index_joints()
@@ -463,7 +521,7 @@ class SimNode(Node):
         where = "" if asset is None else " at " + np.array2string(
             self.sim.object_pose()[0], precision=3)
         resp.success = True
-        resp.reason = (f"spawned {oid or 'an empty table'}{where} in "
+        resp.reason = (f"spawned {clip(oid) or 'an empty table'}{where} in "
                        f"{time.perf_counter() - t0:.2f} s")  # fmt: skip
         self.get_logger().info(resp.reason)
         return resp

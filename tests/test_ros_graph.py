@@ -56,7 +56,9 @@ PROBE = """
         return {"count": r.count, "hz": r.hz}
 
     def spawn(a):
-        r = bx.spawn_object(a["object_id"], timeout=a.get("timeout", 60.0))
+        pose = (a["pos"], a.get("quat", [1.0, 0.0, 0.0, 0.0])) if "pos" in a else None
+        r = bx.spawn_object(a["object_id"], pose, timeout=a.get("timeout", 60.0),
+                            extent=a.get("extent", 0.0))
         return {"success": r.success, "reason": r.reason, "seconds": r.seconds}
 
     HANDLERS = {"graph": graph, "rate": rate, "cloud": cloud, "spawn": spawn,
@@ -99,12 +101,28 @@ def stats():
 
 
 @pytest.fixture(scope="module")
-def graph(stats):
+def meshes(tmp_path_factory):
+    """A mesh file in a directory the sim may open (``mesh_dirs``) and one outside it."""
+    import trimesh
+
+    root = tmp_path_factory.mktemp("meshes")
+    allowed, outside = root / "allowed", root / "outside"
+    allowed.mkdir()
+    outside.mkdir()
+    box = trimesh.creation.box(extents=(0.12, 0.10, 0.08))
+    for d in (allowed, outside):
+        box.export(d / "box.obj")
+    return {"allowed": allowed, "inside": allowed / "box.obj", "outside": outside / "box.obj"}
+
+
+@pytest.fixture(scope="module")
+def graph(stats, meshes):
     from bidex.launcher import launch
 
     lines: list[str] = []
     t0 = time.monotonic()
-    g = launch(["sim", "perception"], domain_id=DOMAIN, respawn=True, log=lines.append)
+    g = launch(["sim", "perception"], domain_id=DOMAIN, respawn=True, log=lines.append,
+               parameters={"sim": {"mesh_dirs": str(meshes["allowed"])}})  # fmt: skip
     g.test_lines = lines
     try:
         stats["ready_s"] = round(g.wait_ready(timeout=120.0), 2)
@@ -185,6 +203,50 @@ def test_unknown_object_fails_with_a_reason_and_the_graph_keeps_publishing(probe
     assert "pot/999" in r["reason"] and "unknown" in r["reason"], r["reason"]
     c = probe("cloud", timeout=30.0, newer_than=now)  # the same world, still perceived
     assert c["n"] == 8192 and c["stamp"] > now and c["dist_max"] < 0.2
+
+
+def test_spawn_requests_are_bounded_and_open_only_allow_listed_meshes(probe, meshes, stats):
+    """What a spawn request may make the sim do: a 100 k-character id is refused at once with
+    a bounded reason (it never reaches the filesystem: no "File name too long"), a pose 1e9 m
+    away is refused, a mesh outside ``mesh_dirs`` (even an existing file) is never opened,
+    and one inside it is spawned at the requested extent."""
+    huge = probe("spawn", object_id="x" * 100_000, timeout=30.0)
+    assert huge["success"] is False and len(huge["reason"]) < 400, huge["reason"][:500]
+    assert "100000 characters" in huge["reason"] and "too long" not in huge["reason"]
+    assert huge["seconds"] < 5.0
+    far = probe("spawn", object_id=OBJECT, pos=[1e9, 0.0, 0.3], timeout=30.0)
+    assert far["success"] is False and "outside the workspace" in far["reason"], far
+    out = probe("spawn", object_id=str(meshes["outside"]), extent=0.2, timeout=30.0)
+    assert out["success"] is False and "outside the allowed mesh_dirs" in out["reason"], out
+    sneaky = str(meshes["allowed"] / ".." / "outside" / "box.obj")
+    out = probe("spawn", object_id=sneaky, extent=0.2, timeout=30.0)
+    assert out["success"] is False and "outside the allowed mesh_dirs" in out["reason"], out
+    ok = probe("spawn", object_id=str(meshes["inside"]), extent=0.2, timeout=60.0)
+    stats["user_mesh_spawn_s"] = round(ok["seconds"], 2)
+    assert ok["success"] is True, ok["reason"]
+    assert probe("spawn", object_id=OBJECT, timeout=60.0)["success"]
+
+
+def _inet_sockets(pid: int) -> list[tuple[str, str]]:
+    """(protocol, local address) of every IPv4/IPv6 socket process ``pid`` holds."""
+    import psutil
+
+    out = []
+    for c in psutil.Process(pid).net_connections(kind="inet"):
+        proto = "udp" if c.type == 2 else "tcp"  # socket.SOCK_DGRAM == 2
+        out.append((proto, c.laddr.ip))
+    return out
+
+
+def test_no_node_socket_is_bound_beyond_loopback(graph, stats):
+    """The Fast DDS profile (bidex.ros_env) lets the nodes bind only loopback: no socket of
+    sim or perception listens on 0.0.0.0, :: or an outward interface's address."""
+    found = {name: _inet_sockets(graph.pid(name)) for name in ("sim", "perception")}
+    stats["sockets"] = {n: sorted(set(v)) for n, v in found.items()}
+    for name, socks in found.items():
+        assert socks, f"{name} holds no socket at all: is it a DDS participant?"
+        beyond = [(p, ip) for p, ip in socks if not (ip.startswith("127.") or ip == "::1")]
+        assert not beyond, f"{name} binds beyond loopback: {sorted(set(beyond))}"
 
 
 def test_killed_perception_is_respawned_and_the_cloud_resumes(graph, probe, stats):

@@ -153,10 +153,14 @@ def test_a_failure_while_the_context_is_live_still_fails_the_node():
     assert "returned" not in proc.stdout and "stopped during shutdown" not in proc.stderr
 
 
-def test_ros_entry_points_force_loopback_discovery_over_an_inherited_setting():
+@pytest.mark.parametrize("profile, expected", [
+    ("ours", "SYSTEM_DEFAULT"), ("none", "LOCALHOST")])  # fmt: skip
+def test_ros_entry_points_force_loopback_discovery_over_an_inherited_setting(profile, expected):
     """The network rule holds even when the shell asks for SUBNET: loopback_only (called by
     spin_node, the sim's main and the client before rclpy.init) and `import bidex.cli` set
-    the variable that rmw reads, at the C level where rmw reads it."""
+    the variable that rmw reads, at the C level where rmw reads it: SYSTEM_DEFAULT under the
+    project's loopback-only Fast DDS profile (rmw then keeps its transports), else
+    LOCALHOST."""
     code = textwrap.dedent("""
         import ctypes, os
         libc = ctypes.CDLL(None)
@@ -171,10 +175,25 @@ def test_ros_entry_points_force_loopback_discovery_over_an_inherited_setting():
         print(before, after, libc.getenv(key).decode())
     """)
     env = ros_test_env(DOMAIN) | {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"}
+    if profile == "none":
+        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = ""
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=120)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert proc.stdout.split() == ["SUBNET", "LOCALHOST", "LOCALHOST"]
+    assert proc.stdout.split() == ["SUBNET", expected, "LOCALHOST"]
+
+
+def test_the_loopback_profile_is_recognised_by_the_node_side_check():
+    """bidex.ros_env writes the profile, bidex_common.ros_node recognises it by its transport
+    id: the two spellings must agree."""
+    from bidex.ros_env import LOOPBACK_TRANSPORT_ID, discovery_range, fastdds_profile_path
+
+    code = "from bidex_common.ros_node import LOOPBACK_TRANSPORT_ID as t; print(t)"
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=ros_test_env(DOMAIN),
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.stdout.split() == [LOOPBACK_TRANSPORT_ID], proc.stderr[-2000:]
+    assert discovery_range(fastdds_profile_path()) == "SYSTEM_DEFAULT"
+    assert discovery_range(None) == "LOCALHOST"
 
 
 def test_a_bad_camera_extrinsic_is_refused_not_fatal():
