@@ -80,6 +80,7 @@ from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import PoseStamped
 from rclpy.action import ActionClient, ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.task import Future
@@ -87,12 +88,17 @@ from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from bidex.pipeline import GraspRequestSpec, RequestError, RequestLimits, check_request
+from bidex.pipeline import served_methods as _served_methods
 from bidex_affordance.inference import DEFAULT_SELECTION, DEFAULT_TEMPERATURE
 from bidex_arm_ik.execution import (
     PHASES,
+    WAIT_STEP_S,
     ExecutionConfig,
+    GoalLimits,
     PlanError,
     build_plan,
+    config_for_goal,
     run_plan,
     select_executable,
 )
@@ -109,6 +115,7 @@ from bidex_common.ros_msgs import (
     stamp_to_s,
 )
 from bidex_common.ros_node import declare_parameters, exit_process, spin_node
+from bidex_common.text import clip
 from bidex_refine.methods import METHODS
 
 NODE_NAME = "executor"
@@ -118,8 +125,7 @@ ARM_JOINTS = {s: tuple(f"{ARM_PREFIX[s]}{n}" for n in arm_joint_names()) for s i
 HAND_JOINTS = {s: tuple(f"{HAND_PREFIX[s]}{n}" for n in finger_joint_names(s))
                for s in SIDES}  # fmt: skip
 #: methods the graph serves, and which of them start from affordance keypoints
-SERVED_METHODS = tuple(m for m, c in METHODS.items() if c.init == "random"
-                       or c.keypoint_source in ("model", "joint-model"))  # fmt: skip
+SERVED_METHODS = _served_methods()
 KEYPOINT_METHODS = tuple(m for m in SERVED_METHODS if METHODS[m].init == "keypoints")
 
 _EXEC_DEFAULTS = ExecutionConfig()
@@ -166,7 +172,15 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "ik_timeout_s": (30.0, "/ik_filter/filter must answer within this [s]"),
     "plan_timeout_s": (30.0, "the plan step stops looking for an executable grasp after this "
                        "[s]"),
-    "execute_timeout_s": (120.0, "the execution action must finish within this [s]"),
+    "execute_timeout_s": (120.0, "the execution action must finish within this [s], whether "
+                          "its goal came from a grasp request or straight to the action"),
+    "max_hold_s": (30.0, "an execution goal's hold_s may be at most this [s]"),
+    "max_lift_height_m": (0.4, "an execution goal's lift_height_m may be at most this [m]"),
+    "max_steps": (20000, "grasp requests with more optimiser steps are refused at once (the "
+                  "refine node's max_steps)"),
+    "max_candidates": (256, "grasp requests with more candidates are refused at once (the "
+                       "refine node's max_candidates)"),
+    "max_object_id_chars": (256, "grasp requests with a longer object_id are refused"),
     "cancel_wait_s": (15.0, "after an execute timeout, wait this long for the cancelled "
                       "execution to stop the arms [s]"),
     "service_wait_s": (5.0, "a service not advertised within this is 'not available' [s]"),
@@ -189,6 +203,10 @@ LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
 #: wake-up of rclpy's Python executor costs CPU the refine node needs (a 50 ms poll made this
 #: node burn ~16 CPU-s during one 50 s request on 2 cores)
 POLL_S = 0.2
+#: the refine job is told to stop this much before the executor stops waiting for it [s]
+REFINE_MARGIN_S = 5.0
+#: a response's reason, whatever it quotes, is at most this long
+MAX_REASON_CHARS = 1000
 
 
 class StepFailure(RuntimeError):
@@ -203,8 +221,20 @@ def _duration(seconds: float) -> Duration:
 class RosRobot:
     """:class:`bidex_arm_ik.execution.Robot` over the sim node's topics."""
 
-    def __init__(self, node: ExecutorNode) -> None:
+    def __init__(self, node: ExecutorNode, should_stop=None) -> None:
         self.node = node
+        self.should_stop = should_stop or (lambda: False)
+
+    def _sleep(self, seconds: float) -> bool:
+        """Sleep ``seconds`` in short steps; False (at once) when asked to stop."""
+        end = time.monotonic() + seconds
+        while True:
+            if self.should_stop():
+                return False
+            left = end - time.monotonic()
+            if left <= 0:
+                return True
+            time.sleep(min(WAIT_STEP_S, left))
 
     def move(self, arms, hands, duration_s: float, settle_s: float) -> None:
         node = self.node
@@ -221,20 +251,40 @@ class RosRobot:
         msg.header.frame_id = node.base_frame
         msg.header.stamp = node.get_clock().now().to_msg()
         node.pub_cmd.publish(msg)
-        time.sleep(duration_s)
+        if not self._sleep(duration_s):
+            self.hold_still()
+            return
         if not arms:
-            time.sleep(settle_s)
+            self._sleep(settle_s)
             return
         deadline = time.monotonic() + settle_s + float(node.p["arrive_slack_s"]) + duration_s
         tol = float(node.p["arrive_tol_rad"])
-        while time.monotonic() < deadline:
+        while time.monotonic() < deadline and not self.should_stop():
             err = max(float(np.abs(self.arm_q(s) - np.asarray(q)).max()) for s, q in arms.items())
             if err < tol:
                 break
             time.sleep(0.02)
 
+    def hold_still(self) -> None:
+        """Stop a ramp in progress: command the arms where they are now (a cancel must not
+        leave them running on to the old target)."""
+        try:
+            here = {s: self.arm_q(s) for s in SIDES}
+        except StepFailure:
+            return
+        names: list[str] = []
+        values: list[float] = []
+        for side, q in here.items():
+            names += ARM_JOINTS[side]
+            values += [float(v) for v in q]
+        point = JointTrajectoryPoint(positions=values, time_from_start=_duration(0.0))
+        msg = JointTrajectory(joint_names=names, points=[point])
+        msg.header.frame_id = self.node.base_frame
+        msg.header.stamp = self.node.get_clock().now().to_msg()
+        self.node.pub_cmd.publish(msg)
+
     def wait(self, seconds: float) -> None:
-        time.sleep(seconds)
+        self._sleep(seconds)
 
     def object_position(self) -> np.ndarray:
         return self.node.latest_pose()
@@ -266,6 +316,14 @@ class ExecutorNode(Node):
                              "with one, the thread a moving robot blocks is the only one, and "
                              "no timeout could fire")  # fmt: skip
         self.base_frame = str(p["base_frame"])
+        self.goal_limits = GoalLimits(max_hold_s=float(p["max_hold_s"]),
+                                      max_lift_height_m=float(p["max_lift_height_m"]))
+        self.request_limits = RequestLimits(max_steps=int(p["max_steps"]),
+                                            max_candidates=int(p["max_candidates"]),
+                                            max_object_id_chars=int(p["max_object_id_chars"]))
+        if not 0 < float(p["execute_timeout_s"]) < math.inf:
+            raise ValueError(f"execute_timeout_s must be finite and > 0, got "
+                             f"{p['execute_timeout_s']}")  # fmt: skip
         self.checker = ReachabilityChecker()  # IK for the plan's waypoints and palm FK
         self._state_lock = threading.Lock()
         self._joints: dict[str, float] = {}
@@ -313,7 +371,10 @@ class ExecutorNode(Node):
                                           callback_group=calls)  # fmt: skip
         self._sleep_lock = threading.Lock()
         self._sleepers: list[tuple[float, Future]] = []
-        self.create_timer(POLL_S / 2, self._tick, callback_group=MutuallyExclusiveCallbackGroup())
+        # the awaiting coroutines' clock: steady, so no ROS time source (use_sim_time without
+        # a /clock publisher, a clock jump) can freeze or cut short a request's waits
+        self.create_timer(POLL_S / 2, self._tick, callback_group=MutuallyExclusiveCallbackGroup(),
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))  # fmt: skip
         self.create_service(GraspRequest, "/bidex/grasp", self._on_grasp, callback_group=calls)
 
     # ------------------------------------------------------------------ state
@@ -476,7 +537,9 @@ class ExecutorNode(Node):
         resp.timings = [PhaseTiming(phase=n, seconds=float(s)) for n, s in timings]
         self.served += 1
         summary = ", ".join(f"{n} {s:.1f} s" for n, s in timings)
-        text = (f"grasp request {req.object_id or '(table)'} / {req.method or 'default'}: "
+        resp.reason = clip(resp.reason, MAX_REASON_CHARS)  # each echo is bounded; so is all
+        text = (f"grasp request {clip(req.object_id) or '(table)'} / "
+                f"{clip(req.method) or 'default'}: "
                 f"{'success' if resp.success else 'failure: ' + resp.reason} ({summary})")
         # (rclpy forbids one call site logging at two severities)
         if resp.success:
@@ -487,23 +550,27 @@ class ExecutorNode(Node):
 
     async def _grasp(self, req, resp, timings: list) -> None:
         p = self.p
+        try:  # the whole request, before any work (and before "busy": a bad request is bad)
+            spec = check_request(
+                GraspRequestSpec(object_id=req.object_id, object_extent=req.object_extent,
+                                 method=req.method, steps=req.steps,
+                                 n_candidates=req.n_candidates, seed=req.seed,
+                                 execute=req.execute),
+                self.request_limits, str(p["default_method"]), SERVED_METHODS)  # fmt: skip
+        except RequestError as exc:
+            raise StepFailure(f"request: {exc}") from None
         if self._goal_active:  # an action goal moves the arms (sent directly, or one that
             # outlived its request's cancel): a spawn or a cloud now would meet moving arms
             raise StepFailure("busy: the arms are executing a grasp (the execution action)")
-        method = req.method.strip() or str(p["default_method"])
-        if method not in SERVED_METHODS:
-            raise StepFailure(f"request: unknown or unserved method {method!r}; the graph "
-                              f"serves {', '.join(SERVED_METHODS)}")  # fmt: skip
-        if req.steps < 0 or req.n_candidates < 0:
-            raise StepFailure(f"request: steps ({req.steps}) and n_candidates "
-                              f"({req.n_candidates}) must be >= 0 (0 = the refine defaults)")
+        method = spec.method
 
         # 1. spawn
         t = time.perf_counter()
         newer_than = self.now_s() - float(p["cloud_max_age_s"])
-        oid = req.object_id.strip()
+        oid = spec.object_id
         if oid:
-            r = await self._call(self.cli_spawn, SpawnObject.Request(object_id=oid),
+            r = await self._call(self.cli_spawn,
+                                 SpawnObject.Request(object_id=oid, extent=spec.object_extent),
                                  float(p["spawn_timeout_s"]), "spawn")  # fmt: skip
             if not r.success:
                 raise StepFailure(f"spawn: {r.reason}")
@@ -536,17 +603,22 @@ class ExecutorNode(Node):
         timings.append(("perception", time.perf_counter() - t))
 
         # 3. affordance
-        rq = RefineGrasps.Request(cloud=cloud, method=method, steps=int(req.steps),
-                                  n_candidates=int(req.n_candidates), seed=int(req.seed))
+        # the refine job stops when this request stops waiting for it (timeout_s, a little
+        # less than ours so that its reason comes back) or when this node goes away
+        refine_wait = float(p["refine_timeout_s"])
+        rq = RefineGrasps.Request(cloud=cloud, method=method, steps=spec.steps,
+                                  n_candidates=spec.n_candidates, seed=spec.seed,
+                                  timeout_s=max(1.0, refine_wait - REFINE_MARGIN_S),
+                                  requester=self.get_fully_qualified_name())  # fmt: skip
         if method in KEYPOINT_METHODS:
             t = time.perf_counter()
             a = await self._call(
                 self.cli_affordance,
                 PredictAffordance.Request(
                     cloud=cloud, selection=str(p["affordance_selection"]),
-                    temperature=float(p["affordance_temperature"]), seed=int(req.seed),
-                    num_pairs=min(int(req.n_candidates), int(p["affordance_max_pairs"]))
-                    if int(req.n_candidates) > 0 else int(p["affordance_pairs"])),
+                    temperature=float(p["affordance_temperature"]), seed=spec.seed,
+                    num_pairs=min(spec.n_candidates, int(p["affordance_max_pairs"]))
+                    if spec.n_candidates > 0 else int(p["affordance_pairs"])),
                 float(p["affordance_timeout_s"]), "affordance")  # fmt: skip
             if not a.success:
                 raise StepFailure(f"affordance: {a.reason}")
@@ -556,7 +628,7 @@ class ExecutorNode(Node):
 
         # 4. refine
         t = time.perf_counter()
-        r = await self._call(self.cli_refine, rq, float(p["refine_timeout_s"]), "refine")
+        r = await self._call(self.cli_refine, rq, refine_wait, "refine")
         if not r.success:
             raise StepFailure(f"refine: {r.reason}")
         if not r.grasps:
@@ -717,32 +789,48 @@ class ExecutorNode(Node):
         grasp = msg_to_grasp(goal.grasp)
         if grasp.frame != self.base_frame:
             raise PlanError(f"the grasp is in frame {grasp.frame!r}, not {self.base_frame!r}")
+        values = np.asarray(goal.arm_joint_solutions, dtype=float)
+        if len(values) != SOLUTION_SIZE or not np.isfinite(values).all():
+            raise PlanError(f"goal field arm_joint_solutions must be {SOLUTION_SIZE} finite joint "
+                            f"values (one grasp), got {len(values)}"
+                            + ("" if np.isfinite(values).all() else " with NaN or inf"))
         sols = unflatten_solutions(list(goal.arm_joint_solutions))
         if len(sols) != 1:
             raise PlanError(f"expected the 36 arm joint values of one grasp, got {len(sols)} "
                             "solutions")  # fmt: skip
-        cfg = self.exec_config
-        over = {}
-        if goal.lift_height_m > 0:
-            over["lift_height_m"] = float(goal.lift_height_m)
-            over["success_lift_m"] = min(cfg.success_lift_m, float(goal.lift_height_m))
-        if goal.hold_s > 0:
-            over["hold_s"] = float(goal.hold_s)
-        if over:
-            cfg = dataclasses.replace(cfg, **over)
-        robot = RosRobot(self)
+        cfg = config_for_goal(self.exec_config, goal.lift_height_m, goal.hold_s,
+                              self.goal_limits)  # fmt: skip
+        timeout = float(self.p["execute_timeout_s"])
+        deadline = time.monotonic() + timeout  # whoever sent the goal
+        timed_out = threading.Event()
+
+        def should_stop() -> bool:
+            if goal_handle.is_cancel_requested:
+                return True
+            if time.monotonic() >= deadline:
+                timed_out.set()
+                return True
+            return False
+
+        robot = RosRobot(self, should_stop)
         start = {s: robot.arm_q(s) for s in SIDES}
         robot.object_position()  # fails early without a ground-truth pose
         with self._ik_lock:
             plan = build_plan(grasp, sols[0], cfg, start_q=start)
+        if plan.duration_s > timeout:
+            raise PlanError(f"the plan takes {plan.duration_s:.1f} s, longer than "
+                            f"execute_timeout_s ({timeout:g} s)")  # fmt: skip
         fb = ExecuteGrasp.Feedback()
 
         def progress(phase: str, fraction: float) -> None:
             fb.phase, fb.progress = phase, float(fraction)
             goal_handle.publish_feedback(fb)
 
-        return run_plan(robot, plan, cfg, on_progress=progress,
-                        should_stop=lambda: goal_handle.is_cancel_requested)  # fmt: skip
+        res = run_plan(robot, plan, cfg, on_progress=progress, should_stop=should_stop)
+        if timed_out.is_set() and not res.success:
+            res.reason = (f"{res.failed_phase or 'execution'}: stopped, execute_timeout_s "
+                          f"({timeout:g} s) passed")  # fmt: skip
+        return res
 
 
 def _cancel_if_accepted(sent: Future) -> None:

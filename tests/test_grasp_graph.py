@@ -20,6 +20,7 @@ Tests share one graph and run in file order. Skipped only when ros_ws/install do
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import time
@@ -34,6 +35,7 @@ pytestmark = needs_ros_build
 DOMAIN = domain_id("test_grasp_graph")
 TINY = {"steps": 10, "n_candidates": 4}
 REFINE_TIMEOUT_S = 40.0  # the executor's refine_timeout_s in this graph
+EXECUTE_TIMEOUT_S = 30.0  # its execute_timeout_s (an execution of the fixture grasp: ~12 s)
 
 PROBE = """
     import math
@@ -100,6 +102,8 @@ PROBE = """
         req = GraspRequest.Request(object_id=a.get("object_id", ""), method=a["method"],
                                    steps=a.get("steps", 0),
                                    n_candidates=a.get("n_candidates", 0),
+                                   seed=a.get("seed", 0),
+                                   object_extent=a.get("object_extent", 0.0),
                                    execute=a.get("execute", False))
         pending["fut"], pending["t0"] = grasp_cli.call_async(req), time.monotonic()
         return {}
@@ -126,7 +130,9 @@ PROBE = """
     def send_goal(a):
         g = BimanualGrasp(np.array([a["wrist_pos"]]), np.array([a["wrist_rot"]]),
                           np.array([a["joints"]]), np.array([0]), "base")
-        goal = ExecuteGrasp.Goal(grasp=grasp_to_msg(g), arm_joint_solutions=a["solutions"])
+        goal = ExecuteGrasp.Goal(grasp=grasp_to_msg(g), arm_joint_solutions=a["solutions"],
+                                 hold_s=float(a.get("hold_s", 0.0)),
+                                 lift_height_m=float(a.get("lift_height_m", 0.0)))
         if not action.wait_for_server(timeout_sec=10.0):
             return None, "no action server"
         phases = []
@@ -172,7 +178,31 @@ PROBE = """
         return {"status": r.status, "success": r.result.success, "reason": r.result.reason,
                 "seconds": time.monotonic() - t0, "phases": list(pending["phases"])}
 
+    def execute_result(a):
+        handle, t0 = pending["goal"], time.monotonic()
+        rf = handle.get_result_async()
+        spin_until(rf.done, a["timeout"])
+        if not rf.done():
+            return {"error_": "no result", "phases": list(pending["phases"])}
+        r = rf.result()
+        return {"status": r.status, "success": r.result.success, "reason": r.result.reason,
+                "seconds": time.monotonic() - t0, "phases": list(pending["phases"])}
+
+    def set_param(a):
+        from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+        from rcl_interfaces.srv import SetParameters
+
+        value = ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=a["value"])
+        r, dt = call(SetParameters, f"/{a['node']}/set_parameters",
+                     SetParameters.Request(parameters=[Parameter(name=a["name"], value=value)]),
+                     a["timeout"])
+        if r is None:
+            return {"answered": False}
+        return {"answered": True, "successful": r.results[0].successful,
+                "reason": r.results[0].reason}
+
     HANDLERS = {"execute_start": execute_start, "execute_cancel": execute_cancel,
+                "execute_result": execute_result, "set_param": set_param,
                 "graph": graph, "rate": rate, "heatmap": heatmap, "grasp": grasp,
                 "grasp_start": grasp_start, "grasp_finish": grasp_finish, "spawn": spawn,
                 "pose": pose, "execute": execute}
@@ -212,7 +242,8 @@ def graph(tmp_path_factory, stats):
         "sim": {"object_id": "box/000", "status_period_s": 0.0},
         "affordance": {"checkpoint": str(ckpt), "status_period_s": 0.0},
         "refine": {"grid_resolution": 48, "status_period_s": 0.0},
-        "executor": {"refine_timeout_s": REFINE_TIMEOUT_S, "server_gone_s": 2.0},
+        "executor": {"refine_timeout_s": REFINE_TIMEOUT_S, "server_gone_s": 2.0,
+                     "execute_timeout_s": EXECUTE_TIMEOUT_S},
     }
     lines: list[str] = []
     t0 = time.monotonic()
@@ -293,20 +324,38 @@ def test_affordance_heatmaps_of_the_live_cloud_are_in_unit_range(probe, stats):
 
 
 @pytest.mark.parametrize("request_, words", [
-    ({"object_id": "pot/999", "method": "bimangrasp"}, ("spawn:", "pot/999", "unknown")),
-    ({"method": "teleport"}, ("request:", "unknown or unserved method 'teleport'")),
+    ({"object_id": "pot/999", "method": "bimangrasp"}, ("request:", "object_id", "'pot/999'")),
+    ({"method": "teleport"}, ("request:", "method 'teleport' is unknown or not served")),
     ({"method": "oracle"}, ("request:", "'oracle'")),
-    ({"method": "bimangrasp", "steps": -5}, ("request:", "must be >= 0")),
-], ids=["unknown-object", "unknown-method", "unserved-method", "negative-steps"])  # fmt: skip
-def test_malformed_requests_fail_fast_with_a_reason(probe, request_, words):
+    ({"method": "bimangrasp", "steps": -5}, ("request:", "steps = -5 is out of range")),
+    ({"method": "bimangrasp", "steps": 30000}, ("request:", "steps = 30000", "20000")),
+    ({"method": "ours", "n_candidates": 300}, ("request:", "n_candidates = 300", "256")),
+    ({"method": "ours", "seed": -1}, ("request:", "seed = -1 is out of range")),
+    ({"method": "ours", "object_id": "x" * 100_000},
+     ("request:", "object_id is 100000 characters long", "xxx")),
+    ({"method": "ours", "object_id": "/etc/passwd"}, ("request:", "object_id '/etc/passwd'")),
+    ({"method": "ours", "object_id": "pot/003", "object_extent": 1e9},
+     ("request:", "object_extent")),
+], ids=["unknown-object", "unknown-method", "unserved-method", "negative-steps", "too-many-steps",
+        "too-many-candidates", "negative-seed", "huge-object-id", "a-path", "huge-extent",
+        ])  # fmt: skip
+def test_malformed_requests_fail_at_once_naming_the_field(graph, probe, request_, words):
+    """The whole request is checked before any work: no spawn, no cloud, no refine, within a
+    second of the executor's own time; the reason names the field and quotes the input only
+    up to 80 characters (a 100 k-character id gave a 200 KB reason and 300 KB log lines)."""
+    mark = len(graph.output("executor"))
     probe("grasp_start", timeout=15.0, execute=True, **request_)  # the raw service request
     r = probe("grasp_finish", timeout=30.0)
     assert r["answered"], r
     assert r["success"] is False
     for w in words:
-        assert w in r["reason"], r["reason"]
-    assert r["seconds"] < 15.0
-    assert "refine" not in r["timings"]  # failed before any optimisation
+        assert w in r["reason"], r["reason"][:500]
+    assert len(r["reason"]) < 400, len(r["reason"])
+    assert set(r["timings"]) == {"total"}, r["timings"]  # failed before any step ran
+    assert r["timings"]["total"] < 1.0, r["timings"]
+    assert r["seconds"] < 10.0
+    time.sleep(0.5)  # the executor's log line of this request
+    assert all(len(ln) < 1000 for ln in graph.output("executor")[mark:])
 
 
 def test_the_client_rejects_a_negative_budget_before_sending():
@@ -405,6 +454,60 @@ def test_a_cancelled_execution_stops_and_grasp_requests_meanwhile_are_refused(pr
     assert r["seconds"] < 15.0, r  # within a waypoint (the executor's cancel_wait_s)
 
 
+@pytest.mark.parametrize("field, value, words", [
+    ("hold_s", 1e9, ("goal field hold_s", "out of range")),
+    ("hold_s", math.inf, ("goal field hold_s", "finite")),
+    ("hold_s", math.nan, ("goal field hold_s", "finite")),
+    ("lift_height_m", 50.0, ("goal field lift_height_m", "out of range")),
+    ("hold_s", 29.0, ("the plan takes", "execute_timeout_s")),
+], ids=["hold-1e9", "hold-inf", "hold-nan", "lift-50m", "longer-than-the-timeout"])  # fmt: skip
+def test_execution_goals_out_of_bounds_are_refused_at_once(probe, field, value, words):
+    """A goal sent straight to the action with hold_s 1e9 kept the executor busy forever, and
+    inf raised OverflowError: every field is bounded, and a plan that cannot finish within
+    execute_timeout_s is refused before anything moves."""
+    goal = _spawn_fixture_grasp(probe, spawn=False)
+    r = probe("execute", timeout=30.0, **goal, **{field: value})
+    assert "error_" not in r, r
+    assert r["success"] is False, r
+    for w in words:
+        assert w in r["reason"], r["reason"]
+    assert r["phases"] == [] and r["seconds"] < 10.0, r
+
+
+def test_use_sim_time_is_refused_by_the_executor(probe):
+    """Nothing publishes /clock: with use_sim_time the executor's ROS-clock waits froze."""
+    r = probe("set_param", timeout=30.0, node="executor", name="use_sim_time", value=True)
+    assert r["answered"], r
+    assert r["successful"] is False and "/clock" in r["reason"], r
+
+
+def test_a_cancel_lands_inside_a_long_hold(probe, stats):
+    """The hold is a loop of short waits that look at the cancel (it was one 20 s wait)."""
+    goal = _spawn_fixture_grasp(probe)
+    started = probe("execute_start", timeout=60.0, until_phase="hold", hold_s=20.0, **goal)
+    assert "error_" not in started, started
+    try:
+        assert "hold" in started["phases"], started
+        time.sleep(1.0)  # well inside the hold
+    finally:
+        r = probe("execute_cancel", timeout=30.0)
+    stats["cancel_in_hold"] = r
+    assert r["status"] == 5 and "cancelled" in r["reason"], r  # STATUS_CANCELED
+    assert r["seconds"] < 3.0, r
+
+
+def test_a_direct_goal_is_stopped_at_execute_timeout_s(probe, stats):
+    """A goal sent straight to the action (no grasp request around it) obeys
+    execute_timeout_s too: the plan fits (7 s of motion + a 22 s hold < 30 s), its real run
+    (the arms' settle and arrival waits) does not, and it is stopped at the timeout."""
+    goal = _spawn_fixture_grasp(probe)
+    r = probe("execute", timeout=EXECUTE_TIMEOUT_S + 30.0, hold_s=22.0, **goal)
+    stats["direct_goal_timeout"] = {k: r.get(k) for k in ("reason", "seconds", "phases")}
+    assert "error_" not in r, r
+    assert r["success"] is False and "execute_timeout_s" in r["reason"], r
+    assert r["seconds"] < EXECUTE_TIMEOUT_S + 5.0, r
+
+
 def test_killing_refine_mid_request_fails_in_time_and_it_respawns(graph, probe, stats):
     old = graph.pid("refine")
     starts = graph.starts("refine")
@@ -445,6 +548,44 @@ def test_killing_refine_mid_request_fails_in_time_and_it_respawns(graph, probe, 
     again = probe("grasp", timeout=120.0, method="bimangrasp", execute=False, **TINY)
     stats["after_respawn"] = {k: again[k] for k in ("success", "reason", "timings")}
     assert "refine" in again["timings"], again  # refine answered this time
+    assert again["success"] or again["reason"].startswith("ik_filter"), again["reason"]
+
+
+def test_killing_the_executor_mid_request_stops_its_refine_job_and_it_respawns(graph, probe,
+                                                                              stats):
+    """The requester of a refine job dies: the job stops (it ran on for 63 s, slowing the next
+    request), the launcher brings the executor back, and the graph serves again."""
+    old = graph.pid("executor")
+    starts = graph.starts("executor")
+    mark_e, mark_r = len(graph.output("executor")), len(graph.output("refine"))
+    probe("grasp_start", timeout=15.0, object_id="box/000", method="bimangrasp", steps=20000,
+          n_candidates=64)  # fmt: skip
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline:
+        if any("calling refine" in ln for ln in graph.output("executor")[mark_e:]):
+            break
+        time.sleep(0.2)
+    else:
+        pytest.fail("the executor never called refine: " + _log(graph, "executor"))
+    time.sleep(1.0)
+    t_kill = time.monotonic()
+    os.kill(old, signal.SIGKILL)
+    stopped = None
+    while stopped is None and time.monotonic() < t_kill + 30.0:
+        stopped = next((ln for ln in graph.output("refine")[mark_r:]
+                        if "refinement stopped after" in ln), None)  # fmt: skip
+        time.sleep(0.2)
+    stats["executor_kill_to_refine_stop_s"] = round(time.monotonic() - t_kill, 1)
+    assert stopped is not None, "the refine job ran on:" + _log(graph, "refine")
+    assert "the requester /executor" in stopped, stopped
+    respawn_deadline = time.monotonic() + 90.0
+    while graph.starts("executor") == starts and time.monotonic() < respawn_deadline:
+        time.sleep(0.2)
+    assert graph.starts("executor") == starts + 1
+    graph.wait_ready(timeout=max(1.0, respawn_deadline - time.monotonic()), names=["executor"])
+    again = probe("grasp", timeout=120.0, method="bimangrasp", execute=False, **TINY)
+    stats["after_executor_respawn"] = {k: again[k] for k in ("success", "reason", "timings")}
+    assert "refine" in again["timings"], again
     assert again["success"] or again["reason"].startswith("ik_filter"), again["reason"]
 
 
