@@ -19,11 +19,12 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # the network rule: n
 def cmd_objects(args: argparse.Namespace) -> int:
     from bidex_common.objects import list_objects
 
-    infos = list_objects(args.split)
+    infos = list_objects(args.split, object_set=args.set)
     rows = [info.to_dict() for info in infos]
-    print(f"{'id':<16} {'category':<10} {'split':<7} {'extent_m':>8} {'mass_kg':>8}")
+    width = max([16] + [len(r["id"]) for r in rows])
+    print(f"{'id':<{width}} {'category':<10} {'split':<7} {'extent_m':>8} {'mass_kg':>8}")
     for r in rows:
-        print(f"{r['id']:<16} {r['category']:<10} {r['split']:<7} "
+        print(f"{r['id']:<{width}} {r['category']:<10} {r['split']:<7} "
               f"{r['extent_m']:>8.3f} {r['mass_kg']:>8.2f}")  # fmt: skip
     counts: dict[str, int] = {}
     for r in rows:
@@ -33,7 +34,8 @@ def cmd_objects(args: argparse.Namespace) -> int:
     if args.render:
         from bidex_common.objects.render import render_contact_sheet
 
-        print(f"rendered {render_contact_sheet(args.render, split=args.split)}")
+        sheet = render_contact_sheet(args.render, ids=[r["id"] for r in rows])
+        print(f"rendered {sheet}")
     return 0
 
 
@@ -259,6 +261,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("objects", help="list/export the object library")
     p.add_argument("--split", choices=["seen", "unseen", "novel"], default=None)
+    p.add_argument("--set", choices=["library", "real", "all"], default="library",
+                   help="procedural library (default), the real-object set (real/... ids, "
+                        "from sweethome3d-furniture), or both")
     p.add_argument("--json", metavar="PATH", help="write the list as JSON")
     p.add_argument("--render", metavar="PNG", help="draw a contact sheet of the listed objects")
     p.set_defaults(func=cmd_objects)

@@ -17,6 +17,7 @@ from .asset import (
 )
 from .library import (
     GENERATOR_VERSION,
+    OBJECT_SETS,
     all_ids,
     build_all,
     build_object,
@@ -29,6 +30,7 @@ from .library import (
 __all__ = [
     "GENERATOR_VERSION",
     "NUM_SURFACE_POINTS",
+    "OBJECT_SETS",
     "SPLITS",
     "ObjectAsset",
     "ObjectError",

@@ -141,11 +141,27 @@ def _manifest_infos() -> list[ObjectInfo]:
     return _MANIFEST_CACHE
 
 
-def list_objects(split: str | None = None) -> list[ObjectInfo]:
-    """Library objects from the committed manifest (no geometry is built), optionally by split."""
+OBJECT_SETS = ("library", "real", "all")
+
+
+def list_objects(split: str | None = None, object_set: str = "library") -> list[ObjectInfo]:
+    """Objects from the committed manifests (no geometry is built), optionally by split.
+
+    ``object_set``: ``"library"`` (the procedural objects, the default), ``"real"`` (the
+    real-object set, ids ``real/<category>/<idx>``) or ``"all"`` (library, then real).
+    """
     if split is not None and split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
-    return [o for o in _manifest_infos() if split is None or o.split == split]
+    if object_set not in OBJECT_SETS:
+        raise ValueError(f"unknown object set {object_set!r}; choose one of "
+                         f"{', '.join(OBJECT_SETS)}")
+    out = [] if object_set == "real" else [
+        o for o in _manifest_infos() if split is None or o.split == split]
+    if object_set != "library":
+        from .real import list_real_objects
+
+        out += list_real_objects(split)
+    return out
 
 
 def _cache_path(category: str, idx: int) -> Path:
@@ -218,7 +234,8 @@ def load_library_object(object_id: str, cache: bool = True) -> ObjectAsset:
 
 
 def load_object(spec: str, extent: float | None = None, *, cache: bool = True) -> ObjectAsset:
-    """Load a library object by id (``"pot/007"``) or a user mesh by path.
+    """Load a library object by id (``"pot/007"``), a real object (``"real/vase/002"``) or a
+    user mesh by path.
 
     ``extent`` (metres, 0.05-2.0) is required for user meshes, which are rescaled so their
     largest bbox extent equals it; for library objects it optionally rescales the object
@@ -227,8 +244,12 @@ def load_object(spec: str, extent: float | None = None, *, cache: bool = True) -
     spec = str(spec)
     if extent is not None:
         _check_extent(extent, spec)
+    from .real import is_real_id, load_real_object
     from .user import MESH_SUFFIXES, load_user_mesh
 
+    if is_real_id(spec):
+        asset = load_real_object(spec, cache=cache)
+        return asset.scaled(extent) if extent is not None else asset
     path = Path(spec).expanduser()
     if path.suffix.lower() in MESH_SUFFIXES or path.exists():
         if extent is None:
