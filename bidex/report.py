@@ -82,7 +82,33 @@ def _table1(data: dict) -> list[str]:
     out = _table(["method", "steps", *TABLE1_GROUPS, "paper (s/u/l/b)"], rows)
     out += ["", f"Success (valid / candidates), {data.get('candidates_per_object')} candidates "
             "per object and method; paper: its Table I (Isaac Gym validator)."]
-    return out + _skipped(data)
+    return out + _normal_start_ablation(data) + _skipped(data)
+
+
+def _normal_start_ablation(data: dict) -> list[str]:
+    """Each method beside its ``-normal`` variant (starts along the surface normal instead of
+    the ray to the centre of mass), at the same budget: the keypoint-start ablation."""
+    by_key = {(r["method"], r["steps"]): r for r in data["rows"]}
+    rows = []
+    for (method, steps), row in by_key.items():
+        normal = by_key.get((f"{method}-normal", steps))
+        if normal is None:
+            continue
+        for variant in (row, normal):
+            groups = variant["groups"]
+            both = [groups.get(g) for g in ("seen", "unseen")]
+            pooled = None if None in both else {
+                "n_success": both[0]["n_success"] + both[1]["n_success"],
+                "n": both[0]["n"] + both[1]["n"]}  # fmt: skip
+            if pooled:
+                pooled["success_rate"] = pooled["n_success"] / pooled["n"]
+            rows.append([variant["method"], str(steps), _pct(pooled)]
+                        + [_pct(groups.get(g)) for g in TABLE1_GROUPS])  # fmt: skip
+    if not rows:
+        return []
+    return ["", "Keypoint starts, the ray to the centre of mass against the surface normal "
+            "(docs/energy.md):", ""] + _table(
+        ["method", "steps", "seen + unseen", *TABLE1_GROUPS], rows)
 
 
 def _skipped(data: dict) -> list[str]:
