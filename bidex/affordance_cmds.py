@@ -10,8 +10,12 @@ from pathlib import Path
 
 import numpy as np
 
+from bidex.paths import ROOT
+from bidex_affordance.defaults import AFFORDANCE_CHECKPOINT, DDPM_CHECKPOINT
+from bidex_affordance.defaults import JOINT_CHECKPOINT as _JOINT_CHECKPOINT
+
 # The checkpoint that predict and the ROS graph load by default (trained by `bidex train`).
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "models" / "affordance.pt"
+DEFAULT_CHECKPOINT = ROOT / AFFORDANCE_CHECKPOINT
 PAPER_TABLE2 = {"first": (0.71, 0.59, 0.62), "second_gt": (0.63, 0.64, 0.69),
                 "second_pred": (0.48, 0.52, 0.61)}  # fmt: skip
 #: what each Table II row scores (written under the markdown table)
@@ -44,8 +48,8 @@ def _split_ids(split: str) -> list[str]:
     return [o.id for o in list_objects(split)]
 
 
-DEFAULT_DDPM_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("ddpm.pt")
-JOINT_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("affordance_joint.pt")
+DEFAULT_DDPM_CHECKPOINT = ROOT / DDPM_CHECKPOINT
+JOINT_CHECKPOINT = ROOT / _JOINT_CHECKPOINT
 
 
 def cmd_train_ddpm(args: argparse.Namespace) -> int:
@@ -201,7 +205,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
     asset = _load_asset(args.object, args.extent)
     import torch
 
-    from bidex_affordance.model import DEFAULT_TEMPERATURE
+    from bidex_affordance.defaults import DEFAULT_TEMPERATURE
 
     generator = torch.Generator().manual_seed(args.seed)  # --selection sample: reproducible
     temperature = DEFAULT_TEMPERATURE if args.temperature is None else args.temperature

@@ -256,16 +256,18 @@ def run(args: argparse.Namespace) -> int:
 
 
 def bench_checkpoints(what: str) -> list[Path]:
-    """The model files a benchmark reads: predict and graph load the shipped affordance model
-    (the graph through config/graph.yaml, whose default is graph_cmds.CHECKPOINT)."""
+    """The model files a benchmark reads: predict loads the shipped affordance model, the
+    graph the affordance node's ``checkpoint`` in config/graph.yaml (its launch config)."""
+    from bidex_affordance.defaults import AFFORDANCE_CHECKPOINT
+
     if what == "predict":
-        from bidex.affordance_cmds import DEFAULT_CHECKPOINT
-
-        return [DEFAULT_CHECKPOINT]
+        return [repo_path(AFFORDANCE_CHECKPOINT)]
     if what == "graph":
-        from bidex.graph_cmds import CHECKPOINT
+        import yaml
 
-        return [repo_path(CHECKPOINT)]
+        config = yaml.safe_load(repo_path("config/graph.yaml").read_text())
+        params = config.get("affordance", {}).get("ros__parameters", {})
+        return [repo_path(params.get("checkpoint", AFFORDANCE_CHECKPOINT))]
     return []
 
 

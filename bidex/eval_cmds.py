@@ -23,6 +23,7 @@ from pathlib import Path
 
 from bidex.paths import repo_path
 from bidex.provenance import command_line, files_sha256, protocol_version, sha256_file, write_result
+from bidex_affordance.defaults import DDPM_CHECKPOINT, JOINT_CHECKPOINT
 
 # The paper's Table I (its Isaac Gym validator, 1,024 candidates per object).
 PAPER_TABLE1 = {  # method: (seen, unseen, lamp, basket, steps)
@@ -51,9 +52,9 @@ RECORD_CODE = (
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--joint-checkpoint", default="models/affordance_joint.pt", type=repo_path,
+    p.add_argument("--joint-checkpoint", default=JOINT_CHECKPOINT, type=repo_path,
                    help="joint-ablation checkpoint for ours-joint")  # fmt: skip
-    p.add_argument("--ddpm-checkpoint", default="models/ddpm.pt", type=repo_path,
+    p.add_argument("--ddpm-checkpoint", default=DDPM_CHECKPOINT, type=repo_path,
                    help="DDPM prior for ddpm")
     p.add_argument("--methods", help="comma-separated subset of the table's methods")
     p.add_argument("--temperature", type=float, default=None,

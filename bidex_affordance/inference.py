@@ -14,11 +14,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from bidex_affordance.model import DEFAULT_TEMPERATURE, AffordanceNet
-
-#: keypoint selection of refinement starts (offline evaluation, the trials and the graph):
-#: softmax sampling, so the candidates start from different pairs
-DEFAULT_SELECTION = "sample"
+# re-exported (inference.DEFAULT_SELECTION, .DEFAULT_TEMPERATURE); torch-free readers import
+# them from bidex_affordance.defaults
+from bidex_affordance.defaults import DEFAULT_SELECTION, DEFAULT_TEMPERATURE
+from bidex_affordance.model import AffordanceNet
 
 
 @dataclass

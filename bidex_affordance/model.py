@@ -51,6 +51,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from bidex_affordance.defaults import DEFAULT_TEMPERATURE  # re-exported: model.DEFAULT_TEMPERATURE
+
 try:  # QuickFPS on CPU numpy; the torch loop below is the fallback
     import fpsample as _fpsample
 except ImportError:  # pragma: no cover - fpsample is a project dependency
@@ -62,9 +64,6 @@ PHI_BASE = 4  # relative position (3) + distance (1)
 _EVAL_PRIORITY_SEED = 1234  # fixed ball-query priorities in eval mode
 
 
-#: softmax temperature of keypoint sampling (``select_keypoint(mode="sample")``) wherever a
-#: caller does not give one: the offline evaluation, the trials, the graph's nodes
-DEFAULT_TEMPERATURE = 0.05
 
 
 @dataclass(frozen=True)

@@ -90,7 +90,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from bidex.pipeline import GraspRequestSpec, RequestError, RequestLimits, check_request
 from bidex.pipeline import served_methods as _served_methods
-from bidex_affordance.inference import DEFAULT_SELECTION, DEFAULT_TEMPERATURE
+from bidex_affordance.defaults import DEFAULT_SELECTION, DEFAULT_TEMPERATURE
 from bidex_arm_ik.execution import (
     PHASES,
     WAIT_STEP_S,

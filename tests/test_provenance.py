@@ -3,6 +3,7 @@
 import hashlib
 import json
 import subprocess
+import sys
 
 import numpy as np
 
@@ -100,3 +101,18 @@ def test_bench_checkpoints_per_benchmark():
     assert bench_checkpoints("validate") == [] and bench_checkpoints("synth") == []
     assert [repo_relative(p) for p in bench_checkpoints("predict")] == ["models/affordance.pt"]
     assert [repo_relative(p) for p in bench_checkpoints("graph")] == ["models/affordance.pt"]
+
+
+def test_shared_defaults_load_without_torch():
+    """The executor and the command line read the checkpoint paths and the sampling
+    defaults without importing torch or the model."""
+    code = ("import sys; import bidex_affordance.defaults as d; "
+            "assert 'torch' not in sys.modules, 'torch imported'; "
+            "print(d.AFFORDANCE_CHECKPOINT, d.DEFAULT_SELECTION, d.DEFAULT_TEMPERATURE)")
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                          text=True, check=True)  # fmt: skip
+    assert done.stdout.split() == ["models/affordance.pt", "sample", "0.05"]
+    from bidex_affordance import inference, model
+
+    assert (inference.DEFAULT_SELECTION, inference.DEFAULT_TEMPERATURE,
+            model.DEFAULT_TEMPERATURE) == ("sample", 0.05, 0.05)  # fmt: skip
