@@ -11,9 +11,16 @@ executor node and the in-process commands (``bidex trials``) both call it.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
+from typing import Protocol
 
+import numpy as np
+
+from bidex_arm_ik.execution import ExecutionConfig, ExecutionPlan
+from bidex_common.grasp import BimanualGrasp
 from bidex_common.text import quote
 
 #: largest value of a ROS int32 field (steps, n_candidates, seed)
@@ -134,3 +141,231 @@ def check_request(spec: GraspRequestSpec, limits: RequestLimits = RequestLimits(
     seed = _int_field("seed", spec.seed, 0, INT32_MAX, "")
     return replace(spec, object_id=oid, object_extent=extent, method=method, steps=steps,
                    n_candidates=n, seed=seed)  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- the pipeline
+#
+# spawn -> perception -> [affordance] -> refine -> reachability -> plan -> execute, with the
+# stages as protocols: the executor node implements them over ROS services and the execution
+# action (bidex_arm_ik/executor_node.py), ``bidex trials`` in-process on a RobotSim
+# (bidex/local_stages.py). The stage methods are coroutines: the ROS ones await rclpy futures
+# inside the node's executor; the in-process ones never suspend, so :func:`run_sync` drives the
+# same coroutine to its end in one step.
+
+
+class StageFailure(RuntimeError):
+    """A stage that failed; the message says why (the pipeline prefixes the stage name)."""
+
+
+@dataclass
+class Perceived:
+    """The object cloud (base frame) and, for adapters, the message or frame it came from."""
+
+    points: np.ndarray  # (N, 3)
+    normals: np.ndarray | None  # (N, 3)
+    source: object = None
+
+
+@dataclass
+class Ranked:
+    """Refined grasps, best (lowest energy) first, base frame."""
+
+    grasps: BimanualGrasp
+    energy: np.ndarray  # (B,)
+    source: object = None  # e.g. the refine node's messages
+
+
+@dataclass
+class Reachable:
+    """The reachable grasps in rank order with their arm solutions (side -> phase -> q)."""
+
+    grasps: BimanualGrasp
+    solutions: list
+    ranks: list[int] | None = None  # index of each in Ranked (None: not known)
+    source: object = None
+
+
+@dataclass
+class Executed:
+    success: bool
+    reason: str
+    lift_height_m: float
+    phase_s: dict[str, float]
+    failed_phase: str | None = None
+
+
+class Scene(Protocol):
+    async def spawn(self, object_id: str, extent: float) -> None:
+        """Put ``object_id`` on the table (StageFailure if it cannot)."""
+
+    async def perceive(self, spawned: bool) -> Perceived:
+        """The object cloud (after the spawn, if ``spawned``)."""
+
+
+class Affordance(Protocol):
+    async def keypoints(self, cloud: Perceived, n_pairs: int, seed: int
+                        ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """(first, second) keypoints, (K, 3) each, base frame."""
+
+
+class Refiner(Protocol):
+    async def refine(self, cloud: Perceived, first: np.ndarray, second: np.ndarray,
+                     spec: GraspRequestSpec) -> Ranked: ...  # fmt: skip
+
+
+class ReachabilityFilter(Protocol):
+    async def filter(self, ranked: Ranked) -> Reachable:
+        """StageFailure when none is reachable (the reason summarises why)."""
+
+
+class Execution(Protocol):
+    def start_q(self) -> dict[str, np.ndarray] | None:
+        """Where the arms are now (None: at home)."""
+
+    async def execute(self, reachable: Reachable, k: int, plan: ExecutionPlan) -> Executed: ...
+
+
+@dataclass
+class Stages:
+    scene: Scene
+    affordance: Affordance | None  # None: keypoint methods fail at the affordance stage
+    refiner: Refiner
+    reachability: ReachabilityFilter
+    execution: Execution
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """The pipeline's own settings (each stage has its own)."""
+
+    affordance_pairs: int = 16  # keypoint pairs when the request's n_candidates is 0
+    affordance_max_pairs: int = 64  # never more (refine cycles them over the candidates)
+    plan_timeout_s: float = 30.0
+    execution: ExecutionConfig = field(default_factory=ExecutionConfig)
+
+
+@dataclass
+class PipelineResult:
+    success: bool
+    stage: str  # "" on success, else the stage that failed
+    reason: str  # "" on success, else "<stage>: why"
+    timings: list[tuple[str, float]] = field(default_factory=list)
+    grasp: BimanualGrasp | None = None  # the chosen (executed) grasp, one row
+    grasp_rank: int | None = None  # its index among the refined grasps
+    energy: float | None = None
+    n_reachable: int = 0
+    lift_height_m: float = 0.0
+    source: object = None  # the chosen grasp's adapter object (e.g. its message)
+
+    def timing_dict(self) -> dict[str, float]:
+        return dict(self.timings)
+
+
+def keypoint_method(method: str) -> bool:
+    from bidex_refine.methods import METHODS
+
+    return method in METHODS and METHODS[method].init == "keypoints"
+
+
+def plan_executable(reachable: Reachable, points: np.ndarray, config: PipelineConfig,
+                    start_q: dict | None) -> tuple[int, ExecutionPlan, list[str]]:  # fmt: skip
+    """The first reachable grasp whose plan keeps the arms off the object's cloud (the IK
+    filter checks arm-arm and arm-table clearance only): (index, plan, reasons before it)."""
+    from bidex_arm_ik.execution import PlanError, select_executable
+
+    if len(reachable.solutions) != len(reachable.grasps):
+        raise StageFailure(f"{len(reachable.grasps)} reachable grasps but "
+                           f"{len(reachable.solutions)} arm solutions")  # fmt: skip
+    limit = float(config.plan_timeout_s)
+    stop_at = time.monotonic() + limit
+    try:
+        k, plan, reasons = select_executable(reachable.grasps, reachable.solutions, points,
+                                             config.execution, start_q=start_q,
+                                             should_stop=lambda: time.monotonic() > stop_at)
+    except PlanError as exc:
+        raise StageFailure(str(exc)) from exc
+    if k is None and reasons and reasons[-1].startswith("stopped"):
+        raise StageFailure(f"no executable grasp found within {limit:.0f} s ({reasons[-1]})")
+    if k is None:
+        raise StageFailure(f"none of {len(reachable.grasps)} reachable grasps keeps the arms "
+                           f"off the object; {reasons[0] if reasons else 'no reason given'}")
+    return k, plan, reasons
+
+
+async def run_pipeline(spec: GraspRequestSpec, stages: Stages,
+                       config: PipelineConfig = PipelineConfig(),
+                       log: Callable[[str], None] | None = None) -> PipelineResult:  # fmt: skip
+    """One grasp request, already checked (:func:`check_request`), through every stage; the
+    first failure ends it with ``"<stage>: why"``."""
+    out = PipelineResult(False, "", "")
+    timings = out.timings
+
+    async def timed(name: str, make):
+        t0 = time.perf_counter()
+        try:
+            value = await make()
+        except StageFailure as exc:
+            out.stage, out.reason = name, f"{name}: {exc}"
+            raise
+        timings.append((name, time.perf_counter() - t0))
+        return value
+
+    try:
+        spawned = bool(spec.object_id)
+        if spawned:
+            await timed("spawn", lambda: stages.scene.spawn(spec.object_id, spec.object_extent))
+        cloud = await timed("perception", lambda: stages.scene.perceive(spawned))
+        first = second = np.zeros((0, 3))
+        if keypoint_method(spec.method):
+            if stages.affordance is None:
+                out.stage, out.reason = "affordance", "affordance: no affordance model"
+                return out
+            n_pairs = (min(spec.n_candidates, config.affordance_max_pairs)
+                       if spec.n_candidates > 0 else config.affordance_pairs)  # fmt: skip
+            first, second = await timed("affordance", lambda: stages.affordance.keypoints(
+                cloud, n_pairs, spec.seed))
+        ranked = await timed("refine", lambda: stages.refiner.refine(cloud, first, second, spec))
+        if len(ranked.grasps) == 0:
+            out.stage, out.reason = "refine", "refine: answered success with no grasps"
+            return out
+        reachable = await timed("ik", lambda: stages.reachability.filter(ranked))
+        out.n_reachable = len(reachable.grasps)
+
+        async def plan_step():
+            return plan_executable(reachable, cloud.points, config, stages.execution.start_q())
+
+        k, plan, reasons = await timed("plan", plan_step)
+        if reasons and log is not None:
+            log(f"took reachable grasp {k}; before it: " + "; ".join(reasons[:3]))
+        out.grasp = reachable.grasps[[k]]
+        out.grasp_rank = reachable.ranks[k] if reachable.ranks is not None else None
+        if out.grasp_rank is not None:
+            out.energy = float(ranked.energy[out.grasp_rank])
+        out.source = (reachable.source[k] if isinstance(reachable.source, list)
+                      else None)  # fmt: skip
+        if not spec.execute:
+            out.success = True
+            return out
+        t0 = time.perf_counter()
+        ex = await stages.execution.execute(reachable, k, plan)
+        timings.extend(ex.phase_s.items())
+        timings.append(("execute", time.perf_counter() - t0))
+        out.lift_height_m = float(ex.lift_height_m)
+        if not ex.success:
+            out.stage = f"execute:{ex.failed_phase}" if ex.failed_phase else "execute"
+            out.reason = f"execute: {ex.reason}"
+            return out
+        out.success = True
+        return out
+    except StageFailure:
+        return out
+
+
+def run_sync(coroutine):
+    """The value of a pipeline coroutine whose stages never suspend (in-process stages)."""
+    try:
+        coroutine.send(None)
+    except StopIteration as done:
+        return done.value
+    coroutine.close()
+    raise RuntimeError("a stage suspended: in-process stages must not await anything that waits")
