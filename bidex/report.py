@@ -301,9 +301,15 @@ def headline_lines(results: Results) -> list[str]:
     return lines
 
 
+HEADLINE_SOURCES = ("table1", "table2", "table3", "sim_trials", "bench_graph")
+
+
 def headline_block(results: Results) -> str:
-    body = headline_lines(results) + ["", "Details, commands and provenance: "
-                                      "[docs/results.md](docs/results.md)."]  # fmt: skip
+    protocols = sorted({str((results[s].get("provenance") or {}).get("protocol_version"))
+                        for s in HEADLINE_SOURCES if s in results})  # fmt: skip
+    body = headline_lines(results) + [
+        "", f"Validation protocol of these figures: {', '.join(protocols)}. Details, commands "
+        "and provenance: [docs/results.md](docs/results.md)."]  # fmt: skip
     return "\n".join([HEADLINE_START, *body, HEADLINE_END])
 
 
