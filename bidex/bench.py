@@ -6,6 +6,7 @@ Speeds are compared as ratios measured within one run; this machine is shared an
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import time
 from pathlib import Path
@@ -17,11 +18,15 @@ from bidex.paths import repo_path
 from bidex.provenance import write_result
 
 
-def _machine() -> dict:
+def _machine(load_before: tuple[float, float, float]) -> dict:
+    """What the figures were measured on; the load averages say whether the machine was
+    shared at the time (a busy machine slows every timing)."""
     import mujoco
 
     return {"cpu_count": torch.get_num_threads(), "platform": platform.platform(),
-            "torch": torch.__version__, "mujoco": mujoco.__version__}  # fmt: skip
+            "torch": torch.__version__, "mujoco": mujoco.__version__,
+            "load_avg_1m_before": round(load_before[0], 2),
+            "load_avg_1m_after": round(os.getloadavg()[0], 2)}  # fmt: skip
 
 
 def _synth_batch(object_id: str, steps: int, batch: int, seed: int):
@@ -246,9 +251,9 @@ def run(args: argparse.Namespace) -> int:
 
     fn = {"validate": bench_validate, "synth": bench_synth, "predict": bench_predict,
           "graph": bench_graph}[args.what]  # fmt: skip
-    t0 = time.perf_counter()
+    t0, load = time.perf_counter(), os.getloadavg()
     result = fn(args)
-    payload = {"complete": True, "machine": _machine(),
+    payload = {"complete": True, "machine": _machine(load),
                "wall_s": round(time.perf_counter() - t0, 1), **result}  # fmt: skip
     default = Path("out" if args.quick else "results") / f"bench_{args.what}.json"
     write_result(args.json or str(default), payload, bench_checkpoints(args.what))

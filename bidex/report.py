@@ -181,6 +181,36 @@ def _bench_synth(data: dict) -> list[str]:
     return out
 
 
+def _machine_line(data: dict) -> list[str]:
+    machine = data.get("machine") or {}
+    if not machine:
+        return []
+    load = ""
+    if "load_avg_1m_before" in machine:
+        load = (f"; load average {machine['load_avg_1m_before']} before, "
+                f"{machine['load_avg_1m_after']} after")
+    return ["", f"Machine: {machine.get('cpu_count')} torch threads, torch "
+            f"{machine.get('torch')}, MuJoCo {machine.get('mujoco')}{load}; wall "
+            f"{data.get('wall_s')} s."]
+
+
+def _bench_predict(data: dict) -> list[str]:
+    weights = "trained" if data.get("trained_weights") else "untrained"
+    return [f"Affordance inference on one {data['points']}-point cloud, farthest-point "
+            f"sampling included ({weights} weights, {data['threads']} threads): median "
+            f"{data['median_ms']} ms, fastest {data['min_ms']} ms."] + _machine_line(data)
+
+
+def _bench_validate(data: dict) -> list[str]:
+    rows = [[r["object"], str(r["threads"]), str(r["n"]), str(r["n_success"]),
+             _num(r["wall_s"]), str(r["grasps_per_s"])] for r in data["rows"]]
+    out = _table(["grasps of", "threads", "grasps", "valid", "wall (s)", "grasps/s"], rows)
+    out += ["", f"Optimiser output, all objects: {data.get('mixed_grasps_per_s_2threads')} "
+            f"grasps/s on 2 threads, {data.get('mixed_grasps_per_s_1thread')} on 1 "
+            f"(x{data.get('thread_speedup')})."]
+    return out + _machine_line(data)
+
+
 def _label_curve(data: dict) -> list[str]:
     rows = [[r["split"], str(r["grasps_per_half"]), str(r["objects"]), _num(r["ap"]),
              _num(r["chance_ap"]), _num(r.get("rest_ap"))] for r in data["rows"]]
@@ -223,6 +253,8 @@ SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
     "bench_graph": ("Grasp requests through the ROS 2 graph", _bench_graph),
     "bench_synth": ("Baselines: success and cost against steps", _bench_synth),
     "bench_step_time": ("Optimiser step time", _bench_synth),
+    "bench_validate": ("Validator throughput", _bench_validate),
+    "bench_predict": ("Affordance inference latency", _bench_predict),
     "label_curve": ("Label agreement against grasps per object", _label_curve),
     "placements_box_000": ("Arm placements of box/000's validated grasps", _placements),
     "table2_compatible": ("Table II: runs against the compatible second-hand targets",

@@ -68,6 +68,10 @@ def _write_results(folder):
         "sim_trials": {"command": "bidex trials", "rows": [
             {"method": "ours", "trials": 9, "successes": 4}]},
         "odd_one": {"command": "bidex something", "value": 3},
+        "bench_predict": {"command": "bidex bench predict", "points": 8192, "median_ms": 12.5,
+                          "min_ms": 11.0, "threads": 2, "trained_weights": True,
+                          "machine": {"cpu_count": 2, "load_avg_1m_before": 0.5,
+                                      "load_avg_1m_after": 1.5}, "wall_s": 3.0},
     }
     folder.mkdir(parents=True, exist_ok=True)
     for stem, data in files.items():
@@ -88,6 +92,7 @@ def test_the_page_and_headlines_follow_the_results(tmp_path):
     assert "| ours | 1000 | 10.0 % (1/10) | 70.0 % (7/10) | — | — | — |" in page
     assert "## odd_one" in page and "`bidex something`" in page  # an unknown file: listed
     assert "Provenance: none recorded." in page
+    assert "median 12.5 ms, fastest 11.0 ms" in page and "load average 0.5 before" in page
 
     table1 = json.loads((results / "table1.json").read_text())
     table1["rows"][2]["groups"]["unseen"] = _agg(8, 10)
