@@ -10,7 +10,7 @@ The calling process needs the ROS environment of :func:`bidex.ros_env.ros_env` (
 install tree on the paths, ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, the graph's
 ``ROS_DOMAIN_ID``); ``python -m bidex.client ...`` in such an environment is a small CLI
 (``graph``, ``cloud``, ``pose``, ``rate TOPIC``, ``spawn ID [x y z]``, ``reset``,
-``grasp [object=ID] [method=M] [steps=K] [n_candidates=B] [seed=S] [execute=0|1]
+``grasp [object=ID] [pose=X,Y,YAW] [method=M] [steps=K] [n_candidates=B] [seed=S] [execute=0|1]
 [timeout=S] [wait=S] [png=PATH] [title=TEXT]``: ``wait`` first waits for the whole graph,
 ``png`` saves the camera frame after the answer), printing JSON.
 
@@ -554,8 +554,20 @@ def _main(argv: list[str] | None = None) -> int:
             kw = dict(a.split("=", 1) for a in rest if "=" in a)
             if "wait" in kw:  # the whole grasp graph up first
                 bx.wait_for_graph(timeout=float(kw["wait"]), nodes=GRAPH_NODES)
+            object_id = kw.get("object", "")
+            if kw.get("pose"):  # spawn there first (x,y,yaw: resting), then grasp what is on
+                # the table, once the clouds of the old world are older than the executor's
+                # cloud_max_age_s
+                pose = [float(v) for v in kw["pose"].split(",")]
+                spawned = bx.spawn_object(object_id, pose, extent=float(kw.get("extent", 0.0)))
+                if not spawned.success:
+                    print(json.dumps({"success": False, "reason": f"spawn: {spawned.reason}",
+                                      "timings": {}}, indent=2))  # fmt: skip
+                    return 0
+                time.sleep(float(kw.get("settle", 2.5)))
+                object_id = ""
             r = bx.request_grasp(
-                object_id=kw.get("object", ""), method=kw.get("method", ""),
+                object_id=object_id, method=kw.get("method", ""),
                 object_extent=float(kw.get("extent", 0.0)),
                 steps=int(kw.get("steps", 0)), n_candidates=int(kw.get("n_candidates", 0)),
                 seed=int(kw.get("seed", 0)), execute=kw.get("execute", "1") not in ("0", "false"),

@@ -56,6 +56,8 @@ class GraphRequest:
     execute: bool = True
     png: str | None = None
     title: str = ""
+    # spawn object_id resting at (x, y) turned by yaw first, then grasp what is on the table
+    spawn_pose: tuple[float, float, float] | None = None
 
 
 @dataclass
@@ -84,6 +86,8 @@ def _client_request(req: GraphRequest, domain: int, timeout: float) -> dict:
             "wait=120"]  # fmt: skip
     if req.png:
         argv += [f"png={req.png}", f"title={req.title}"]
+    if req.spawn_pose is not None:
+        argv.append("pose=" + ",".join(f"{v:.6f}" for v in req.spawn_pose))
     try:
         proc = subprocess.run(argv, env=ros_env(domain), cwd=ROOT, capture_output=True,
                               text=True, timeout=timeout + 180)  # fmt: skip

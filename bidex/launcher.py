@@ -20,7 +20,10 @@ its own process group, with stdout and stderr merged and every line prefixed ``[
   (``PR_SET_PDEATHSIG``; every child is started from the graph's supervisor thread, which
   lives until shutdown).
 
-``bidex launch`` is :func:`main`: it launches, waits for readiness, and runs until Ctrl-C.
+``bidex launch`` is :func:`main`: it launches, waits for readiness, and runs until Ctrl-C;
+it respawns dead nodes unless given ``--no-respawn``. (:func:`launch` itself respawns only
+when asked: tests and benches decide.) The ROS environment gives every node the
+loopback-only Fast DDS profile (:mod:`bidex.ros_env`).
 """
 
 from __future__ import annotations
@@ -401,7 +404,10 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--domain-id", type=int, default=None,
                    help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID, else 0)")
     p.add_argument("--config", default=DEFAULT_CONFIG, help="ROS parameter file for the nodes")
-    p.add_argument("--respawn", action="store_true", help="restart nodes that exit")
+    p.add_argument("--respawn", action=argparse.BooleanOptionalAction, default=True,
+                   help="restart a node that exits (the default, so the graph stays up: a "
+                        "request in flight when its node dies fails with a reason, the next "
+                        "one is served by the new process); --no-respawn leaves it down")
     p.add_argument("--ready-timeout", type=float, default=120.0,
                    help="seconds to wait for every node to report ready")
     return p
@@ -446,7 +452,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``bidex launch [--nodes sim,perception] [--domain-id N] [--config FILE] [--respawn]``."""
+    """``bidex launch [--nodes sim,perception] [--domain-id N] [--config FILE]
+    [--no-respawn]``."""
     parser = add_arguments(argparse.ArgumentParser(prog="bidex launch",
                                                    description=__doc__.split("\n")[0]))
     return run(parser.parse_args(argv))

@@ -19,9 +19,11 @@ from bidex.pipeline import (
     Executed,
     GraspRequestSpec,
     Perceived,
+    PipelineConfig,
     Ranked,
     Reachable,
     StageFailure,
+    plan_executable,
 )
 from bidex_arm_ik.execution import ExecutionConfig, ExecutionPlan, SimRobot, palm_poses_of, run_plan
 from bidex_common.arm import SIDES
@@ -117,8 +119,8 @@ class SimExecution:
     def __init__(self, sim, config: ExecutionConfig) -> None:
         self.sim, self.config = sim, config
 
-    def start_q(self) -> None:
-        return None
+    def plan(self, reachable: Reachable, points: np.ndarray, config: PipelineConfig):
+        return plan_executable(reachable, points, config, start_q=None)  # arms at home
 
     async def execute(self, reachable: Reachable, k: int, plan: ExecutionPlan) -> Executed:
         ex = run_plan(SimRobot(self.sim), plan, self.config)

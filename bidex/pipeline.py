@@ -219,10 +219,12 @@ class ReachabilityFilter(Protocol):
 
 
 class Execution(Protocol):
-    def start_q(self) -> dict[str, np.ndarray] | None:
-        """Where the arms are now (None: at home)."""
+    def plan(self, reachable: Reachable, points: np.ndarray, config: PipelineConfig
+             ) -> tuple[int, ExecutionPlan, list[str]]:  # fmt: skip
+        """:func:`plan_executable` from where the arms are now."""
 
-    async def execute(self, reachable: Reachable, k: int, plan: ExecutionPlan) -> Executed: ...
+    async def execute(self, reachable: Reachable, k: int, plan: ExecutionPlan) -> Executed:
+        """Run grasp ``k`` (StageFailure when it could not be run or did not end in time)."""
 
 
 @dataclass
@@ -332,7 +334,7 @@ async def run_pipeline(spec: GraspRequestSpec, stages: Stages,
         out.n_reachable = len(reachable.grasps)
 
         async def plan_step():
-            return plan_executable(reachable, cloud.points, config, stages.execution.start_q())
+            return stages.execution.plan(reachable, cloud.points, config)
 
         k, plan, reasons = await timed("plan", plan_step)
         if reasons and log is not None:
@@ -347,7 +349,11 @@ async def run_pipeline(spec: GraspRequestSpec, stages: Stages,
             out.success = True
             return out
         t0 = time.perf_counter()
-        ex = await stages.execution.execute(reachable, k, plan)
+        try:
+            ex = await stages.execution.execute(reachable, k, plan)
+        except StageFailure as exc:
+            out.stage, out.reason = "execute", f"execute: {exc}"
+            return out
         timings.extend(ex.phase_s.items())
         timings.append(("execute", time.perf_counter() - t0))
         out.lift_height_m = float(ex.lift_height_m)

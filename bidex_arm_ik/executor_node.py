@@ -2,11 +2,18 @@
 
 Run: ``python -m bidex_arm_ik.executor_node [--ros-args --params-file config/graph.yaml]``.
 
-A thin adapter: planning and the phase checks are :mod:`bidex_arm_ik.execution` (ROS-free),
-message conversions :mod:`bidex_common.ros_msgs`; this file only talks to the other nodes.
+An adapter: the grasp request is :func:`bidex.pipeline.run_pipeline` (ROS-free, the pipeline
+``bidex trials`` runs in-process too), whose stages this file implements over the other nodes
+(``RosScene``, ``RosAffordance``, ``RosRefiner``, ``RosReachability``, ``RosExecution``);
+planning and the phase checks are :mod:`bidex_arm_ik.execution`, message conversions
+:mod:`bidex_common.ros_msgs`.
 
 Service ``/bidex/grasp`` (bidex_interfaces/GraspRequest, reliable) -- the graph's top-level
-request. In order, each step with its own timeout parameter:
+request. First the whole request is checked (:func:`bidex.pipeline.check_request`: object_id
+a library id or a mesh file name of at most ``max_object_id_chars``, object_extent, a served
+method, 0 <= steps <= ``max_steps``, 0 <= n_candidates <= ``max_candidates``, seed >= 0), in
+well under a second and before any work, the reason naming the field ("request: ..."). Then,
+in order, each step with its own timeout parameter:
 
 1. ``object_id`` not empty: ``/sim/spawn_object`` (the object resting at the table centre; an
    unknown id fails here with the sim's reason); empty: "whatever is on the table";
@@ -23,7 +30,9 @@ request. In order, each step with its own timeout parameter:
    arm-table clearance only) is the answer's ``grasp``;
 6. ``execute``: the ``/executor/execute_grasp`` action (below) on that grasp.
 
-The response carries ``success``, ``reason`` (empty on success; else ``"<step>: why"``), the
+The response carries ``success``, ``reason`` (empty on success; else ``"<step>: why"``, the
+steps named request, spawn, perception, affordance, refine, ik, plan, execute; quoted input at
+most 80 characters, the whole reason at most ``MAX_REASON_CHARS``), the
 chosen grasp, ``timings`` (seconds per step: spawn, perception, affordance, refine, ik, plan,
 then the execution phases pre-grasp, approach, close, lift, hold timed from the action's
 feedback, and total) and ``lift_height_m``. A service that is not advertised within
@@ -40,7 +49,12 @@ answers; the reason says whether they did.
 
 Action ``/executor/execute_grasp`` (bidex_interfaces/ExecuteGrasp): goal = a base-frame
 ``grasp``, its 36 ``arm_joint_solutions`` (ik_filter's flattened layout), ``lift_height_m`` and
-``hold_s`` (<= 0: the parameters). Builds the plan from the arms' current joint states
+``hold_s`` (0: the parameters; each must be finite and within [0, ``max_lift_height_m``] /
+[0, ``max_hold_s``], and the plan must fit in ``execute_timeout_s``, or the goal is aborted at
+once with a reason naming the field). ``execute_timeout_s`` bounds every goal, also one sent
+straight to the action; a cancel or the timeout is seen within 0.1 s in every phase (each
+ramp and the hold are loops of short waits; a stopped ramp is held where the arms are). Builds
+the plan from the arms' current joint states
 (:func:`bidex_arm_ik.execution.build_plan`), publishes each waypoint as a
 ``/arm_hand/command`` JointTrajectory (the sim ramps it over ``time_from_start``), waits for
 the arms to arrive (``/joint_states``), and judges every phase from ``/object/pose_gt`` (the
@@ -88,7 +102,21 @@ from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from bidex.pipeline import GraspRequestSpec, RequestError, RequestLimits, check_request
+from bidex.pipeline import (
+    Executed,
+    GraspRequestSpec,
+    Perceived,
+    PipelineConfig,
+    Ranked,
+    Reachable,
+    RequestError,
+    RequestLimits,
+    StageFailure,
+    Stages,
+    check_request,
+    plan_executable,
+    run_pipeline,
+)
 from bidex.pipeline import served_methods as _served_methods
 from bidex_affordance.defaults import DEFAULT_SELECTION, DEFAULT_TEMPERATURE
 from bidex_arm_ik.execution import (
@@ -100,23 +128,28 @@ from bidex_arm_ik.execution import (
     build_plan,
     config_for_goal,
     run_plan,
-    select_executable,
 )
 from bidex_arm_ik.ik import homogeneous
-from bidex_arm_ik.reachability import SOLUTION_SIZE, ReachabilityChecker, unflatten_solutions
+from bidex_arm_ik.reachability import (
+    SOLUTION_SIZE,
+    ReachabilityChecker,
+    flatten_solutions,
+    unflatten_solutions,
+)
 from bidex_common.arm import ARM_PREFIX, SIDES, arm_joint_names
 from bidex_common.hand import HAND_PREFIX, finger_joint_names
 from bidex_common.ros_msgs import (
     GraspError,
     PointCloudError,
     cloud_to_numpy,
+    keypoints_to_points,
     msg_to_grasp,
     msgs_to_grasps,
+    points_to_keypoints,
     stamp_to_s,
 )
 from bidex_common.ros_node import declare_parameters, exit_process, spin_node
 from bidex_common.text import clip
-from bidex_refine.methods import METHODS
 
 NODE_NAME = "executor"
 READY_LINE = f"BIDEX_READY {NODE_NAME}"
@@ -126,7 +159,6 @@ HAND_JOINTS = {s: tuple(f"{HAND_PREFIX[s]}{n}" for n in finger_joint_names(s))
                for s in SIDES}  # fmt: skip
 #: methods the graph serves, and which of them start from affordance keypoints
 SERVED_METHODS = _served_methods()
-KEYPOINT_METHODS = tuple(m for m in SERVED_METHODS if METHODS[m].init == "keypoints")
 
 _EXEC_DEFAULTS = ExecutionConfig()
 _EXEC_TEXT = {
@@ -209,7 +241,7 @@ REFINE_MARGIN_S = 5.0
 MAX_REASON_CHARS = 1000
 
 
-class StepFailure(RuntimeError):
+class StepFailure(StageFailure):
     """A grasp request step that failed (the message is the response's reason)."""
 
 
@@ -301,6 +333,145 @@ class RosRobot:
         return out
 
 
+class RosScene:
+    """:class:`bidex.pipeline.Scene` over ``/sim/spawn_object`` and ``/object/cloud``."""
+
+    def __init__(self, node: ExecutorNode) -> None:
+        self.node = node
+        # without a spawn, the latest cloud may be cloud_max_age_s old
+        self.newer_than = node.now_s() - float(node.p["cloud_max_age_s"])
+
+    async def spawn(self, object_id: str, extent: float) -> None:
+        n = self.node
+        r = await n._call(n.cli_spawn, SpawnObject.Request(object_id=object_id, extent=extent),
+                          float(n.p["spawn_timeout_s"]), "spawn")  # fmt: skip
+        if not r.success:
+            raise StepFailure(clip(r.reason, 400))
+        self.newer_than = n.now_s() + float(n.p["settle_after_spawn_s"])
+
+    async def perceive(self, spawned: bool) -> Perceived:
+        n, p = self.node, self.node.p
+        deadline = time.monotonic() + float(p["cloud_timeout_s"])
+        while True:
+            with n._state_lock:
+                cloud, stamp = n._cloud, n._cloud_stamp
+            if cloud is not None and stamp > self.newer_than:
+                break
+            if time.monotonic() >= deadline:
+                what = "after the spawn" if spawned else f"of the last {p['cloud_max_age_s']} s"
+                said = n._perception_status
+                why = (f"the perception node says: {clip(said, 300)}" if said
+                       else "no word from the perception node: is it up?")  # fmt: skip
+                raise StepFailure(f"no /object/cloud {what} within {p['cloud_timeout_s']} s "
+                                  f"({why})")  # fmt: skip
+            await n._sleep(POLL_S)
+        if cloud.header.frame_id != n.base_frame:
+            raise StepFailure(f"cloud in frame {clip(cloud.header.frame_id)!r}, not "
+                              f"{n.base_frame!r}")  # fmt: skip
+        try:
+            points, normals = cloud_to_numpy(cloud, min_points=int(p["min_points"]))
+        except PointCloudError as exc:
+            raise StepFailure(f"bad object cloud: {exc}") from exc
+        return Perceived(points, normals, source=cloud)
+
+
+class RosAffordance:
+    """:class:`bidex.pipeline.Affordance` over ``/affordance/predict``."""
+
+    def __init__(self, node: ExecutorNode) -> None:
+        self.node = node
+
+    async def keypoints(self, cloud: Perceived, n_pairs: int, seed: int):
+        n, p = self.node, self.node.p
+        a = await n._call(
+            n.cli_affordance,
+            PredictAffordance.Request(cloud=cloud.source, selection=str(p["affordance_selection"]),
+                                      temperature=float(p["affordance_temperature"]), seed=seed,
+                                      num_pairs=n_pairs),
+            float(p["affordance_timeout_s"]), "affordance")  # fmt: skip
+        if not a.success:
+            raise StepFailure(clip(a.reason, 400))
+        first = list(a.result.first_keypoints) or [a.result.first_keypoint]
+        second = list(a.result.second_keypoints) or [a.result.second_keypoint]
+        return points_to_keypoints(first), points_to_keypoints(second)
+
+
+class RosRefiner:
+    """:class:`bidex.pipeline.Refiner` over ``/refine/grasps``; the job stops when this
+    request stops waiting for it (``timeout_s``, a little less than ours, so that its reason
+    comes back) or when this node goes away (``requester``)."""
+
+    def __init__(self, node: ExecutorNode) -> None:
+        self.node = node
+
+    async def refine(self, cloud: Perceived, first, second, spec) -> Ranked:
+        n = self.node
+        wait = float(n.p["refine_timeout_s"])
+        rq = RefineGrasps.Request(cloud=cloud.source, first_keypoints=keypoints_to_points(first),
+                                  second_keypoints=keypoints_to_points(second),
+                                  method=spec.method, steps=spec.steps,
+                                  n_candidates=spec.n_candidates, seed=spec.seed,
+                                  timeout_s=max(1.0, wait - REFINE_MARGIN_S),
+                                  requester=n.get_fully_qualified_name())  # fmt: skip
+        r = await n._call(n.cli_refine, rq, wait, "refine")
+        if not r.success:
+            raise StepFailure(clip(r.reason, 400))
+        if not r.grasps:
+            raise StepFailure("answered success with no grasps")
+        try:
+            grasps = msgs_to_grasps(list(r.grasps))
+        except (GraspError, ValueError) as exc:
+            raise StepFailure(f"malformed answer: {exc}") from exc
+        return Ranked(grasps, np.array([g.energy for g in r.grasps], dtype=float),
+                      source=list(r.grasps))  # fmt: skip
+
+
+class RosReachability:
+    """:class:`bidex.pipeline.ReachabilityFilter` over ``/ik_filter/filter``."""
+
+    def __init__(self, node: ExecutorNode) -> None:
+        self.node = node
+
+    async def filter(self, ranked: Ranked) -> Reachable:
+        n = self.node
+        f = await n._call(n.cli_ik, FilterReachable.Request(grasps=ranked.source),
+                          float(n.p["ik_timeout_s"]), "ik_filter")  # fmt: skip
+        if not f.success or not f.reachable:
+            raise StepFailure(clip(f.reason, 400) or "no reachable grasp")
+        try:
+            grasps = msgs_to_grasps(list(f.reachable))
+            sols = unflatten_solutions(list(f.arm_joint_solutions))
+        except (GraspError, ValueError) as exc:
+            raise StepFailure(f"malformed ik_filter answer: {exc}") from exc
+        if len(sols) != len(grasps):
+            raise StepFailure(f"ik_filter answered {len(grasps)} reachable grasps but "
+                              f"{len(sols)} arm solutions")  # fmt: skip
+        return Reachable(grasps, sols, None, source=list(f.reachable))
+
+
+class RosExecution:
+    """:class:`bidex.pipeline.Execution`: plans from the arms' joint states, runs the
+    execution action."""
+
+    def __init__(self, node: ExecutorNode) -> None:
+        self.node = node
+
+    def plan(self, reachable: Reachable, points: np.ndarray, config: PipelineConfig):
+        n = self.node
+        try:
+            start = {s: n.latest_joints(ARM_JOINTS[s]) for s in SIDES}
+        except StepFailure:
+            start = None  # no joint states (yet): plan from home
+        with n._ik_lock:  # the plans' IK (one Pinocchio data) in two threads
+            return plan_executable(reachable, points, config, start)
+
+    async def execute(self, reachable: Reachable, k: int, plan) -> Executed:
+        flat = flatten_solutions([reachable.solutions[k]]).tolist()
+        result, phase_s = await self.node.execute_goal(reachable.source[k], flat)
+        return Executed(bool(result.success), str(result.reason),
+                        float(result.lift_height_m), phase_s)  # fmt: skip
+
+
 class ExecutorNode(Node):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
@@ -325,6 +496,10 @@ class ExecutorNode(Node):
             raise ValueError(f"execute_timeout_s must be finite and > 0, got "
                              f"{p['execute_timeout_s']}")  # fmt: skip
         self.checker = ReachabilityChecker()  # IK for the plan's waypoints and palm FK
+        self.pipeline_config = PipelineConfig(
+            affordance_pairs=int(p["affordance_pairs"]),
+            affordance_max_pairs=int(p["affordance_max_pairs"]),
+            plan_timeout_s=float(p["plan_timeout_s"]), execution=self.exec_config)
         self._state_lock = threading.Lock()
         self._joints: dict[str, float] = {}
         self._joints_at = 0.0
@@ -442,7 +617,7 @@ class ExecutorNode(Node):
         deadline = time.monotonic() + float(self.p["service_wait_s"])
         while not client.service_is_ready():
             if time.monotonic() >= deadline:
-                raise StepFailure(f"{label} service {client.srv_name} not available "
+                raise StepFailure(f"service {client.srv_name} not available "
                                   f"(not advertised within {self.p['service_wait_s']} s)")
             await self._sleep(0.1)
 
@@ -463,7 +638,8 @@ class ExecutorNode(Node):
             now = time.monotonic()
             if now >= deadline:
                 client.remove_pending_request(fut)
-                raise StepFailure(f"{label} did not answer within {timeout:.0f} s")
+                raise StepFailure(f"{label} did not answer within {timeout:.0f} s (the job "
+                                  "was told to stop)")
             if server and now >= next_check:
                 next_check = now + 0.5
                 if self._rosout_gids(server) - known:
@@ -562,101 +738,23 @@ class ExecutorNode(Node):
         if self._goal_active:  # an action goal moves the arms (sent directly, or one that
             # outlived its request's cancel): a spawn or a cloud now would meet moving arms
             raise StepFailure("busy: the arms are executing a grasp (the execution action)")
-        method = spec.method
+        stages = Stages(RosScene(self), RosAffordance(self), RosRefiner(self),
+                        RosReachability(self), RosExecution(self))
+        res = await run_pipeline(spec, stages, self.pipeline_config,
+                                 log=lambda m: self.get_logger().info(f"grasp request: {m}"))
+        timings.extend(res.timings)
+        if res.source is not None:  # the grasp that is reported is the grasp that is executed
+            resp.grasp = res.source
+        resp.lift_height_m = float(res.lift_height_m)
+        if not res.success:
+            raise StepFailure(res.reason)
 
-        # 1. spawn
-        t = time.perf_counter()
-        newer_than = self.now_s() - float(p["cloud_max_age_s"])
-        oid = spec.object_id
-        if oid:
-            r = await self._call(self.cli_spawn,
-                                 SpawnObject.Request(object_id=oid, extent=spec.object_extent),
-                                 float(p["spawn_timeout_s"]), "spawn")  # fmt: skip
-            if not r.success:
-                raise StepFailure(f"spawn: {r.reason}")
-            newer_than = self.now_s() + float(p["settle_after_spawn_s"])
-            timings.append(("spawn", time.perf_counter() - t))
-
-        # 2. perception
-        t = time.perf_counter()
-        deadline = time.monotonic() + float(p["cloud_timeout_s"])
-        while True:
-            with self._state_lock:
-                cloud, stamp = self._cloud, self._cloud_stamp
-            if cloud is not None and stamp > newer_than:
-                break
-            if time.monotonic() >= deadline:
-                what = "after the spawn" if oid else f"of the last {p['cloud_max_age_s']} s"
-                said = self._perception_status
-                why = (f"the perception node says: {said}" if said
-                       else "no word from the perception node: is it up?")  # fmt: skip
-                raise StepFailure(f"perception: no /object/cloud {what} within "
-                                  f"{p['cloud_timeout_s']} s ({why})")
-            await self._sleep(POLL_S)
-        if cloud.header.frame_id != self.base_frame:
-            raise StepFailure(f"perception: cloud in frame {cloud.header.frame_id!r}, not "
-                              f"{self.base_frame!r}")  # fmt: skip
-        try:
-            points, _ = cloud_to_numpy(cloud, min_points=int(p["min_points"]))
-        except PointCloudError as exc:
-            raise StepFailure(f"perception: bad object cloud: {exc}") from exc
-        timings.append(("perception", time.perf_counter() - t))
-
-        # 3. affordance
-        # the refine job stops when this request stops waiting for it (timeout_s, a little
-        # less than ours so that its reason comes back) or when this node goes away
-        refine_wait = float(p["refine_timeout_s"])
-        rq = RefineGrasps.Request(cloud=cloud, method=method, steps=spec.steps,
-                                  n_candidates=spec.n_candidates, seed=spec.seed,
-                                  timeout_s=max(1.0, refine_wait - REFINE_MARGIN_S),
-                                  requester=self.get_fully_qualified_name())  # fmt: skip
-        if method in KEYPOINT_METHODS:
-            t = time.perf_counter()
-            a = await self._call(
-                self.cli_affordance,
-                PredictAffordance.Request(
-                    cloud=cloud, selection=str(p["affordance_selection"]),
-                    temperature=float(p["affordance_temperature"]), seed=spec.seed,
-                    num_pairs=min(spec.n_candidates, int(p["affordance_max_pairs"]))
-                    if spec.n_candidates > 0 else int(p["affordance_pairs"])),
-                float(p["affordance_timeout_s"]), "affordance")  # fmt: skip
-            if not a.success:
-                raise StepFailure(f"affordance: {a.reason}")
-            rq.first_keypoints = list(a.result.first_keypoints) or [a.result.first_keypoint]
-            rq.second_keypoints = list(a.result.second_keypoints) or [a.result.second_keypoint]
-            timings.append(("affordance", time.perf_counter() - t))
-
-        # 4. refine
-        t = time.perf_counter()
-        r = await self._call(self.cli_refine, rq, refine_wait, "refine")
-        if not r.success:
-            raise StepFailure(f"refine: {r.reason}")
-        if not r.grasps:
-            raise StepFailure("refine: answered success with no grasps")
-        timings.append(("refine", time.perf_counter() - t))
-
-        # 5. reachability
-        t = time.perf_counter()
-        f = await self._call(self.cli_ik, FilterReachable.Request(grasps=list(r.grasps)),
-                             float(p["ik_timeout_s"]), "ik_filter")  # fmt: skip
-        timings.append(("ik", time.perf_counter() - t))
-        if not f.success or not f.reachable:
-            raise StepFailure(f"ik_filter: {f.reason or 'no reachable grasp'}")
-
-        # 5b. the first reachable grasp whose arms stay off the object (the IK filter checks
-        # arm-arm and arm-table clearance only)
-        t = time.perf_counter()
-        k = self._choose(f, points)
-        timings.append(("plan", time.perf_counter() - t))
-        chosen = f.reachable[k]  # the grasp that is reported is the grasp that is executed
-        resp.grasp = chosen
-        solutions = list(f.arm_joint_solutions)[SOLUTION_SIZE * k: SOLUTION_SIZE * (k + 1)]
-        if not req.execute:
-            return
-
-        # 6. execution, through the action (feedback times the phases)
-        t = time.perf_counter()
-        goal = ExecuteGrasp.Goal(grasp=chosen, arm_joint_solutions=solutions,
+    async def execute_goal(self, grasp_msg, solutions: list[float]):
+        """Send the execution action's goal for ``grasp_msg`` and await its result, timed
+        out after ``execute_timeout_s`` (then cancelled, waiting ``cancel_wait_s`` for the arms
+        to stop): (result, {phase: seconds} from the feedback)."""
+        p = self.p
+        goal = ExecuteGrasp.Goal(grasp=grasp_msg, arm_joint_solutions=solutions,
                                  lift_height_m=0.0, hold_s=0.0)  # fmt: skip
         starts: dict[str, float] = {}
 
@@ -666,14 +764,14 @@ class ExecutorNode(Node):
         wait_until = time.monotonic() + float(p["service_wait_s"])
         while not self.action_client.server_is_ready():
             if time.monotonic() >= wait_until:
-                raise StepFailure("execute: action /executor/execute_grasp not available")
+                raise StepFailure("action /executor/execute_grasp not available")
             await self._sleep(0.1)
         deadline = time.monotonic() + float(p["execute_timeout_s"])
         self._own_goal = True
         sent = self.action_client.send_goal_async(goal, feedback_callback=feedback)
         try:
             handle = await self._await_future(
-                sent, deadline, "execute: the action server did not accept the goal")
+                sent, deadline, "the action server did not accept the goal")
         except StepFailure:
             # accepted later, it would move the arms after this request has answered
             sent.add_done_callback(_cancel_if_accepted)
@@ -681,11 +779,11 @@ class ExecutorNode(Node):
         finally:
             self._own_goal = False
         if not handle.accepted:
-            raise StepFailure("execute: goal rejected (another execution is running)")
+            raise StepFailure("goal rejected (another execution is running)")
         result_future = handle.get_result_async()
         try:
             result = await self._await_future(result_future, deadline,
-                                              "execute: the execution did not finish")
+                                              "the execution did not finish")
         except StepFailure as exc:
             result, how = await self._cancel(handle, result_future)
             if result is None or result.status != GoalStatus.STATUS_SUCCEEDED:
@@ -693,13 +791,10 @@ class ExecutorNode(Node):
             # it finished between the deadline and the cancel: an ordinary result
         end = time.perf_counter()
         seen = [ph for ph in PHASES if ph in starts]
+        phase_s = {}
         for k, ph in enumerate(seen):
-            nxt = starts[seen[k + 1]] if k + 1 < len(seen) else end
-            timings.append((ph, nxt - starts[ph]))
-        timings.append(("execute", end - t))
-        resp.lift_height_m = float(result.result.lift_height_m)
-        if not result.result.success:
-            raise StepFailure(f"execute: {result.result.reason}")
+            phase_s[ph] = (starts[seen[k + 1]] if k + 1 < len(seen) else end) - starts[ph]
+        return result.result, phase_s
 
     async def _cancel(self, handle, result_future: Future):
         """Cancel a running execution and wait (``cancel_wait_s``) until it has stopped, so the
@@ -717,37 +812,6 @@ class ExecutorNode(Node):
         reason = result.result.reason
         return result, (f"cancelled; it stopped ({reason})" if reason
                         else "cancelled; it stopped")  # fmt: skip
-
-    def _choose(self, f, points: np.ndarray) -> int:
-        """Index of the reachable grasp to execute (see step 5b); StepFailure if none."""
-        try:
-            grasps = msgs_to_grasps(list(f.reachable))
-            sols = unflatten_solutions(list(f.arm_joint_solutions))
-        except (GraspError, ValueError) as exc:
-            raise StepFailure(f"ik_filter: malformed answer: {exc}") from exc
-        if len(sols) != len(grasps):
-            raise StepFailure(f"ik_filter: {len(grasps)} reachable grasps but {len(sols)} arm "
-                              "solutions")  # fmt: skip
-        try:
-            start = {s: self.latest_joints(ARM_JOINTS[s]) for s in SIDES}
-        except StepFailure:
-            start = None  # no joint states (yet): plan from home
-        limit = float(self.p["plan_timeout_s"])
-        stop_at = time.monotonic() + limit
-        with self._ik_lock:
-            k, _, reasons = select_executable(grasps, sols, points, self.exec_config,
-                                              start_q=start,
-                                              should_stop=lambda: time.monotonic() > stop_at)
-        if k is None and reasons and reasons[-1].startswith("stopped"):
-            raise StepFailure(f"plan: no executable grasp found within {limit:.0f} s "
-                              f"({reasons[-1]})")  # fmt: skip
-        if k is None:
-            raise StepFailure(f"plan: none of {len(grasps)} reachable grasps keeps the arms off "
-                              f"the object; {reasons[0]}")  # fmt: skip
-        if reasons:
-            self.get_logger().info(f"grasp request: took reachable grasp {k}; before it: "
-                                   + "; ".join(reasons[:3]))  # fmt: skip
-        return k
 
     # ------------------------------------------------------------------ the action
     def _on_goal(self, goal) -> GoalResponse:

@@ -10,6 +10,10 @@ sim:
   ros__parameters:
     object_id: "pot/003"          # library id (bidex objects) or mesh path; "" = empty table
     object_extent: 0.0            # metres, for mesh paths (0 = as stored)
+    mesh_dirs: ""                 # ':'-separated directories a spawn request may name meshes
+                                  # in; "" = none: only library ids (no request string is
+                                  # ever opened as a path outside these)
+    max_object_id_chars: 256
     seed: 0                       # depth noise / extrinsic error draw
     physics_rate_hz: 100.0        # physics timer
     realtime_factor: 1.0          # >1 faster than real time, 0 = as fast as possible
@@ -110,7 +114,13 @@ executor:
     refine_timeout_s: 130.0       # > the refine node's request_timeout_s: its reason comes back
     ik_timeout_s: 30.0
     plan_timeout_s: 30.0
-    execute_timeout_s: 120.0
+    execute_timeout_s: 120.0      # also bounds goals sent straight to the action
+    max_hold_s: 30.0              # an execution goal's hold_s at most this
+    max_lift_height_m: 0.4        # an execution goal's lift_height_m at most this
+    # a grasp request is refused at once (naming the field) beyond these
+    max_steps: 20000              # = refine's max_steps
+    max_candidates: 256           # = refine's max_candidates
+    max_object_id_chars: 256
     cancel_wait_s: 15.0
     service_wait_s: 5.0
     server_gone_s: 3.0

@@ -382,8 +382,8 @@ def test_grasp_request_without_execution_answers_with_a_grasp_or_a_clear_failure
         assert np.isfinite(r["energy"]) and len(r["grasp"]["joints"]) == 2
         assert "pre-grasp" not in t  # nothing executed
     else:
-        assert r["reason"].split(":")[0] in ("refine", "ik_filter"), r["reason"]
-        assert len(r["reason"]) > len("ik_filter: ") + 10
+        assert r["reason"].split(":")[0] in ("refine", "ik", "plan"), r["reason"]
+        assert len(r["reason"]) > len("ik: ") + 10
 
 
 def test_more_candidates_than_the_affordance_node_serves_pairs_for(graph, probe):
@@ -548,7 +548,7 @@ def test_killing_refine_mid_request_fails_in_time_and_it_respawns(graph, probe, 
     again = probe("grasp", timeout=120.0, method="bimangrasp", execute=False, **TINY)
     stats["after_respawn"] = {k: again[k] for k in ("success", "reason", "timings")}
     assert "refine" in again["timings"], again  # refine answered this time
-    assert again["success"] or again["reason"].startswith("ik_filter"), again["reason"]
+    assert again["success"] or again["reason"].startswith(("ik:", "plan:")), again["reason"]
 
 
 def test_killing_the_executor_mid_request_stops_its_refine_job_and_it_respawns(graph, probe,
@@ -586,7 +586,7 @@ def test_killing_the_executor_mid_request_stops_its_refine_job_and_it_respawns(g
     again = probe("grasp", timeout=120.0, method="bimangrasp", execute=False, **TINY)
     stats["after_executor_respawn"] = {k: again[k] for k in ("success", "reason", "timings")}
     assert "refine" in again["timings"], again
-    assert again["success"] or again["reason"].startswith("ik_filter"), again["reason"]
+    assert again["success"] or again["reason"].startswith(("ik:", "plan:")), again["reason"]
 
 
 def _processes_in_domain(domain: int) -> list[int]:

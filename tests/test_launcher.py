@@ -180,3 +180,15 @@ def test_processes_running_at_once_claim_different_domain_slots():
             proc.wait(timeout=30)
         for path in Path(tempfile.gettempdir()).glob(f"bidex_slot_{group}_*.lock"):
             path.unlink()
+
+
+def test_bidex_launch_respawns_dead_nodes_by_default():
+    """For deployment the default keeps the graph alive; --no-respawn is the opt-out."""
+    import argparse
+
+    from bidex.launcher import add_arguments
+
+    parser = add_arguments(argparse.ArgumentParser())
+    assert parser.parse_args([]).respawn is True
+    assert parser.parse_args(["--no-respawn"]).respawn is False
+    assert parser.parse_args(["--respawn"]).respawn is True
