@@ -588,7 +588,9 @@ def assign_splits(by_category: dict[str, list[dict]]) -> None:
 # --------------------------------------------------------------------------- build
 
 
-def process(z: zipfile.ZipFile, entry: CatalogEntry, category: str) -> tuple[dict, Path]:
+def process(z: zipfile.ZipFile, entry: CatalogEntry, category: str) -> tuple[
+        dict, trimesh.Trimesh]:
+    """One candidate as (record, processed solid), or :class:`Rejected` with the reason."""
     raw = read_obj(z, entry.model)
     placed, stretch = place_in_catalog_box(raw, entry)
     if stretch > MAX_STRETCH:
@@ -773,10 +775,52 @@ def summarise(objects: list[dict], rejected: list[dict], seconds: float) -> dict
     }
 
 
+def render_sheet(path: Path, columns: int = 12, points: int = 1500) -> Path:
+    """Contact sheet of the committed set, straight from the meshes (no convex decomposition).
+
+    Same look as ``bidex objects --render`` (height-coloured surface samples, equal axes, each
+    object filling its panel); titles give id, split, name, extent and mass.
+    """
+    import math
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    objects = json.loads(MANIFEST_PATH.read_text())["objects"]
+    rows = math.ceil(len(objects) / columns)
+    fig = plt.figure(figsize=(2.0 * columns, 2.25 * rows), dpi=80)
+    for k, o in enumerate(objects):
+        mesh = trimesh.load(str(REAL_DIR / o["mesh"]), force="mesh", process=False)
+        pts, _ = trimesh.sample.sample_surface(mesh, points, seed=seed_from(o["id"]) % 2**32)
+        half = 0.5 * float(np.max(mesh.extents))
+        ax = fig.add_subplot(rows, columns, k + 1, projection="3d")
+        ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], c=pts[:, 2], cmap="viridis", s=1.0,
+                   linewidths=0, vmin=-half, vmax=half)
+        for set_lim in (ax.set_xlim, ax.set_ylim, ax.set_zlim):
+            set_lim(-half, half)
+        ax.set_box_aspect((1.0, 1.0, 1.0))
+        ax.view_init(elev=22, azim=-60)
+        ax.set_axis_off()
+        ax.set_title(f"{o['id'][len(REAL_PREFIX):]} {o['split']}\n{o['name'][:22]}\n"
+                     f"{o['extent_m']:.2f} m {o['mass_kg']:.1f} kg", fontsize=7, pad=0)
+    fig.tight_layout(pad=0.2, rect=(0.0, 0.0, 1.0, 0.985))  # room for the top row's titles
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--furniture-dir", type=Path, default=FURNITURE_DIR)
+    ap.add_argument("--render", metavar="PNG", type=Path,
+                    help="only draw the contact sheet of the committed set (no package needed)")
     args = ap.parse_args()
+    if args.render:
+        print(f"rendered {render_sheet(args.render)}")
+        return 0
     report = build(args.furniture_dir)
     print(json.dumps({k: v for k, v in report.items() if k != "rejections"}, indent=1))
     return 0
