@@ -2,10 +2,19 @@
 
 Point-to-point nearest-neighbour SDFs cost O(points x object samples) per query and their
 backward pass dominates an optimiser step; a voxel grid costs O(points) whatever the object.
-The grid is sampled once from the exact mesh SDF (open3d RaycastingScene, via
-``ObjectAsset.signed_distance``), with outward normals from its central differences, and
+The grid is sampled once from the exact signed distance of the object's *collision* shape,
+the union of its convex parts that MuJoCo collides with (``ObjectAsset.signed_distance``, see
+:mod:`bidex_common.objects.geometry`), with outward normals from its central differences, and
 cached per geometry hash. Outside the grid the distance to the grid box is added, so the
 field stays continuous and keeps pulling far-away points toward the object.
+
+Near the surface a 4 mm grid is not good enough: trilinear interpolation rounds edges by up
+to 1.6 mm and loses walls thinner than a cell. Within ``BAND_M`` of the surface the field is
+therefore evaluated from the parts' face planes, ``min_k max_f (n_f . x + d_f)``: exact inside
+a part (the per-part depth the simulator's contacts measure), exact outside where the nearest
+feature is a face, and a lower bound (conservative: it reads "closer") near edges. It blends
+into the grid over ``BLEND_M`` so the field stays continuous. Clouds have no parts; their
+field is the grid alone.
 
 On a robot only a sensed cloud exists: :meth:`ObjectModel.from_point_cloud` samples the same
 grid from :class:`CloudGeometry`, the signed distance to the nearest cloud point's *surfel* (a
@@ -25,7 +34,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-GRID_VERSION = 2
+GRID_VERSION = 3  # 3: sampled from the collision parts, not the visual mesh
+BAND_M = 0.017  # beyond the largest hand probe radius (13 mm) + margin + the grid error
+BLEND_M = 0.002
 
 
 @dataclass
@@ -41,6 +52,10 @@ class ObjectModel:
     lo: torch.Tensor  # (3,) grid box corners
     hi: torch.Tensor
     volume: torch.Tensor  # (1, 4, D, H, W): sdf + 3 normal components, indexed [z, y, x]
+    # (K, F, 4) face planes (n, d) of the K convex collision parts, padded with planes that
+    # never win the max; None for sensed clouds
+    part_planes: torch.Tensor | None = None
+    part_bounds: torch.Tensor | None = None  # (K, 2, 3) each part's vertex bounds
 
     def __post_init__(self) -> None:
         # grid_sample's cost is per channel: bulk distance queries use a 1-channel copy, and
@@ -49,6 +64,10 @@ class ObjectModel:
         self._sdf_volume = self.volume[:, :1].contiguous()
         self._normal_table = self.volume[0, 1:].reshape(3, -1).T.contiguous()  # [DHW, 3]
         self._dims = torch.tensor(self.volume.shape[2:][::-1])  # (W, H, D) = x, y, z counts
+        self._plane_normals_t = (None if self.part_planes is None
+                                 else self.part_planes[..., :3].transpose(1, 2).contiguous())
+        self._part_boxes = [] if self.part_bounds is None else [
+            (b[0] - BAND_M, b[1] + BAND_M) for b in self.part_bounds]
 
     @classmethod
     def from_asset(cls, asset, resolution: int = 128, pad: float = 0.05,
@@ -71,6 +90,9 @@ class ObjectModel:
             lo=torch.as_tensor(lo, dtype=torch.float32),
             hi=torch.as_tensor(hi, dtype=torch.float32),
             volume=torch.as_tensor(volume).unsqueeze(0),
+            part_planes=padded_part_planes(asset.convex_parts),
+            part_bounds=torch.as_tensor(np.stack([p.bounds for p in asset.convex_parts]),
+                                        dtype=torch.float32),
         )
 
     @classmethod
@@ -127,16 +149,71 @@ class ObjectModel:
     def query(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Signed distance (positive outside) and outward unit normal at points x [..., 3]."""
         sample, outside = self._lookup(self.volume, x)
+        dist = sample[0] + outside
         normal = sample[1:].T
+        band = self._band(x.reshape(-1, 3), dist)
+        if band is not None:
+            idx, weight, plane_dist, plane_normal = band
+            dist = dist.index_put((idx,), weight * plane_dist + (1 - weight) * dist[idx])
+            normal = normal.index_put((idx,), weight[:, None] * plane_normal
+                                      + (1 - weight[:, None]) * normal[idx])  # fmt: skip
         normal = normal / (normal.square().sum(-1, keepdim=True) + 1e-12).sqrt()
-        return (sample[0] + outside).view(x.shape[:-1]), normal.view(*x.shape[:-1], 3)
+        return dist.view(x.shape[:-1]), normal.view(*x.shape[:-1], 3)
 
     def signed_distance(self, x: torch.Tensor) -> torch.Tensor:
         """Signed distance only (positive outside) at x [..., 3]; fast gradient."""
         flat = x.reshape(-1, 3)
         inside_box = torch.maximum(torch.minimum(flat, self.hi), self.lo)
         outside = ((flat - inside_box).square().sum(-1) + 1e-12).sqrt() - 1e-6
-        return (_GridSDF.apply(inside_box, self) + outside).view(x.shape[:-1])
+        dist = _GridSDF.apply(inside_box, self) + outside
+        band = self._band(flat, dist)
+        if band is not None:
+            idx, weight, plane_dist, _ = band
+            dist = dist.index_put((idx,), weight * plane_dist + (1 - weight) * dist[idx])
+        return dist.view(x.shape[:-1])
+
+    def _band(self, flat: torch.Tensor, grid_dist: torch.Tensor
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
+        """The points within ``BAND_M`` of the surface (by the grid), their blend weight
+        toward the plane field (1 inside ``BAND_M - BLEND_M``), the plane field's distance
+        (differentiable) and its gradient, the active face's normal."""
+        if self.part_planes is None:
+            return None
+        idx = torch.nonzero(grid_dist.detach() < BAND_M).squeeze(1)
+        if idx.numel() == 0:
+            return None
+        pts = flat[idx]
+        planes = self.part_planes
+        with torch.no_grad():
+            # Which faces are active (the part's two largest plane distances, the part with
+            # the smallest result) needs no gradient; only parts whose box (grown by the
+            # band) holds a point are evaluated.
+            p = pts.detach()
+            best = torch.full((len(p),), float("inf"))
+            first = torch.zeros((len(p), 4))
+            second = torch.zeros((len(p), 4))
+            for k in range(planes.shape[0]):
+                lo, hi = self._part_boxes[k]
+                sel = torch.nonzero(((p >= lo) & (p <= hi)).all(-1)).squeeze(1)
+                if sel.numel() == 0:
+                    continue
+                values = torch.addmm(planes[k, :, 3], p[sel], self._plane_normals_t[k])
+                top, face = values.topk(min(2, values.shape[1]), dim=-1)
+                n1, n2 = planes[k, face[:, 0]], planes[k, face[:, -1]]
+                value = _edge_distance(top[:, 0], top[:, -1], n1[:, :3], n2[:, :3])[0]
+                better = value < best[sel]
+                sel = sel[better]
+                best[sel] = value[better]
+                first[sel], second[sel] = n1[better], n2[better]
+            known = torch.isfinite(best)  # outside every grown box: the grid is exact enough
+        idx, pts, first, second = idx[known], pts[known], first[known], second[known]
+        if idx.numel() == 0:
+            return None
+        plane_dist, plane_normal = _edge_distance(
+            (pts * first[:, :3]).sum(-1) + first[:, 3],
+            (pts * second[:, :3]).sum(-1) + second[:, 3], first[:, :3], second[:, :3])
+        weight = ((BAND_M - grid_dist[idx].detach()) / BLEND_M).clamp(0, 1)
+        return idx, weight, plane_dist, plane_normal
 
 
 MIN_CLOUD_POINTS = 16  # fewer cannot describe a graspable surface (nor fit normals)
@@ -281,6 +358,43 @@ class CloudGeometry:
         for i in range(0, len(q), chunk):
             out[i:i + chunk] = (q32[i:i + chunk] @ n + d).max(axis=1)
         return out
+
+
+def _edge_distance(a: torch.Tensor, b: torch.Tensor, n1: torch.Tensor, n2: torch.Tensor
+                   ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """Distance to a convex part from its two largest plane distances ``a >= b`` (normals
+    ``n1``, ``n2``) and its gradient. Inside (a <= 0) and where the foot of the point on face 1
+    satisfies face 2's plane, it is ``a`` (exact: the nearest point lies on face 1). Otherwise
+    the nearest point lies on the edge where the two planes meet: the distance to that line,
+    |alpha n1 + beta n2| with alpha + beta c = a, alpha c + beta = b, c = n1.n2. (Near a
+    vertex, where three faces meet, this is still a lower bound.)"""
+    c = (n1 * n2).sum(-1).clamp(-1 + 1e-6, 1 - 1e-6)
+    edge = (a > 0) & (b - a * c > 0)
+    s2 = 1 - c * c
+    alpha = (a - b * c) / s2
+    beta = (b - a * c) / s2
+    v_len = (alpha * a + beta * b).clamp(min=1e-12).sqrt()
+    dist = torch.where(edge, v_len, a)
+    normal = torch.where(edge.unsqueeze(-1),
+                         (alpha.unsqueeze(-1) * n1 + beta.unsqueeze(-1) * n2) / v_len.unsqueeze(-1),
+                         n1)  # fmt: skip
+    return dist, normal
+
+
+def padded_part_planes(parts) -> torch.Tensor:
+    """(K, F, 4) face planes of the convex parts (see ObjectModel.part_planes); a part with
+    fewer faces is padded with (0, 0, 0, -1): distance -1 m, which never wins the max."""
+    from bidex_common.objects.geometry import part_planes
+
+    planes, owner = part_planes(parts)
+    k = int(owner.max()) + 1
+    f = int(np.bincount(owner).max())
+    out = np.zeros((k, f, 4), dtype=np.float32)
+    out[..., 3] = -1.0
+    for i in range(k):
+        rows = planes[owner == i]
+        out[i, : len(rows)] = rows
+    return torch.as_tensor(out)
 
 
 def _hull_planes(points: np.ndarray) -> np.ndarray | None:

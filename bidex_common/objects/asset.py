@@ -12,6 +12,8 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from .geometry import PartsGeometry
+
 NUM_SURFACE_POINTS = 8192
 SPLITS = ("seen", "unseen", "novel", "user")
 
@@ -67,6 +69,7 @@ class ObjectAsset:
     sdf_source: str = "mesh"
     sdf_mesh: trimesh.Trimesh | None = field(default=None, repr=False)
     _scene: Any = field(default=None, init=False, repr=False)
+    _collision: Any = field(default=None, init=False, repr=False)
 
     @property
     def extent_m(self) -> float:
@@ -78,11 +81,23 @@ class ObjectAsset:
         """Length of the bounding-box diagonal (metres)."""
         return float(np.linalg.norm(self.mesh.extents))
 
+    @property
+    def collision(self) -> PartsGeometry:
+        """The collision shape (the union of the convex parts) MuJoCo collides with."""
+        if self._collision is None:
+            self._collision = PartsGeometry(self.convex_parts)
+        return self._collision
+
     def signed_distance(self, query: np.ndarray) -> np.ndarray:
-        """Signed distance of (M, 3) points to the surface: positive outside, negative inside."""
-        q = np.asarray(query, dtype=np.float32)
-        if q.ndim != 2 or q.shape[1] != 3:
-            raise ValueError(f"query must have shape (M, 3), got {q.shape}")
+        """Signed distance of (M, 3) points to the *collision* shape, positive outside: the
+        shape the simulator judges grasps against, so the optimiser refines against it too
+        (see :mod:`bidex_common.objects.geometry`)."""
+        q = _check_query(query)
+        return self.collision.signed_distance(q) if len(q) else np.zeros(0, np.float32)
+
+    def mesh_signed_distance(self, query: np.ndarray) -> np.ndarray:
+        """Signed distance of (M, 3) points to the visual mesh (or its hull stand-in)."""
+        q = _check_query(query)
         if len(q) == 0:
             return np.zeros(0, dtype=np.float32)
         scene = self._raycasting_scene()
@@ -114,6 +129,7 @@ class ObjectAsset:
         # The open3d scene is neither picklable nor worth shipping to worker processes.
         state = self.__dict__.copy()
         state["_scene"] = None
+        state["_collision"] = None
         return state
 
     def scaled(self, extent: float) -> ObjectAsset:
@@ -142,6 +158,13 @@ class ObjectAsset:
 
 
 # --------------------------------------------------------------------------- helpers
+
+
+def _check_query(query: np.ndarray) -> np.ndarray:
+    q = np.asarray(query, dtype=np.float32)
+    if q.ndim != 2 or q.shape[1] != 3:
+        raise ValueError(f"query must have shape (M, 3), got {q.shape}")
+    return q
 
 
 def geometry_hash(mesh: trimesh.Trimesh) -> str:
