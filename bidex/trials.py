@@ -190,8 +190,8 @@ def _run_pose(runner: TrialRunner, cfg: TrialConfig, k: int, oid: str,
             continue  # cannot run at all: reported once in its row, not per trial
         t0 = time.perf_counter()
         rec = runner.run(asset, m, pose, seed)
-        rec.update(object=oid, split=asset.split, trial=trial, method=m,
-                   xy=[round(v, 4) for v in xy], yaw=round(yaw, 4),
+        rec.update(object=oid, split=asset.split, trial=trial, method=m, seed=seed,
+                   xy=[round(v, 6) for v in xy], yaw=round(yaw, 6),
                    wall_s=round(time.perf_counter() - t0, 2))  # fmt: skip
         rec["timings"] = {s: round(v, 3) for s, v in rec["timings"].items()}
         out.append(rec)
@@ -256,6 +256,73 @@ def run_trials(cfg: TrialConfig, log=print) -> dict:
                            else ""),
         "trials": records,
         "wall_s": round(time.perf_counter() - t_all, 1),
+    }  # fmt: skip
+
+
+def graph_stage(answer: dict) -> str:
+    """The stage a graph answer ended at, spelled as the trial records spell it ("" on
+    success; ``execute:<phase>`` when the execution failed in a phase)."""
+    from bidex_arm_ik.execution import PHASES
+
+    if answer.get("success"):
+        return ""
+    parts = [p.strip() for p in str(answer.get("reason", "")).split(":")]
+    if parts[0] == "execute" and len(parts) > 1 and parts[1] in PHASES:
+        return f"execute:{parts[1]}"
+    return parts[0]
+
+
+def trials_through_graph(cfg: TrialConfig, records: list[dict], count: int,
+                         log=print) -> dict:  # fmt: skip
+    """The first ``count`` trials of ``records`` again, through a launched graph: each
+    object spawned at its trial pose (``/sim/spawn_object``), then the same request (method,
+    budget, seed) to ``/bidex/grasp``; both outcomes side by side.
+
+    The graph's sim has the same depth noise and extrinsic error settings and perception reads
+    the (erroneous) reported extrinsic, but its noise is drawn from the sim node's own seed and
+    its physics runs in wall time, so a trial's cloud differs in the noise: outcomes agree
+    where a trial is decided by more than the noise."""
+    from bidex.graph_bench import GraphRequest, requests_through_graph
+
+    chosen = records[:count]
+    requests = [GraphRequest(r["object"], r["method"], cfg.steps, cfg.n_candidates,
+                             seed=r["seed"], spawn_pose=(r["xy"][0], r["xy"][1], r["yaw"]))
+                for r in chosen]  # fmt: skip
+    params = {
+        "sim": {"depth_noise_std_m": cfg.depth_noise_std_m, "seed": cfg.seed,
+                "extrinsic_error_deg": cfg.extrinsic_error_deg,
+                "extrinsic_error_m": cfg.extrinsic_error_m, "status_period_s": 0.0},
+        "perception": {"extrinsic_source": "topic", "status_period_s": 0.0},
+        "affordance": {"checkpoint": str(repo_path(cfg.checkpoint)), "status_period_s": 0.0},
+        "executor": {"squeeze_rad": cfg.squeeze_rad},
+    }  # fmt: skip
+    t0 = time.perf_counter()
+    run = requests_through_graph(requests, parameters=params, log=log)
+    pairs = []
+    for rec, answer in zip(chosen, run.answers, strict=False):
+        pairs.append({
+            "object": rec["object"], "trial": rec["trial"], "method": rec["method"],
+            "seed": rec["seed"],
+            "in_process": {"success": rec["success"], "stage": rec["stage"],
+                           "reason": rec["reason"][:200]},
+            "graph": {"success": bool(answer.get("success")), "stage": graph_stage(answer),
+                      "reason": str(answer.get("reason", ""))[:200],
+                      "timings": answer.get("timings", {})},
+        })  # fmt: skip
+    return {
+        "pipeline": "ROS 2 graph (bidex launch's nodes over loopback DDS), the trial's object "
+                    "spawned at its pose, then /bidex/grasp with the trial's method, budget "
+                    "and seed",
+        "trials": pairs,
+        "agreement": {
+            "of": len(pairs),
+            "same_success": sum(p["in_process"]["success"] == p["graph"]["success"]
+                                for p in pairs),
+            "same_stage": sum(p["in_process"]["stage"] == p["graph"]["stage"] for p in pairs),
+        },
+        "graph_ready_s": round(run.ready_s, 1),
+        "node_exits": run.node_exits,
+        "wall_s": round(time.perf_counter() - t0, 1),
     }  # fmt: skip
 
 
@@ -395,7 +462,15 @@ def cmd_trials(args: argparse.Namespace) -> int:
           f"{', '.join(cfg.methods)}; {cfg.n_candidates} candidates x {cfg.steps} steps; "
           f"depth noise {cfg.depth_noise_std_m} m, extrinsic error {cfg.extrinsic_error_deg} deg"
           f" / {cfg.extrinsic_error_m} m")  # fmt: skip
+    if args.through_graph < 0:
+        raise SystemExit("bidex trials: --through-graph must be >= 0")
     result = run_trials(cfg)
+    if args.through_graph:
+        result["through_graph"] = trials_through_graph(cfg, result["trials"],
+                                                       args.through_graph)  # fmt: skip
+        a = result["through_graph"]["agreement"]
+        print(f"[trials] through the graph: {a['same_success']}/{a['of']} same outcome, "
+              f"{a['same_stage']}/{a['of']} ended at the same stage")  # fmt: skip
     for row in result["rows"]:
         if "not_run" in row:
             print(f"[trials] {row['method']}: not run ({row['not_run']})")
@@ -433,4 +508,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", metavar="PATH",
                    help="default results/sim_trials.json (--quick: out/sim_trials.json)")
     p.add_argument("--quick", action="store_true", help="2 objects x 1 trial, tiny budgets")
+    p.add_argument("--through-graph", type=int, default=0, metavar="K",
+                   help="also send the first K trials through a launched graph (spawned at "
+                        "their poses, the same requests and seeds) and record both outcomes")
     p.set_defaults(func=cmd_trials)
