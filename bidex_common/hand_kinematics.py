@@ -450,3 +450,100 @@ class HandKinematics:
 def hand_kinematics(side: str, dtype: torch.dtype = torch.float32) -> HandKinematics:
     """Cached :class:`HandKinematics` per side and dtype."""
     return HandKinematics(side, dtype)
+
+
+class StackedHandsFK:
+    """Forward kinematics of several hands with one body tree (the right and left ShadowHand)
+    in one batched pass: the per-hand loop, the per-level concatenations and the index
+    gathers of :meth:`HandKinematics.forward` cost more than its arithmetic at B = 256.
+
+    Every body's frame relative to its parent, as a 4 x 4 homogeneous matrix, is affine in
+    (sin q, 1 - cos q) of its hinge (Rodrigues: R(q) = I + sin q K + (1 - cos q) K^2 with K
+    the axis' cross-product matrix, and the anchor shift a - R(q) a is linear in R(q)), so it
+    is C0 + sin q C1 + (1 - cos q) C2 with constant C0, C1, C2 per hand and body. A body's
+    world frame is its parent's times that matrix, one batched matmul per tree level.
+
+    Frames come out in *slot order* (level by level; ``slot_of_body`` maps body -> slot) as
+    [B, H, nb, 3, 4] = [rotation | position]; :meth:`HandKinematics.forward` of each hand is
+    the reference computation (tested equal).
+    """
+
+    def __init__(self, hands: tuple[HandKinematics, ...]) -> None:
+        first = hands[0]
+        for hk in hands[1:]:
+            if hk.parent != first.parent or hk.body_joint != first.body_joint:
+                raise ValueError("stacked hands must share one body tree and joint layout")
+        self.n_hands, self.n_bodies, self.n_joints = len(hands), first.n_bodies, first.n_joints
+        self.dtype = first.dtype
+        order = [0] + [int(b) for bodies, _ in first._levels for b in bodies.tolist()]
+        self.slot_of_body = first._slot_of_body.clone()
+        self.body_of_slot = torch.as_tensor(order)
+        # Per level: (first slot, slot count, parent slots as a slice of the previous level
+        # when they are contiguous there, else an index tensor).
+        self._levels: list[tuple[int, int, slice | torch.Tensor]] = []
+        start, prev_start = 1, 0
+        for bodies, parent_slots in first._levels:
+            n = len(bodies)
+            rel = parent_slots - prev_start
+            lo = int(rel.min())
+            contiguous = (rel.min() >= 0 and torch.equal(rel, torch.arange(lo, lo + n))
+                          and int(parent_slots.max()) < start)  # fmt: skip
+            parents: slice | torch.Tensor = (slice(lo, lo + n) if contiguous
+                                             else parent_slots.clone())  # fmt: skip
+            self._levels.append((start, n, parents))
+            prev_start, start = start, start + n
+        joint = torch.as_tensor([first.body_joint[b] for b in order])
+        self._has_joint = (joint >= 0).to(self.dtype)  # [nb] 0 for fixed bodies
+        self._joint_of_slot = joint.clamp(min=0)
+        c0, c1, c2 = [], [], []
+        for hk in hands:
+            rot = hk.body_rot.double()[self.body_of_slot]  # [nb, 3, 3]
+            pos = hk.body_pos.double()[self.body_of_slot]
+            axis = hk.jnt_axis.double()[self._joint_of_slot] * self._has_joint.double()[:, None]
+            anchor = hk.jnt_pos.double()[self._joint_of_slot]
+            k = torch.zeros(len(order), 3, 3, dtype=torch.float64)
+            k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+            k = k - k.transpose(1, 2)
+            k2 = k @ k
+            m0 = torch.zeros(len(order), 4, 4, dtype=torch.float64)
+            m0[:, :3, :3], m0[:, :3, 3], m0[:, 3, 3] = rot, pos, 1.0
+            m1, m2 = torch.zeros_like(m0), torch.zeros_like(m0)
+            # p_local(q) = pos + rot (a - R(q) a) = pos - sin q rot K a - (1-cos q) rot K^2 a
+            m1[:, :3, :3], m1[:, :3, 3] = rot @ k, -(rot @ k @ anchor[..., None])[..., 0]
+            m2[:, :3, :3], m2[:, :3, 3] = rot @ k2, -(rot @ k2 @ anchor[..., None])[..., 0]
+            c0.append(m0), c1.append(m1), c2.append(m2)
+        # float64 products above, one rounding to the working dtype here
+        self._c0, self._c1, self._c2 = (torch.stack(c).to(self.dtype) for c in (c0, c1, c2))
+        # A fixed root at the wrist frame (the ShadowHand palm): its frame is the wrist pose.
+        self._root_is_wrist = bool(self._has_joint[0] == 0 and torch.equal(
+            self._c0[:, 0], torch.eye(4, dtype=self.dtype).expand(self.n_hands, 4, 4)))
+
+    def forward_slots(self, wrist_pos: torch.Tensor, wrist_rot: torch.Tensor,
+                      joints: torch.Tensor) -> torch.Tensor:  # fmt: skip
+        """wrist_pos [B, H, 3], wrist_rot [B, H, 3, 3], joints [B, H, nj] -> world frames
+        [B, H, nb, 3, 4] in slot order."""
+        if joints.shape[-1] != self.n_joints or joints.shape[1] != self.n_hands:
+            raise ValueError(f"joints must be [B, {self.n_hands}, {self.n_joints}], "
+                             f"got {tuple(joints.shape)}")  # fmt: skip
+        q = joints[..., self._joint_of_slot]  # [B, H, nb]
+        s = (torch.sin(q) * self._has_joint)[..., None, None]
+        t = ((1 - torch.cos(q)) * self._has_joint)[..., None, None]
+        local = self._c0 + s * self._c1 + t * self._c2  # [B, H, nb, 4, 4]
+        # split, not slices: one backward concatenation instead of a zero-filled full-size
+        # gradient per slice
+        local_of_level = local.split([1] + [n for _, n, _ in self._levels], dim=2)
+        wrist = torch.cat([wrist_rot, wrist_pos.unsqueeze(-1)], dim=-1)  # [B, H, 3, 4]
+        root = wrist.unsqueeze(2)
+        frames = [root if self._root_is_wrist else root @ local_of_level[0]]
+        for (_, _, parents), level_local in zip(self._levels, local_of_level[1:], strict=True):
+            parent = frames[-1][:, :, parents] if isinstance(parents, slice) else (
+                torch.cat(frames, dim=2)[:, :, parents])  # fmt: skip
+            frames.append(parent @ level_local)
+        return torch.cat(frames, dim=2)
+
+    def forward(self, wrist_pos: torch.Tensor, wrist_rot: torch.Tensor,
+                joints: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+        """As :meth:`HandKinematics.forward` for all hands: (rot [B, H, nb, 3, 3], pos
+        [B, H, nb, 3]) in body order."""
+        frames = self.forward_slots(wrist_pos, wrist_rot, joints)[:, :, self.slot_of_body]
+        return frames[..., :3], frames[..., 3]

@@ -102,10 +102,46 @@ def e_table(probes: torch.Tensor, radius: torch.Tensor, table_height: float,
     return torch.relu(table_height + margin + radius - probes[..., 2]).sum(-1)
 
 
+SPEN_SELECT_MARGIN = 1e-4  # m: far above the ~1e-6 m error of cdist's matmul form
+
+
 def e_spen(spen: torch.Tensor, pair_mask: torch.Tensor, threshold: float) -> torch.Tensor:
-    """Self-penetration: keypoints of different fingers closer than ``threshold`` -> [B, 2]."""
-    d = torch.cdist(spen.flatten(0, 1), spen.flatten(0, 1)).view(*spen.shape[:2], *pair_mask.shape)
+    """Self-penetration: keypoints of different fingers closer than ``threshold`` -> [B, 2]:
+    the sum over ordered pairs (i, j) of relu(threshold - |x_i - x_j|) * mask_ij / 2.
+
+    Only pairs closer than the threshold contribute (a few of 41 x 41 per hand), so a
+    gradient-free cdist picks the pairs within ``threshold + SPEN_SELECT_MARGIN`` and the
+    exact distance is taken, with gradient, on those alone: every pair left out has an
+    exactly zero term. Differentiating the full cdist cost several times more."""
+    flat = spen.flatten(0, 1)  # [B * 2, n, 3]
+    with torch.no_grad():
+        close = torch.cdist(flat, flat) < threshold + SPEN_SELECT_MARGIN
+        row, i, j = torch.nonzero(close & (pair_mask != 0)).unbind(1)
+    diff = flat[row, i] - flat[row, j]
+    # + 1e-20: a zero (not NaN) gradient for a masked pair (i, i), whose distance is 0
+    dist = (diff.square().sum(-1) + 1e-20).sqrt()
+    value = torch.relu(threshold - dist) * pair_mask[i, j] / 2
+    return flat.new_zeros(flat.shape[0]).index_add(0, row, value).view(spen.shape[:2])
+
+
+def e_spen_reference(spen: torch.Tensor, pair_mask: torch.Tensor,
+                     threshold: float) -> torch.Tensor:  # fmt: skip
+    """:func:`e_spen` as the plain all-pairs sum with exact distances (the reference)."""
+    flat = spen.flatten(0, 1)
+    d = torch.cdist(flat, flat, compute_mode="donot_use_mm_for_euclid_dist")
+    d = d.view(*spen.shape[:2], *pair_mask.shape)
     return (torch.relu(threshold - d) * pair_mask).sum((-1, -2)) / 2
+
+
+def probe_signed_distance(obj: ObjectModel, probes: torch.Tensor) -> torch.Tensor:
+    """``obj.signed_distance`` at probes [B, 2, P, 3] -> [B, 2, P]. The lookup is pointwise, so
+    when the probes are a hand-major view ([2, P, B, 3] in memory, as
+    :meth:`HandPair.forward` makes them) it runs on that memory directly instead of on a
+    batch-major copy."""
+    hand_major = probes.permute(1, 2, 0, 3)
+    if hand_major.is_contiguous():
+        return obj.signed_distance(hand_major).permute(2, 0, 1)
+    return obj.signed_distance(probes)
 
 
 HAND_PAIR_RANGE = 0.3  # m between hand centres beyond which two hands cannot touch
@@ -124,18 +160,26 @@ def e_hand_hand(hands: HandPair, posed: PosedHands) -> torch.Tensor:
     out = posed.probes.new_zeros(b)
     if near.numel() == 0:
         return out
-    rot, pos, probes = posed.rot[near], posed.pos[near], posed.probes[near]
+    rot, pos = posed.body_frames(near)
+    # Far pairs get a bounding sphere of radius -inf (no probe inside), so the probe test
+    # runs on the whole batch without gathering the near pairs' probes first.
+    slot = torch.full((b,), -1, dtype=torch.long)
+    slot[near] = torch.arange(near.numel())
     for into, source in ((1, 0), (0, 1)):  # left hand's SDF at right probes, then the reverse
         hand, radius = hands.hands[into], hands.probe_radius[source]
         geoms = hand.posed_geoms(rot[:, into], pos[:, into])
         with torch.no_grad():
-            sphere_c, sphere_r = hand.bounding_sphere(geoms)
-            gap = (probes[:, source] - sphere_c.unsqueeze(1)).norm(dim=-1) - sphere_r[:, None]
+            near_c, near_r = hand.bounding_sphere(geoms)
+            sphere_c = near_c.new_zeros(b, 3).index_copy(0, near, near_c)
+            sphere_r = near_r.new_full((b,), -torch.inf).index_copy(0, near, near_r)
+            probes = posed.probes[:, source]  # [B, P, 3]
+            gap = (probes - sphere_c.unsqueeze(1)).norm(dim=-1) - sphere_r[:, None]
             pair, probe = torch.nonzero(gap < radius).unbind(1)
         if pair.numel() == 0:
             continue
-        sdf = hand.geom_distance(geoms[pair], probes[pair, source, probe].unsqueeze(1))[:, 0]
-        out = out.index_add(0, near[pair], torch.relu(radius[probe] - sdf))
+        x = posed.probes[pair, source, probe].unsqueeze(1)
+        sdf = hand.geom_distance(geoms[slot[pair]], x)[:, 0]
+        out = out.index_add(0, pair, torch.relu(radius[probe] - sdf))
     return out
 
 
@@ -159,7 +203,7 @@ class GraspEnergy:
         posed: PosedHands = hands.forward(pose, contact_idx)
         b, _, k, _ = posed.contacts.shape
         contact_sdf, contact_n = obj.query(posed.contacts)  # [B, 2, K], [B, 2, K, 3]
-        probe_sdf = obj.signed_distance(posed.probes)  # [B, 2, P]
+        probe_sdf = probe_signed_distance(obj, posed.probes)  # [B, 2, P]
         out = {
             "dis": e_dis(contact_sdf),
             "pen": e_pen(probe_sdf, hands.probe_radius, cfg.pen_margin),

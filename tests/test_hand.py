@@ -10,6 +10,7 @@ from bidex_common.hand_kinematics import (
     CONTACTS_PER_LINK,
     N_SPEN_KEYPOINTS,
     HandKinematics,
+    StackedHandsFK,
     hand_kinematics,
 )
 from bidex_common.rotations import random_rotations
@@ -72,6 +73,27 @@ def test_fk_is_batched_and_float32_close():
     _, p64 = hk64.forward(*(torch.tensor(a) for a in (pos, rot, q)))
     assert p32.shape == (64, hk32.n_bodies, 3)
     assert (p32.double() - p64).abs().max() < 1e-5
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_stacked_fk_of_both_hands_equals_each_hands_own_fk(dtype):
+    """The batched two-hand FK (constant Rodrigues coefficients, one matmul per tree level)
+    against HandKinematics.forward, itself checked against MuJoCo above; joints also beyond
+    their limits (the energy sees such proposals before projection)."""
+    hands = tuple(hand_kinematics(side, dtype) for side in SIDES)
+    fk = StackedHandsFK(hands)
+    configs = [_random_config(side, 32, seed=4 + h) for h, side in enumerate(SIDES)]
+    pos, rot, q = (torch.tensor(np.stack([c[k] for c in configs], 1), dtype=dtype)
+                   for k in range(3))  # fmt: skip
+    q = q * 1.3
+    r, p = fk.forward(pos, rot, q)
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    for h, hk in enumerate(hands):
+        r_ref, p_ref = hk.forward(pos[:, h], rot[:, h], q[:, h])
+        torch.testing.assert_close(r[:, h], r_ref, rtol=0, atol=tol)
+        torch.testing.assert_close(p[:, h], p_ref, rtol=0, atol=tol)
+    with pytest.raises(ValueError, match="joints must be"):
+        fk.forward(pos, rot, q[..., :21])
 
 
 def test_left_hand_is_the_mirror_of_the_right():

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+import bidex_refine.energy as energy_module
 from bidex_common.objects import load_object
 from bidex_refine.energy import (
     EnergyConfig,
@@ -12,6 +13,7 @@ from bidex_refine.energy import (
     e_hand_hand,
     e_joints,
     e_spen,
+    e_spen_reference,
     grasp_matrix,
 )
 from bidex_refine.hand_pair import HandPair
@@ -185,6 +187,100 @@ def test_hand_hand_distance_cut_is_exact_in_value_and_gradient():
     (g_cut,) = torch.autograd.grad(cut.sum(), pose, retain_graph=True)
     (g_full,) = torch.autograd.grad(full.sum(), pose)
     torch.testing.assert_close(g_cut, g_full, rtol=1e-9, atol=1e-12)
+
+
+def _random_pairs(hands, n, seed, spread=0.12):
+    """Wrists within ``spread`` of each other, random orientations, joints across (and a
+    little beyond) their limits: hands that overlap, curl into themselves, or stay apart."""
+    gen = np.random.default_rng(seed)
+    pos = np.stack([np.zeros((n, 3)), gen.uniform(-spread, spread, (n, 3))], 1)
+    rot = np.linalg.qr(gen.normal(size=(n, 2, 3, 3)))[0]
+    lower, upper = hands.lower.numpy(), hands.upper.numpy()
+    joints = gen.uniform(lower - 0.2, upper + 0.2, (n, 2, 22))
+    return initial_state(hands, pos, rot, joints, seed)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_batched_hand_pair_forward_equals_the_per_hand_reference(dtype):
+    """The fast forward (one FK over both hands, attachment matmuls, hand-major points) gives
+    the per-hand loop's values and gradients."""
+    hands = HandPair(dtype)
+    pose, idx = _random_pairs(hands, 24, seed=5)
+    pose = pose.clone().requires_grad_(True)
+    fast, ref = hands.forward(pose, idx), hands.forward_reference(pose, idx)
+    tol = {"rtol": 1e-12, "atol": 1e-12} if dtype == torch.float64 else {"rtol": 1e-5,
+                                                                          "atol": 1e-6}
+    gen = torch.Generator().manual_seed(0)
+    for name in ("rot", "pos", "contacts", "spen", "probes"):
+        a, b = getattr(fast, name), getattr(ref, name)
+        torch.testing.assert_close(a, b, **tol, msg=name)
+        w = torch.randn(a.shape, generator=gen, dtype=dtype)
+        (ga,) = torch.autograd.grad((a * w).sum(), pose, retain_graph=True)
+        (gb,) = torch.autograd.grad((b * w).sum(), pose, retain_graph=True)
+        torch.testing.assert_close(ga, gb, rtol=tol["rtol"], atol=tol["atol"] * 10, msg=name)
+    rows = torch.tensor([3, 0, 7])
+    rot, pos = fast.body_frames(rows)
+    assert torch.equal(rot, fast.rot[rows]) and torch.equal(pos, fast.pos[rows])
+
+
+def test_self_penetration_pair_cut_is_exact_in_value_and_gradient():
+    """e_spen evaluates only the pairs within the threshold: equal to the all-pairs sum with
+    exact distances, on curled and overlapping hands where many pairs are close."""
+    hands = HandPair(torch.float64)
+    pose, idx = _random_pairs(hands, 32, seed=6)
+    pose = pose.clone().requires_grad_(True)
+    spen = hands.forward(pose, idx).spen
+    cut = e_spen(spen, hands.spen_pair_mask, 0.02)
+    full = e_spen_reference(spen, hands.spen_pair_mask, 0.02)
+    assert (full > 0).sum() >= 10 and (full == 0).sum() >= 1  # both cases are exercised
+    torch.testing.assert_close(cut, full, rtol=1e-12, atol=1e-14)
+    (g_cut,) = torch.autograd.grad(cut.sum(), pose, retain_graph=True)
+    (g_full,) = torch.autograd.grad(full.sum(), pose)
+    torch.testing.assert_close(g_cut, g_full, rtol=1e-10, atol=1e-12)
+    # float32: the cut also agrees with the matmul-form cdist the term used before
+    s32 = spen.detach().float()
+    d = torch.cdist(s32.flatten(0, 1), s32.flatten(0, 1)).view(32, 2, 41, 41)
+    old = (torch.relu(0.02 - d) * hands.spen_pair_mask.float()).sum((-1, -2)) / 2
+    torch.testing.assert_close(e_spen(s32, hands.spen_pair_mask.float(), 0.02), old,
+                               rtol=1e-4, atol=1e-6)  # fmt: skip
+
+
+class _ReferenceHands(HandPair):
+    """HandPair computing every point set with the straightforward per-hand reference."""
+
+    def forward(self, pose, contact_idx):
+        return self.forward_reference(pose, contact_idx)
+
+
+def test_fast_energy_equals_the_reference_computation(box, box_model, monkeypatch):
+    pose, idx = _random_pairs(HandPair(), 48, seed=7, spread=0.2)
+    pose[..., :3] += torch.tensor([0.0, 0.0, 0.1])  # near and into the 16 x 12 cm box
+    fast_terms = GraspEnergy(box_model, EnergyConfig(), HandPair()).terms(pose, idx)
+    monkeypatch.setattr(energy_module, "e_spen", e_spen_reference)
+    ref_terms = GraspEnergy(box_model, EnergyConfig(), _ReferenceHands()).terms(pose, idx)
+    for name, ref in ref_terms.items():
+        assert (ref > 0).any() or name == "joints", name  # every term is exercised
+        torch.testing.assert_close(fast_terms[name], ref, rtol=1e-5, atol=1e-6, msg=name)
+
+
+def test_optimizer_on_the_fast_path_repeats_a_reference_run(box, box_model, monkeypatch):
+    """Same seed, same start: every step's state (so every accept / reject decision) of the
+    fast path is the reference computation's, to float32 rounding."""
+    pose, idx = initial_state(HandPair(), *random_init(box, 16, seed=2), seed=2)
+    cfg = AnnealingConfig(keep_best=False)
+    steps = tuple(range(1, 21))
+    fast = optimize(GraspEnergy(box_model, EnergyConfig(), HandPair()), pose, idx, 20, cfg,
+                    seed=3, snapshot_steps=steps)  # fmt: skip
+    monkeypatch.setattr(energy_module, "e_spen", e_spen_reference)
+    ref = optimize(GraspEnergy(box_model, EnergyConfig(), _ReferenceHands()), pose, idx, 20,
+                   cfg, seed=3, snapshot_steps=steps)  # fmt: skip
+    assert 0.2 < ref.accept_rate < 1.0  # both decisions occur
+    assert fast.accept_rate == ref.accept_rate
+    for t in steps:
+        torch.testing.assert_close(fast.snapshots[t][0], ref.snapshots[t][0], rtol=0,
+                                   atol=1e-4, msg=f"step {t}")  # fmt: skip
+        assert torch.equal(fast.snapshots[t][1], ref.snapshots[t][1]), t
+    torch.testing.assert_close(fast.energy, ref.energy, rtol=1e-4, atol=1e-5)
 
 
 def test_bounding_sphere_holds_every_geom_point():
