@@ -53,6 +53,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
     from bidex_common.grasp import BimanualGrasp, GraspError
     from bidex_sim_bridge.validator import ValidationConfig, validate_grasps
 
+    if args.dataset and args.sensitivity:
+        return _dataset_sensitivity(args)
     if args.dataset:
         return _validate_dataset(args)
     if not args.grasps:
@@ -65,11 +67,74 @@ def cmd_validate(args: argparse.Namespace) -> int:
     if not object_spec:
         raise SystemExit("error: the grasp file names no object; pass --object ID")
     asset = _load_asset(object_spec, args.extent)
+    if args.sensitivity:
+        from bidex_sim_bridge.validator import sensitivity
+
+        rows = sensitivity(asset, grasps, ValidationConfig(threads=args.threads))
+        _print_sensitivity(rows)
+        write_json(args.json, {"object": asset.id, "grasps_file": str(args.grasps),
+                               "command": command_line(), "rows": rows})
+        return 0
     res = validate_grasps(asset, grasps, ValidationConfig(threads=args.threads))
     summary = {"object": asset.id, "grasps_file": str(args.grasps), **res.summary()}
     for k, v in summary.items():
         print(f"{k:>16}: {v}")
     write_json(args.json, {**summary, "command": command_line(), "grasps": res.rows()})
+    return 0
+
+
+def _print_sensitivity(rows: list[dict]) -> None:
+    print(f"{'friction':>8} {'wrist N/m':>10} {'success':>12}")
+    for r in rows:
+        print(f"{r['friction']:>8} {r['wrist_n_per_m']!s:>10} "
+              f"{r['n_success']:>5}/{r['n']:<5} {100 * (r['success_rate'] or 0):5.1f}%")
+
+
+def _dataset_sensitivity(args: argparse.Namespace) -> int:
+    """Success of a seeded sample of a dataset's stored grasps under friction x wrist
+    stiffness (bidex_sim_bridge.validator.sensitivity), summed over the objects."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from bidex.provenance import provenance
+    from bidex_common.grasp import BimanualGrasp
+    from bidex_sim_bridge.validator import PROTOCOL_VERSION, ValidationConfig, sensitivity
+
+    shards = sorted((Path(args.dataset) / "shards").glob("*.npz"))
+    if args.objects:
+        wanted = {o.replace("/", "_") for o in args.objects}
+        shards = [p for p in shards if p.stem in wanted]
+    rng = np.random.default_rng(args.seed)
+    if args.limit:
+        shards = sorted(rng.choice(shards, size=min(args.limit, len(shards)), replace=False))
+    totals: dict[tuple, dict] = {}
+    per_object = []
+    for path in tqdm(shards, desc="sensitivity", unit="object"):
+        with np.load(path, allow_pickle=False) as d:
+            if "grasp_joints" not in d.files:
+                continue
+            import json as _json
+
+            oid = _json.loads(str(d["header"]))["object_id"]
+            take = rng.permutation(len(d["grasp_joints"]))[: args.per_object]
+            grasps = BimanualGrasp(d["grasp_wrist_pos"][take], d["grasp_wrist_rot"][take],
+                                   d["grasp_joints"][take], d["grasp_first_hand"][take],
+                                   "object", oid)  # fmt: skip
+        rows = sensitivity(_load_asset(oid, None), grasps, ValidationConfig(threads=args.threads))
+        per_object.append({"object_id": oid, "rows": rows})
+        for r in rows:
+            t = totals.setdefault((r["friction"], r["wrist_n_per_m"]),
+                                  {"friction": r["friction"], "wrist_n_per_m": r["wrist_n_per_m"],
+                                   "n": 0, "n_success": 0})  # fmt: skip
+            t["n"] += r["n"]
+            t["n_success"] += r["n_success"]
+    rows = [{**t, "success_rate": round(t["n_success"] / t["n"], 4) if t["n"] else None}
+            for t in totals.values()]
+    _print_sensitivity(rows)
+    manifest = Path(args.dataset) / "manifest.json"
+    write_json(args.json, {"dataset": str(args.dataset), "protocol_version": PROTOCOL_VERSION,
+                           "per_object": args.per_object, "rows": rows, "objects": per_object,
+                           "provenance": provenance(data_manifest=manifest)})
     return 0
 
 
@@ -276,6 +341,14 @@ def build_parser() -> argparse.ArgumentParser:
                    "current protocol; survivors are written back, resumable")
     p.add_argument("--objects", nargs="+", help="--dataset: only these object ids")
     p.add_argument("--workers", type=int, default=2, help="--dataset: processes")
+    p.add_argument("--sensitivity", action="store_true",
+                   help="success under friction 0.6 / 1.0 x wrist stiffness 1e3 N/m / the "
+                   "protocol's weld; with --dataset on a seeded sample, nothing written back")
+    p.add_argument("--per-object", type=int, default=8, help="--dataset --sensitivity: grasps "
+                   "sampled per object")
+    p.add_argument("--limit", type=int, default=0, help="--dataset --sensitivity: a seeded "
+                   "sample of this many objects (0: all)")
+    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--object", help="object id or mesh path (default: the file's object)")
     p.add_argument("--extent", type=float, help="largest extent in metres for a mesh path")
     p.add_argument("--threads", type=int, default=2)

@@ -295,3 +295,39 @@ def validate_grasps(asset, grasps: BimanualGrasp, config: ValidationConfig = Val
 
 def config_dict(config: ValidationConfig) -> dict:
     return asdict(config)
+
+
+#: The settings ``sensitivity`` varies: Coulomb friction and the wrist's stiffness. ``None``
+#: is the protocol's weld (solref 0.008 s, about 9.5e3 N/m for a 0.61 kg hand).
+SENSITIVITY_FRICTION: tuple[float, ...] = (0.6, 1.0)
+SENSITIVITY_WRIST_N_PER_M: tuple[float | None, ...] = (1e3, None)
+HAND_MASS_KG = 0.611  # one ShadowHand's subtree mass in this model (critical wrist damping)
+
+
+def wrist_solref(stiffness_n_per_m: float | None) -> tuple[float, float]:
+    """The weld's solref for a wrist of the given stiffness, critically damped, or the
+    protocol's default for None. MuJoCo's direct solref (-k, -b) is a reference
+    *acceleration* per metre, so a force stiffness is divided by the hand's mass (the
+    default's time constant 0.008 s is 1 / 0.008^2 = 15625 s^-2, about 9.5e3 N/m)."""
+    if stiffness_n_per_m is None:
+        return ContactParams().wrist_solref
+    k = float(stiffness_n_per_m) / HAND_MASS_KG
+    return (-k, -2.0 * math.sqrt(k))
+
+
+def sensitivity(asset, grasps: BimanualGrasp, config: ValidationConfig = ValidationConfig(),
+                friction: tuple[float, ...] = SENSITIVITY_FRICTION,
+                wrist: tuple[float | None, ...] = SENSITIVITY_WRIST_N_PER_M) -> list[dict]:
+    """Validate the same grasps under every (friction, wrist stiffness) pair: how much the
+    verdicts depend on the two settings a real rig differs in most. One row per pair."""
+    from dataclasses import replace
+
+    rows = []
+    for mu in friction:
+        for k in wrist:
+            contact = replace(config.contact, friction=mu, wrist_solref=wrist_solref(k))
+            res = GraspValidator(asset, replace(config, contact=contact)).validate(grasps)
+            rows.append({"friction": mu, "wrist_n_per_m": k if k is not None else "weld",
+                         "n": len(res), "n_success": res.n_success,
+                         "success_rate": round(res.n_success / len(res), 4) if len(res) else None})
+    return rows

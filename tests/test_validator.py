@@ -177,3 +177,15 @@ def test_finger_groups_collide_during_the_hold():
     assert not collide("rh_C_ffproximal", "rh_C_ffmiddle")  # one finger
     assert not collide("rh_C_ffproximal", "rh_C_palm0")  # a rest overlap
     assert collide("rh_C_ffdistal", "lh_C_ffdistal")  # hand-hand
+
+
+def test_sensitivity_shows_a_clamp_that_needs_a_stiff_wrist_at_low_friction():
+    """A two-palm clamp of a 1 kg box holds with the protocol's weld at friction 0.6 and 1.0,
+    but a 1e3 N/m wrist lets it sag out at friction 0.6."""
+    from bidex_sim_bridge.validator import sensitivity, wrist_solref
+
+    rows = sensitivity(box_asset(mass=1.0), palm_clamp(depth=0.0008))
+    got = {(r["friction"], r["wrist_n_per_m"]): r["n_success"] for r in rows}
+    assert got == {(0.6, 1000.0): 0, (0.6, "weld"): 1, (1.0, 1000.0): 1, (1.0, "weld"): 1}
+    k, b = wrist_solref(1e3)
+    assert k == pytest.approx(-1e3 / 0.611) and b < 0
