@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bidex.graph_cmds import CHECKPOINT, DEMO_OBJECT, DEMO_SEED
+from bidex.graph_bench import CHECKPOINT, DEMO_OBJECT, DEMO_SEED
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -53,13 +53,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def run_graph(args: argparse.Namespace) -> int:
-    from bidex.cli import command_line, write_json
-    from bidex.graph_cmds import (
-        GraphRequest,
-        choose_method,
-        requests_through_graph,
-    )
+    from bidex.graph_bench import GraphRequest, choose_method, requests_through_graph
     from bidex.paths import repo_path
+    from bidex.provenance import command_line, write_json
     from bidex_common.objects import UnknownObjectError, load_object
 
     t0 = time.perf_counter()

@@ -237,6 +237,8 @@ LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
 POLL_S = 0.2
 #: the refine job is told to stop this much before the executor stops waiting for it [s]
 REFINE_MARGIN_S = 5.0
+#: the execution action stops a goal this long after execute_timeout_s [s]
+ACTION_GRACE_S = 1.0
 #: a response's reason, whatever it quotes, is at most this long
 MAX_REASON_CHARS = 1000
 
@@ -865,7 +867,9 @@ class ExecutorNode(Node):
         cfg = config_for_goal(self.exec_config, goal.lift_height_m, goal.hold_s,
                               self.goal_limits)  # fmt: skip
         timeout = float(self.p["execute_timeout_s"])
-        deadline = time.monotonic() + timeout  # whoever sent the goal
+        # whoever sent the goal; a grasp request cancels its own goal at execute_timeout_s and
+        # waits for it to stop, so the action's own limit comes a little later
+        deadline = time.monotonic() + timeout + ACTION_GRACE_S
         timed_out = threading.Event()
 
         def should_stop() -> bool:

@@ -9,8 +9,8 @@ simulator's ground truth: lifted >= 10 cm and still held after the hold.
 The graph is deterministic for a given object and request seed (a resting object, one torch
 thread per node), and a single grasp attempt holds or not like a real one does: `ours` lifted
 bucket/000 with 4 of the 5 seeds 0-4 (all but 3; `bidex bench graph --seeds 0-4`, README). So
-the test sends the demo's request (seed 0), then those of seeds 1 and 2, one after another,
-and stops at the first that lifts; it fails when none does.
+the test sends the demo's request (seed 0) and those of seeds 1 and 2, one after another,
+reports each seed's outcome, and fails unless the demo's own seed lifts and holds.
 
 Skipped only when ros_ws/install does not exist.
 """
@@ -43,8 +43,7 @@ def test_a_full_grasp_request_lifts_a_seen_object_and_holds_it():
     lines: list[str] = []
     run = requests_through_graph(
         [GraphRequest(LIFT_OBJECT, "ours", seed=s) for s in SEEDS], domain_id=DOMAIN,
-        ready_timeout=180.0, request_timeout=240.0, log=lines.append,
-        until=lambda answer: bool(answer.get("success")))  # fmt: skip
+        ready_timeout=180.0, request_timeout=240.0, log=lines.append)  # fmt: skip
     tried = [{"seed": s, "success": a.get("success"), "reason": a.get("reason", ""),
               "lift_height_m": a.get("lift_height_m"), "timings": a.get("timings", {})}
              for s, a in zip(SEEDS, run.answers, strict=False)]  # fmt: skip
@@ -56,28 +55,31 @@ def test_a_full_grasp_request_lifts_a_seen_object_and_holds_it():
                    or "Traceback" in ln or "Error" in ln]  # fmt: skip
         print("a node exited after the last answer:\n" + "\n".join(notable[-60:]))
     assert run.node_exits == [], "a node died during the requests:\n" + "\n".join(lines[-80:])
-    lifted = [t for t in tried if t["success"]]
-    assert lifted, "no request lifted the object: " + "; ".join(
-        f"seed {t['seed']}: {t['reason']}" for t in tried)
-    won = lifted[0]
-    assert won["lift_height_m"] >= 0.10
+    for t in tried:
+        print(f"seed {t['seed']}: " + ("lifted and held" if t["success"] else t["reason"]))
+    assert len(tried) == len(SEEDS), tried
+    demo = tried[0]
+    assert demo["seed"] == DEMO_SEED
+    assert demo["success"], f"the demo's request (seed {DEMO_SEED}) did not lift: " + "; ".join(
+        f"seed {t['seed']}: {'lifted' if t['success'] else t['reason']}" for t in tried)
+    assert demo["lift_height_m"] >= 0.10
     for phase in ("perception", "affordance", "refine", "ik", *EXECUTED_PHASES):
-        assert phase in won["timings"], f"no timing for {phase}: {won['timings']}"
-    # every request before the winning one failed with a reason naming its step
-    for t in tried[:-1]:
-        assert not t["success"] and t["reason"].split(":")[0]
+        assert phase in demo["timings"], f"no timing for {phase}: {demo['timings']}"
+    for t in tried:  # every failure names its step
+        assert t["success"] or t["reason"].split(":")[0], t
 
 
 def test_an_execution_past_its_timeout_is_cancelled_and_waited_for():
     """The executor's own execute_timeout_s path, through the same graph and requests with an
-    execute_timeout_s of 3 s (the pre-grasp alone takes about 5 s): the executor cancels the
-    action, waits until the arms have stopped at the next waypoint, and its reason says both.
-    Requests go until one reaches the execution."""
+    execute_timeout_s of 10 s: the plan (9 s of motion and hold) fits, so the goal is accepted,
+    but its real run (the arms' settle and arrival waits, ~12 s) does not: the executor
+    cancels the action, waits until the arms have stopped, and its reason says both. Requests
+    go until one reaches the execution."""
     lines: list[str] = []
     run = requests_through_graph(
         [GraphRequest(LIFT_OBJECT, "ours", seed=s) for s in SEEDS], domain_id=DOMAIN,
         ready_timeout=180.0, request_timeout=240.0, log=lines.append,
-        parameters={"executor": {"execute_timeout_s": 3.0}},
+        parameters={"executor": {"execute_timeout_s": 10.0}},
         until=lambda answer: answer.get("reason", "").startswith("execute"))  # fmt: skip
     reasons = [a.get("reason", "") for a in run.answers]
     print("\nexecute-timeout requests: " + json.dumps(reasons, indent=1))
@@ -85,5 +87,5 @@ def test_an_execution_past_its_timeout_is_cancelled_and_waited_for():
     executed = [r for r in reasons if r.startswith("execute")]
     assert executed, f"no request reached the execution: {reasons}"
     reason = executed[0]
-    assert "did not finish within 3.0 s" in reason, reason
+    assert "did not finish within 10.0 s" in reason, reason
     assert "cancelled; it stopped" in reason and "cancelled)" in reason, reason
