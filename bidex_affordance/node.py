@@ -58,6 +58,7 @@ from bidex_common.ros_msgs import (
     numpy_to_cloud,
 )
 from bidex_common.ros_node import declare_parameters, exit_process, spin_node
+from bidex_common.text import quote
 
 NODE_NAME = "affordance"
 READY_LINE = f"BIDEX_READY {NODE_NAME}"
@@ -154,7 +155,7 @@ class AffordanceNode(Node):
     def _cloud(self, msg: PointCloud2) -> tuple[np.ndarray, np.ndarray]:
         base = str(self.p["base_frame"])
         if msg.header.frame_id != base:
-            raise RequestError(f"cloud frame {msg.header.frame_id!r} is not the base frame "
+            raise RequestError(f"cloud frame {quote(msg.header.frame_id)} is not the base frame "
                                f"{base!r} (no transforms here: send base-frame clouds)")
         try:
             pts, nrm = cloud_to_numpy(msg, min_points=int(self.p["min_points"]))
@@ -177,7 +178,7 @@ class AffordanceNode(Node):
         pts, nrm = self._cloud(req.cloud)
         selection = req.selection.strip() or "argmax"
         if selection not in ("argmax", "sample"):
-            raise RequestError(f"selection must be 'argmax' or 'sample', got {selection!r}")
+            raise RequestError(f"selection must be 'argmax' or 'sample', got {quote(selection)}")
         temperature = float(req.temperature)
         if not np.isfinite(temperature) or temperature <= 0:
             temperature = DEFAULT_TEMPERATURE

@@ -43,6 +43,7 @@ from bidex_arm_ik.ik import homogeneous
 from bidex_arm_ik.reachability import ReachabilityChecker, ReachabilityConfig, flatten_solutions
 from bidex_common.ros_msgs import GraspError, msg_to_grasp
 from bidex_common.ros_node import declare_parameters, exit_process, spin_node
+from bidex_common.text import quote
 
 NODE_NAME = "ik_filter"
 READY_LINE = f"BIDEX_READY {NODE_NAME}"
@@ -139,7 +140,7 @@ class IKFilterNode(Node):
                 reasons.append(f"grasp {i}: {exc}")
                 continue
             if g.frame != base:
-                reasons.append(f"grasp {i}: wrist poses in frame {g.frame!r}, not the base "
+                reasons.append(f"grasp {i}: wrist poses in frame {quote(g.frame)}, not the base "
                                f"frame {base!r}")  # fmt: skip
                 continue
             problem = g.problems()[0]

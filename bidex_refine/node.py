@@ -162,7 +162,7 @@ class RefineNode(Node):
     def _cloud(self, msg) -> tuple[np.ndarray, np.ndarray | None]:
         base = str(self.p["base_frame"])
         if msg.header.frame_id != base:
-            raise RequestError(f"cloud frame {msg.header.frame_id!r} is not the base frame "
+            raise RequestError(f"cloud frame {quote(msg.header.frame_id)} is not the base frame "
                                f"{base!r} (no transforms here: send base-frame clouds)")
         try:
             return cloud_to_numpy(msg, min_points=int(self.p["min_points"]))

@@ -622,6 +622,22 @@ def test_a_request_without_a_cloud_says_what_perception_sees(graph, probe):
         assert probe("spawn", timeout=60.0, object_id="box/000")["success"]
 
 
+def test_no_socket_of_any_node_is_bound_beyond_loopback(graph, stats):
+    """Fast DDS restricted to loopback for sending and receiving (bidex.ros_env's profile):
+    every socket of every node of the graph is bound to 127.0.0.1 (it was 0.0.0.0 and the
+    outward interface's address)."""
+    import psutil
+
+    seen = {}
+    for name in graph.nodes:
+        ips = {c.laddr.ip for c in psutil.Process(graph.pid(name)).net_connections(kind="inet")}
+        seen[name] = sorted(ips)
+    stats["bound_addresses"] = seen
+    for name, ips in seen.items():
+        assert ips, f"{name} has no socket"
+        assert all(ip.startswith("127.") or ip == "::1" for ip in ips), (name, ips)
+
+
 def test_shutdown_leaves_no_processes(graph, probe, stats):
     probe.close()
     pids = [p for p in graph.pids().values() if p]
