@@ -102,26 +102,33 @@ def e_table(probes: torch.Tensor, radius: torch.Tensor, table_height: float,
     return torch.relu(table_height + margin + radius - probes[..., 2]).sum(-1)
 
 
-SPEN_SELECT_MARGIN = 1e-4  # m: far above the ~1e-6 m error of cdist's matmul form
+SPEN_SELECT_MARGIN = 1e-4  # m: far above the ~1e-6 m error of the Gram-form distances
 
 
 def e_spen(spen: torch.Tensor, pair_mask: torch.Tensor, threshold: float) -> torch.Tensor:
     """Self-penetration: keypoints of different fingers closer than ``threshold`` -> [B, 2]:
     the sum over ordered pairs (i, j) of relu(threshold - |x_i - x_j|) * mask_ij / 2.
 
-    Only pairs closer than the threshold contribute (a few of 41 x 41 per hand), so a
-    gradient-free cdist picks the pairs within ``threshold + SPEN_SELECT_MARGIN`` and the
-    exact distance is taken, with gradient, on those alone: every pair left out has an
-    exactly zero term. Differentiating the full cdist cost several times more."""
+    Only pairs closer than the threshold contribute (a few of 41 x 41 per hand), so
+    gradient-free squared distances (Gram form) pick the unordered pairs i < j within
+    ``threshold + SPEN_SELECT_MARGIN``, and the exact distance is taken, with gradient, on
+    those alone: every pair left out has an exactly zero term. Differentiating a full cdist
+    cost several times more. :func:`e_spen_reference` is the all-pairs sum."""
     flat = spen.flatten(0, 1)  # [B * 2, n, 3]
+    weight = (pair_mask + pair_mask.T) / 2  # (i, j) and (j, i) together
     with torch.no_grad():
-        close = torch.cdist(flat, flat) < threshold + SPEN_SELECT_MARGIN
-        row, i, j = torch.nonzero(close & (pair_mask != 0)).unbind(1)
-    diff = flat[row, i] - flat[row, j]
-    # + 1e-20: a zero (not NaN) gradient for a masked pair (i, i), whose distance is 0
-    dist = (diff.square().sum(-1) + 1e-20).sqrt()
-    value = torch.relu(threshold - dist) * pair_mask[i, j] / 2
-    return flat.new_zeros(flat.shape[0]).index_add(0, row, value).view(spen.shape[:2])
+        sq = flat.square().sum(-1)
+        d2 = torch.baddbmm(sq.unsqueeze(2) + sq.unsqueeze(1), flat, flat.transpose(1, 2),
+                           alpha=-2)  # fmt: skip
+        upper = torch.triu(weight != 0, diagonal=1)
+        reach = max(threshold + SPEN_SELECT_MARGIN, 0.0) ** 2
+        row, i, j = torch.nonzero((d2 < reach) & upper).unbind(1)
+    # + 1e-20: a zero (not NaN) gradient should two keypoints ever coincide, as cdist gives
+    dist = ((flat[row, i] - flat[row, j]).square().sum(-1) + 1e-20).sqrt()
+    value = torch.relu(threshold - dist) * weight[i, j]
+    out = flat.new_zeros(flat.shape[0]).index_add(0, row, value).view(spen.shape[:2])
+    # a masked pair (i, i) has distance 0: a constant, as in the all-pairs sum
+    return out + torch.diagonal(pair_mask).sum() * max(threshold, 0.0) / 2
 
 
 def e_spen_reference(spen: torch.Tensor, pair_mask: torch.Tensor,
@@ -173,8 +180,10 @@ def e_hand_hand(hands: HandPair, posed: PosedHands) -> torch.Tensor:
             sphere_c = near_c.new_zeros(b, 3).index_copy(0, near, near_c)
             sphere_r = near_r.new_full((b,), -torch.inf).index_copy(0, near, near_r)
             probes = posed.probes[:, source]  # [B, P, 3]
-            gap = (probes - sphere_c.unsqueeze(1)).norm(dim=-1) - sphere_r[:, None]
-            pair, probe = torch.nonzero(gap < radius).unbind(1)
+            # inside the sphere grown by the probe radius (squared: no root over all probes)
+            reach = (sphere_r[:, None] + radius).clamp(min=0).square()
+            gap2 = (probes - sphere_c.unsqueeze(1)).square().sum(-1)
+            pair, probe = torch.nonzero(gap2 < reach).unbind(1)
         if pair.numel() == 0:
             continue
         x = posed.probes[pair, source, probe].unsqueeze(1)

@@ -113,7 +113,8 @@ class HandPair:
         b = pose.shape[0]
         frames = self._fk.forward_slots(trans, rot, joints)  # [B, 2, nb, 3, 4], slot order
         # [2, 4 x attached bodies, B * 3]: per hand, the attached bodies' frame columns
-        cols = frames[:, :, self._attach_slots].permute(1, 2, 4, 0, 3).reshape(2, -1, b * 3)
+        cols = frames.index_select(2, self._attach_slots).permute(1, 2, 4, 0, 3)
+        cols = cols.reshape(2, -1, b * 3)
         probes, spen = (torch.bmm(m, cols).view(2, -1, b, 3).permute(2, 0, 1, 3)
                         for m in (self._attach_probes, self._attach_spen))  # fmt: skip
         hand = torch.arange(2).view(1, 2, 1)

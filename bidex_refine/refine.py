@@ -44,6 +44,12 @@ from bidex_refine.object_model import CloudGeometry, ObjectModel
 from bidex_refine.optimizer import optimize
 
 HAND_ASSIGNMENTS = ("nearest_arm", "first_right", "first_left")
+# Torch intra-op threads of the optimiser. One: torch's workers meet at a barrier after every
+# op, and a step is hundreds of small ops, so when another job holds one of the cores a
+# two-thread step waits on the descheduled worker each time. Measured at B = 256 on the
+# shared 2-core machine (scripts/bench_step_ab.py, load average ~12): 3467 ms per step with
+# two threads against 366 ms with one (9.5x); on idle cores two threads gain at most ~1.5x.
+DEFAULT_TORCH_THREADS = 1
 
 
 class RefineError(ValueError):
@@ -67,6 +73,8 @@ class RefineConfig:
     hand_assignment: str = "nearest_arm"
     max_keypoint_distance: float = 0.05  # m, a keypoint farther from the cloud is rejected
     max_grasps: int = 0  # return at most this many (0 = every candidate)
+    # torch threads while optimising (restored after; 0 = leave the process's setting)
+    torch_threads: int = DEFAULT_TORCH_THREADS
 
     def __post_init__(self) -> None:
         if self.hand_assignment not in HAND_ASSIGNMENTS:
@@ -78,6 +86,8 @@ class RefineConfig:
             raise RefineError(f"n_candidates must be >= 1, got {self.n_candidates}")
         if self.max_grasps < 0:
             raise RefineError(f"max_grasps must be >= 0, got {self.max_grasps}")
+        if self.torch_threads < 0:
+            raise RefineError(f"torch_threads must be >= 0, got {self.torch_threads}")
 
 
 @dataclass
@@ -204,8 +214,14 @@ def refine_cloud(points, normals, first_keypoints=(), second_keypoints=(),
     hands = HandPair()
     pose, idx = initial_state(hands, pos, rot, q, config.seed)
     t_opt = time.perf_counter()
-    opt = optimize(GraspEnergy(obj, energy_config, hands), pose, idx, config.steps,
-                   method.annealing, seed=config.seed, should_stop=should_stop)  # fmt: skip
+    threads_before = torch.get_num_threads()
+    if config.torch_threads:
+        torch.set_num_threads(config.torch_threads)
+    try:
+        opt = optimize(GraspEnergy(obj, energy_config, hands), pose, idx, config.steps,
+                       method.annealing, seed=config.seed, should_stop=should_stop)  # fmt: skip
+    finally:
+        torch.set_num_threads(threads_before)
     optimize_s = time.perf_counter() - t_opt
     energy = opt.energy.sum(-1).numpy().astype(np.float64)
     order = np.argsort(np.where(np.isfinite(energy), energy, np.inf), kind="stable")

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import statistics
 import subprocess
@@ -72,14 +73,16 @@ def _worker(args: argparse.Namespace) -> None:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--old", default="HEAD", help="commit the old side's files come from")
-    p.add_argument("--files", nargs="+", default=list(DEFAULT_FILES),
+    p.add_argument("--files", nargs="*", default=list(DEFAULT_FILES),
                    help="paths taken from --old (everything else is the working tree's)")
     p.add_argument("--both", nargs="*", default=[],
                    help="paths both sides take from --old (to hold others' unfinished edits "
                         "out of the comparison)")  # fmt: skip
     p.add_argument("--object", default="pot/003")
     p.add_argument("--batch", type=int, default=256)
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--threads", type=int, default=1, help="torch threads of both sides")
+    p.add_argument("--old-threads", type=int, help="the old side's torch threads (--threads)")
+    p.add_argument("--new-threads", type=int, help="the new side's torch threads (--threads)")
     p.add_argument("--steps", type=int, default=10, help="steps per timed round")
     p.add_argument("--rounds", type=int, default=7)
     p.add_argument("--check-steps", type=int, default=50,
@@ -92,15 +95,19 @@ def main() -> int:
         return 0
     import numpy as np
 
+    load_start = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
         old_root = _old_tree(args.old, args.files + args.both, Path(tmp) / "old")
         new_root = _old_tree(args.old, args.both, Path(tmp) / "new") if args.both else ROOT
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--worker",
-               "--object", args.object, "--batch", str(args.batch),
-               "--threads", str(args.threads), "--check-steps", str(args.check_steps)]  # fmt: skip
+        threads = {"old": args.old_threads or args.threads,
+                   "new": args.new_threads or args.threads}  # fmt: skip
         procs = {}
         for side, root in (("old", old_root), ("new", new_root)):
-            env = {**__import__("os").environ, "PYTHONPATH": str(root)}
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--worker",
+                   "--object", args.object, "--batch", str(args.batch),
+                   "--threads", str(threads[side]),
+                   "--check-steps", str(args.check_steps)]  # fmt: skip
+            env = {**os.environ, "PYTHONPATH": str(root)}
             procs[side] = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                            text=True, env=env, cwd=ROOT)  # fmt: skip
         checks = {s: json.loads(pr.stdout.readline()) for s, pr in procs.items()}
@@ -118,7 +125,8 @@ def main() -> int:
     med = {s: statistics.median(t) for s, t in times.items()}
     out = {
         "old": args.old, "files": args.files, "both": args.both, "batch": args.batch,
-        "threads": args.threads,
+        "threads": threads, "cpu_count": os.cpu_count(),
+        "load_average_start_end": [load_start, os.getloadavg()],
         "ms_per_step": {s: [round(x, 1) for x in t] for s, t in times.items()},
         "median_ms": {s: round(m, 1) for s, m in med.items()},
         "speedup": round(med["old"] / med["new"], 2),

@@ -440,3 +440,35 @@ def test_library_object_end_to_end_energy_decreases():
     en = GraspEnergy(obj, EnergyConfig(), hands)
     r = optimize(en, pose, idx, 100)
     assert r.terms["dis"].sum(-1).mean() < en.terms(pose, idx)["dis"].sum(-1).mean()
+
+
+def test_refine_cloud_optimises_on_its_thread_default_and_restores_the_setting():
+    """One torch thread while optimising (DEFAULT_TORCH_THREADS: a core held by another job
+    slows a two-thread run several-fold), the caller's setting afterwards; 0 leaves it."""
+    from dataclasses import replace
+
+    from bidex_refine.refine import DEFAULT_TORCH_THREADS, RefineConfig, RefineError, refine_cloud
+
+    box = box_asset()
+    pts, nrm = np.asarray(box.points, float)[::4], np.asarray(box.normals, float)[::4]
+    before = torch.get_num_threads()
+    seen: list[int] = []
+
+    def record() -> bool:
+        seen.append(torch.get_num_threads())
+        return False
+
+    try:
+        torch.set_num_threads(2)
+        cfg = RefineConfig(method="bimangrasp", steps=2, n_candidates=2, grid_resolution=16,
+                           table_height=None)  # fmt: skip
+        refine_cloud(pts, nrm, config=cfg, should_stop=record)
+        assert seen == [DEFAULT_TORCH_THREADS] * 2 and DEFAULT_TORCH_THREADS == 1
+        assert torch.get_num_threads() == 2
+        seen.clear()
+        refine_cloud(pts, nrm, config=replace(cfg, torch_threads=0), should_stop=record)
+        assert seen == [2, 2]
+    finally:
+        torch.set_num_threads(before)
+    with pytest.raises(RefineError, match="torch_threads"):
+        RefineConfig(torch_threads=-1)
