@@ -504,6 +504,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_demo)
     graph_cmds.add_parsers(sub)  # trials (sim trial protocol)
 
+    from bidex import geometry_cmds
+
+    geometry_cmds.add_parser(sub)
+
     from bidex import launcher
 
     p = sub.add_parser("launch", help="start the ROS 2 graph (sim, perception) until Ctrl-C")

@@ -127,3 +127,25 @@ def test_mesh_deviation_measures_parts_that_bulge_past_the_mesh():
     outer = box((0.2, 0.2, 0.2))
     dev = mesh_deviation(sphere, PartsGeometry([outer]), count=4000)
     assert dev["gap_max_mm"] < 0.5 and dev["bulge_max_mm"] > 30
+
+
+def test_user_mesh_import_reports_parts_that_bulge_past_the_mesh(tmp_path, monkeypatch):
+    """A closed concave mesh (a torus) is decomposed into convex parts that fill part of the
+    hole; the import says by how much. A box imports silently."""
+    import warnings
+
+    from bidex_common.objects.user import load_user_mesh
+
+    monkeypatch.setenv("BIDEX_CACHE_DIR", str(tmp_path / "cache"))
+    torus = trimesh.creation.torus(major_radius=0.1, minor_radius=0.04)
+    torus.export(tmp_path / "torus.stl")
+    with pytest.warns(UserWarning, match=r"bulge up to [0-9.]+ mm past the mesh"):
+        asset = load_user_mesh(tmp_path / "torus.stl", extent=0.3)
+    dev = mesh_deviation(asset.mesh, asset.collision, count=5000)
+    assert dev["bulge_max_mm"] > 5.0
+    with pytest.warns(UserWarning, match="bulge"):  # the cached asset says it again
+        load_user_mesh(tmp_path / "torus.stl", extent=0.3)
+    trimesh.creation.box((0.2, 0.1, 0.1)).export(tmp_path / "box.stl")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_user_mesh(tmp_path / "box.stl", extent=0.3)

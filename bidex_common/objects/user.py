@@ -22,7 +22,10 @@ from .asset import (
 )
 
 MESH_SUFFIXES = (".obj", ".stl", ".ply", ".glb", ".gltf", ".off")
-USER_PIPELINE_VERSION = "1"
+USER_PIPELINE_VERSION = "2"  # 2: the collision shape's deviation from the mesh is recorded
+# Collision parts that bulge past the mesh by more than this (CoACD fills concavities) get a
+# warning on import: grasps are judged against the parts, which then misrepresent the object.
+BULGE_WARN_MM = 5.0
 MAX_RAW_EXTENT = 1000.0  # larger raw extents are almost surely a unit or export bug
 COACD_THRESHOLD = 0.08
 COACD_MAX_HULLS = 16
@@ -116,6 +119,15 @@ def _open_mesh_warning(name: str) -> str:
             "the signed distance, mass properties and collision")
 
 
+def _deviation_warning(name: str, n_parts: int, deviation: dict) -> str | None:
+    if deviation["bulge_max_mm"] <= BULGE_WARN_MM:
+        return None
+    return (f"{name}: its {n_parts} convex collision parts bulge up to "
+            f"{deviation['bulge_max_mm']:.1f} mm past the mesh (95th percentile "
+            f"{deviation['bulge_p95_mm']:.1f} mm); the optimiser and the simulator both judge "
+            "grasps against the parts (bidex geometry reports both measurements)")
+
+
 def _cache_key(path: Path, extent: float) -> str:
     h = hashlib.sha256(path.read_bytes())
     h.update(f"|extent={float(extent)!r}|v{USER_PIPELINE_VERSION}".encode())
@@ -131,9 +143,16 @@ def load_user_mesh(path: Path | str, extent: float, cache: bool = True) -> Objec
     cpath = cache_root() / "user_objects" / f"{key}.npz"
     if cache and cpath.exists():
         try:
-            asset, _ = load_asset(cpath)
+            asset, extra = load_asset(cpath)
             if asset.sdf_source != "mesh":
                 warnings.warn(_open_mesh_warning(name), stacklevel=3)
+            if "collision_vs_mesh" in extra:
+                import json
+
+                message = _deviation_warning(name, len(asset.convex_parts),
+                                             json.loads(str(extra["collision_vs_mesh"])))
+                if message:
+                    warnings.warn(message, stacklevel=3)
             return asset
         except Exception as exc:
             warnings.warn(f"rebuilding {name}: unreadable cache file {cpath} ({exc})",
@@ -168,9 +187,18 @@ def load_user_mesh(path: Path | str, extent: float, cache: bool = True) -> Objec
                         convex_parts=parts, mass=mass, com=com, inertia=inertia, points=points,
                         normals=normals, geometry_hash=geometry_hash(mesh),
                         sdf_source=sdf_source, sdf_mesh=sdf_mesh)
+    import json
+
+    from .geometry import mesh_deviation
+
+    deviation = mesh_deviation(mesh, asset.collision, count=5000)
+    message = _deviation_warning(name, len(parts), deviation)
+    if message:
+        warnings.warn(message, stacklevel=3)
     if cache:
         try:
-            save_asset(asset, cpath, extra={"source": name})
+            save_asset(asset, cpath, extra={"source": name,
+                                            "collision_vs_mesh": json.dumps(deviation)})
         except OSError as exc:
             warnings.warn(f"could not cache {name} at {cpath}: {exc}", stacklevel=2)
     return asset
