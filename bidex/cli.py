@@ -173,7 +173,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
     from bidex_refine.methods import get_method
     from bidex_sim_bridge.validator import ValidationConfig
 
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.torch_threads)
     try:
         method = get_method(args.method)
     except KeyError as exc:
@@ -373,7 +373,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", default="data/affordance", type=repo_path,
                    help="labelled dataset the oracle's keypoints come from")
     p.add_argument("--no-filter", action="store_true", help="validate every candidate")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=2, help="validation rollout threads")
+    p.add_argument("--torch-threads", type=int, default=1,
+                   help="optimiser threads (1: with a core held by another job, 2 threads "
+                        "ran 9.5x slower per step; bidex_refine.refine.DEFAULT_TORCH_THREADS)")
     p.add_argument("--out", default="out/synth", help="folder for the .npz of candidates")
     p.add_argument("--json", metavar="PATH")
     p.add_argument("--render", metavar="PNG", help="picture of up to 4 grasps (valid first)")
