@@ -490,17 +490,29 @@ class BidexClient:
     def send_joint_command(self, joint_names: Sequence[str], positions: Sequence[float],
                            duration_s: float = 0.0) -> None:  # fmt: skip
         """Publish servo targets on ``/arm_hand/command`` (ramped over ``duration_s``)."""
+        self.send_joint_trajectory(joint_names, [positions], [duration_s])
+
+    def send_joint_trajectory(self, joint_names: Sequence[str],
+                              points: Sequence[Sequence[float]],
+                              times_s: Sequence[float]) -> None:  # fmt: skip
+        """Publish a timed trajectory on ``/arm_hand/command``: ``points[k]`` (one position per
+        joint name) reached ``times_s[k]`` seconds after it arrives (increasing), as a
+        ros2_control joint trajectory controller takes it."""
         from builtin_interfaces.msg import Duration
         from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+        if len(points) != len(times_s):
+            raise ValueError(f"{len(points)} points but {len(times_s)} times")
         if self._cmd_pub is None:
             self._cmd_pub = self.node.create_publisher(JointTrajectory, "/arm_hand/command",
                                                        RELIABLE)  # fmt: skip
-        sec = int(math.floor(duration_s))
-        point = JointTrajectoryPoint(positions=[float(v) for v in positions],
-                                     time_from_start=Duration(
-                                         sec=sec, nanosec=int((duration_s - sec) * 1e9)))
-        self._cmd_pub.publish(JointTrajectory(joint_names=list(joint_names), points=[point]))
+        msg = JointTrajectory(joint_names=list(joint_names))
+        for q, t in zip(points, times_s, strict=True):
+            sec = int(math.floor(t))
+            msg.points.append(JointTrajectoryPoint(
+                positions=[float(v) for v in q],
+                time_from_start=Duration(sec=sec, nanosec=int((t - sec) * 1e9) % 1_000_000_000)))
+        self._cmd_pub.publish(msg)
 
 
 def _pose_args(pose) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:

@@ -27,10 +27,13 @@ camera frame is the OpenCV optical frame (x right, y down, z forward); depth is 
 (right, left), as :meth:`RobotSim.joint_state`.
 
 Subscribes ``/arm_hand/command`` (trajectory_msgs/JointTrajectory, reliable): any subset of
-the 56 joint names; the *last* point's positions become the servo targets (clipped to the
-limits). If that point's ``time_from_start`` is positive the targets are ramped linearly
-from the current ones over that much simulated time (``interpolate_commands``), else they
-jump. Unknown names, a length mismatch or NaN reject the whole message (logged).
+the 56 joint names and one or more timed points, as ros2_control's joint trajectory
+controllers take them: the servo targets (clipped to the limits) follow the whole trajectory,
+piecewise linear from the current targets through each point at its ``time_from_start``
+(simulated seconds from the message's arrival; ``interpolate_commands``), and stay at the last
+point; a single point at time 0 (or ``interpolate_commands`` false) jumps to the last point. A
+new command takes its joints off any trajectory they were following. Unknown names, a length
+mismatch, NaN or times that do not increase reject the whole message (logged).
 
 Services (reliable):
 
@@ -166,6 +169,28 @@ def image_msg(arr: np.ndarray, encoding: str, header) -> Image:
     return msg
 
 
+class Ramp:
+    """Servo targets of some actuators following a timed trajectory: piecewise linear through
+    ``pos[k]`` at ``t0 + times[k]`` (simulated seconds), held at the last point after it."""
+
+    def __init__(self, idx: np.ndarray, t0: float, times: np.ndarray, pos: np.ndarray) -> None:
+        self.idx, self.t0, self.times, self.pos = idx, t0, times, pos
+
+    def at(self, t: float) -> np.ndarray:
+        s = t - self.t0
+        if s >= self.times[-1]:
+            return self.pos[-1]
+        if s <= self.times[0]:
+            return self.pos[0]
+        j = int(np.searchsorted(self.times, s, side="right")) - 1
+        a = (s - self.times[j]) / (self.times[j + 1] - self.times[j])
+        return self.pos[j] + a * (self.pos[j + 1] - self.pos[j])
+
+    def drop(self, idx: np.ndarray) -> None:
+        keep = ~np.isin(self.idx, idx)
+        self.idx, self.pos = self.idx[keep], self.pos[:, keep]
+
+
 class SimNode(Node):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
@@ -253,16 +278,15 @@ class SimNode(Node):
 
     def _step(self, n: int) -> None:
         """``n`` physics steps, moving ramped servo targets (per actuator) as they go."""
-        r, sim = self._ramps, self.sim
+        sim = self.sim
         for k in range(max(0, n)):
-            active = np.flatnonzero(r["active"])
-            if active.size == 0:
+            if not self._ramps:
                 sim.step(n - k)
                 return
-            s = np.clip((sim.time - r["t0"][active]) / r["duration"][active], 0.0, 1.0)
-            sim.data.ctrl[active] = r["start"][active] + s * (r["goal"][active]
-                                                               - r["start"][active])
-            r["active"][active[s >= 1.0]] = False
+            for ramp in list(self._ramps):
+                sim.data.ctrl[ramp.idx] = ramp.at(sim.time)
+                if sim.time - ramp.t0 >= ramp.times[-1]:
+                    self._ramps.remove(ramp)
             sim.step(1)
 
     def _status(self) -> None:
@@ -397,17 +421,47 @@ class SimNode(Node):
         if not msg.points:
             log.warning("command rejected: the trajectory has no points")
             return
-        last = msg.points[-1]
-        names, q = list(msg.joint_names), np.asarray(last.positions, dtype=float)
+        names = list(msg.joint_names)
         unknown = [n for n in names if n not in self._joint_index]
-        if unknown or len(names) != len(q) or not len(q) or not np.isfinite(q).all():
-            why = (f"unknown joints {[clip(n) for n in unknown[:4]]}" if unknown else
-                   f"{len(names)} names but {len(q)} positions" if len(names) != len(q) else
-                   "no joints" if not len(q) else "NaN or inf positions")  # fmt: skip
+        times, rows = [], []
+        why = (f"unknown joints {[clip(n) for n in unknown[:4]]}" if unknown
+               else "no joints" if not names else "")  # fmt: skip
+        for k, point in enumerate(msg.points):
+            if why:
+                break
+            q = np.asarray(point.positions, dtype=float)
+            t = point.time_from_start.sec + point.time_from_start.nanosec * 1e-9
+            if len(q) != len(names):
+                why = f"point {k}: {len(names)} names but {len(q)} positions"
+            elif not np.isfinite(q).all():
+                why = f"point {k}: NaN or inf positions"
+            elif not (math.isfinite(t) and t >= 0) or (times and t <= times[-1]):
+                why = f"point {k}: time_from_start {t:g} s does not increase from the last"
+            times.append(t)
+            rows.append(q)
+        if why:
             log.warning(f"command rejected: {why}")
             return
-        sc, ctrl = self.sim.scene, self.sim.data.ctrl
+        ctrl = self.sim.data.ctrl
         start = ctrl.copy()
+        targets = [self._clipped(names, q) for q in rows]  # (idx, values) per point
+        ctrl[:] = start  # the other joints keep their targets (and their ramps)
+        idx = targets[0][0]
+        for ramp in self._ramps:  # the commanded joints leave whatever ramp they were on
+            ramp.drop(idx)
+        self._ramps = [r for r in self._ramps if len(r.idx)]
+        if self.p["interpolate_commands"] and times[-1] > 0:
+            knots = [0.0] + times if times[0] > 0 else times
+            pos = [start[idx]] + [v for _, v in targets] if times[0] > 0 else [
+                v for _, v in targets]
+            self._ramps.append(Ramp(idx, self.sim.time, np.asarray(knots), np.stack(pos)))
+        else:
+            ctrl[idx] = targets[-1][1]
+
+    def _clipped(self, names: list[str], q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(actuator indices in ascending order, their targets clipped to the joint limits) of
+        one trajectory point; leaves ``ctrl`` changed (the caller restores it)."""
+        sc, ctrl = self.sim.scene, self.sim.data.ctrl
         targets: dict[tuple[str, str], np.ndarray] = {}
         commanded = set()
         for n, v in zip(names, q, strict=True):
@@ -420,22 +474,10 @@ class SimNode(Node):
         for (kind, side), vec in targets.items():  # the library clips to the limits
             (self.sim.set_arm_targets if kind == "arm" else self.sim.set_hand_targets)(side, vec)
         idx = np.array(sorted(commanded))
-        goal = ctrl[idx].copy()
-        ctrl[:] = start  # the other joints keep their targets (and their ramps)
-        duration = last.time_from_start.sec + last.time_from_start.nanosec * 1e-9
-        if self.p["interpolate_commands"] and duration > 0:
-            r = self._ramps
-            r["start"][idx], r["goal"][idx] = start[idx], goal
-            r["t0"][idx], r["duration"][idx] = self.sim.time, duration
-            r["active"][idx] = True
-        else:
-            ctrl[idx] = goal
-            self._ramps["active"][idx] = False
+        return idx, ctrl[idx].copy()
 
     def _clear_ramps(self) -> None:
-        nu = self.sim.model.nu
-        self._ramps = {"start": np.zeros(nu), "goal": np.zeros(nu), "t0": np.zeros(nu),
-                       "duration": np.ones(nu), "active": np.zeros(nu, dtype=bool)}  # fmt: skip
+        self._ramps: list[Ramp] = []
 
     # ------------------------------------------------------------------ services
     def _pose_request(self, asset, pose) -> tuple | None:

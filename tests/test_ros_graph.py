@@ -61,7 +61,26 @@ PROBE = """
                             extent=a.get("extent", 0.0))
         return {"success": r.success, "reason": r.reason, "seconds": r.seconds}
 
+    def trajectory(a):
+        from sensor_msgs.msg import JointState
+        from bidex_common.arm import ARM_PREFIX, arm_joint_names
+
+        name = ARM_PREFIX["right"] + arm_joint_names()[0]
+
+        def q_now():
+            _, m = bx.wait_for_message("/joint_states", JointState, timeout=5.0)
+            return float(m.position[list(m.name).index(name)])
+
+        q0 = q_now()
+        t0 = time.monotonic()
+        bx.send_joint_trajectory([name], [[q0 + a["amplitude"]], [q0]], [2.0, 4.0])
+        samples = []
+        while time.monotonic() - t0 < 5.5:
+            samples.append((time.monotonic() - t0, q_now() - q0))
+        return {"samples": samples}
+
     HANDLERS = {"graph": graph, "rate": rate, "cloud": cloud, "spawn": spawn,
+                "trajectory": trajectory,
                 "now": lambda a: {"now": bx.now_s()}}
 """
 
@@ -247,6 +266,19 @@ def test_no_node_socket_is_bound_beyond_loopback(graph, stats):
         assert socks, f"{name} holds no socket at all: is it a DDS participant?"
         beyond = [(p, ip) for p, ip in socks if not (ip.startswith("127.") or ip == "::1")]
         assert not beyond, f"{name} binds beyond loopback: {sorted(set(beyond))}"
+
+
+def test_the_sim_follows_a_whole_timed_trajectory(probe, stats):
+    """A JointTrajectory with two timed points (out 0.3 rad at 2 s, back at 4 s), as a
+    ros2_control trajectory controller takes it: the joint goes out and comes back (the sim
+    took only the last point, which is where the joint already was)."""
+    r = probe("trajectory", timeout=30.0, amplitude=0.3)
+    t, dq = np.array(r["samples"]).T
+    peak = int(np.argmax(dq))
+    stats["trajectory_peak"] = {"rad": round(float(dq[peak]), 3), "at_s": round(float(t[peak]), 2)}
+    assert dq[peak] > 0.2, stats["trajectory_peak"]
+    assert 1.2 < t[peak] < 3.2, stats["trajectory_peak"]
+    assert abs(dq[-1]) < 0.05, dq[-1]  # back at the last point
 
 
 def test_killed_perception_is_respawned_and_the_cloud_resumes(graph, probe, stats):
