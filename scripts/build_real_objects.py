@@ -405,20 +405,23 @@ def repair(mesh: trimesh.Trimesh) -> tuple[trimesh.Trimesh, list[str]]:
     total_area = float(sum(p.area for p in parts))
     closed, still_open, repaired = [], [], 0
     for part in parts:
-        was_closed = part.is_watertight
+        was_closed = part.is_watertight and part.is_winding_consistent
         if not was_closed:
             trimesh.repair.fix_winding(part)
+        if not part.is_watertight:
             trimesh.repair.fill_holes(part)
             if not part.is_watertight:
                 cap_planar_loops(part)
                 part.merge_vertices()
-        if part.is_watertight and part.is_winding_consistent:
+        # A closed part must also enclose volume: a two-sided sheet is "closed" but empty.
+        min_volume = 1e-6 * float(np.max(part.extents)) ** 3
+        if (part.is_watertight and part.is_winding_consistent
+                and abs(part.volume) > min_volume):
             if not was_closed:
                 repaired += 1
             if part.volume < 0:
                 part.invert()
-            if abs(part.volume) > 1e-12:
-                closed.append(part)
+            closed.append(part)
         else:
             still_open.append(part)
     # Open leftovers may be dropped only while they are, together, a negligible share of the
@@ -437,7 +440,8 @@ def repair(mesh: trimesh.Trimesh) -> tuple[trimesh.Trimesh, list[str]]:
     if not closed:
         raise Rejected("open surface", "no closed part")
     if repaired:
-        notes.append(f"closed {repaired} open part(s) (fix_winding, fill_holes, planar caps)")
+        notes.append(f"repaired {repaired} open or inconsistently wound part(s) "
+                     "(fix_winding, fill_holes, planar caps)")
     if dropped_area > 0:
         notes.append(f"dropped open parts with {100 * dropped_area / total_area:.1f}% of the "
                      "surface")

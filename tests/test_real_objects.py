@@ -26,7 +26,7 @@ REPO = Path(__file__).resolve().parents[1]
 LICENCES = {"CC0-1.0", "CC-BY-3.0", "CC-BY-3.0-US"}
 ID_RE = re.compile(r"^real/([a-z_]+)/(\d{3})$")
 # One seen, one unseen and one novel instance whose CoACD decomposition is quick.
-LOAD_IDS = ("real/tray/004", "real/box/000", "real/lamp/000")
+LOAD_IDS = ("real/tray/003", "real/box/000", "real/lamp/006")
 
 
 def _build_script():
