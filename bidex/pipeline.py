@@ -258,6 +258,9 @@ class PipelineResult:
     n_reachable: int = 0
     lift_height_m: float = 0.0
     source: object = None  # the chosen grasp's adapter object (e.g. its message)
+    first_keypoints: np.ndarray | None = None  # the affordance keypoints, when predicted
+    second_keypoints: np.ndarray | None = None
+    candidates: BimanualGrasp | None = None  # every refined grasp, ranked
 
     def timing_dict(self) -> dict[str, float]:
         return dict(self.timings)
@@ -326,7 +329,9 @@ async def run_pipeline(spec: GraspRequestSpec, stages: Stages,
                        if spec.n_candidates > 0 else config.affordance_pairs)  # fmt: skip
             first, second = await timed("affordance", lambda: stages.affordance.keypoints(
                 cloud, n_pairs, spec.seed))
+            out.first_keypoints, out.second_keypoints = first, second
         ranked = await timed("refine", lambda: stages.refiner.refine(cloud, first, second, spec))
+        out.candidates = ranked.grasps
         if len(ranked.grasps) == 0:
             out.stage, out.reason = "refine", "refine: answered success with no grasps"
             return out

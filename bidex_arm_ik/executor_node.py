@@ -63,6 +63,11 @@ ground truth, as the issue asks) with the palms from the arms' forward kinematic
 >= ``success_lift_m`` and still held after the hold), reason, lift height. Durations are wall
 seconds: the sim node runs in real time (it falls behind, never ahead, on a loaded machine).
 
+After every grasp request ``/bidex/markers`` (visualization_msgs/MarkerArray, reliable,
+transient local) shows it in RViz (:func:`bidex_common.ros_msgs.grasp_markers`: the chosen
+grasp's palms, the keypoints, the refined candidates), in ``base_frame`` ("base": the robot's
+base, what a URDF would call ``base_link``; every message of the graph is in it).
+
 Callback groups: the grasp service and every client in a Reentrant group (the request handler
 is a coroutine that ``await``s its calls with timeouts: it never blocks a thread or spins),
 the action server in its own MutuallyExclusive group (one execution at a time; its callback
@@ -101,6 +106,7 @@ from rclpy.task import Future
 from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+from visualization_msgs.msg import MarkerArray
 
 from bidex.pipeline import (
     Executed,
@@ -142,6 +148,7 @@ from bidex_common.ros_msgs import (
     GraspError,
     PointCloudError,
     cloud_to_numpy,
+    grasp_markers,
     keypoints_to_points,
     msg_to_grasp,
     msgs_to_grasps,
@@ -533,6 +540,8 @@ class ExecutorNode(Node):
         self.create_subscription(String, "/perception/status", self._on_perception_status,
                                  LATCHED, callback_group=io)  # fmt: skip
         self.pub_cmd = self.create_publisher(JointTrajectory, "/arm_hand/command", RELIABLE)
+        # RViz: the last request's chosen grasp, keypoints and candidates (latched)
+        self.pub_markers = self.create_publisher(MarkerArray, "/bidex/markers", LATCHED)
         self.cli_spawn = self.create_client(SpawnObject, "/sim/spawn_object", callback_group=calls)
         self.cli_affordance = self.create_client(PredictAffordance, "/affordance/predict",
                                                  callback_group=calls)  # fmt: skip
@@ -585,6 +594,21 @@ class ExecutorNode(Node):
                 return np.array([self._joints[n] for n in names])
             except KeyError as exc:
                 raise StepFailure(f"/joint_states lacks joint {exc}") from None
+
+    def wait_fresh_state(self, since: float) -> None:
+        """Wait (at most ``joint_state_timeout_s``) for a ``/joint_states`` and an
+        ``/object/pose_gt`` message received after ``since`` (time.monotonic)."""
+        limit = float(self.p["joint_state_timeout_s"])
+        while True:
+            with self._state_lock:
+                joints, pose = self._joints_at, self._pose_at if self._pose is not None else 0.0
+            if joints > since and pose > since:
+                return
+            if time.monotonic() - since > limit:
+                what = "/object/pose_gt" if joints > since else "/joint_states"
+                raise StepFailure(f"no {what} within {limit:g} s of the goal (is the sim node "
+                                  "running, with an object?)")  # fmt: skip
+            time.sleep(0.02)
 
     def latest_pose(self) -> np.ndarray:
         with self._state_lock:
@@ -745,6 +769,9 @@ class ExecutorNode(Node):
         res = await run_pipeline(spec, stages, self.pipeline_config,
                                  log=lambda m: self.get_logger().info(f"grasp request: {m}"))
         timings.extend(res.timings)
+        self.pub_markers.publish(grasp_markers(
+            res.grasp, res.candidates, res.first_keypoints, res.second_keypoints,
+            self.base_frame, self.get_clock().now().to_msg()))  # fmt: skip
         if res.source is not None:  # the grasp that is reported is the grasp that is executed
             resp.grasp = res.source
         resp.lift_height_m = float(res.lift_height_m)
@@ -881,8 +908,12 @@ class ExecutorNode(Node):
             return False
 
         robot = RosRobot(self, should_stop)
+        # the checks measure from the object's pose at the start: one received after the goal
+        # came, not one of a world that a spawn just replaced (seen on a loaded machine: a
+        # pose 15 cm up in the old world's hands read as the start, the run then failed with
+        # "the object moved 15 cm")
+        self.wait_fresh_state(time.monotonic())
         start = {s: robot.arm_q(s) for s in SIDES}
-        robot.object_position()  # fails early without a ground-truth pose
         with self._ik_lock:
             plan = build_plan(grasp, sols[0], cfg, start_q=start)
         if plan.duration_s > timeout:

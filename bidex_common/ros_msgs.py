@@ -254,3 +254,62 @@ def msgs_to_grasps(msgs: Sequence[BimanualGraspMsg]) -> BimanualGrasp:
     if len(frames) != 1:
         raise GraspError(f"grasps come in different frames {sorted(frames)}")
     return BimanualGrasp.concatenate(parts)
+
+
+# ------------------------------------------------------------------ RViz markers
+
+#: marker colours (r, g, b, a) per hand side and for the keypoints
+SIDE_RGBA = {"right": (0.9, 0.2, 0.2, 1.0), "left": (0.2, 0.4, 0.9, 1.0)}
+KEYPOINT_RGBA = {"first": (0.1, 0.8, 0.2, 1.0), "second": (0.8, 0.2, 0.8, 1.0)}
+PALM_BOX_M = (0.09, 0.02, 0.10)  # the ShadowHand palm, palm frame x (width), y (normal), z
+MAX_CANDIDATE_MARKERS = 64
+
+
+def grasp_markers(chosen: BimanualGrasp | None, candidates: BimanualGrasp | None,
+                  first_keypoints=None, second_keypoints=None, frame_id: str = "base",
+                  stamp: Time | None = None):  # fmt: skip
+    """``visualization_msgs/MarkerArray`` of one grasp request for RViz, in ``frame_id``: a
+    DELETEALL first (the last request's markers go), then namespace ``grasp`` (the chosen
+    grasp: each palm as a box and an arrow along its normal, right red, left blue),
+    ``keypoints`` (first green, second magenta, spheres) and ``candidates`` (every refined
+    grasp's palms as thin grey arrows, at most :data:`MAX_CANDIDATE_MARKERS` grasps)."""
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    hdr = header(frame_id, stamp)
+    out = MarkerArray(markers=[Marker(header=hdr, action=Marker.DELETEALL)])
+
+    def marker(ns: str, mid: int, kind: int, rgba, scale) -> Marker:
+        m = Marker(header=hdr, ns=ns, id=mid, type=kind, action=Marker.ADD)
+        m.scale.x, m.scale.y, m.scale.z = (float(v) for v in scale)
+        m.color.r, m.color.g, m.color.b, m.color.a = (float(v) for v in rgba)
+        m.pose.orientation.w = 1.0
+        return m
+
+    def arrow(ns: str, mid: int, pos, rot, rgba, length: float, width: float) -> Marker:
+        m = marker(ns, mid, Marker.ARROW, rgba, (width, 2 * width, 2 * width))
+        start = np.asarray(pos, dtype=float)
+        end = start - length * np.asarray(rot, dtype=float)[:, 1]  # the palm normal is -y
+        m.points = [Point(x=float(a), y=float(b), z=float(c)) for a, b, c in (start, end)]
+        return m
+
+    if chosen is not None and len(chosen):
+        for h in range(2):
+            side = str(SIDES[h])
+            pos, rot = chosen.wrist_pos[0, h], chosen.wrist_rot[0, h]
+            box = marker("grasp", 2 * h, Marker.CUBE, SIDE_RGBA[side], PALM_BOX_M)
+            box.pose = pose_to_msg(pos, rot)
+            out.markers += [box, arrow("grasp", 2 * h + 1, pos, rot, SIDE_RGBA[side], 0.08,
+                                       0.01)]  # fmt: skip
+    for k, (name, pts) in enumerate((("first", first_keypoints), ("second", second_keypoints))):
+        pts = np.asarray(pts if pts is not None else np.zeros((0, 3)), dtype=float).reshape(-1, 3)
+        if len(pts):
+            m = marker("keypoints", k, Marker.SPHERE_LIST, KEYPOINT_RGBA[name], (0.015,) * 3)
+            m.points = [Point(x=float(a), y=float(b), z=float(c)) for a, b, c in pts]
+            out.markers.append(m)
+    if candidates is not None:
+        for g in range(min(len(candidates), MAX_CANDIDATE_MARKERS)):
+            for h in range(2):
+                out.markers.append(arrow("candidates", 2 * g + h, candidates.wrist_pos[g, h],
+                                         candidates.wrist_rot[g, h], (0.6, 0.6, 0.6, 0.5),
+                                         0.05, 0.005))  # fmt: skip
+    return out

@@ -201,7 +201,26 @@ PROBE = """
         return {"answered": True, "successful": r.results[0].successful,
                 "reason": r.results[0].reason}
 
+    from rclpy.qos import DurabilityPolicy
+    from visualization_msgs.msg import MarkerArray
+
+    markers = collect(MarkerArray, "/bidex/markers",
+                      QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                 durability=DurabilityPolicy.TRANSIENT_LOCAL))
+
+    def last_markers(a):
+        spin_until(lambda: len(markers) > a.get("after", 0), a["timeout"])
+        if not markers:
+            return {"n": 0}
+        m = markers[-1].markers
+        by_ns = {}
+        for x in m[1:]:
+            by_ns[x.ns] = by_ns.get(x.ns, 0) + 1
+        return {"n": len(markers), "first_action": m[0].action, "by_ns": by_ns,
+                "frames": sorted({x.header.frame_id for x in m})}
+
     HANDLERS = {"execute_start": execute_start, "execute_cancel": execute_cancel,
+                "markers": last_markers,
                 "execute_result": execute_result, "set_param": set_param,
                 "graph": graph, "rate": rate, "heatmap": heatmap, "grasp": grasp,
                 "grasp_start": grasp_start, "grasp_finish": grasp_finish, "spawn": spawn,
@@ -371,7 +390,18 @@ def _log(graph, name: str, n: int = 25) -> str:
 
 def test_grasp_request_without_execution_answers_with_a_grasp_or_a_clear_failure(graph, probe,
                                                                                   stats):
+    before = probe("markers", timeout=0.5)["n"]
     r = probe("grasp", timeout=120.0, object_id="box/000", method="ours", execute=False, **TINY)
+    # RViz sees the request: the keypoints and the refined candidates (and the chosen grasp)
+    m = probe("markers", timeout=10.0, after=before)
+    stats["markers"] = m
+    assert m["n"] > before and m["first_action"] == 3, m  # DELETEALL, then this request's
+    assert m["frames"] == ["base"], m
+    assert m["by_ns"].get("keypoints") == 2, m
+    if "refine" in r["timings"]:
+        assert m["by_ns"].get("candidates") == 2 * TINY["n_candidates"], m
+    if r["success"]:
+        assert m["by_ns"].get("grasp") == 4, m
     stats["plan_only"] = {k: r[k] for k in ("success", "reason", "timings", "seconds")}
     t = r["timings"]
     assert {"spawn", "perception", "affordance", "total"} <= set(t), (r, _log(graph, "executor"))

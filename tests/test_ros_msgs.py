@@ -142,3 +142,40 @@ def test_conversions_round_trip_and_reject_malformed_messages():
                           env=ros_test_env(0), capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "ALL CONVERSIONS OK" in proc.stdout
+
+
+MARKERS = r"""
+import numpy as np
+from visualization_msgs.msg import Marker
+from bidex_common.grasp import BimanualGrasp
+from bidex_common.ros_msgs import MAX_CANDIDATE_MARKERS, grasp_markers
+
+def grasps(n):
+    pos = np.tile([[0.5, -0.1, 0.2], [0.5, 0.1, 0.2]], (n, 1, 1))
+    rot = np.tile(np.eye(3), (n, 2, 1, 1))
+    return BimanualGrasp(pos, rot, np.zeros((n, 2, 22)), np.zeros(n, dtype=int), "base")
+
+ma = grasp_markers(grasps(1), grasps(100), np.zeros((3, 3)), np.ones((2, 3)), "base")
+ms = ma.markers
+assert ms[0].action == Marker.DELETEALL
+by_ns = {}
+for m in ms[1:]:
+    by_ns.setdefault(m.ns, []).append(m)
+    assert m.header.frame_id == "base" and m.action == Marker.ADD
+assert [m.type for m in by_ns["grasp"]] == [Marker.CUBE, Marker.ARROW] * 2
+arrow = by_ns["grasp"][1]  # the right palm's normal (-y of the palm frame), 8 cm long
+start, end = ([p.x, p.y, p.z] for p in arrow.points)
+assert np.allclose(np.subtract(end, start), [0, -0.08, 0])
+assert [len(m.points) for m in by_ns["keypoints"]] == [3, 2]
+assert len(by_ns["candidates"]) == 2 * MAX_CANDIDATE_MARKERS
+assert len({(m.ns, m.id) for m in ms[1:]}) == len(ms) - 1  # ids unique per namespace
+assert len(grasp_markers(None, None).markers) == 1  # a failed request clears the display
+print("MARKERS OK")
+"""
+
+
+def test_grasp_markers_show_the_chosen_grasp_keypoints_and_candidates():
+    proc = subprocess.run([sys.executable, "-c", textwrap.dedent(MARKERS)], cwd=ROOT,
+                          env=ros_test_env(0), capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "MARKERS OK" in proc.stdout
