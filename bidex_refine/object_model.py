@@ -12,7 +12,9 @@ Near the surface a 4 mm grid is not good enough: trilinear interpolation rounds 
 to 1.6 mm and loses walls thinner than a cell. Within ``BAND_M`` of the surface the field is
 therefore evaluated from the parts' face planes, ``min_k max_f (n_f . x + d_f)``: exact inside
 a part (the per-part depth the simulator's contacts measure), exact outside where the nearest
-feature is a face, and a lower bound (conservative: it reads "closer") near edges. It blends
+feature is a face, and a lower bound (conservative: it reads "closer") near edges and
+vertices. (Correcting edge regions with the two largest planes changed no measured
+disagreement within 1 mm of the surface and cost a top-k per part, so it is not done.) It blends
 into the grid over ``BLEND_M`` so the field stays continuous. Clouds have no parts; their
 field is the grid alone.
 
@@ -34,9 +36,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-GRID_VERSION = 3  # 3: sampled from the collision parts, not the visual mesh
+GRID_VERSION = 4  # 3: from the collision parts, not the visual mesh; 4: + plane flags
 BAND_M = 0.017  # beyond the largest hand probe radius (13 mm) + margin + the grid error
 BLEND_M = 0.002
+PLANE_TOL_M = 1e-4  # grid interpolation error above which the face planes take over
 
 
 @dataclass
@@ -56,6 +59,9 @@ class ObjectModel:
     # never win the max; None for sensed clouds
     part_planes: torch.Tensor | None = None
     part_bounds: torch.Tensor | None = None  # (K, 2, 3) each part's vertex bounds
+    # (D*H*W,) bool: grid samples near which the planes are needed (see _needs_planes);
+    # None: wherever the band reaches
+    plane_samples: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         # grid_sample's cost is per channel: bulk distance queries use a 1-channel copy, and
@@ -64,8 +70,8 @@ class ObjectModel:
         self._sdf_volume = self.volume[:, :1].contiguous()
         self._normal_table = self.volume[0, 1:].reshape(3, -1).T.contiguous()  # [DHW, 3]
         self._dims = torch.tensor(self.volume.shape[2:][::-1])  # (W, H, D) = x, y, z counts
-        self._plane_normals_t = (None if self.part_planes is None
-                                 else self.part_planes[..., :3].transpose(1, 2).contiguous())
+        self._planes_t = (None if self.part_planes is None
+                          else self.part_planes.transpose(1, 2).contiguous())  # (K, 4, F)
         self._part_boxes = [] if self.part_bounds is None else [
             (b[0] - BAND_M, b[1] + BAND_M) for b in self.part_bounds]
 
@@ -89,7 +95,9 @@ class ObjectModel:
             radius=float(asset.bbox_diagonal) / 2,
             lo=torch.as_tensor(lo, dtype=torch.float32),
             hi=torch.as_tensor(hi, dtype=torch.float32),
-            volume=torch.as_tensor(volume).unsqueeze(0),
+            volume=torch.as_tensor(volume[:4]).unsqueeze(0),
+            plane_samples=(torch.as_tensor(volume[4].reshape(-1) > 0.5)
+                           if volume.shape[0] == 5 else None),
             part_planes=padded_part_planes(asset.convex_parts),
             part_bounds=torch.as_tensor(np.stack([p.bounds for p in asset.convex_parts]),
                                         dtype=torch.float32),
@@ -174,45 +182,48 @@ class ObjectModel:
 
     def _band(self, flat: torch.Tensor, grid_dist: torch.Tensor
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
-        """The points within ``BAND_M`` of the surface (by the grid), their blend weight
-        toward the plane field (1 inside ``BAND_M - BLEND_M``), the plane field's distance
+        """The points within ``BAND_M`` of the surface (by the grid, either side), their blend
+        weight toward the plane field (1 within ``BAND_M - BLEND_M``), the plane field's distance
         (differentiable) and its gradient, the active face's normal."""
         if self.part_planes is None:
             return None
-        idx = torch.nonzero(grid_dist.detach() < BAND_M).squeeze(1)
+        # deep inside, the grid's 1-2 mm error is small beside the penetration it reports
+        near = grid_dist.detach().abs() < BAND_M
+        if self.plane_samples is not None:  # only where the grid itself is not exact enough
+            unit = ((flat.detach() - self.lo) / (self.hi - self.lo)).clamp(0, 1)
+            cell = (unit * (self._dims - 1)).round().long()
+            sample = (cell[:, 2] * self._dims[1] + cell[:, 1]) * self._dims[0] + cell[:, 0]
+            near &= self.plane_samples[sample]
+        idx = torch.nonzero(near).squeeze(1)
         if idx.numel() == 0:
             return None
         pts = flat[idx]
         planes = self.part_planes
         with torch.no_grad():
-            # Which faces are active (the part's two largest plane distances, the part with
-            # the smallest result) needs no gradient; only parts whose box (grown by the
-            # band) holds a point are evaluated.
+            # Which plane is active (max over a part's faces, min over the parts) needs no
+            # gradient; only parts whose box (grown by the band) holds a point are evaluated.
             p = pts.detach()
+            # homogeneous coordinates: one matmul per part, no broadcast copy of the offsets
+            ph = torch.cat([p, torch.ones(len(p), 1)], dim=1)
             best = torch.full((len(p),), float("inf"))
-            first = torch.zeros((len(p), 4))
-            second = torch.zeros((len(p), 4))
+            best_plane = torch.zeros((len(p), 4))
             for k in range(planes.shape[0]):
                 lo, hi = self._part_boxes[k]
                 sel = torch.nonzero(((p >= lo) & (p <= hi)).all(-1)).squeeze(1)
                 if sel.numel() == 0:
                     continue
-                values = torch.addmm(planes[k, :, 3], p[sel], self._plane_normals_t[k])
-                top, face = values.topk(min(2, values.shape[1]), dim=-1)
-                n1, n2 = planes[k, face[:, 0]], planes[k, face[:, -1]]
-                value = _edge_distance(top[:, 0], top[:, -1], n1[:, :3], n2[:, :3])[0]
+                value, face = (ph[sel] @ self._planes_t[k]).max(-1)
                 better = value < best[sel]
-                sel = sel[better]
+                sel, face = sel[better], face[better]
                 best[sel] = value[better]
-                first[sel], second[sel] = n1[better], n2[better]
+                best_plane[sel] = planes[k, face]
             known = torch.isfinite(best)  # outside every grown box: the grid is exact enough
-        idx, pts, first, second = idx[known], pts[known], first[known], second[known]
+        idx, pts, best_plane = idx[known], pts[known], best_plane[known]
         if idx.numel() == 0:
             return None
-        plane_dist, plane_normal = _edge_distance(
-            (pts * first[:, :3]).sum(-1) + first[:, 3],
-            (pts * second[:, :3]).sum(-1) + second[:, 3], first[:, :3], second[:, :3])
-        weight = ((BAND_M - grid_dist[idx].detach()) / BLEND_M).clamp(0, 1)
+        plane_normal = best_plane[:, :3]
+        plane_dist = (pts * plane_normal).sum(-1) + best_plane[:, 3]
+        weight = ((BAND_M - grid_dist[idx].detach().abs()) / BLEND_M).clamp(0, 1)
         return idx, weight, plane_dist, plane_normal
 
 
@@ -360,27 +371,6 @@ class CloudGeometry:
         return out
 
 
-def _edge_distance(a: torch.Tensor, b: torch.Tensor, n1: torch.Tensor, n2: torch.Tensor
-                   ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
-    """Distance to a convex part from its two largest plane distances ``a >= b`` (normals
-    ``n1``, ``n2``) and its gradient. Inside (a <= 0) and where the foot of the point on face 1
-    satisfies face 2's plane, it is ``a`` (exact: the nearest point lies on face 1). Otherwise
-    the nearest point lies on the edge where the two planes meet: the distance to that line,
-    |alpha n1 + beta n2| with alpha + beta c = a, alpha c + beta = b, c = n1.n2. (Near a
-    vertex, where three faces meet, this is still a lower bound.)"""
-    c = (n1 * n2).sum(-1).clamp(-1 + 1e-6, 1 - 1e-6)
-    edge = (a > 0) & (b - a * c > 0)
-    s2 = 1 - c * c
-    alpha = (a - b * c) / s2
-    beta = (b - a * c) / s2
-    v_len = (alpha * a + beta * b).clamp(min=1e-12).sqrt()
-    dist = torch.where(edge, v_len, a)
-    normal = torch.where(edge.unsqueeze(-1),
-                         (alpha.unsqueeze(-1) * n1 + beta.unsqueeze(-1) * n2) / v_len.unsqueeze(-1),
-                         n1)  # fmt: skip
-    return dist, normal
-
-
 def padded_part_planes(parts) -> torch.Tensor:
     """(K, F, 4) face planes of the convex parts (see ObjectModel.part_planes); a part with
     fewer faces is padded with (0, 0, 0, -1): distance -1 m, which never wins the max."""
@@ -472,7 +462,7 @@ def _cached_grid(asset, lo: np.ndarray, hi: np.ndarray, resolution: int,
     if path.exists():
         try:
             vol = np.load(path)
-            if vol.shape[0] == 4:
+            if vol.shape[0] in (4, 5):
                 return vol
         except (OSError, ValueError):
             pass  # corrupt cache entry: rebuild below
@@ -503,7 +493,38 @@ def _sample_grid(asset, lo: np.ndarray, hi: np.ndarray, resolution: int) -> np.n
     grads = np.gradient(sdf, spacing)  # along z, y, x
     normal = np.stack([grads[2], grads[1], grads[0]])
     normal /= np.linalg.norm(normal, axis=0, keepdims=True) + 1e-9
-    return np.concatenate([sdf[None], normal.astype(np.float32)], axis=0)
+    channels = [sdf[None], normal.astype(np.float32)]
+    if getattr(asset, "convex_parts", None):
+        channels.append(_needs_planes(asset, sdf, axes, spacing)[None])
+    return np.concatenate(channels, axis=0)
+
+
+def _needs_planes(asset, sdf: np.ndarray, axes: list[np.ndarray], spacing: float) -> np.ndarray:
+    """(D, H, W) 1.0 at the grid samples near which trilinear interpolation of the grid is off
+    the exact distance by more than ``PLANE_TOL_M`` (edges, thin walls), else 0.0.
+
+    Checked at the centre of every cell within the band, where the interpolation is the mean
+    of the cell's 8 corners; a sample is flagged when any cell it bounds is, and the flags are
+    grown by one sample, so a point's nearest sample carries its cell's verdict."""
+    from scipy.ndimage import binary_dilation
+
+    corners = np.stack([sdf[i:i + sdf.shape[0] - 1, j:j + sdf.shape[1] - 1,
+                            k:k + sdf.shape[2] - 1]
+                        for i in (0, 1) for j in (0, 1) for k in (0, 1)])  # fmt: skip
+    near = np.abs(corners).min(0) < BAND_M + spacing
+    cz, cy, cx = np.nonzero(near)
+    centres = np.stack([axes[0][cx] + spacing / 2, axes[1][cy] + spacing / 2,
+                        axes[2][cz] + spacing / 2], axis=1)  # fmt: skip
+    exact = np.asarray(asset.signed_distance(centres), dtype=np.float32)
+    bad_cell = np.zeros(near.shape, dtype=bool)
+    bad_cell[cz, cy, cx] = np.abs(corners[:, cz, cy, cx].mean(0) - exact) > PLANE_TOL_M
+    flag = np.zeros(sdf.shape, dtype=bool)
+    for i in (0, 1):
+        for j in (0, 1):
+            for k in (0, 1):
+                flag[i:i + bad_cell.shape[0], j:j + bad_cell.shape[1],
+                     k:k + bad_cell.shape[2]] |= bad_cell  # fmt: skip
+    return binary_dilation(flag).astype(np.float32)
 
 
 class _GridSDF(torch.autograd.Function):
