@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import warnings
 from pathlib import Path
 
@@ -20,9 +21,10 @@ from .asset import (
     save_asset,
     seed_from,
 )
+from .geometry import mesh_deviation
 
 MESH_SUFFIXES = (".obj", ".stl", ".ply", ".glb", ".gltf", ".off")
-USER_PIPELINE_VERSION = "2"  # 2: the collision shape's deviation from the mesh is recorded
+USER_PIPELINE_VERSION = "1"
 # Collision parts that bulge past the mesh by more than this (CoACD fills concavities) get a
 # warning on import: grasps are judged against the parts, which then misrepresent the object.
 BULGE_WARN_MM = 5.0
@@ -147,12 +149,13 @@ def load_user_mesh(path: Path | str, extent: float, cache: bool = True) -> Objec
             if asset.sdf_source != "mesh":
                 warnings.warn(_open_mesh_warning(name), stacklevel=3)
             if "collision_vs_mesh" in extra:
-                import json
-
-                message = _deviation_warning(name, len(asset.convex_parts),
-                                             json.loads(str(extra["collision_vs_mesh"])))
-                if message:
-                    warnings.warn(message, stacklevel=3)
+                deviation = json.loads(str(extra["collision_vs_mesh"]))
+            else:  # cached before the measurement was recorded: measure once, keep it
+                deviation = mesh_deviation(asset.mesh, asset.collision, count=5000)
+                _save_cache(asset, cpath, name, deviation)
+            message = _deviation_warning(name, len(asset.convex_parts), deviation)
+            if message:
+                warnings.warn(message, stacklevel=3)
             return asset
         except Exception as exc:
             warnings.warn(f"rebuilding {name}: unreadable cache file {cpath} ({exc})",
@@ -187,18 +190,18 @@ def load_user_mesh(path: Path | str, extent: float, cache: bool = True) -> Objec
                         convex_parts=parts, mass=mass, com=com, inertia=inertia, points=points,
                         normals=normals, geometry_hash=geometry_hash(mesh),
                         sdf_source=sdf_source, sdf_mesh=sdf_mesh)
-    import json
-
-    from .geometry import mesh_deviation
-
     deviation = mesh_deviation(mesh, asset.collision, count=5000)
     message = _deviation_warning(name, len(parts), deviation)
     if message:
         warnings.warn(message, stacklevel=3)
     if cache:
-        try:
-            save_asset(asset, cpath, extra={"source": name,
-                                            "collision_vs_mesh": json.dumps(deviation)})
-        except OSError as exc:
-            warnings.warn(f"could not cache {name} at {cpath}: {exc}", stacklevel=2)
+        _save_cache(asset, cpath, name, deviation)
     return asset
+
+
+def _save_cache(asset: ObjectAsset, cpath: Path, name: str, deviation: dict) -> None:
+    try:
+        save_asset(asset, cpath, extra={"source": name,
+                                        "collision_vs_mesh": json.dumps(deviation)})
+    except OSError as exc:
+        warnings.warn(f"could not cache {name} at {cpath}: {exc}", stacklevel=3)
