@@ -37,15 +37,10 @@ def test_python_example_runs(page, index, code):
     assert done.returncode == 0, f"{page} example {index} failed:\n{done.stderr[-3000:]}"
 
 
-#: pages linked before they are written (the validation protocol's page is being written by
-#: its owner); remove an entry once the page exists
-PENDING = {ROOT / "docs" / "validation.md"}
-
-
 def test_relative_links_resolve():
     for page in PAGES:
         for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", page.read_text()):
-            if re.match(r"[a-z]+://", target) or (page.parent / target).resolve() in PENDING:
+            if re.match(r"[a-z]+://", target):
                 continue
             assert (page.parent / target).exists(), f"{page.name} links {target}, which is missing"
 
