@@ -117,9 +117,10 @@ def e_spen(spen: torch.Tensor, pair_mask: torch.Tensor, threshold: float) -> tor
     flat = spen.flatten(0, 1)  # [B * 2, n, 3]
     weight = (pair_mask + pair_mask.T) / 2  # (i, j) and (j, i) together
     with torch.no_grad():
-        sq = flat.square().sum(-1)
-        d2 = torch.baddbmm(sq.unsqueeze(2) + sq.unsqueeze(1), flat, flat.transpose(1, 2),
-                           alpha=-2)  # fmt: skip
+        # |x_i - x_j|^2 = [-2 x_i, |x_i|^2, 1] . [x_j, 1, |x_j|^2]: one batched matmul
+        sq, one = flat.square().sum(-1, keepdim=True), torch.ones_like(flat[..., :1])
+        d2 = torch.bmm(torch.cat([-2 * flat, sq, one], -1),
+                       torch.cat([flat, one, sq], -1).transpose(1, 2))  # fmt: skip
         upper = torch.triu(weight != 0, diagonal=1)
         reach = max(threshold + SPEN_SELECT_MARGIN, 0.0) ** 2
         row, i, j = torch.nonzero((d2 < reach) & upper).unbind(1)
@@ -157,10 +158,11 @@ HAND_PAIR_RANGE = 0.3  # m between hand centres beyond which two hands cannot to
 def e_hand_hand(hands: HandPair, posed: PosedHands) -> torch.Tensor:
     """Symmetric hand-hand penetration -> [B]: each hand's penetration probes against the
     other hand's exact capsule/box SDF, in both directions (the released BimanGrasp code
-    checks only one). Evaluated only for pairs whose hands are within reach of each other,
-    and there only for the probes inside the other hand's bounding sphere (grown by the
-    probe's radius): every other probe's SDF is at least its radius, so its penetration is
-    exactly zero. This term was half the energy's cost before the cut."""
+    checks only one). Evaluated only for pairs whose hands are within reach of each other
+    and whose bounding spheres come within a probe radius, and there only for the probes
+    inside the other hand's bounding sphere (grown by the probe's radius): every other
+    probe's SDF is at least its radius, so its penetration is exactly zero. This term was
+    half the energy's cost before the cut."""
     b = posed.probes.shape[0]
     centre = posed.spen.mean(2)  # [B, 2, 3]
     near = torch.nonzero((centre[:, 0] - centre[:, 1]).norm(dim=-1) < HAND_PAIR_RANGE)[:, 0]
@@ -168,27 +170,28 @@ def e_hand_hand(hands: HandPair, posed: PosedHands) -> torch.Tensor:
     if near.numel() == 0:
         return out
     rot, pos = posed.body_frames(near)
-    # Far pairs get a bounding sphere of radius -inf (no probe inside), so the probe test
-    # runs on the whole batch without gathering the near pairs' probes first.
-    slot = torch.full((b,), -1, dtype=torch.long)
-    slot[near] = torch.arange(near.numel())
+    geoms = [hand.posed_geoms(rot[:, h], pos[:, h]) for h, hand in enumerate(hands.hands)]
+    with torch.no_grad():
+        spheres = [hand.bounding_sphere(g) for hand, g in zip(hands.hands, geoms, strict=True)]
+        # Every probe lies within its own hand's sphere, so two hands whose spheres stay
+        # farther apart than the largest probe radius (plus rounding slack) cannot touch.
+        reach = spheres[0][1] + spheres[1][1] + float(hands.probe_radius.max()) + 1e-6
+        touching = torch.nonzero((spheres[0][0] - spheres[1][0]).norm(dim=-1) < reach)[:, 0]
+    if touching.numel() == 0:
+        return out
+    rows = near[touching]
     for into, source in ((1, 0), (0, 1)):  # left hand's SDF at right probes, then the reverse
         hand, radius = hands.hands[into], hands.probe_radius[source]
-        geoms = hand.posed_geoms(rot[:, into], pos[:, into])
+        sphere_c, sphere_r = (v[touching] for v in spheres[into])
+        probes = posed.probes[rows, source]  # [n, P, 3]
         with torch.no_grad():
-            near_c, near_r = hand.bounding_sphere(geoms)
-            sphere_c = near_c.new_zeros(b, 3).index_copy(0, near, near_c)
-            sphere_r = near_r.new_full((b,), -torch.inf).index_copy(0, near, near_r)
-            probes = posed.probes[:, source]  # [B, P, 3]
             # inside the sphere grown by the probe radius (squared: no root over all probes)
-            reach = (sphere_r[:, None] + radius).clamp(min=0).square()
             gap2 = (probes - sphere_c.unsqueeze(1)).square().sum(-1)
-            pair, probe = torch.nonzero(gap2 < reach).unbind(1)
+            pair, probe = torch.nonzero(gap2 < (sphere_r[:, None] + radius).square()).unbind(1)
         if pair.numel() == 0:
             continue
-        x = posed.probes[pair, source, probe].unsqueeze(1)
-        sdf = hand.geom_distance(geoms[slot[pair]], x)[:, 0]
-        out = out.index_add(0, pair, torch.relu(radius[probe] - sdf))
+        sdf = hand.geom_distance(geoms[into][touching[pair]], probes[pair, probe].unsqueeze(1))
+        out = out.index_add(0, rows[pair], torch.relu(radius[probe] - sdf[:, 0]))
     return out
 
 

@@ -74,11 +74,10 @@ class HandPair:
             for name in ("probe_body", "spen_body", "contact_body"):
                 if not torch.equal(getattr(hk, name), getattr(right, name)):
                     raise ValueError(f"both hands must attach their {name} alike")
-        # Probes and keypoints are attached to the posed bodies by one matmul per hand and
-        # point set with a constant [points, 4 x bodies] matrix (a row holds the point's
-        # homogeneous body-frame coordinates in its body's four columns): dense, but a few
-        # hundred thousand multiply-adds beat gathering a 3 x 4 frame per point and
-        # scattering its gradient back.
+        # Probes and keypoints are attached to the posed bodies by a matmul with a constant
+        # [points, 4 x bodies] matrix per hand and point set (a row holds the point's
+        # homogeneous body-frame coordinates in its body's four columns): cheaper than
+        # gathering a 3 x 4 frame per point and scattering its gradient back.
         attached = torch.cat([right.probe_body, right.spen_body])
         self._attach_slots = torch.unique(self._fk.slot_of_body[attached])  # sorted
         column = torch.full((self._fk.n_bodies,), -1, dtype=torch.long)
@@ -92,9 +91,13 @@ class HandPair:
                 m = torch.zeros(len(body), len(self._attach_slots), 4, dtype=torch.float64)
                 m[rows, col, :3], m[rows, col, 3] = getattr(hk, f"{name}_local").double(), 1.0
                 mats.append(m.flatten(1))
-            return torch.stack(mats).to(dtype)  # [2, points, 4 x attached bodies]
+            return [m.to(dtype) for m in mats]  # per hand [points, 4 x attached bodies]
 
-        self._attach_probes, self._attach_spen = attach_matrix("probe"), attach_matrix("spen")
+        # Both hands' matrices as one block-diagonal sparse matrix: four non-zeros a row, and
+        # sparse @ dense (forward and gradient) is ~3x faster than the dense batched matmul.
+        self._attach_probes, self._attach_spen = (
+            torch.block_diag(*attach_matrix(name)).to_sparse().coalesce()
+            for name in ("probe", "spen"))  # fmt: skip
         # Contacts: only K of 140 per hand are active, so gather their frames instead.
         self._contact_slot = self._fk.slot_of_body[right.contact_body]  # [140]
         self._contact_local = torch.stack([torch.cat([hk.contact_local, torch.ones(
@@ -105,17 +108,17 @@ class HandPair:
 
     def forward(self, pose: torch.Tensor, contact_idx: torch.Tensor) -> PosedHands:
         """Packed pose [B, 2, 31] and contact indices [B, 2, K] -> posed point sets of both
-        hands (one batched FK and one attachment matmul per hand; :meth:`forward_reference`
-        is the per-hand reference it is tested against)."""
+        hands (one batched FK over both hands, one attachment matmul per point set;
+        :meth:`forward_reference` is the per-hand reference it is tested against)."""
         if pose.ndim != 3 or pose.shape[1:] != (2, POSE_DIM):
             raise ValueError(f"pose must be [B, 2, {POSE_DIM}], got {tuple(pose.shape)}")
         trans, rot, joints = self.split(pose)
         b = pose.shape[0]
         frames = self._fk.forward_slots(trans, rot, joints)  # [B, 2, nb, 3, 4], slot order
-        # [2, 4 x attached bodies, B * 3]: per hand, the attached bodies' frame columns
+        # per hand, the attached bodies' frame columns, stacked over the two hands
         cols = frames.index_select(2, self._attach_slots).permute(1, 2, 4, 0, 3)
-        cols = cols.reshape(2, -1, b * 3)
-        probes, spen = (torch.bmm(m, cols).view(2, -1, b, 3).permute(2, 0, 1, 3)
+        cols = cols.reshape(-1, b * 3)  # [2 x 4 x attached bodies, B * 3]
+        probes, spen = (torch.sparse.mm(m, cols).view(2, -1, b, 3).permute(2, 0, 1, 3)
                         for m in (self._attach_probes, self._attach_spen))  # fmt: skip
         hand = torch.arange(2).view(1, 2, 1)
         active = frames[torch.arange(b).view(b, 1, 1), hand, self._contact_slot[contact_idx]]
