@@ -8,15 +8,14 @@ the union of its convex parts that MuJoCo collides with (``ObjectAsset.signed_di
 cached per geometry hash. Outside the grid the distance to the grid box is added, so the
 field stays continuous and keeps pulling far-away points toward the object.
 
-Near the surface a 4 mm grid is not good enough: trilinear interpolation rounds edges by up
-to 1.6 mm and loses walls thinner than a cell. Within ``BAND_M`` of the surface the field is
-therefore evaluated from the parts' face planes, ``min_k max_f (n_f . x + d_f)``: exact inside
-a part (the per-part depth the simulator's contacts measure), exact outside where the nearest
-feature is a face, and a lower bound (conservative: it reads "closer") near edges and
-vertices. (Correcting edge regions with the two largest planes changed no measured
-disagreement within 1 mm of the surface and cost a top-k per part, so it is not done.) It blends
-into the grid over ``BLEND_M`` so the field stays continuous. Clouds have no parts; their
-field is the grid alone.
+Near the surface a 4 mm grid is not always good enough: trilinear interpolation rounds edges
+by up to 1.6 mm and loses walls thinner than a cell. Where the grid is off the exact distance
+by more than ``PLANE_TOL_M`` (flagged per grid sample when the grid is built) and within
+``BAND_M`` of the surface, the field is evaluated from the parts' face planes instead,
+``min_k max_f (n_f . x + d_f)``: exact inside a part (the per-part depth the simulator's
+contacts measure), exact outside where the nearest feature is a face, and a lower bound
+(conservative: it reads "closer") near edges and vertices. It blends into the grid over
+``BLEND_M`` so the field stays continuous. Clouds have no parts; their field is the grid.
 
 On a robot only a sensed cloud exists: :meth:`ObjectModel.from_point_cloud` samples the same
 grid from :class:`CloudGeometry`, the signed distance to the nearest cloud point's *surfel* (a
