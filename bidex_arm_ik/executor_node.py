@@ -235,6 +235,24 @@ PARAMETERS: dict[str, tuple[object, str]] = {
        for f in dataclasses.fields(ExecutionConfig)},
 }  # fmt: skip
 
+#: allowed ranges (in the parameters' descriptors; a value outside fails the start)
+RANGES: dict[str, tuple[float, float]] = {
+    **{name: (0.1, 3600.0) for name in (
+        "spawn_timeout_s", "cloud_timeout_s", "affordance_timeout_s", "refine_timeout_s",
+        "ik_timeout_s", "plan_timeout_s", "execute_timeout_s", "cancel_wait_s",
+        "service_wait_s", "server_gone_s", "joint_state_timeout_s")},
+    "settle_after_spawn_s": (0.0, 60.0),
+    "cloud_max_age_s": (0.0, 60.0),
+    "max_hold_s": (0.1, 600.0),
+    "max_lift_height_m": (0.01, 2.0),
+    "max_steps": (1, 1_000_000),
+    "max_candidates": (1, 4096),
+    "max_object_id_chars": (1, 4096),
+    "executor_threads": (2, 64),
+    "affordance_pairs": (1, 4096),
+    "affordance_max_pairs": (1, 4096),
+    "min_points": (1, 10_000_000),
+}
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)  # fmt: skip
@@ -484,7 +502,7 @@ class RosExecution:
 class ExecutorNode(Node):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
-        self.p = p = declare_parameters(self, PARAMETERS)
+        self.p = p = declare_parameters(self, PARAMETERS, RANGES)
         self.exec_config = ExecutionConfig(**{
             f.name: type(getattr(_EXEC_DEFAULTS, f.name))(p[f.name])
             for f in dataclasses.fields(ExecutionConfig)})  # fmt: skip

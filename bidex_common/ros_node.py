@@ -26,7 +26,12 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 import rclpy
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
@@ -64,24 +69,36 @@ def loopback_only() -> None:
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SYSTEM_DEFAULT" if ours else "LOCALHOST"
 
 
-def declare_parameters(node: Node, parameters: Mapping[str, tuple[Any, str]]) -> dict[str, Any]:
+def declare_parameters(node: Node, parameters: Mapping[str, tuple[Any, str]],
+                       ranges: Mapping[str, tuple[float, float]] | None = None
+                       ) -> dict[str, Any]:  # fmt: skip
     """Declare ``name -> (default, description)`` on ``node``; the values as given at launch.
 
-    The nodes read their parameters once, at start: a later ``ros2 param set`` of one of them
-    is refused with that reason (accepting it would change nothing, silently). ``use_sim_time``
+    The nodes read their parameters once, at start, so each is declared ``read_only`` (a later
+    ``ros2 param set`` is refused: accepting it would change nothing, silently), and
+    ``ranges[name] = (lo, hi)`` puts the allowed range in its descriptor (an integer or
+    floating-point range, which rclpy enforces at start: a value outside fails the start with
+    the parameter's name). ``use_sim_time``
     true is refused too, at start (ValueError) and later: nothing in this graph publishes
     ``/clock``, so every ROS-clock wait would freeze (the nodes' timeouts run on steady
     clocks, but their message stamps and timers would stop)."""
     if node.get_parameter("use_sim_time").value:
         raise ValueError(SIM_TIME_REFUSED)
     for name, (default, text) in parameters.items():
-        node.declare_parameter(name, default, ParameterDescriptor(description=text))
+        desc = ParameterDescriptor(description=text, read_only=True)
+        if ranges and name in ranges:
+            lo, hi = ranges[name]
+            if isinstance(default, bool) or not isinstance(default, (int, float)):
+                raise TypeError(f"parameter {name}: a range needs a numeric default")
+            if isinstance(default, int):
+                desc.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=0)]
+            else:
+                desc.floating_point_range = [FloatingPointRange(from_value=float(lo),
+                                                                to_value=float(hi), step=0.0)]
+        node.declare_parameter(name, default, desc)
 
     def refuse(changed) -> SetParametersResult:
-        ours = sorted(p.name for p in changed if p.name in parameters)
-        if ours:
-            return SetParametersResult(successful=False, reason=(
-                f"{', '.join(ours)}: read at start only; restart the node with the new value"))
+        # (the node's own parameters are read_only: rclpy refuses them before this runs)
         if any(p.name == "use_sim_time" and p.value for p in changed):
             return SetParametersResult(successful=False, reason=SIM_TIME_REFUSED)
         return SetParametersResult(successful=True)

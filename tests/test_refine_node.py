@@ -200,7 +200,7 @@ def test_node_answers_its_parameter_service_while_optimising(probe):
 
 def test_a_parameter_change_at_run_time_is_refused_with_the_reason(probe):
     r = probe("set_param", timeout=TIMEOUT, name="steps", value=50)
-    assert r["successful"] is False and "read at start only" in r["reason"], r
+    assert r["successful"] is False and "read-only" in r["reason"], r
     # and the node still serves with its start-up value
     assert _answered(probe("refine", timeout=TIMEOUT))["success"] is True
 

@@ -273,3 +273,49 @@ def test_use_sim_time_is_refused_at_start_and_later():
     assert out["clock_is_ros_time_now"] is False
     assert out["set_false"] == [True, ""], out
     assert out["start"].startswith("use_sim_time: refused"), out
+
+
+READ_ONLY = r"""
+import json
+import rclpy
+from rclpy.parameter import Parameter
+from bidex_common.ros_node import declare_parameters
+
+rclpy.init()
+out = {}
+table = {"timeout_s": (5.0, "a timeout"), "threads": (2, "threads"), "name": ("x", "a name")}
+ranges = {"timeout_s": (0.1, 60.0), "threads": (1, 8)}
+node = rclpy.create_node("read_only_probe")
+declare_parameters(node, table, ranges)
+d = node.describe_parameters(["timeout_s", "threads", "name"])
+out["read_only"] = [x.read_only for x in d]
+out["float_range"] = [[r.from_value, r.to_value] for r in d[0].floating_point_range]
+out["int_range"] = [[r.from_value, r.to_value] for r in d[1].integer_range]
+r = node.set_parameters([Parameter("timeout_s", value=7.0)])[0]
+out["set"] = [r.successful, r.reason]
+bad = rclpy.create_node("read_only_probe2",
+                        parameter_overrides=[Parameter("timeout_s", value=600.0)])
+try:
+    declare_parameters(bad, table, ranges)
+    out["out_of_range"] = "accepted"
+except Exception as exc:
+    out["out_of_range"] = type(exc).__name__ + ": " + str(exc)
+print(json.dumps(out), flush=True)
+rclpy.try_shutdown()
+"""
+
+
+def test_parameters_are_read_only_with_their_ranges_in_the_descriptors():
+    """What ``ros2 param describe`` shows a ROS user: read-only parameters (read once, at
+    start) with their allowed range; a start value outside it fails the start naming it."""
+    import json
+
+    proc = subprocess.run([sys.executable, "-c", READ_ONLY], cwd=ROOT, env=ros_test_env(DOMAIN),
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    assert lines, proc.stdout[-2000:] + proc.stderr[-2000:]
+    out = json.loads(lines[-1])
+    assert out["read_only"] == [True, True, True], out
+    assert out["float_range"] == [[0.1, 60.0]] and out["int_range"] == [[1, 8]], out
+    assert out["set"][0] is False and "read-only" in out["set"][1], out
+    assert "timeout_s" in out["out_of_range"] and out["out_of_range"] != "accepted", out
