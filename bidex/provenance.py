@@ -22,7 +22,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from bidex.paths import ROOT
+from bidex.paths import ROOT, repo_path
 
 #: used when ``bidex_sim_bridge.validator`` does not declare its protocol version
 _FALLBACK_PROTOCOL_VERSION = "1"
@@ -133,9 +133,11 @@ def provenance(checkpoints: Iterable[str | os.PathLike | None] = (),
     """
     hashed: dict[str, str] = {}
     for ckpt in checkpoints:
-        if ckpt is None or not Path(ckpt).is_file():
+        if ckpt is None:
             continue
-        hashed[repo_relative(ckpt)] = sha256_file(ckpt)
+        path = repo_path(ckpt)  # found as the commands find it (working directory, checkout)
+        if path.is_file():
+            hashed[repo_relative(path)] = sha256_file(path)
     manifest_sha = None
     if data_manifest is not None and Path(data_manifest).is_file():
         manifest_sha = sha256_file(data_manifest)

@@ -421,7 +421,7 @@ def _merge_inputs(specs: list[str]) -> tuple[list[dict], list[tuple[str, ...] | 
 
 
 def cmd_trials(args: argparse.Namespace) -> int:
-    from bidex.provenance import command_line, write_json
+    from bidex.provenance import write_result
 
     if args.merge:
         try:
@@ -430,7 +430,7 @@ def cmd_trials(args: argparse.Namespace) -> int:
             raise SystemExit(f"bidex trials --merge: {exc}") from None
         for row in merged["rows"]:
             print(f"[trials] {row['method']}: {row['successes']}/{row['trials']}")
-        write_json(args.json or "results/sim_trials.json", {"command": command_line(), **merged})
+        write_result(args.json or "results/sim_trials.json", merged)
         return 0
 
     objects = tuple(o for o in args.objects.split(",") if o) if args.objects else (
@@ -478,7 +478,7 @@ def cmd_trials(args: argparse.Namespace) -> int:
         print(f"[trials] {row['method']}: {row['successes']}/{row['trials']} "
               f"(failures by stage {row['failures_by_stage']})")
     path = args.json or ("out/sim_trials.json" if args.quick else "results/sim_trials.json")
-    write_json(path, {"command": command_line(), **result})
+    write_result(path, result, [cfg.checkpoint] if result["model_sources"] else [])
     return 0
 
 

@@ -28,12 +28,16 @@ def test_provenance_names_commit_checkpoints_manifest_and_protocol(tmp_path):
     manifest = tmp_path / "manifest.json"
     manifest.write_text('{"version": 3}')
     inside = ROOT / "pyproject.toml"  # any file of the checkout stands in for a shipped model
+
+    def head() -> str:
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True,
+                              text=True, check=True).stdout.strip()  # fmt: skip
+
+    before = head()  # a commit may land meanwhile in a shared checkout
     block = provenance([inside, outside, tmp_path / "missing.pt", None], manifest,
                        command="bidex eval table2")  # fmt: skip
-    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True,
-                          text=True, check=True).stdout.strip()  # fmt: skip
     assert block["command"] == "bidex eval table2"
-    assert block["commit"] == head and isinstance(block["dirty"], bool)
+    assert block["commit"] in (before, head()) and isinstance(block["dirty"], bool)
     # in the checkout: relative to it; outside (a scratch out/ model): as given; both hashed
     assert block["checkpoints"] == {"pyproject.toml": _sha(inside), str(outside): _sha(outside)}
     assert block["data_manifest_sha256"] == _sha(manifest)
