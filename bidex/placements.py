@@ -135,7 +135,7 @@ def _bucket(key: str) -> str:
 
 
 def cmd_placements(args: argparse.Namespace) -> int:
-    from bidex.provenance import command_line, write_json
+    from bidex.provenance import write_result
     from bidex_common.objects import UnknownObjectError, load_object
 
     try:
@@ -149,8 +149,7 @@ def cmd_placements(args: argparse.Namespace) -> int:
         print(f"  {v:5d}  {k}")
     print(f"  executed, by the planner's arm-object clearance: "
           f"{result['executed_by_arm_clearance']}")
-    write_json(args.json or f"out/placements_{args.object.replace('/', '_')}.json",
-               {"command": command_line(), **result})
+    write_result(args.json or f"out/placements_{args.object.replace('/', '_')}.json", result)
     return 0
 
 
