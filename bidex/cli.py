@@ -228,11 +228,11 @@ def cmd_datagen(args: argparse.Namespace) -> int:
     from bidex_common.objects import list_objects
 
     if args.objects:
-        known = {o.id for o in list_objects()}
+        known = {o.id for o in list_objects(object_set="all")}
         unknown = [oid for oid in args.objects if oid not in known]
         if unknown:  # before any work: a worker would otherwise fail hours into the run
             raise SystemExit(f"error: unknown object id(s) {', '.join(unknown)} (datagen takes "
-                             "library ids; `bidex objects` lists them)")  # fmt: skip
+                             "library and real ids; `bidex objects --set all` lists them)")
         ids = args.objects
     else:
         ids = [o.id for o in list_objects(args.split)]

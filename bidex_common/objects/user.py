@@ -136,10 +136,12 @@ def _cache_key(path: Path, extent: float) -> str:
     return h.hexdigest()[:24]
 
 
-def load_user_mesh(path: Path | str, extent: float, cache: bool = True) -> ObjectAsset:
-    """Load a mesh file as an asset of largest extent ``extent`` metres (see ``load_object``)."""
+def load_user_mesh(path: Path | str, extent: float, cache: bool = True,
+                   name: str | None = None) -> ObjectAsset:
+    """Load a mesh file as an asset of largest extent ``extent`` metres (see ``load_object``);
+    ``name`` is what messages call it (default: the path)."""
     path = Path(path).expanduser()
-    name = str(path)
+    name = name or str(path)
     _check_file(path)
     key = _cache_key(path, extent)
     cpath = cache_root() / "user_objects" / f"{key}.npz"

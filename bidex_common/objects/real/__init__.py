@@ -82,7 +82,8 @@ def load_real_object(object_id: str, cache: bool = True) -> ObjectAsset:
     from ..user import load_user_mesh
 
     rec = real_record(object_id)
-    asset = load_user_mesh(REAL_DIR / rec["mesh"], float(rec["extent_m"]), cache=cache)
+    asset = load_user_mesh(REAL_DIR / rec["mesh"], float(rec["extent_m"]), cache=cache,
+                           name=rec["id"])
     mass = float(rec["mass_kg"])
     return dataclasses.replace(asset, id=rec["id"], category=rec["category"], split=rec["split"],
                                mass=mass, inertia=asset.inertia * (mass / asset.mass))
