@@ -47,8 +47,9 @@ HAND_ASSIGNMENTS = ("nearest_arm", "first_right", "first_left")
 # Torch intra-op threads of the optimiser. One: torch's workers meet at a barrier after every
 # op, and a step is hundreds of small ops, so when another job holds one of the cores a
 # two-thread step waits on the descheduled worker each time. Measured at B = 256 on the
-# shared 2-core machine (scripts/bench_step_ab.py, load average ~12): 3467 ms per step with
-# two threads against 366 ms with one (9.5x); on idle cores two threads gain at most ~1.5x.
+# shared 2-core machine (scripts/bench_step_ab.py, load average 8-12): 2406-3467 ms per step
+# with two threads against 303-366 ms with one (7.9-9.5x). Two threads can only pay off on
+# cores that nothing else uses; pass torch_threads=2 there.
 DEFAULT_TORCH_THREADS = 1
 
 
