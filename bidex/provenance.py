@@ -110,6 +110,13 @@ def _git(*args: str) -> str | None:
     return done.stdout.strip() if done.returncode == 0 else None
 
 
+def is_tracked(name: str) -> bool:
+    """Whether ``name`` (relative to the checkout) is a file git tracks there."""
+    if Path(name).is_absolute():
+        return False
+    return _git("ls-files", "--error-unmatch", "--", name) is not None
+
+
 def git_commit() -> str | None:
     """The checked-out commit, or None outside a git checkout."""
     return _git("rev-parse", "HEAD")
@@ -128,16 +135,21 @@ def provenance(checkpoints: Iterable[str | os.PathLike | None] = (),
     """The provenance block of a results file (DESIGN.md §4).
 
     ``checkpoints`` are the model files the command read (missing or None entries are
-    skipped); ``data_manifest`` is the dataset manifest it read, if any; ``protocol``
-    overrides the validator's protocol version (None: ask the validator).
+    skipped): ``checkpoints`` maps those the repository tracks (by their path in it) to their
+    sha256, ``untracked_checkpoints`` the others (scratch models under ``out/``, files
+    elsewhere: a reader cannot fetch them by path, only recognise them by the hash).
+    ``data_manifest`` is the dataset manifest it read, if any; ``protocol`` overrides the
+    validator's protocol version (None: ask the validator).
     """
     hashed: dict[str, str] = {}
+    untracked: dict[str, str] = {}
     for ckpt in checkpoints:
         if ckpt is None:
             continue
         path = repo_path(ckpt)  # found as the commands find it (working directory, checkout)
         if path.is_file():
-            hashed[repo_relative(path)] = sha256_file(path)
+            name = repo_relative(path)
+            (hashed if is_tracked(name) else untracked)[name] = sha256_file(path)
     manifest_sha = None
     if data_manifest is not None and Path(data_manifest).is_file():
         manifest_sha = sha256_file(data_manifest)
@@ -146,6 +158,7 @@ def provenance(checkpoints: Iterable[str | os.PathLike | None] = (),
         "commit": git_commit(),
         "dirty": git_dirty(),
         "checkpoints": hashed,
+        "untracked_checkpoints": untracked,
         "data_manifest_sha256": manifest_sha,
         "protocol_version": protocol if protocol is not None else protocol_version(),
         "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),

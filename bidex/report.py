@@ -154,6 +154,23 @@ def _sim_trials(data: dict) -> list[str]:
     return out + ["", f"Pipeline: {data.get('pipeline', '—')}"]
 
 
+def _sim_trials_through_graph(data: dict) -> list[str]:
+    out = _sim_trials(data)
+    graph = data.get("through_graph") or {}
+    rows = [[t["object"], str(t["trial"]), t["method"],
+             "yes" if t["in_process"]["success"] else f"no ({t['in_process']['stage']})",
+             "yes" if t["graph"]["success"] else f"no ({t['graph'].get('stage', '—')})"]
+            for t in graph.get("trials", [])]  # fmt: skip
+    if rows:
+        agree = graph.get("agreement") or {}
+        out += ["", "The same trials through the graph:", ""]
+        out += _table(["object", "trial", "method", "in process", "through the graph"], rows)
+        out += ["", f"Same outcome in {agree.get('same_success')} of {agree.get('of')}, the "
+                f"same final stage in {agree.get('same_stage')}. Pipeline: "
+                f"{graph.get('pipeline', '—')}"]
+    return out
+
+
 def _bench_graph(data: dict) -> list[str]:
     requests = data.get("requests", [])
     rows = [[str(r["seed"]), "yes" if r["success"] else "no",
@@ -250,6 +267,8 @@ SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
     "steps": ("Fig. 3: success against optimiser steps", _steps),
     "table3": ("Table III: oracle keypoints and failure modes", _table3),
     "sim_trials": ("Simulated trials: perception to lift, in process", _sim_trials),
+    "sim_trials_through_graph": ("Simulated trials in process and through the graph",
+                                 _sim_trials_through_graph),
     "bench_graph": ("Grasp requests through the ROS 2 graph", _bench_graph),
     "bench_synth": ("Baselines: success and cost against steps", _bench_synth),
     "bench_step_time": ("Optimiser step time", _bench_synth),
@@ -279,6 +298,10 @@ def _provenance_line(data: dict) -> str:
     dirty = {True: " (uncommitted changes)", False: "", None: ""}[block.get("dirty")]
     ckpts = ", ".join(f"`{p}` {(h or 'sha256 unknown')[:12]}"
                       for p, h in (block.get("checkpoints") or {}).items()) or "none"
+    untracked = block.get("untracked_checkpoints") or {}
+    if untracked:
+        ckpts += "; not in the repository: " + ", ".join(
+            f"`{p}` {h[:12]}" for p, h in untracked.items())
     manifest = (block.get("data_manifest_sha256") or "—")[:12]
     line = (f"Provenance: commit {commit}{dirty}; checkpoints {ckpts}; dataset manifest "
             f"{manifest}; validation protocol {block.get('protocol_version') or '—'}; "

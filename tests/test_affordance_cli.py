@@ -73,9 +73,11 @@ def test_train_predict_eval_round_trip(tiny_dataset, tmp_path):
     assert all(0.0 < r["chance_ap"] < 1.0 and r["count"] >= 1 for r in rows)
     assert "chance AP" in t2.with_suffix(".md").read_text()
     assert json.loads(t2.read_text())["second_target"] == "pair"
-    # provenance: the checkpoint (outside the checkout: its path as given) and its sha256
+    # provenance: the checkpoint (not in the repository: apart, its path as given) and its sha256
     block = json.loads(t2.read_text())["provenance"]
-    assert block["checkpoints"] == {str(ckpt): hashlib.sha256(ckpt.read_bytes()).hexdigest()}
+    assert block["checkpoints"] == {}
+    assert block["untracked_checkpoints"] == {
+        str(ckpt): hashlib.sha256(ckpt.read_bytes()).hexdigest()}
     manifest = (tiny_dataset / "manifest.json").read_bytes()
     assert block["data_manifest_sha256"] == hashlib.sha256(manifest).hexdigest()
     # the second rows against the compatible targets: at least as broad, so chance is not lower

@@ -10,6 +10,7 @@ import numpy as np
 from bidex.paths import ROOT
 from bidex.provenance import (
     files_sha256,
+    is_tracked,
     protocol_version,
     provenance,
     repo_relative,
@@ -38,8 +39,10 @@ def test_provenance_names_commit_checkpoints_manifest_and_protocol(tmp_path):
                        command="bidex eval table2")  # fmt: skip
     assert block["command"] == "bidex eval table2"
     assert block["commit"] in (before, head()) and isinstance(block["dirty"], bool)
-    # in the checkout: relative to it; outside (a scratch out/ model): as given; both hashed
-    assert block["checkpoints"] == {"pyproject.toml": _sha(inside), str(outside): _sha(outside)}
+    # tracked by the repository: by its path in it; elsewhere (a scratch model): apart, as
+    # given; both hashed
+    assert block["checkpoints"] == {"pyproject.toml": _sha(inside)}
+    assert block["untracked_checkpoints"] == {str(outside): _sha(outside)}
     assert block["data_manifest_sha256"] == _sha(manifest)
     assert block["protocol_version"] == protocol_version()
     assert block["created"].endswith("+00:00")
@@ -51,9 +54,11 @@ def test_the_protocol_version_is_the_validators():
     assert protocol_version() == str(getattr(validator, "PROTOCOL_VERSION", "1"))
 
 
-def test_repo_relative_paths():
+def test_repo_relative_paths_and_what_git_tracks():
     assert repo_relative(ROOT / "models" / "affordance.pt") == "models/affordance.pt"
     assert repo_relative("/elsewhere/out/model.pt") == "/elsewhere/out/model.pt"
+    assert is_tracked("pyproject.toml") and not is_tracked("out/never_committed.pt")
+    assert not is_tracked("/elsewhere/out/model.pt")
 
 
 def test_files_sha256_follows_content_and_names(tmp_path):
@@ -94,8 +99,8 @@ def test_bench_predict_writes_json_with_the_checkpoint(tmp_path):
     assert main(["bench", "predict", "--quick", "--threads", "1", "--json", str(out)]) == 0
     data = json.loads(out.read_text())
     assert data["median_ms"] > 0 and data["points"] == 8192
-    expected = {"models/affordance.pt": _sha(DEFAULT_CHECKPOINT)} if DEFAULT_CHECKPOINT.exists() \
-        else {}  # fmt: skip
+    expected = {"models/affordance.pt": _sha(DEFAULT_CHECKPOINT)} if is_tracked(
+        "models/affordance.pt") else {}  # fmt: skip
     assert data["provenance"]["checkpoints"] == expected
 
 
