@@ -21,6 +21,7 @@ import torch
 
 from bidex_refine.hand_pair import HandPair, PosedHands
 from bidex_refine.object_model import ObjectModel
+from bidex_refine.self_collision import FingerCollision
 
 FC_FORMS = ("dexgraspnet", "bimangrasp")
 COUPLINGS = ("bimanual", "independent")
@@ -48,6 +49,11 @@ class EnergyConfig:
     w_table: float = 0.0
     table_height: float = 0.0
     table_margin: float = 0.0  # m: keep the hand this far above the table top
+    # Exact finger-finger penetration (capsule axes, bidex_refine.self_collision), what the
+    # validator's self_collision check measures; the keypoint term above misses crossings
+    # between keypoints. 0 = off.
+    w_fingers: float = 0.0
+    fingers_margin: float = 0.0005  # m: keep fingers this far apart (validation: < 1 mm)
 
     def __post_init__(self) -> None:
         if self.fc_form not in FC_FORMS:
@@ -180,18 +186,31 @@ def e_hand_hand(hands: HandPair, posed: PosedHands) -> torch.Tensor:
     if touching.numel() == 0:
         return out
     rows = near[touching]
+    slot = torch.full((b,), -1, dtype=torch.long)  # batch row -> index into near
+    slot[near] = torch.arange(near.numel())
     for into, source in ((1, 0), (0, 1)):  # left hand's SDF at right probes, then the reverse
         hand, radius = hands.hands[into], hands.probe_radius[source]
-        sphere_c, sphere_r = (v[touching] for v in spheres[into])
-        probes = posed.probes[rows, source]  # [n, P, 3]
         with torch.no_grad():
+            # The probe test runs on the whole batch, in the probes' own memory layout (no
+            # gather of the touching rows); other rows get a sphere of radius -inf.
+            centre = posed.probes.new_zeros(b, 3).index_copy(0, rows, spheres[into][0][touching])
+            sphere_r = posed.probes.new_full((b,), -torch.inf).index_copy(
+                0, rows, spheres[into][1][touching])  # fmt: skip
+            gap = posed.probes[:, source] - centre.unsqueeze(1)  # [B, P, 3]
+            # per component: a size-3 reduction over a strided view is ~2.5x slower
+            gap2 = gap[..., 0] * gap[..., 0] + gap[..., 1] * gap[..., 1] + gap[..., 2] * gap[..., 2]
             # inside the sphere grown by the probe radius (squared: no root over all probes)
-            gap2 = (probes - sphere_c.unsqueeze(1)).square().sum(-1)
-            pair, probe = torch.nonzero(gap2 < (sphere_r[:, None] + radius).square()).unbind(1)
+            reach = (sphere_r[:, None] + radius).clamp(min=0).square()
+            pair, probe = torch.nonzero(gap2 < reach).unbind(1)
         if pair.numel() == 0:
             continue
-        sdf = hand.geom_distance(geoms[into][touching[pair]], probes[pair, probe].unsqueeze(1))
-        out = out.index_add(0, rows[pair], torch.relu(radius[probe] - sdf[:, 0]))
+        # The selected probes re-posed from their body frames: indexing the full probe
+        # tensor would scatter its gradient into a zero-filled copy of all the probes.
+        src = hands.hands[source]
+        frame = posed.frames[pair, source, posed.body_index[src.probe_body[probe]]]
+        x = frame[..., 3] + (frame[..., :3] @ src.probe_local[probe].unsqueeze(-1))[..., 0]
+        sdf = hand.geom_distance(geoms[into][slot[pair]], x.unsqueeze(1))[:, 0]
+        out = out.index_add(0, pair, torch.relu(radius[probe] - sdf))
     return out
 
 
@@ -208,6 +227,8 @@ class GraspEnergy:
         self.obj = obj
         self.config = config
         self.hands = hands or HandPair()
+        self._fingers = ([FingerCollision(h, config.fingers_margin) for h in self.hands.hands]
+                         if config.w_fingers else [])  # fmt: skip
 
     def terms(self, pose: torch.Tensor, contact_idx: torch.Tensor) -> dict[str, torch.Tensor]:
         """Unweighted terms, each [B, 2] (pair terms split evenly over the two hands)."""
@@ -222,6 +243,10 @@ class GraspEnergy:
             "spen": e_spen(posed.spen, hands.spen_pair_mask, cfg.spen_threshold),
             "joints": e_joints(pose[..., 9:], hands.lower, hands.upper),
         }
+        if self._fingers:
+            rot, pos = posed.rot, posed.pos
+            out["fingers"] = torch.stack([term(rot[:, h], pos[:, h])
+                                          for h, term in enumerate(self._fingers)], 1)
         if cfg.w_table:  # only when enabled: the default energy keeps its terms and cost
             out["table"] = e_table(posed.probes, hands.probe_radius, cfg.table_height,
                                    cfg.table_margin)  # fmt: skip

@@ -70,3 +70,22 @@ def test_rest_pose_has_no_finger_overlap_and_gradients_flow():
     step = q2.detach() - 0.02 * q2.grad / q2.grad.norm()  # a small step down the gradient
     rot, pos = hk.forward(torch.zeros(1, 3), torch.eye(3)[None], step)
     assert term(rot, pos).item() < energy.item() - 1e-3
+
+
+def test_energy_term_is_off_by_default_and_weighted_when_on():
+    from bidex_common.objects import load_object
+    from bidex_refine.energy import EnergyConfig, GraspEnergy
+    from bidex_refine.initializations import initial_state, random_init
+    from bidex_refine.object_model import ObjectModel
+
+    asset = load_object("box/000")
+    model = ObjectModel.from_asset(asset)
+    off = GraspEnergy(model)
+    on = GraspEnergy(model, EnergyConfig(w_fingers=100.0), hands=off.hands)
+    pos, rot, joints = random_init(asset, 8, 0)[:3]
+    pose, idx = initial_state(off.hands, pos, rot, joints, 0)
+    assert "fingers" not in off.terms(pose, idx)
+    terms = on.terms(pose, idx)
+    assert terms["fingers"].shape == (8, 2) and terms["fingers"].max() > 0
+    base = {k: v for k, v in terms.items() if k != "fingers"}
+    torch.testing.assert_close(on.weighted(terms), off.weighted(base) + 100.0 * terms["fingers"])
