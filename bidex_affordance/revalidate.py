@@ -6,6 +6,10 @@ again from its stored pose and joints; the survivors and their keypoints are wri
 (atomically, as ``write_shard`` does) and the header records the protocol version, how many
 grasps the shard held before and why the others failed now. Shards already at the current
 version are skipped, so an interrupted run resumes where it stopped.
+
+The survivors' keypoints are labelled again on the object's cloud as it is sampled now (the
+shard's grasps are poses; its keypoints are indices into a cloud that a different trimesh,
+scipy or manifold3d version samples differently), and the header's ``points_hash`` follows.
 """
 
 from __future__ import annotations
@@ -36,6 +40,8 @@ def revalidate_shard(path: str | Path, threads: int = 1) -> dict:
 
     Returns the per-object record: counts before/after, failure reasons, the deepest
     within-hand overlap among the rejected, and the worker seconds spent."""
+    from bidex_affordance.datagen import points_fingerprint
+    from bidex_affordance.labels import LabelConfig, label_object
     from bidex_common.grasp import BimanualGrasp
     from bidex_common.objects import load_object
     from bidex_sim_bridge.validator import PROTOCOL_VERSION, GraspValidator, ValidationConfig
@@ -54,11 +60,11 @@ def revalidate_shard(path: str | Path, threads: int = 1) -> dict:
     reasons: dict[str, int] = {}
     self_mm: list[float] = []
     n_after = 0
+    asset = load_object(header["object_id"])
     if "grasp_joints" in arrays:
         grasps = BimanualGrasp(arrays["grasp_wrist_pos"], arrays["grasp_wrist_rot"],
                                arrays["grasp_joints"], arrays["grasp_first_hand"], "object",
                                header["object_id"])  # fmt: skip
-        asset = load_object(header["object_id"])
         res = GraspValidator(asset, ValidationConfig(threads=threads)).validate(grasps)
         keep = res.success
         for r in res.reason:
@@ -68,12 +74,18 @@ def revalidate_shard(path: str | Path, threads: int = 1) -> dict:
         n_after = int(keep.sum())
         for k in [k for k in arrays if k.startswith("grasp_") or k == "keypoints"]:
             arrays[k] = arrays[k][keep]
+        if n_after:
+            labels = label_object(asset, grasps[np.flatnonzero(keep)],
+                                  LabelConfig(**header["config"].get("labels", {})))
+            arrays["keypoints"] = np.asarray(labels.keypoints, dtype=np.int64)
+            arrays["sigma"] = np.array(labels.sigma)
         if n_after == 0:
             for k in [k for k in arrays if k.startswith("grasp_") or k in ("keypoints", "sigma")]:
                 del arrays[k]
     all_reasons = dict(header.get("reasons", {}))
     for r, n in reasons.items():  # the candidates that failed now count among the failures
         all_reasons[r] = all_reasons.get(r, 0) + n
+    header["points_hash"] = points_fingerprint(asset.points)  # the cloud the keypoints index
     header = {**header, "n_valid": n_after, "protocol_version": PROTOCOL_VERSION,
               "reasons": all_reasons,
               "revalidated": {"from_protocol": record["from_protocol"],

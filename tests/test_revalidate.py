@@ -27,6 +27,7 @@ def _small_v1_dataset(tmp_path: Path, n: int = 5) -> tuple[Path, int]:
     arrays["grasp_joints"][0, :, 0] = 0.349  # FFJ3 into the middle finger
     arrays["grasp_joints"][0, :, 4] = -0.349  # MFJ3 into the index finger
     header["n_valid"] = n
+    header["points_hash"] = "0" * 16  # as if labelled on a cloud sampled by other packages
     data = tmp_path / "ds"
     (data / "shards").mkdir(parents=True)
     np.savez_compressed(data / "shards" / SHARD.name, header=np.array(json.dumps(header)),
@@ -54,6 +55,12 @@ def test_revalidation_drops_overlapping_fingers_and_records_why(tmp_path):
     assert header["revalidated"]["n_before"] == n
     manifest = json.loads((data / "manifest.json").read_text())
     assert manifest["protocol_versions"] == {PROTOCOL_VERSION: 1}
+    # the survivors are labelled again on today's cloud: the shard's labels load again
+    from bidex_affordance.datagen import shard_labels
+    from bidex_common.objects import load_object
+
+    labels, _ = shard_labels(data, load_object("box/000"))
+    assert len(labels.keypoints) == rec["n_after"]
     assert manifest["shards"][0]["n_valid"] == rec["n_after"]
     # a second run resumes: nothing is simulated again, the record says what the first did
     again = revalidate_dataset(data, workers=1, progress=False)
