@@ -23,6 +23,7 @@ if [ ! -x "$VENV/bin/python" ]; then
 fi
 # torch first and pinned: an unpinned resolve would pull a multi-GB CUDA build.
 "$VENV/bin/pip" install -q "torch==2.13.0"
-"$VENV/bin/pip" install -q -e ".[dev,ray]"
+# constraints.txt pins every dependency to the versions the committed data was made with.
+"$VENV/bin/pip" install -q -c constraints.txt -e ".[dev,ray]"
 "$VENV/bin/pip" freeze > "$VENV/bidex-versions.txt"
 echo "[setup] done; versions recorded in $VENV/bidex-versions.txt"
