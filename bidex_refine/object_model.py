@@ -540,7 +540,7 @@ class _GridSDF(torch.autograd.Function):
             cell = (unit * (dims - 1)).round().long()
             cell = torch.minimum(cell.clamp(min=0), dims - 1)
             flat = (cell[:, 2] * dims[1] + cell[:, 1]) * dims[0] + cell[:, 0]
-            ctx.save_for_backward(model._normal_table[flat])
+            ctx.save_for_backward(model._normal_table.index_select(0, flat))
         return value
 
     @staticmethod
