@@ -261,7 +261,54 @@ def _generic(data: Any) -> list[str]:
 
 
 #: file stem -> (title, section builder); files not named here get a generic section
+def _reasons(reasons: dict) -> str:
+    return ", ".join(f"{k} {v}" for k, v in sorted(reasons.items())) or "—"
+
+
+def _geometry(data: dict) -> list[str]:
+    rows = [[r["id"], str(r["parts"]), _num(r["field_vs_collision"]["max_mm"], 3),
+             _num(r["field_vs_collision"]["p99_mm"], 3),
+             _num(r["collision_vs_mesh"]["bulge_max_mm"]),
+             _num(r["collision_vs_mesh"]["bulge_p95_mm"])] for r in data["rows"]]
+    out = _table(["object", "parts", "field vs collision max (mm)", "p99 (mm)",
+                  "parts past mesh max (mm)", "p95 (mm)"], rows)
+    return out + ["", f"The optimiser's distance field against the exact distance to the convex "
+                  f"parts MuJoCo collides with, on and 1 mm off their surface (limit "
+                  f"{data['limit_mm']} mm; over it: {', '.join(data['over_limit']) or 'none'}); "
+                  "and how far the parts lie outside the visual mesh."]
+
+
+def _sensitivity(data: dict) -> list[str]:
+    rows = [[str(r["friction"]), str(r["wrist_n_per_m"]), f"{r['n_success']}/{r['n']}",
+             _num(100 * r["success_rate"], 1) + " %"] for r in data["rows"]]
+    return _table(["friction", "wrist (N/m)", "hold", "share"], rows) + [
+        "", data.get("note", "")]
+
+
+def _revalidation(data: dict) -> list[str]:
+    done = f"{data['objects_done']} of {data['objects_total']} objects" if data.get(
+        "partial") else f"{data['objects_done']} objects"
+    return [f"Protocol {data['from_protocol']} grasps judged again under protocol "
+            f"{data['protocol_version']} ({done}): {data['grasps_after']} of "
+            f"{data['grasps_before']} kept ({_num(100 * data['kept'], 1)} %); failures: "
+            f"{_reasons(data['failure_reasons'])}."]
+
+
+def _synth_rows(data: dict) -> list[str]:
+    rows = [[r["object"], str(r.get("w_fingers", r.get("method", ""))), str(r["steps"]),
+             f"{r['n_success']}/{r.get('n', r.get('n_candidates'))}",
+             _reasons(r["failure_reasons"])] for r in data["rows"]]
+    head = "w_fingers" if data["rows"] and "w_fingers" in data["rows"][0] else "method"
+    return _table(["object", head, "steps", "valid", "failures"], rows)
+
+
 SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
+    "geometry": ("One geometry: optimiser field and collision shape", _geometry),
+    "validation_sensitivity": ("What the verdicts depend on: friction and wrist stiffness",
+                               _sensitivity),
+    "revalidation": ("The dataset under the current protocol", _revalidation),
+    "real_mesh_check": ("Real meshes: bimangrasp at 1K steps", _synth_rows),
+    "fingers_term_ab": ("The finger-finger energy term, off and on", _synth_rows),
     "table1": ("Table I: validated success of the refinement methods", _table1),
     "table2": ("Table II: affordance prediction (shipped model)", _table2),
     "steps": ("Fig. 3: success against optimiser steps", _steps),
