@@ -26,6 +26,7 @@ import numpy as np
 
 from bidex.paths import ROOT, repo_path
 from bidex.rss import RssSampler
+from bidex_affordance.defaults import AFFORDANCE_CHECKPOINT
 
 #: the demo's grasp request (`make demo`, `bidex bench graph`): a seen instance and a seed whose
 #: single attempt lifts it through the graph -- of seeds 0-4, all but 3 did with the shipped
@@ -33,7 +34,7 @@ from bidex.rss import RssSampler
 DEMO_OBJECT = "bucket/000"
 DEMO_SEED = 0
 #: the affordance checkpoint the graph (config/graph.yaml) and the trials load
-CHECKPOINT = "models/affordance.pt"
+CHECKPOINT = AFFORDANCE_CHECKPOINT
 
 
 def free_domain_id() -> int:

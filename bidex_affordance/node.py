@@ -48,6 +48,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import PointCloud2
 
 from bidex_affordance.checkpoint import CheckpointError, load_checkpoint
+from bidex_affordance.defaults import AFFORDANCE_CHECKPOINT
 from bidex_affordance.inference import DEFAULT_TEMPERATURE
 from bidex_common.ros_msgs import (
     PointCloudError,
@@ -65,7 +66,7 @@ READY_LINE = f"BIDEX_READY {NODE_NAME}"
 ROOT = Path(__file__).resolve().parents[1]
 
 PARAMETERS: dict[str, tuple[object, str]] = {
-    "checkpoint": ("models/affordance.pt", "affordance checkpoint (bidex train); relative paths "
+    "checkpoint": (AFFORDANCE_CHECKPOINT, "affordance checkpoint (bidex train); relative paths "
                    "from the working directory, else from the repository root"),
     "base_frame": ("base", "frame the request clouds must be in (and the outputs' frame)"),
     "min_points": (128, "clouds with fewer points are rejected"),

@@ -305,3 +305,35 @@ def unpack_msg(msg, **kw) -> Cloud:
     except AttributeError as exc:
         raise PointCloudError(f"not a PointCloud2: {exc}") from exc
     return unpack_cloud(**parts, **kw)
+
+
+def estimate_normals(points: np.ndarray, radius: float = 0.015, max_nn: int = 30,
+                     orient: str = "centroid", viewpoint=None) -> np.ndarray:  # fmt: skip
+    """Unit normals (N, 3) float32 by local PCA (open3d, neighbours within ``radius`` metres,
+    at most ``max_nn``), oriented away from the centroid (``orient="centroid"``) or towards
+    ``viewpoint`` (``orient="camera"``); isolated points get the orientation direction.
+    The one recipe the perception node, the affordance node and the cloud's distance field
+    share."""
+    import open3d as o3d
+
+    pts = np.asarray(points, dtype=np.float64)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
+    nrm = np.asarray(pcd.normals, dtype=np.float64)
+    if len(nrm) != len(pts):  # open3d leaves normals empty only for empty clouds
+        raise ValueError("normal estimation failed")
+    if orient == "centroid":
+        ref = pts - pts.mean(0)
+    elif orient == "camera":
+        if viewpoint is None:
+            raise ValueError('orient="camera" needs a viewpoint')
+        ref = np.asarray(viewpoint, dtype=float) - pts
+    else:
+        raise ValueError(f"orient must be 'centroid' or 'camera', got {orient!r}")
+    flip = np.einsum("ij,ij->i", nrm, ref) < 0
+    nrm[flip] *= -1
+    length = np.linalg.norm(nrm, axis=1, keepdims=True)
+    bad = length[:, 0] < 1e-9
+    nrm[bad] = ref[bad] / np.maximum(np.linalg.norm(ref[bad], axis=1, keepdims=True), 1e-12)
+    nrm[~bad] /= length[~bad]
+    return nrm.astype(np.float32)

@@ -20,9 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from bidex_common.arm import DEFAULT_LAYOUT, DualArmLayout
+from bidex_common.pointcloud import estimate_normals  # noqa: F401  (re-exported)
 
 N_POINTS = 8192
-
 
 class PerceptionError(ValueError):
     """Input that yields no object cloud (the message says why)."""
@@ -193,35 +193,6 @@ def segment_object(points_base, table_height: float = 0.0, workspace: tuple | No
     if len(out) == 0:
         raise PerceptionError("no object on the table: no cluster stands on the table")
     return out
-
-
-def estimate_normals(points: np.ndarray, radius: float = 0.015, max_nn: int = 30,
-                     orient: str = "centroid", viewpoint=None) -> np.ndarray:  # fmt: skip
-    """Unit normals (N, 3) by local PCA (open3d), oriented away from the centroid
-    (``orient="centroid"``) or towards ``viewpoint`` (``orient="camera"``)."""
-    import open3d as o3d
-
-    pts = np.asarray(points, dtype=np.float64)
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
-    nrm = np.asarray(pcd.normals, dtype=np.float64)
-    if len(nrm) != len(pts):  # open3d leaves normals empty only for empty clouds
-        raise PerceptionError("normal estimation failed")
-    if orient == "centroid":
-        ref = pts - pts.mean(0)
-    elif orient == "camera":
-        if viewpoint is None:
-            raise ValueError('orient="camera" needs a viewpoint')
-        ref = np.asarray(viewpoint, dtype=float) - pts
-    else:
-        raise ValueError(f"orient must be 'centroid' or 'camera', got {orient!r}")
-    flip = np.einsum("ij,ij->i", nrm, ref) < 0
-    nrm[flip] *= -1
-    length = np.linalg.norm(nrm, axis=1, keepdims=True)
-    bad = length[:, 0] < 1e-9
-    nrm[bad] = ref[bad] / np.maximum(np.linalg.norm(ref[bad], axis=1, keepdims=True), 1e-12)
-    nrm[~bad] /= length[~bad]
-    return nrm.astype(np.float32)
 
 
 def sample_points(points: np.ndarray, n: int, seed: int = 0) -> np.ndarray:

@@ -292,6 +292,8 @@ class CloudGeometry:
         if len(pts) < MIN_CLOUD_POINTS:
             raise ValueError(f"cloud has {len(pts)} points, need at least {MIN_CLOUD_POINTS}")
         if normals is None:
+            from bidex_common.pointcloud import estimate_normals
+
             nrm = estimate_normals(pts, normal_radius)
         else:
             nrm = _check_rows("normals", normals)
@@ -419,27 +421,6 @@ def median_spacing(points: np.ndarray) -> float:
         return 0.0
     d, _ = cKDTree(pts).query(pts, k=2)
     return float(np.median(d[:, 1]))
-
-
-def estimate_normals(points: np.ndarray, radius: float = 0.02, max_nn: int = 30) -> np.ndarray:
-    """Unit normals (N, 3) by local PCA (open3d), oriented away from the centroid: the same
-    recipe as ``bidex_perception.cloud.estimate_normals``'s default, which this package may not
-    import (dependencies point down)."""
-    import open3d as o3d
-
-    pts = np.asarray(points, dtype=np.float64)
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
-    nrm = np.asarray(pcd.normals, dtype=np.float64)
-    ref = pts - pts.mean(0)
-    if len(nrm) != len(pts):
-        raise ValueError("normal estimation failed")
-    nrm[np.einsum("ij,ij->i", nrm, ref) < 0] *= -1
-    length = np.linalg.norm(nrm, axis=1, keepdims=True)
-    bad = length[:, 0] < 1e-9  # isolated points: point away from the centroid
-    nrm[bad] = ref[bad] / np.maximum(np.linalg.norm(ref[bad], axis=1, keepdims=True), 1e-12)
-    nrm[~bad] /= length[~bad]
-    return nrm
 
 
 def _cache_root(cache_dir: Path | None) -> Path:
