@@ -33,15 +33,14 @@ class KeypointPairs:
 
 def assign_hands(points: np.ndarray, first_index: np.ndarray, second_index: np.ndarray
                  ) -> KeypointPairs:  # fmt: skip
-    """(first, second) keypoint indices -> (right, left) keypoints by the y rule."""
+    """(first, second) keypoint indices -> (right, left) keypoints by the object-frame rule
+    of :func:`bidex_refine.refine.assign_hands` (``by_y``)."""
+    from bidex_refine.refine import assign_hands as assign
+
     first_index = np.asarray(first_index, dtype=np.int64).reshape(-1)
     second_index = np.asarray(second_index, dtype=np.int64).reshape(-1)
-    first_xyz, second_xyz = points[first_index], points[second_index]
-    first_is_left = first_xyz[:, 1] > second_xyz[:, 1]
-    right = np.where(first_is_left[:, None], second_xyz, first_xyz)
-    left = np.where(first_is_left[:, None], first_xyz, second_xyz)
-    return KeypointPairs(np.stack([right, left], axis=1).astype(np.float64),
-                         first_is_left.astype(np.int64), first_index, second_index)  # fmt: skip
+    pairs, first_hand = assign(points[first_index], points[second_index], "by_y")
+    return KeypointPairs(pairs.astype(np.float64), first_hand, first_index, second_index)
 
 
 def model_keypoint_pairs(model: AffordanceNet, points: np.ndarray, normals: np.ndarray, n: int,

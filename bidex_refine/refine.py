@@ -43,7 +43,7 @@ from bidex_refine.methods import METHODS, get_method
 from bidex_refine.object_model import CloudGeometry, ObjectModel
 from bidex_refine.optimizer import optimize
 
-HAND_ASSIGNMENTS = ("nearest_arm", "first_right", "first_left")
+HAND_ASSIGNMENTS = ("nearest_arm", "first_right", "first_left", "by_y")
 # Torch intra-op threads of the optimiser. One: torch's workers meet at a barrier after every
 # op, and a step is hundreds of small ops, so when another job holds one of the cores a
 # two-thread step waits on the descheduled worker each time. Measured at B = 256 on the
@@ -124,8 +124,15 @@ def assign_hands(
     layout: DualArmLayout = DEFAULT_LAYOUT,
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """First/second keypoints [K, 3] -> (keypoints [K, 2, 3] in hand order (right, left),
-    first_hand [K]: 0 when the right hand takes the first keypoint, 1 when the left does)."""
-    if mode == "first_right":
+    first_hand [K]: 0 when the right hand takes the first keypoint, 1 when the left does).
+
+    The one hand-assignment policy of the project. ``nearest_arm`` (robot base frame): the
+    pairing with the shorter total distance from each keypoint to its arm's base.
+    ``by_y`` (object frame, the offline evaluation): the keypoint at larger y goes to the
+    left hand. ``first_right`` / ``first_left``: fixed."""
+    if mode == "by_y":
+        first_hand = (first[:, 1] > second[:, 1]).astype(np.int64)
+    elif mode == "first_right":
         first_hand = np.zeros(len(first), dtype=np.int64)
     elif mode == "first_left":
         first_hand = np.ones(len(first), dtype=np.int64)
