@@ -198,7 +198,7 @@ def _load_model(path: str | None):
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
-    from bidex.cli import _load_asset
+    from bidex.assets import load_asset as _load_asset
     from bidex.provenance import write_json
 
     model, ckpt = _load_model(args.checkpoint)
@@ -228,7 +228,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
 def cmd_labels(args: argparse.Namespace) -> int:
     """Print an object's labels (from its dataset shard) and render them to PNG."""
-    from bidex.cli import _load_asset
+    from bidex.assets import load_asset as _load_asset
     from bidex.provenance import write_json
     from bidex_affordance.datagen import shard_labels
     from bidex_affordance.labels import render_labels

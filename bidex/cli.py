@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+from bidex.assets import load_asset as _load_asset
 from bidex.paths import repo_path
 from bidex.provenance import command_line, write_json  # noqa: F401  (re-exported)
 
@@ -40,13 +41,6 @@ def cmd_objects(args: argparse.Namespace) -> int:
 
 
 # --- validate --------------------------------------------------------------------------------
-def _load_asset(spec: str, extent: float | None):
-    from bidex_common.objects import ObjectError, UnknownObjectError, load_object
-
-    try:
-        return load_object(spec, extent=extent)
-    except (ObjectError, UnknownObjectError) as exc:
-        raise SystemExit(f"error: {exc}") from None
 
 
 def cmd_validate(args: argparse.Namespace) -> int:

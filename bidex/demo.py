@@ -129,7 +129,8 @@ def run_offline(args: argparse.Namespace) -> int:
     """The ROS-free demo: synthesize + validate grasps in-process."""
     import torch
 
-    from bidex.cli import _load_asset, command_line, write_json
+    from bidex.assets import load_asset as _load_asset
+    from bidex.provenance import command_line, write_json
     from bidex_affordance.synthesis import synthesize
     from bidex_refine.methods import get_method
     from bidex_sim_bridge.render import render_grasps

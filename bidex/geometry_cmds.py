@@ -36,7 +36,7 @@ def cmd_geometry(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from bidex.cli import _load_asset
+    from bidex.assets import load_asset as _load_asset
     from bidex.provenance import provenance, write_json
     from bidex_common.objects import list_objects
 

@@ -107,3 +107,11 @@ def test_severity_check_catches_the_pattern():
     bad = ast.parse("(log.info if waiting else log.warning)('x')").body[0].value
     good = ast.parse("log.warning('x')").body[0].value
     assert _severity_chosen_at_run_time(bad) and not _severity_chosen_at_run_time(good)
+
+
+def test_no_module_imports_the_cli_back():
+    """bidex/cli.py is the entry point: subcommand modules take shared helpers (provenance,
+    asset loading) from their own modules, so there is no import circle in bidex/."""
+    offenders = [str(p.relative_to(ROOT)) for p in sorted((ROOT / "bidex").glob("*.py"))
+                 if p.name not in ("cli.py", "__main__.py") and "bidex.cli" in _modules(p)]
+    assert offenders == []

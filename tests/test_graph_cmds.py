@@ -39,8 +39,12 @@ def test_trials_write_rows_per_method_with_stage_reasons(tmp_path, untrained_che
     assert d["affordance_model"] == "loaded"
     assert [r["method"] for r in d["rows"]] == ["ours", "bimangrasp"]
     for row in d["rows"]:
-        assert row["trials"] == 1 and row["successes"] in (0, 1)
-        assert sum(row["failures_by_stage"].values()) == 1 - row["successes"]
+        mine = [r for r in d["trials"] if r["method"] == row["method"]]
+        assert row["trials"] == len(mine) == 1
+        assert row["successes"] == sum(bool(r["success"]) for r in mine)
+        # five optimiser steps from an untrained model's (or a random) start cannot lift a box
+        assert row["successes"] == 0
+        assert sum(row["failures_by_stage"].values()) == 1
     recs = {r["method"]: r for r in d["trials"]}
     assert recs["ours"]["xy"] == recs["bimangrasp"]["xy"]  # paired: the same pose
     assert recs["ours"]["yaw"] == recs["bimangrasp"]["yaw"]
