@@ -792,6 +792,8 @@ def render_sheet(path: Path, columns: int = 12, points: int = 1500) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from bidex_common.objects.render import draw_points_panel
+
     objects = json.loads(MANIFEST_PATH.read_text())["objects"]
     rows = math.ceil(len(objects) / columns)
     fig = plt.figure(figsize=(2.0 * columns, 2.25 * rows), dpi=80)
@@ -799,16 +801,9 @@ def render_sheet(path: Path, columns: int = 12, points: int = 1500) -> Path:
         mesh = trimesh.load(str(REAL_DIR / o["mesh"]), force="mesh", process=False)
         pts, _ = trimesh.sample.sample_surface(mesh, points, seed=seed_from(o["id"]) % 2**32)
         half = 0.5 * float(np.max(mesh.extents))
-        ax = fig.add_subplot(rows, columns, k + 1, projection="3d")
-        ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], c=pts[:, 2], cmap="viridis", s=1.0,
-                   linewidths=0, vmin=-half, vmax=half)
-        for set_lim in (ax.set_xlim, ax.set_ylim, ax.set_zlim):
-            set_lim(-half, half)
-        ax.set_box_aspect((1.0, 1.0, 1.0))
-        ax.view_init(elev=22, azim=-60)
-        ax.set_axis_off()
-        ax.set_title(f"{o['id'][len(REAL_PREFIX):]} {o['split']}\n{o['name'][:22]}\n"
-                     f"{o['extent_m']:.2f} m {o['mass_kg']:.1f} kg", fontsize=7, pad=0)
+        draw_points_panel(fig.add_subplot(rows, columns, k + 1, projection="3d"), pts, half,
+                          f"{o['id'][len(REAL_PREFIX):]} {o['split']}\n{o['name'][:22]}\n"
+                          f"{o['extent_m']:.2f} m {o['mass_kg']:.1f} kg")
     fig.tight_layout(pad=0.2, rect=(0.0, 0.0, 1.0, 0.985))  # room for the top row's titles
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)

@@ -35,22 +35,27 @@ def render_contact_sheet(path: str | Path, split: str | None = None,
     largest = 0.5 * max(a.extent_m for a in assets)
     rng = np.random.default_rng(0)
     for k, asset in enumerate(assets):
-        ax = fig.add_subplot(rows, cols, k + 1, projection="3d")
         half = largest if shared_scale else 0.5 * asset.extent_m
         n = min(points_per_object, len(asset.points))
         pts = asset.points[rng.choice(len(asset.points), n, replace=False)]
-        ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], c=pts[:, 2], cmap="viridis", s=1.0,
-                   linewidths=0, vmin=-half, vmax=half)
-        for set_lim in (ax.set_xlim, ax.set_ylim, ax.set_zlim):
-            set_lim(-half, half)
-        ax.set_box_aspect((1.0, 1.0, 1.0))
-        ax.view_init(elev=22, azim=-60)
-        ax.set_axis_off()
-        ax.set_title(f"{asset.id}\n{asset.extent_m:.2f} m {asset.mass:.1f} kg", fontsize=7,
-                     pad=0)
+        draw_points_panel(fig.add_subplot(rows, cols, k + 1, projection="3d"), pts, half,
+                          f"{asset.id}\n{asset.extent_m:.2f} m {asset.mass:.1f} kg")
     fig.tight_layout(pad=0.2)
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out)
     plt.close(fig)
     return out
+
+
+def draw_points_panel(ax, points: np.ndarray, half: float, title: str) -> None:
+    """One contact-sheet panel: ``points`` coloured by height in a cube of half side ``half``
+    (equal axis scales, so shapes are not distorted), seen from the same angle everywhere."""
+    ax.scatter(points[:, 0], points[:, 1], points[:, 2], c=points[:, 2], cmap="viridis",
+               s=1.0, linewidths=0, vmin=-half, vmax=half)
+    for set_lim in (ax.set_xlim, ax.set_ylim, ax.set_zlim):
+        set_lim(-half, half)
+    ax.set_box_aspect((1.0, 1.0, 1.0))
+    ax.view_init(elev=22, azim=-60)
+    ax.set_axis_off()
+    ax.set_title(title, fontsize=7, pad=0)
