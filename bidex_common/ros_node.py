@@ -165,7 +165,7 @@ def spin_until_shutdown(executor: MultiThreadedExecutor, poll_s: float = SPIN_PO
     ``spin()`` waits without a timeout, and a node stops only when something wakes that wait:
     rclpy's SIGINT handler does (its guard condition), and the main thread then raises the
     pending KeyboardInterrupt. Nodes have been seen to hang after SIGINT with their main thread
-    in that wait (not reproduced, cause unknown; CHANGELOG.md). A bounded wait
+    in that wait (not reproduced, cause unknown). A bounded wait
     returns to Python every ``poll_s``, where a pending KeyboardInterrupt is raised and a dead
     context ends the loop, so a lost wake-up cannot keep a node alive; an idle node pays one
     empty wake-up per ``poll_s``."""
