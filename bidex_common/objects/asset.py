@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from .geometry import PartsGeometry
+from .geometry import PartsGeometry, raycasting_scene
 
 NUM_SURFACE_POINTS = 8192
 SPLITS = ("seen", "unseen", "novel", "user")
@@ -110,14 +110,8 @@ class ObjectAsset:
 
     def _raycasting_scene(self) -> Any:
         if self._scene is None:
-            import open3d as o3d
-
-            src = self.sdf_mesh if self.sdf_mesh is not None else self.mesh
-            scene = o3d.t.geometry.RaycastingScene()
-            scene.add_triangles(
-                o3d.core.Tensor(np.ascontiguousarray(src.vertices, dtype=np.float32)),
-                o3d.core.Tensor(np.ascontiguousarray(src.faces, dtype=np.uint32)))
-            self._scene = scene
+            self._scene = raycasting_scene(self.sdf_mesh if self.sdf_mesh is not None
+                                           else self.mesh)  # fmt: skip
         return self._scene
 
     def info(self) -> ObjectInfo:

@@ -31,6 +31,16 @@ N_SURFACE_SAMPLES = 20000
 OFFSET_M = 0.001  # the band checked off the surface: the validator's 1 mm penetration limit
 
 
+def raycasting_scene(mesh: trimesh.Trimesh):
+    """An open3d RaycastingScene of ``mesh``'s triangles (distance and inside queries)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, dtype=np.float32)),
+                        o3d.core.Tensor(np.ascontiguousarray(mesh.faces, dtype=np.uint32)))
+    return scene
+
+
 def part_planes(parts: Sequence[trimesh.Trimesh]) -> tuple[np.ndarray, np.ndarray]:
     """Face planes of every part, (F, 4) rows (n, d) with unit outward n (n.x + d <= 0 inside),
     and the part index of each row (F,)."""
@@ -74,14 +84,7 @@ class PartsGeometry:
 
     def _raycasting_scene(self):
         if self._scene is None:
-            import open3d as o3d
-
-            merged = trimesh.util.concatenate(list(self.parts))
-            scene = o3d.t.geometry.RaycastingScene()
-            scene.add_triangles(
-                o3d.core.Tensor(np.ascontiguousarray(merged.vertices, dtype=np.float32)),
-                o3d.core.Tensor(np.ascontiguousarray(merged.faces, dtype=np.uint32)))
-            self._scene = scene
+            self._scene = raycasting_scene(trimesh.util.concatenate(list(self.parts)))
         return self._scene
 
     def signed_distance(self, query: np.ndarray) -> np.ndarray:
