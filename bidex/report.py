@@ -304,6 +304,7 @@ def _synth_rows(data: dict) -> list[str]:
 
 SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
     "geometry": ("One geometry: optimiser field and collision shape", _geometry),
+    "geometry_library": ("One geometry: every library object", _geometry),
     "validation_sensitivity": ("What the verdicts depend on: friction and wrist stiffness",
                                _sensitivity),
     "revalidation": ("The dataset under the current protocol", _revalidation),
