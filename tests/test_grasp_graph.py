@@ -526,16 +526,29 @@ def test_a_cancel_lands_inside_a_long_hold(probe, stats):
     assert r["seconds"] < 3.0, r
 
 
-def test_a_direct_goal_is_stopped_at_execute_timeout_s(probe, stats):
+def test_a_direct_goal_is_stopped_at_execute_timeout_s(graph, probe, stats):
     """A goal sent straight to the action (no grasp request around it) obeys
-    execute_timeout_s too: the plan fits (7 s of motion + a 22 s hold < 30 s), its real run
-    (the arms' settle and arrival waits) does not, and it is stopped at the timeout."""
+    execute_timeout_s too. The plan fits (7 s of motion + a 22 s hold < 30 s); at the lift
+    the sim is frozen (SIGSTOP) for 3.5 s, less than joint_state_timeout_s (5 s), so the run
+    takes that much longer than its plan and outlasts execute_timeout_s + 1 s whatever this
+    machine's speed, and the goal must be stopped at the timeout, in the hold."""
     goal = _spawn_fixture_grasp(probe)
-    r = probe("execute", timeout=EXECUTE_TIMEOUT_S + 30.0, hold_s=22.0, **goal)
-    stats["direct_goal_timeout"] = {k: r.get(k) for k in ("reason", "seconds", "phases")}
+    t0 = time.monotonic()
+    started = probe("execute_start", timeout=60.0, until_phase="lift", hold_s=22.0, **goal)
+    assert "error_" not in started and "lift" in started["phases"], started
+    sim = graph.pid("sim")
+    os.kill(sim, signal.SIGSTOP)
+    try:
+        time.sleep(3.5)
+    finally:
+        os.kill(sim, signal.SIGCONT)
+    r = probe("execute_result", timeout=EXECUTE_TIMEOUT_S + 30.0)
+    seconds = time.monotonic() - t0
+    stats["direct_goal_timeout"] = {**{k: r.get(k) for k in ("reason", "phases")},
+                                    "seconds": round(seconds, 1)}
     assert "error_" not in r, r
     assert r["success"] is False and "execute_timeout_s" in r["reason"], r
-    assert r["seconds"] < EXECUTE_TIMEOUT_S + 5.0, r
+    assert seconds < EXECUTE_TIMEOUT_S + 10.0, (seconds, r)
 
 
 def test_killing_refine_mid_request_fails_in_time_and_it_respawns(graph, probe, stats):
