@@ -78,10 +78,15 @@ def contact_keypoints(object_points: np.ndarray, bbox_diagonal: float, grasps: B
 def _keypoints(obj: torch.Tensor, hands: torch.Tensor, bbox_diagonal: float,
                config: LabelConfig) -> np.ndarray:  # fmt: skip
     b = hands.shape[0]
-    # distance from every object point to the hand (nearest hand surface sample), normalised
-    d = torch.cdist(hands.reshape(b * 2, -1, 3), obj.unsqueeze(0).expand(b * 2, -1, -1))
-    dist = d.min(dim=1).values / bbox_diagonal  # [B*2, N]
-    del d
+    # distance from every object point to the hand (nearest hand surface sample), normalised.
+    # A k-d tree per hand answers it in O(N log P); the dense [P, N] distance matrix per hand
+    # that it replaces made labelling cost more than validating (0.3 s a grasp).
+    from scipy.spatial import cKDTree
+
+    obj_np = obj.numpy()
+    dist = torch.as_tensor(np.stack([cKDTree(h).query(obj_np, k=1)[0] for h in
+                                     hands.reshape(b * 2, -1, 3).numpy()]),
+                           dtype=obj.dtype) / bbox_diagonal  # [B*2, N] fmt: skip
     radius = config.contact_radius_factor
     near = dist <= radius
     # too few points in contact range: take the closest ones instead (a light touch)
