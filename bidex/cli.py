@@ -501,9 +501,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_demo)
     graph_cmds.add_parsers(sub)  # trials (sim trial protocol)
 
-    from bidex import geometry_cmds
+    from bidex import diagnose_cmds, geometry_cmds
 
     geometry_cmds.add_parser(sub)
+    diagnose_cmds.add_parser(sub)
 
     from bidex import launcher
 
