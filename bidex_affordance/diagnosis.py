@@ -35,6 +35,7 @@ from scipy.spatial import cKDTree
 from bidex_affordance.evaluation import EvalSettings, InitSources, PreparedRun, prepare_run
 from bidex_affordance.synthesis import EnergyFilter
 from bidex_common.hand import SIDES
+from bidex_refine.hand_pair import HandPair
 from bidex_refine.initializations import palm_center_local
 from bidex_refine.methods import get_method
 from bidex_refine.optimizer import optimize
@@ -71,9 +72,9 @@ class ObjectDiagnosis:
     first_hand: np.ndarray  # [B]
 
 
-def palm_centres(run: PreparedRun, pose: torch.Tensor) -> np.ndarray:
+def palm_centres(hands: HandPair, pose: torch.Tensor) -> np.ndarray:
     """[B, 2, 3] palm centres in the object frame for packed poses [B, 2, 31]."""
-    trans, rot, _ = run.hands.split(pose.detach().double())
+    trans, rot, _ = hands.split(pose.detach().double())
     local = torch.as_tensor(np.stack([palm_center_local(s) for s in SIDES]), dtype=torch.float64)
     return (trans + (rot @ local[None, :, :, None])[..., 0]).numpy()
 
@@ -84,7 +85,8 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip((a * b).sum(-1), -1.0, 1.0)))
 
 
-def start_angles(asset, keypoints: np.ndarray, pose: torch.Tensor, hands) -> dict[str, np.ndarray]:
+def start_angles(asset, keypoints: np.ndarray, pose: torch.Tensor,
+                 hands: HandPair) -> dict[str, np.ndarray]:  # fmt: skip
     """Angles (degrees, [B, 2]) at a keypoint start: the palm approach (-y of the wrist)
     against the inward normal at the keypoint (0 = facing the surface square on), the ray
     keypoint -> centre of mass against that normal (what the paper's start follows: large
@@ -191,7 +193,7 @@ def diagnose_object(method_name: str, asset, sources: InitSources,
 
 def _palm_sdf(run: PreparedRun, pose: torch.Tensor) -> np.ndarray:
     """[B, 2] signed distance of the palm centres in the optimiser's distance field."""
-    centres = torch.as_tensor(palm_centres(run, pose), dtype=torch.float32)
+    centres = torch.as_tensor(palm_centres(run.hands, pose), dtype=torch.float32)
     with torch.no_grad():
         return run.energy.obj.signed_distance(centres).double().numpy()
 
