@@ -82,7 +82,8 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     starts_png = args.starts_png or (
         str(Path(args.png).with_name(Path(args.png).stem + "_starts.png")) if args.png else None)
     if starts_png:
-        picked = _render_starts(runs, assets, config.budgets()[-1], starts_png)
+        picked = _render_starts(runs, assets, config.budgets()[-1], starts_png,
+                                args.starts_method)  # fmt: skip
         if picked:
             plots["starts_plot"] = starts_png
             plots["starts_rendered"] = picked
@@ -181,42 +182,47 @@ def _plot(summary: list[dict], rows: list[dict], methods: list[str], budgets: tu
     return out
 
 
-def _render_starts(runs, assets: dict, final: int, path: str) -> list[dict]:
-    """Renders of up to three failed starts (step 0 of candidates that failed at ``final``)
-    of one keypoint method next to a validated grasp of the same method and object: the
-    run with the most failures among those holding a valid grasp (ray starts first)."""
+def _render_starts(runs, assets: dict, final: int, path: str,
+                   prefer: str | None = None) -> list[dict]:  # fmt: skip
+    """Renders of up to three typical failed starts (step 0 of candidates that failed at
+    ``final`` with the run's commonest blocking term) of one keypoint method, next to a
+    validated grasp of the same method and object. The run: of method ``prefer`` (else any
+    keypoint method) the one with the most failures among those holding a valid grasp."""
+    from collections import Counter
+
     import numpy as np
     import torch
 
     from bidex_refine.hand_pair import HandPair
     from bidex_sim_bridge.render import render_grasps
 
-    def outcome(run, b):
-        return next(r for r in run.rows if r["steps"] == final and r["candidate"] == b)
-
     candidates = []
     for run in runs:
-        finals = [r for r in run.rows if r["steps"] == final]
-        valid = [r["candidate"] for r in finals if r["valid"]]
-        failed = [r["candidate"] for r in finals if not r["valid"]]
-        if valid and failed and "approach_vs_normal_deg" in finals[0]["start"]:
-            candidates.append((not run.method.endswith("-ray"), -len(failed), run, valid, failed))
+        finals = {r["candidate"]: r for r in run.rows if r["steps"] == final}
+        valid = [b for b, r in finals.items() if r["valid"]]
+        failed = [b for b, r in finals.items() if not r["valid"]]
+        keypoint = "approach_vs_normal_deg" in next(iter(finals.values()))["start"]
+        if valid and failed and keypoint:
+            candidates.append((run.method != prefer, -len(failed), len(candidates), run, finals))
     if not candidates:
         return []
-    _, _, run, valid, failed = min(candidates, key=lambda c: c[:2])
-    hands = HandPair()
-    shown = failed[:3]
+    *_, run, finals = min(candidates)
+    valid = [b for b, r in finals.items() if r["valid"]]
+    commonest = Counter(r["blocking"] for r in finals.values() if r["blocking"]).most_common()
+    order = {term: i for i, (term, _) in enumerate(commonest)}
+    shown = sorted((b for b, r in finals.items() if not r["valid"]),
+                   key=lambda b: (order[finals[b]["blocking"]], b))[:3]  # fmt: skip
     # the failed candidates' start poses, then the validated grasp's final pose
     poses = np.concatenate([run.poses[0][shown], run.poses[final][[valid[0]]]])
-    grasps = hands.to_grasp(torch.as_tensor(poses), run.first_hand[[*shown, valid[0]]],
-                            run.object_id)  # fmt: skip
+    grasps = HandPair().to_grasp(torch.as_tensor(poses), run.first_hand[[*shown, valid[0]]],
+                                 run.object_id)  # fmt: skip
     titles = []
     for b in shown:
-        row0 = next(r for r in run.rows if r["steps"] == 0 and r["candidate"] == b)
-        palm = "/".join(f"{1000 * d:.0f}" for d in row0["palm_sdf_m"])
-        angle = "/".join(f"{a:.0f}" for a in row0["start"]["approach_vs_normal_deg"])
-        titles.append(f"{run.method} start #{b}: palm {palm} mm, {angle} deg off normal; "
-                      f"{final} steps: {outcome(run, b)['blocking']}")
+        start = finals[b]["start"]
+        palm = "/".join(f"{1000 * d:.0f}" for d in start["palm_sdf_m"])
+        angle = "/".join(f"{a:.0f}" for a in start["approach_vs_normal_deg"])
+        titles.append(f"{run.method} start #{b}: palm {palm} mm out, {angle} deg off the "
+                      f"normal; after {final} steps: {finals[b]['blocking']}")
     titles.append(f"{run.method} #{valid[0]} after {final} steps: VALID")
     render_grasps(assets[run.object_id], grasps, path, titles, max_grasps=len(titles))
     return [{"method": run.method, "object": run.object_id, "candidate": b,
@@ -250,4 +256,6 @@ def add_parser(sub) -> None:
     p.add_argument("--starts-png", metavar="PATH",
                    help="renders of failed starts beside a validated grasp (default: the "
                         "--png name with _starts)")  # fmt: skip
+    p.add_argument("--starts-method", default="oracle-ray",
+                   help="the keypoint method whose failed starts are rendered, if it ran")
     p.set_defaults(func=cmd_diagnose)

@@ -14,10 +14,11 @@ For a method's start (step 0) and each snapshot budget this records, per candida
   simulated and carry the reason ``energy_filter``);
 - ``blocking``: for a failed candidate, what stops it: the validator's reason when it ran
   (``slip:<dir>`` collapsed to ``slip``), else ``filter:<condition>``;
-- ``start`` (keypoint methods): angles at the start between the palm's approach (the wrist
-  frame's -y axis), the inward surface normal at the hand's keypoint, and the ray from the
-  keypoint to the centre of mass, plus the start's palm distance (so rows at any budget can
-  be grouped by how they started).
+- ``start``: the start's palm distance and, for keypoint methods, the angles between the
+  palm's approach (the wrist frame's -y axis), the inward surface normal at the hand's
+  keypoint and the ray from the keypoint to the centre of mass, the keypoint's depth below
+  the object's convex hull, and the keypoint itself (repeated on every row, so rows at any
+  budget can be grouped by how they started).
 
 ROS-free; the tool behind ``bidex diagnose``.
 """
@@ -30,6 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+import trimesh
 from scipy.spatial import cKDTree
 
 from bidex_affordance.evaluation import EvalSettings, InitSources, PreparedRun, prepare_run
@@ -90,16 +92,23 @@ def start_angles(asset, keypoints: np.ndarray, pose: torch.Tensor,
     """Angles (degrees, [B, 2]) at a keypoint start: the palm approach (-y of the wrist)
     against the inward normal at the keypoint (0 = facing the surface square on), the ray
     keypoint -> centre of mass against that normal (what the paper's start follows: large
-    where the surface does not face the centre), and the approach against the ray."""
+    where the surface does not face the centre), and the approach against the ray; with the
+    keypoints' depth below the convex hull [B, 2] (m) and the keypoints [B, 2, 3]."""
     _, rot, _ = hands.split(pose.detach().double())
     approach = -rot[..., :, 1].numpy()  # [B, 2, 3]: column y of the wrist rotation, negated
     points = np.asarray(asset.points, dtype=float)
     nearest = cKDTree(points).query(keypoints.reshape(-1, 3))[1]
     inward = -np.asarray(asset.normals, dtype=float)[nearest].reshape(keypoints.shape)
     ray = np.asarray(asset.com, dtype=float) - keypoints
+    # how deep in a concavity (a handle's inside, under a rim or lid) the keypoint sits: there
+    # the ray to the centre of mass need not point into the surface at all
+    hull = asset.mesh.convex_hull
+    _, depth, _ = trimesh.proximity.closest_point(hull, keypoints.reshape(-1, 3))
     return {"approach_vs_normal_deg": _angle_deg(approach, inward),
             "ray_vs_normal_deg": _angle_deg(ray, inward),
-            "approach_vs_ray_deg": _angle_deg(approach, ray)}  # fmt: skip
+            "approach_vs_ray_deg": _angle_deg(approach, ray),
+            "keypoint_hull_depth_m": depth.reshape(keypoints.shape[:2]),
+            "keypoint_m": keypoints}  # fmt: skip
 
 
 def filter_failures(terms: dict[str, torch.Tensor],
@@ -184,7 +193,7 @@ def diagnose_object(method_name: str, asset, sources: InitSources,
                 "valid": bool(verdict.success[b]),
                 "reason": reason,
                 "blocking": block,
-                "start": {n: _rounded(v[b], 3 if n.endswith("deg") else 5)
+                "start": {n: _rounded(v[b], 2 if n.endswith("deg") else 5)
                           for n, v in start.items()},
             }  # fmt: skip
             rows.append(row)
@@ -236,6 +245,8 @@ def summarize(rows: Sequence[dict]) -> list[dict]:
                 a for r in group for a in r["start"]["approach_vs_normal_deg"])
             entry["start_ray_vs_normal_deg"] = _quartiles(
                 a for r in group for a in r["start"]["ray_vs_normal_deg"])
+            entry["start_keypoint_hull_depth_m"] = _quartiles(
+                d for r in group for d in r["start"]["keypoint_hull_depth_m"])
             facing = [max(r["start"]["approach_vs_normal_deg"]) < FACING_DEG for r in group]
             entry["facing_starts"] = {
                 "n": int(sum(facing)),

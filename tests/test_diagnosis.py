@@ -129,3 +129,23 @@ def test_cli_writes_rows_summary_and_provenance(tmp_path, capsys):
     assert "oracle-ray" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="unknown methods"):
         main(["diagnose", "--methods", "nope", "--objects", OBJECT])
+
+
+def test_failed_starts_are_rendered_beside_a_validated_grasp(tmp_path, asset, oracle_ray):
+    import copy
+
+    from bidex.diagnose_cmds import _render_starts
+
+    run = copy.deepcopy(oracle_ray)
+    final = max(run.poses)
+    verdicts = {0: (False, "penetration", "penetration"), 1: (True, None, "")}
+    for r in run.rows:
+        if r["steps"] == final:  # one failed and one validated candidate at the last budget
+            r["valid"], r["blocking"], r["reason"] = verdicts[r["candidate"]]
+    png = tmp_path / "starts.png"
+    picked = _render_starts([run], {OBJECT: asset}, final, str(png), "oracle-ray")
+    assert png.is_file() and png.stat().st_size > 10_000
+    assert [(p["candidate"], p["shown"]) for p in picked] == [
+        (0, "start"), (1, f"valid after {final} steps")]
+    # a run without a validated grasp has nothing to show beside its failures
+    assert _render_starts([oracle_ray], {OBJECT: asset}, final, str(tmp_path / "no.png")) == []
