@@ -302,9 +302,31 @@ def _synth_rows(data: dict) -> list[str]:
     return _table(["object", head, "steps", "valid", "failures"], rows)
 
 
+def _diagnosis(data: dict) -> list[str]:
+    def mm(q: list[float] | None) -> str:
+        return "—" if not q else f"{1000 * q[1]:.0f} ({1000 * q[0]:.0f}–{1000 * q[2]:.0f})"
+
+    rows = [[s["method"], str(s["steps"]), f"{s['n_valid']}/{s['n']}",
+             str(s["n_filter_passed"]), mm(s["palm_sdf_m"]),
+             _num(100 * s["palm_inside_share"], 0) + " %", mm(s["contact_abs_mean_m"]),
+             "—" if "start_approach_vs_normal_deg" not in s
+             else _num(s["start_approach_vs_normal_deg"][1], 0), _reasons(s["blocking"])]
+            for s in data["summary"]]  # fmt: skip
+    out = _table(["method", "steps", "valid", "filter passed", "palm SDF mm, median (IQR)",
+                  "palms inside", "mean contact abs SDF mm, median (IQR)",
+                  "start approach vs normal (deg)", "blocking"], rows)  # fmt: skip
+    out += ["", f"{data['candidates']} candidates on each of {', '.join(data['objects'])}; "
+            "step 0 is the start. Blocking: the validator's reason, or `filter:<term>` when the "
+            "energy filter stopped the candidate before simulation (docs/diagnosis.md)."]
+    if data.get("starts_plot"):
+        out += ["", f"![Failed starts beside a validated grasp](../{data['starts_plot']})"]
+    return out
+
+
 SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
     "geometry": ("One geometry: optimiser field and collision shape", _geometry),
     "geometry_library": ("One geometry: every library object", _geometry),
+    "diagnosis": ("Diagnosis: why refined starts fail", _diagnosis),
     "validation_sensitivity": ("What the verdicts depend on: friction and wrist stiffness",
                                _sensitivity),
     "revalidation": ("The dataset under the current protocol", _revalidation),
