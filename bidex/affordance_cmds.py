@@ -89,6 +89,31 @@ def cmd_train_ddpm(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_build_prior(args: argparse.Namespace) -> int:
+    """``bidex train --model prior``: the grasp prior from the seen objects' shards."""
+    from bidex.provenance import provenance
+    from bidex_affordance.defaults import GRASP_PRIOR
+    from bidex_affordance.prior import build_grasp_prior
+
+    seen = _split_ids("seen")
+    try:
+        prior, summary = build_grasp_prior(args.data, seen, progress=True)
+    except ValueError as exc:  # no grasps, an unreadable shard, a shard of another cloud
+        raise SystemExit(f"error: {exc}") from None
+    out = Path(args.export) if args.export else ROOT / GRASP_PRIOR
+    manifest = Path(args.data) / "manifest.json"
+    meta = provenance(data_manifest=manifest if manifest.is_file() else None)
+    meta["summary"] = summary
+    prior.save(out, meta)
+    print(f"grasp prior: {summary['records']} hand records from {summary['grasps']} validated "
+          f"grasps of {summary['objects']} seen objects -> {out}")  # fmt: skip
+    print(f"  {summary['current']} grasps judged under the current protocol, "
+          f"{summary['rejudged']} under an older one put through its static test "
+          f"({summary['dropped_static']} dropped), {summary['relabelled']} relabelled on "
+          "the current clouds")  # fmt: skip
+    return 0
+
+
 def method_keypoints(method, asset, batch: int, seed: int, checkpoint: str | None = None,
                      data: str = "data/affordance") -> np.ndarray:
     """[batch, 2, 3] (right, left) start keypoints of a keypoint method, as `bidex eval`
@@ -148,6 +173,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     if args.model == "ddpm":
         return cmd_train_ddpm(args)
+    if args.model == "prior":
+        return cmd_build_prior(args)
     torch.set_num_threads(args.threads)
     samples = load_samples(args.data, _split_ids("seen"), second_target=args.second_target)
     if not samples:

@@ -189,12 +189,22 @@ def cmd_synth(args: argparse.Namespace) -> int:
         from bidex.affordance_cmds import ddpm_init_poses
 
         init_poses = ddpm_init_poses(args.checkpoint, asset, args.batch, args.seed)
+    prior = None
+    if method.init == "keypoints" and method.init_config.start == "prior":
+        from bidex_affordance.defaults import GRASP_PRIOR
+        from bidex_refine.grasp_prior import GraspPrior
+
+        try:
+            prior = GraspPrior.load(repo_path(GRASP_PRIOR))
+        except ValueError as exc:
+            raise SystemExit(f"error: {method.name} starts from the grasp prior: {exc}") from None
     print(f"synthesizing {args.batch} candidates for {asset.id} with {method.name}, "
           f"{steps} steps ({method.description})")  # fmt: skip
     try:
         res = synthesize(asset, method, steps, args.batch, args.seed, keypoints=keypoints,
                          init_poses=init_poses, validation=ValidationConfig(threads=args.threads),
-                         energy_filter=EnergyFilter(enabled=not args.no_filter))  # fmt: skip
+                         energy_filter=EnergyFilter(enabled=not args.no_filter),
+                         prior=prior)  # fmt: skip
     except ValueError as exc:
         raise SystemExit(f"error: {exc}") from None
     summary = res.summary()
@@ -409,8 +419,12 @@ def build_parser() -> argparse.ArgumentParser:
     from bidex import affordance_cmds as aff
     from bidex_affordance import SECOND_TARGETS
 
-    p = sub.add_parser("train", help="train the affordance model (or the DDPM baseline)")
-    p.add_argument("--model", choices=["affordance", "ddpm"], default="affordance")
+    p = sub.add_parser("train", help="train the affordance model (or the DDPM baseline, or "
+                                     "build the grasp prior of the grasp-ready start)")
+    p.add_argument("--model", choices=["affordance", "ddpm", "prior"], default="affordance",
+                   help="prior: the grasp-ready start's records from the seen objects' "
+                        "validated grasps, written to --export (default "
+                        "models/grasp_prior.npz)")  # fmt: skip
     p.add_argument("--data", default="data/affordance", type=repo_path)
     p.add_argument("--out", default=None,
                    help="default out/affordance_train (joint: out/affordance_train_joint) "
@@ -476,7 +490,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--png", metavar="PATH", help="plot path (bench synth)")
     p.add_argument("--batch", type=int, default=16, help="candidates per object (bench synth)")
     p.add_argument("--methods", default="bimangrasp,uni2bim", help="bench synth methods")
-    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (1: a second thread only pays on an idle core)")
     p.add_argument("--skip-step-time", action="store_true", help="bench synth: no step timing")
     p.add_argument("--only-step-time", action="store_true", help="bench synth: step timing only")
     p.add_argument("--merge", nargs="+", metavar="JSON", help="bench synth: merge result files")

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from bidex.paths import repo_path
 from bidex.provenance import command_line, files_sha256, protocol_version, sha256_file, write_result
-from bidex_affordance.defaults import DDPM_CHECKPOINT, JOINT_CHECKPOINT
+from bidex_affordance.defaults import DDPM_CHECKPOINT, GRASP_PRIOR, JOINT_CHECKPOINT
 
 # The paper's Table I (its Isaac Gym validator, 1,024 candidates per object).
 PAPER_TABLE1 = {  # method: (seen, unseen, lamp, basket, steps)
@@ -38,7 +38,7 @@ PAPER_TABLE3 = {"bimangrasp": 13.9, "ours": 35.9, "oracle": 37.4}
 PAPER_FAILURE_RATIO = {"wrong_region": 2, "collision": 3, "slip": 5}
 BASELINES = ("bimangrasp", "uni2bim")
 TABLE1_METHODS = ("uni2bim", "bimangrasp", "ddpm", "ours-joint", "ours-uni", "ours",
-                  "ours-normal")
+                  "ours-ray")
 GROUPS = ("seen", "unseen", "lamp", "basket")  # Table I columns
 #: the source files whose code turns a method configuration into an evaluation record (starts,
 #: energy, optimiser, hands, validator, labels): records are stale once any of them changes
@@ -47,7 +47,7 @@ RECORD_CODE = (
     "bidex_refine/hand_pair.py", "bidex_refine/object_model.py",
     "bidex_common/hand_kinematics.py", "bidex_sim_bridge/validator.py",
     "bidex_sim_bridge/scene.py", "bidex_affordance/labels.py", "bidex_affordance/evaluation.py",
-    "bidex_affordance/inference.py",
+    "bidex_affordance/inference.py", "bidex_refine/grasp_prior.py",
 )
 
 
@@ -56,6 +56,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="joint-ablation checkpoint for ours-joint")  # fmt: skip
     p.add_argument("--ddpm-checkpoint", default=DDPM_CHECKPOINT, type=repo_path,
                    help="DDPM prior for ddpm")
+    p.add_argument("--prior", default=GRASP_PRIOR, type=repo_path,
+                   help="grasp prior of the keypoint methods' grasp-ready start "
+                        "(bidex train --model prior)")  # fmt: skip
     p.add_argument("--methods", help="comma-separated subset of the table's methods")
     p.add_argument("--temperature", type=float, default=None,
                    help="softmax temperature of the model methods' keypoint sampling "
@@ -69,7 +72,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="table1/steps/table3: the splits to draw objects from; labels: the "
                         "splits to score (table2 always scores unseen and novel)")  # fmt: skip
     p.add_argument("--objects", nargs="+", help="explicit object ids (instead of --splits)")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch and rollout threads (one per process: run one process per "
+                        "core, they share the record store)")  # fmt: skip
     p.add_argument("--baseline-steps", type=int, default=10000,
                    help="largest budget for bimangrasp/uni2bim (the paper: 10K)")  # fmt: skip
     p.add_argument("--results", default=None, help="folder (default results/, --quick out/)")
@@ -160,7 +165,22 @@ def _sources(args: argparse.Namespace, methods: tuple[str, ...], object_ids: lis
         except ValueError as exc:  # an unreadable shard: say which
             raise SystemExit(f"error: {exc}") from None
         tags["labels"] = "labels"
+    if any(uses_prior(m) for m in methods) and Path(args.prior).exists():
+        from bidex_refine.grasp_prior import GraspPrior
+
+        try:
+            sources.prior = GraspPrior.load(args.prior)
+        except ValueError as exc:
+            raise SystemExit(f"error: {exc}") from None
+        tags["prior"], files["prior"] = file_tag(args.prior), Path(args.prior)
     return sources, tags, files
+
+
+def uses_prior(method: str) -> bool:
+    from bidex_refine.methods import get_method
+
+    m = get_method(method)
+    return m.init == "keypoints" and m.init_config.start == "prior"
 
 
 def _untrained_sources(sources, methods: tuple[str, ...]):
@@ -224,9 +244,12 @@ def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[st
         m = get_method(method)
         source = m.keypoint_source or m.init
         labels_sha = manifest_sha if source in ("model", "joint-model", "labels") else None
-        stamp[method] = (tags.get(source, ""), method_fingerprint(m),
-                         record_fingerprint(code_sha, protocol, checksums.get(source),
-                                            labels_sha))  # fmt: skip
+        source_sha, tag = checksums.get(source), tags.get(source, "")
+        if uses_prior(method):  # the start also depends on the prior it retrieves from
+            source_sha = f"{source_sha}+{checksums.get('prior')}"
+            tag = f"{tag}+{tags.get('prior', '')}"
+        stamp[method] = (tag, method_fingerprint(m),
+                         record_fingerprint(code_sha, protocol, source_sha, labels_sha))
 
     def current(r: dict) -> bool:
         return (r.get("source"), r.get("method_config"), r.get("fingerprint")) == \
@@ -371,7 +394,7 @@ def cmd_steps(args: argparse.Namespace) -> int:
 
 
 def cmd_table3(args: argparse.Namespace) -> int:
-    methods = _methods(args, ("bimangrasp", "ours", "oracle", "oracle-normal"))
+    methods = _methods(args, ("bimangrasp", "ours", "ours-ray", "oracle", "oracle-ray"))
     budgets = {m: _budgets(args, m in BASELINES, include_small=False) for m in methods}
     got = collect(args, methods, budgets)
     records = got.records

@@ -80,12 +80,20 @@ class LocalRefiner:
     """:func:`bidex_refine.refine.refine_cloud` with the refine node's defaults."""
 
     async def refine(self, cloud: Perceived, first, second, spec: GraspRequestSpec) -> Ranked:
+        from bidex.paths import ROOT
+        from bidex_affordance.defaults import GRASP_PRIOR
+        from bidex_refine.grasp_prior import load_prior_cached
         from bidex_refine.refine import RefineConfig, RefineError, refine_cloud
 
         try:
+            prior = load_prior_cached(ROOT / GRASP_PRIOR)
+        except ValueError:  # prior-start methods then fail with refine_cloud's reason
+            prior = None
+        try:
             res = refine_cloud(cloud.points, cloud.normals, first, second,
                                RefineConfig(method=spec.method, steps=spec.steps,
-                                            n_candidates=spec.n_candidates, seed=spec.seed))
+                                            n_candidates=spec.n_candidates, seed=spec.seed),
+                               prior=prior)
         except RefineError as exc:
             raise StageFailure(str(exc)) from exc
         return Ranked(res.grasps, np.asarray(res.energy, dtype=float))

@@ -60,7 +60,9 @@ class TrialConfig:
     xy_center: tuple[float, float] = (0.55, 0.0)
     xy_halfwidth: float = 0.05
     checkpoint: str = CHECKPOINT
-    torch_threads: int = 2  # per process; with workers > 1 each worker gets 1
+    # per process (workers > 1: each gets 1); one, as the refine node: see
+    # bidex_refine.refine.DEFAULT_TORCH_THREADS for what two cost when a core is busy
+    torch_threads: int = 1
     workers: int = 1  # processes, each running whole (object, trial) poses, all methods
     first_trial: int = 0  # trials first_trial .. first_trial + trials - 1 (runs to --merge)
     # close squeeze of the execution (default: ExecutionConfig's; recorded, so runs with

@@ -7,6 +7,8 @@ module that imports nothing (reading them must not load torch or the model)."""
 AFFORDANCE_CHECKPOINT = "models/affordance.pt"
 JOINT_CHECKPOINT = "models/affordance_joint.pt"
 DDPM_CHECKPOINT = "models/ddpm.pt"
+#: the grasp prior of the keypoint methods' grasp-ready start (``bidex train --model prior``)
+GRASP_PRIOR = "models/grasp_prior.npz"
 
 #: softmax temperature of keypoint sampling (``select_keypoint(mode="sample")``) wherever a
 #: caller does not give one: the offline evaluation, the trials, the graph's nodes

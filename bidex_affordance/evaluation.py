@@ -54,6 +54,7 @@ class InitSources:
     model: object | None = None  # AffordanceNet (sequential) for ours / ours-uni
     joint_model: object | None = None  # AffordanceNet (joint) for ours-joint
     ddpm: object | None = None  # GraspDiffusion for ddpm
+    prior: object | None = None  # GraspPrior for the keypoint methods' grasp-ready start
     labels: dict[str, np.ndarray] = field(default_factory=dict)  # object id -> [G, 2] indices
     selection: str = DEFAULT_SELECTION
     temperature: float = DEFAULT_TEMPERATURE
@@ -68,6 +69,9 @@ class InitSources:
             return "no joint-ablation checkpoint (bidex train --mode joint)"
         if init == "poses" and self.ddpm is None:
             return "no DDPM checkpoint (bidex train --model ddpm)"
+        if (init == "keypoints" and get_method(method).init_config.start == "prior"
+                and self.prior is None):
+            return "no grasp prior (bidex train --model prior)"
         return None
 
 
@@ -75,7 +79,9 @@ class InitSources:
 class EvalSettings:
     candidates: int = 10  # pairs per object and method (the same for every method)
     seed: int = 1
-    threads: int = 2
+    # torch and MuJoCo rollout threads; one (see bidex_refine.refine.DEFAULT_TORCH_THREADS):
+    # run one process per core instead, they share the record store
+    threads: int = 1
     region_tolerance: float = 0.1  # x bbox diagonal (2 sigma of the label heatmaps)
 
 
@@ -101,7 +107,38 @@ def start_poses(method_name: str, asset, n: int, seed: int, sources: InitSources
         model = sources.model if method.keypoint_source == "model" else sources.joint_model
         pairs = model_keypoint_pairs(model, asset.points, asset.normals, n, sources.selection,
                                      sources.temperature, seed)  # fmt: skip
-    return keypoint_init(asset, pairs.keypoints, seed, method.init_config), pairs.first_hand, pairs
+    # never retrieve the object's own grasps: a seen object used to choose settings is then
+    # started as an unseen one would be
+    start = keypoint_init(asset, pairs.keypoints, seed, method.init_config, sources.prior,
+                          exclude_object=asset.id)  # fmt: skip
+    return start, pairs.first_hand, pairs
+
+
+@dataclass
+class PreparedRun:
+    """A method's start on one object, ready for :func:`bidex_refine.optimizer.optimize`."""
+
+    hands: HandPair
+    energy: GraspEnergy
+    pose: torch.Tensor  # [B, 2, 31]
+    contact_idx: torch.Tensor  # [B, 2, K]
+    first_hand: np.ndarray  # [B]
+    pairs: KeypointPairs | None
+
+
+def prepare_run(method_name: str, asset, settings: EvalSettings, sources: InitSources
+                ) -> PreparedRun:  # fmt: skip
+    """Start poses, active contacts and the energy of ``method_name`` on ``asset``."""
+    method = get_method(method_name)
+    n, seed = settings.candidates, settings.seed
+    (pos, rot, q), first_hand, pairs = start_poses(method_name, asset, n, seed, sources)
+    hands = HandPair()
+    obj = ObjectModel.from_asset(asset)
+    nearest = method.init_config.contacts == "nearest"
+    pose, idx = initial_state(hands, pos, rot, q, seed,
+                              obj.signed_distance if nearest else None)  # fmt: skip
+    return PreparedRun(hands, GraspEnergy(obj, method.energy, hands), pose, idx, first_hand,
+                       pairs)  # fmt: skip
 
 
 def classify_failures(asset, reasons: Sequence[str], pairs: KeypointPairs | None,
@@ -137,13 +174,11 @@ def run_object(method_name: str, asset, budgets: Sequence[int], settings: EvalSe
         raise ValueError(f"budgets must be positive step counts, got {budgets}")
     torch.set_num_threads(settings.threads)
     method = get_method(method_name)
-    n, seed = settings.candidates, settings.seed
+    seed = settings.seed
     c0, t0 = time.process_time(), time.perf_counter()
-    (pos, rot, q), first_hand, pairs = start_poses(method_name, asset, n, seed, sources)
-    hands = HandPair()
-    pose, idx = initial_state(hands, pos, rot, q, seed)
-    energy = GraspEnergy(ObjectModel.from_asset(asset), method.energy, hands)
-    res = optimize(energy, pose, idx, budgets[-1], method.annealing, seed=seed,
+    run = prepare_run(method_name, asset, settings, sources)
+    hands, energy, first_hand, pairs = run.hands, run.energy, run.first_hand, run.pairs
+    res = optimize(energy, run.pose, run.contact_idx, budgets[-1], method.annealing, seed=seed,
                    snapshot_steps=budgets, progress=progress)  # fmt: skip
     opt_cpu, opt_wall = time.process_time() - c0, time.perf_counter() - t0
     validator = GraspValidator(asset, ValidationConfig(threads=settings.threads))

@@ -121,9 +121,10 @@ def synthesize(asset, method: MethodConfig, steps: int, batch: int, seed: int = 
                energy_filter: EnergyFilter = EnergyFilter(), progress: bool = True,
                object_model: ObjectModel | None = None,
                validator: GraspValidator | None = None,
-               init_poses: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-               ) -> SynthResult:  # fmt: skip
-    """Initialise ``batch`` pairs, optimise ``steps`` iterations, filter, validate."""
+               init_poses: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+               prior=None) -> SynthResult:  # fmt: skip
+    """Initialise ``batch`` pairs, optimise ``steps`` iterations, filter, validate. Keypoint
+    methods with the grasp-ready start need ``prior`` (a GraspPrior)."""
     if batch <= 0:
         raise ValueError(f"--batch must be positive, got {batch}")
     if steps < 0:
@@ -142,7 +143,7 @@ def synthesize(asset, method: MethodConfig, steps: int, batch: int, seed: int = 
         keypoints = np.asarray(keypoints, dtype=float)
         if keypoints.shape[0] != batch:
             raise ValueError(f"got {keypoints.shape[0]} keypoint pairs for batch {batch}")
-        pos, rot, q = keypoint_init(asset, keypoints, seed, method.init_config)
+        pos, rot, q = keypoint_init(asset, keypoints, seed, method.init_config, prior)
     elif method.init == "poses":
         if init_poses is None:
             raise ValueError(
@@ -155,7 +156,8 @@ def synthesize(asset, method: MethodConfig, steps: int, batch: int, seed: int = 
             raise ValueError(f"got {len(pos)} initial poses for batch {batch}")
     else:
         raise ValueError(f"unknown init {method.init!r}")
-    pose, idx = initial_state(hands, pos, rot, q, seed)
+    nearest = method.init_config.contacts == "nearest"
+    pose, idx = initial_state(hands, pos, rot, q, seed, obj.signed_distance if nearest else None)
     energy = GraspEnergy(obj, method.energy, hands)
     opt = optimize(energy, pose, idx, steps, method.annealing, seed=seed, progress=progress)
     grasps = hands.to_grasp(opt.pose, first_hand, asset.id)

@@ -31,6 +31,24 @@ class InitConfig:
     joint_sigma: float = 0.1  # x joint range, truncated normal around the open pose
     open_flexion: float = 0.2  # open pose: each flexion joint at this fraction of its range
     thumb_opposition: float = 0.6  # THJ4 fraction of its range toward the palm
+    # keypoints: "ray" is the paper's start (palm facing the ray to the centre of mass, open
+    # hand, random twist); "prior" places each hand as a validated grasp held the most similar
+    # surface patch (bidex_refine.grasp_prior), pre-shaped, at its standoff
+    start: str = "ray"
+    prior_top_k: int = 8  # prior: draw among this many most similar records
+    prior_backoff: float = 0.0  # prior: m the hand is moved out along the surface normal
+    prior_open: float = 0.0  # prior: fraction of the way from the stored joints to open_pose
+    # active contacts at the start: "random" (DexGraspNet) or "nearest" (the contact
+    # candidates nearest the surface, one per body: the links that face it)
+    contacts: str = "random"
+
+    def __post_init__(self) -> None:
+        if self.start not in ("ray", "prior"):
+            raise ValueError(f"start must be 'ray' or 'prior', got {self.start!r}")
+        if self.contacts not in ("random", "nearest"):
+            raise ValueError(f"contacts must be 'random' or 'nearest', got {self.contacts!r}")
+        if not 0.0 <= self.prior_open <= 1.0:
+            raise ValueError(f"prior_open must be in [0, 1], got {self.prior_open}")
 
 
 def palm_center_local(side: str) -> np.ndarray:
@@ -144,7 +162,8 @@ def random_init(asset, n: int, seed: int, config: InitConfig = InitConfig()
     return _assemble(points - approach * dist, approach, config, rng)
 
 
-def keypoint_init(asset, keypoints: np.ndarray, seed: int, config: InitConfig = InitConfig()
+def keypoint_init(asset, keypoints: np.ndarray, seed: int, config: InitConfig = InitConfig(),
+                  prior=None, exclude_object: str | None = None
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """Paper section II-D: per candidate and hand a surface keypoint x_h [B, 2, 3] (hand order
     right, left). Approach a_h = (c_O - x_h)/|c_O - x_h|, palm normal along a_h, random twist
@@ -154,12 +173,19 @@ def keypoint_init(asset, keypoints: np.ndarray, seed: int, config: InitConfig = 
     point nearest the keypoint: a_h = normalise((1 - w) a_com + w (-n)). Where the surface
     is not facing the centre of mass (the end of a long object, a handle, a rim) the ray to
     the centre runs nearly along the surface and the palm starts inside the object or
-    grazing it; along the normal it starts facing the surface."""
+    grazing it; along the normal it starts facing the surface.
+
+    ``config.start == "prior"`` instead retrieves each hand's pose from ``prior`` (a
+    :class:`bidex_refine.grasp_prior.GraspPrior`; ``exclude_object`` leaves out one object's
+    records), backed off ``config.prior_backoff`` along the normal and opened by
+    ``config.prior_open``."""
     keypoints = np.asarray(keypoints, dtype=float)
     if keypoints.ndim != 3 or keypoints.shape[1:] != (2, 3):
         raise ValueError(f"keypoints must be [B, 2, 3], got {keypoints.shape}")
     if not np.isfinite(keypoints).all():
         raise ValueError("keypoints contain NaN or inf")
+    if config.start == "prior":
+        return _prior_init(asset, keypoints, seed, config, prior, exclude_object)
     rng = np.random.default_rng(seed)
     center = np.asarray(asset.com, dtype=float)
     approach = center - keypoints
@@ -182,12 +208,50 @@ def keypoint_init(asset, keypoints: np.ndarray, seed: int, config: InitConfig = 
     return _assemble(keypoints - approach * config.keypoint_offset, approach, config, rng)
 
 
+def _prior_init(asset, keypoints: np.ndarray, seed: int, config: InitConfig, prior,
+                exclude_object: str | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    if prior is None:
+        raise ValueError("the prior start needs a grasp prior (bidex train --model prior)")
+    points = np.asarray(asset.points, dtype=float)
+    normals = np.asarray(asset.normals, dtype=float)
+    pos, rot, q = prior.retrieve(points, normals, keypoints, seed, config.prior_top_k,
+                                 exclude_object)  # fmt: skip
+    if config.prior_backoff:
+        nearest = cKDTree(points).query(keypoints.reshape(-1, 3))[1]
+        pos = pos + config.prior_backoff * normals[nearest].reshape(keypoints.shape)
+    if config.prior_open:
+        for h, side in enumerate(SIDES):
+            q[:, h] += config.prior_open * (open_pose(side, config) - q[:, h])
+    return pos, rot, q
+
+
+def nearest_contacts(hands: HandPair, pose: torch.Tensor, signed_distance) -> torch.Tensor:
+    """[B, 2, K] contact indices: per hand the K contact candidates nearest the object's
+    surface (smallest |signed distance|), at most one per hand body, so the active contacts
+    sit on K different links that face the surface."""
+    b, n = pose.shape[0], hands.n_contact_candidates
+    every = torch.arange(n).expand(b, 2, n)
+    with torch.no_grad():
+        points = hands.forward(pose, every).contacts  # [B, 2, n, 3]
+        score = signed_distance(points.reshape(-1, 3)).abs().reshape(b, 2, n)
+    body = hands.hands[0].contact_body  # [n], the same attachment for both hands
+    chosen = []
+    for _ in range(N_ACTIVE_CONTACTS):  # K picks, each over the whole batch at once
+        pick = score.argmin(-1)  # [B, 2]
+        chosen.append(pick)
+        score = score.masked_fill(body[None, None, :] == body[pick].unsqueeze(-1), float("inf"))
+    return torch.stack(chosen, -1)
+
+
 def initial_state(hands: HandPair, pos: np.ndarray, rot: np.ndarray, joints: np.ndarray,
-                  seed: int) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
-    """Packed pose [B,2,31] and random active contact indices [B,2,4]."""
+                  seed: int, signed_distance=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Packed pose [B,2,31] and active contact indices [B,2,4]: random, or with
+    ``signed_distance`` (a torch callable [P, 3] -> [P]) the ones nearest the surface."""
     pose = hands.pack(*(torch.as_tensor(a, dtype=hands.dtype) for a in (pos, rot, joints)))
     if not torch.isfinite(pose).all():
         raise ValueError("initial poses contain NaN or inf")
+    if signed_distance is not None:
+        return pose, nearest_contacts(hands, pose, signed_distance)
     gen = torch.Generator().manual_seed(seed)
     idx = torch.randint(hands.n_contact_candidates, (pose.shape[0], 2, N_ACTIVE_CONTACTS),
                         generator=gen)  # fmt: skip

@@ -32,6 +32,10 @@ _INDEPENDENT = EnergyConfig(coupling="independent")
 # 31/210 -> 54/210 valid), with predicted ones it does not (ours 78/330 -> 76/330), so ours
 # keeps the paper's start.
 _SURFACE_NORMAL = InitConfig(normal_weight=1.0)
+# The grasp-ready start: each hand placed as a validated grasp of a seen object held the most
+# similar surface patch (bidex_refine.grasp_prior), its active contacts on the links nearest
+# the surface. The paper's ray start stays as the *-ray rows.
+_PRIOR_START = InitConfig(start="prior", contacts="nearest")
 
 METHODS: dict[str, MethodConfig] = {
     "bimangrasp": MethodConfig(
@@ -45,16 +49,24 @@ METHODS: dict[str, MethodConfig] = {
     ),
     "ours": MethodConfig(
         "ours", "keypoints", keypoint_source="model", default_steps=1000,
-        description="predicted first + conditional second keypoints, bimanual refinement",
+        init_config=_PRIOR_START,
+        description="predicted first + conditional second keypoints, grasp-ready start from "
+                    "the grasp prior, bimanual refinement",
+    ),
+    "ours-ray": MethodConfig(
+        "ours-ray", "keypoints", keypoint_source="model", default_steps=1000,
+        description="ours with the paper's start: palm 5 cm out on the ray to the centre of "
+                    "mass, open hand, random twist, random active contacts",
     ),
     "ours-uni": MethodConfig(
         "ours-uni", "keypoints", keypoint_source="model", default_steps=1000,
-        energy=_INDEPENDENT,
-        description="affordance keypoint init refined with single-hand energies",
+        energy=_INDEPENDENT, init_config=_PRIOR_START,
+        description="ours refined with single-hand energies",
     ),
     "ours-joint": MethodConfig(
         "ours-joint", "keypoints", keypoint_source="joint-model", default_steps=1000,
-        description="keypoints from the joint (non-sequential) affordance ablation",
+        init_config=_PRIOR_START,
+        description="ours with keypoints from the joint (non-sequential) affordance ablation",
     ),
     "ours-normal": MethodConfig(
         "ours-normal", "keypoints", keypoint_source="model", default_steps=1000,
@@ -69,7 +81,13 @@ METHODS: dict[str, MethodConfig] = {
     ),
     "oracle": MethodConfig(
         "oracle", "keypoints", keypoint_source="labels", default_steps=1000,
-        description="ground-truth label keypoints, same optimiser and budget as ours",
+        init_config=_PRIOR_START,
+        description="ground-truth label keypoints, same start rule, optimiser and budget as "
+                    "ours",
+    ),
+    "oracle-ray": MethodConfig(
+        "oracle-ray", "keypoints", keypoint_source="labels", default_steps=1000,
+        description="ground-truth label keypoints with the paper's ray start (as ours-ray)",
     ),
     "oracle-normal": MethodConfig(
         "oracle-normal", "keypoints", keypoint_source="labels", default_steps=1000,

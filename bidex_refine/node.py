@@ -38,6 +38,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -53,6 +54,7 @@ from bidex_common.ros_msgs import (
 )
 from bidex_common.ros_node import declare_parameters, exit_process, spin_node
 from bidex_common.text import clip, quote
+from bidex_refine.grasp_prior import load_prior_cached
 from bidex_refine.methods import METHODS
 from bidex_refine.refine import HAND_ASSIGNMENTS, RefineConfig, RefineError, refine_cloud
 
@@ -87,6 +89,10 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "torch_threads": (1, "torch intra-op threads (the graph's processes share the cores; "
                       "more threads than free cores slow every op down)"),
     "status_period_s": (60.0, "log requests served and their cost this often (0 = off)"),
+    "grasp_prior": ("models/grasp_prior.npz", "grasp prior of the keypoint methods' "
+                    "grasp-ready start (bidex train --model prior); relative paths are from "
+                    "the checkout; missing or unreadable: those methods' requests fail with "
+                    "the reason, random-init ones are still served"),
 }  # fmt: skip
 
 
@@ -102,6 +108,16 @@ class RefineNode(Node):
             torch.set_num_threads(int(p["torch_threads"]))
         # bad parameters (an unknown hand_assignment, a negative budget) fail here, at start
         self.defaults = self._config(str(p["method"]), int(p["steps"]), int(p["n_candidates"]), 0)
+        self.prior, self.prior_error = None, ""
+        prior_path = Path(str(p["grasp_prior"]))
+        if not prior_path.is_absolute():
+            prior_path = Path(__file__).resolve().parents[1] / prior_path
+        try:
+            self.prior = load_prior_cached(prior_path)
+            self.get_logger().info(f"grasp prior: {len(self.prior)} records from {prior_path}")
+        except ValueError as exc:  # requests of prior-start methods fail with this reason
+            self.prior_error = str(exc)
+            self.get_logger().error(self.prior_error)
         self._worker_free = threading.Lock()  # held while an optimisation runs
         self.served = 0
         self.failed = 0
@@ -132,9 +148,10 @@ class RefineNode(Node):
         d = rng.normal(size=(256, 3))
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         pts = d * 0.08 + [0.55, 0.0, 0.1]
-        cfg = RefineConfig(steps=1, n_candidates=1, grid_resolution=16, table_height=None,
+        cfg = RefineConfig(method="ours" if self.prior is not None else "ours-ray", steps=1,
+                           n_candidates=1, grid_resolution=16, table_height=None,
                            hand_assignment="nearest_arm")  # fmt: skip
-        refine_cloud(pts, d, pts[[0]], pts[[1]], cfg)
+        refine_cloud(pts, d, pts[[0]], pts[[1]], cfg, prior=self.prior)
 
     def _status(self) -> None:
         recent = self.request_s[-100:]
@@ -151,6 +168,10 @@ class RefineNode(Node):
                                f"{', '.join(sorted(METHODS))}")  # fmt: skip
         if req.seed < 0:
             raise RequestError(f"seed must be >= 0, got {req.seed}")
+        m = METHODS[method]
+        if m.init == "keypoints" and m.init_config.start == "prior" and self.prior is None:
+            raise RequestError(f"method {method!r} starts from the grasp prior: "
+                               f"{self.prior_error}")  # fmt: skip
         steps = int(req.steps) if req.steps > 0 else self.defaults.steps
         n = int(req.n_candidates) if req.n_candidates > 0 else self.defaults.n_candidates
         if steps > int(p["max_steps"]):
@@ -241,7 +262,7 @@ class RefineNode(Node):
             res = self._in_worker(
                 lambda should_stop: refine_cloud(pts, nrm, first, second, cfg,
                                                  frame=str(self.p["base_frame"]),
-                                                 should_stop=should_stop),
+                                                 should_stop=should_stop, prior=self.prior),
                 min(wait, limit) if wait > 0 else limit, req.requester.strip())  # fmt: skip
             resp.grasps = grasps_to_msgs(res.grasps, res.energy, res.score, res.method,
                                          stamp=req.cloud.header.stamp)  # fmt: skip

@@ -155,7 +155,8 @@ def refine_cloud(points, normals, first_keypoints=(), second_keypoints=(),
                  object_id: str = "cloud", object_model: ObjectModel | None = None,
                  geometry: CloudGeometry | None = None,
                  layout: DualArmLayout = DEFAULT_LAYOUT,
-                 should_stop: Callable[[], bool] | None = None) -> RefineResult:  # fmt: skip
+                 should_stop: Callable[[], bool] | None = None,
+                 prior=None) -> RefineResult:  # fmt: skip
     """Optimise ``config.n_candidates`` hand pairs on the cloud; ranked grasps in ``frame``.
 
     ``points`` (N, 3) and ``normals`` (N, 3) or None (estimated) are the object's cloud in
@@ -164,7 +165,8 @@ def refine_cloud(points, normals, first_keypoints=(), second_keypoints=(),
     already built grid / cloud geometry (e.g. several requests on one cloud). Raises
     :class:`RefineError` (a ValueError) for input that cannot be refined, and
     :class:`~bidex_refine.optimizer.OptimizationStopped` when ``should_stop`` (asked before
-    every optimiser step) says to stop."""
+    every optimiser step) says to stop. Methods with the grasp-ready start (``ours``) need
+    ``prior``, a :class:`bidex_refine.grasp_prior.GraspPrior`."""
     t0 = time.perf_counter()
     try:
         method = get_method(config.method)
@@ -177,6 +179,9 @@ def refine_cloud(points, normals, first_keypoints=(), second_keypoints=(),
                           "(e.g. 'ours') or a random-init one (e.g. 'bimangrasp')")  # fmt: skip
     if frame not in FRAMES:
         raise RefineError(f"frame must be one of {FRAMES}, got {frame!r}")
+    if method.init == "keypoints" and method.init_config.start == "prior" and prior is None:
+        raise RefineError(f"method {method.name!r} starts from the grasp prior, and none is "
+                          "loaded (bidex train --model prior writes models/grasp_prior.npz)")
     if config.hand_assignment == "nearest_arm" and frame != "base":
         raise RefineError(f"hand_assignment 'nearest_arm' needs clouds in the base frame, got "
                           f"{frame!r}")  # fmt: skip
@@ -210,7 +215,7 @@ def refine_cloud(points, normals, first_keypoints=(), second_keypoints=(),
     grid_s = time.perf_counter() - t_grid
     try:
         if method.init == "keypoints":
-            pos, rot, q = keypoint_init(geo, keypoints, config.seed, method.init_config)
+            pos, rot, q = keypoint_init(geo, keypoints, config.seed, method.init_config, prior)
         else:
             pos, rot, q = random_init(geo, n, config.seed, method.init_config)
     except ValueError as exc:
@@ -220,7 +225,9 @@ def refine_cloud(points, normals, first_keypoints=(), second_keypoints=(),
         energy_config = replace(energy_config, w_table=float(config.w_table),
                                 table_height=float(config.table_height))  # fmt: skip
     hands = HandPair()
-    pose, idx = initial_state(hands, pos, rot, q, config.seed)
+    nearest = method.init_config.contacts == "nearest"
+    pose, idx = initial_state(hands, pos, rot, q, config.seed,
+                              obj.signed_distance if nearest else None)  # fmt: skip
     t_opt = time.perf_counter()
     threads_before = torch.get_num_threads()
     if config.torch_threads:

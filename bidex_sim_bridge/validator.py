@@ -191,6 +191,18 @@ class GraspValidator:
             controls[i, m.nu + 3 * m.nmocap :] = d.mocap_quat.ravel()
         return states, controls, pen, hand_pen, self_pen
 
+    def start_overlaps(self, grasps: BimanualGrasp) -> dict[str, np.ndarray]:
+        """The protocol's first, static test without simulating: per grasp the deepest
+        hand-object, hand-hand and within-hand overlap [m] at the grasp pose, and whether all
+        three are under the protocol's limits (``ok``)."""
+        if grasps.frame != "object":
+            raise GraspError("the validator needs grasps in the object frame")
+        _, _, pen, hand_pen, self_pen = self._initial(grasps)
+        c = self.config
+        ok = ((pen < c.max_penetration_m) & (hand_pen < c.max_hand_hand_penetration_m)
+              & (self_pen < c.max_self_penetration_m))  # fmt: skip
+        return {"penetration": pen, "hand_hand": hand_pen, "self": self_pen, "ok": ok}
+
     # --- protocol --------------------------------------------------------------------------
     def validate(self, grasps: BimanualGrasp, on_invalid: str = "mark",
                  skip: list[str | None] | None = None) -> ValidationResult:  # fmt: skip

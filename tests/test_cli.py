@@ -110,12 +110,16 @@ def _start_positions(grasps_file: str) -> np.ndarray:
 
 
 def _expected_starts(method_name: str, keypoints: np.ndarray, seed: int = 0) -> np.ndarray:
+    from bidex.paths import ROOT
+    from bidex_affordance.defaults import GRASP_PRIOR
     from bidex_common.objects import load_object
+    from bidex_refine.grasp_prior import GraspPrior
     from bidex_refine.initializations import keypoint_init
     from bidex_refine.methods import get_method
 
     method = get_method(method_name)
-    return keypoint_init(load_object("box/000"), keypoints, seed, method.init_config)[0]
+    prior = GraspPrior.load(ROOT / GRASP_PRIOR)
+    return keypoint_init(load_object("box/000"), keypoints, seed, method.init_config, prior)[0]
 
 
 @pytest.mark.parametrize("method", ["ours", "oracle"])

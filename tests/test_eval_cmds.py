@@ -29,7 +29,7 @@ def test_table3_then_table1_and_steps_share_records(tiny_dataset, tmp_path):
     assert main(["eval", "table3", *_args(tiny_dataset, tmp_path, "--objects", "box/010")]) == 0
     t3 = json.loads((tmp_path / "table3.json").read_text())
     by_method = {r["method"]: r for r in t3["rows"]}
-    assert set(by_method) == {"bimangrasp", "ours", "oracle", "oracle-normal"}
+    assert set(by_method) == {"bimangrasp", "ours", "ours-ray", "oracle", "oracle-ray"}
     records = json.loads((tmp_path / "eval_records.json").read_text())["records"]
     for method, row in by_method.items():
         # the table is a view of the stored records: the row pools exactly the method's record

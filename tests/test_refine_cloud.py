@@ -48,10 +48,31 @@ def keypoints(cloud):
 
 
 @pytest.fixture(scope="module")
-def result(cloud, keypoints):
+def prior():
+    """The shipped grasp prior (models/grasp_prior.npz) of ours' grasp-ready start."""
+    from bidex.paths import ROOT
+    from bidex_affordance.defaults import GRASP_PRIOR
+    from bidex_refine.grasp_prior import load_prior_cached
+
+    return load_prior_cached(ROOT / GRASP_PRIOR)
+
+
+@pytest.fixture(scope="module")
+def result(cloud, keypoints, prior):
     pts, nrm = cloud
     plus_y, minus_y = keypoints
-    return refine_cloud(pts, nrm, [plus_y], [minus_y], SMALL)
+    return refine_cloud(pts, nrm, [plus_y], [minus_y], SMALL, prior=prior)
+
+
+def test_the_grasp_ready_start_needs_the_prior_and_the_ray_start_does_not(cloud, keypoints):
+    from dataclasses import replace
+
+    pts, nrm = cloud
+    plus_y, minus_y = keypoints
+    with pytest.raises(RefineError, match="grasp prior"):
+        refine_cloud(pts, nrm, [plus_y], [minus_y], SMALL)
+    res = refine_cloud(pts, nrm, [plus_y], [minus_y], replace(SMALL, method="ours-ray", steps=2))
+    assert res.method == "ours-ray" and len(res) == 4
 
 
 def test_refine_returns_ranked_base_frame_grasps_with_finite_energies(result):
@@ -92,13 +113,14 @@ def test_assign_hands_modes():
     np.testing.assert_array_equal(kp[0], [b[0], a[0]])
 
 
-def test_keypoint_pairs_are_cycled_and_results_truncated(cloud, keypoints):
+def test_keypoint_pairs_are_cycled_and_results_truncated(cloud, keypoints, prior):
     pts, nrm = cloud
     plus_y, minus_y = keypoints
     cfg = RefineConfig(steps=2, n_candidates=3, grid_resolution=24,
                        hand_assignment="first_right", max_grasps=2)  # fmt: skip
     geo = CloudGeometry.build(pts, nrm)
-    res = refine_cloud(None, None, [plus_y, minus_y], [minus_y, plus_y], cfg, geometry=geo)
+    res = refine_cloud(None, None, [plus_y, minus_y], [minus_y, plus_y], cfg, geometry=geo,
+                       prior=prior)  # fmt: skip
     assert len(res) == 2 and res.n_candidates == 3
     assert (res.grasps.first_hand == 0).all()
 
@@ -112,13 +134,14 @@ def test_random_init_baseline_runs_on_the_cloud_hull(cloud):
     assert np.isfinite(res.energy).all()
 
 
-def test_object_frame_clouds_need_an_explicit_hand_assignment(cloud, keypoints):
+def test_object_frame_clouds_need_an_explicit_hand_assignment(cloud, keypoints, prior):
     pts, nrm = cloud
     kp1, kp2 = keypoints
     with pytest.raises(RefineError, match="base frame"):
-        refine_cloud(pts, nrm, [kp1], [kp2], SMALL, frame="object")
+        refine_cloud(pts, nrm, [kp1], [kp2], SMALL, frame="object", prior=prior)
     cfg = RefineConfig(steps=1, n_candidates=1, grid_resolution=16, hand_assignment="first_left")
-    res = refine_cloud(pts - CENTRE, nrm, [kp1 - CENTRE], [kp2 - CENTRE], cfg, frame="object")
+    res = refine_cloud(pts - CENTRE, nrm, [kp1 - CENTRE], [kp2 - CENTRE], cfg, frame="object",
+                       prior=prior)  # fmt: skip
     assert res.grasps.frame == "object"
     with pytest.raises(RefineError, match="frame must be one of"):
         refine_cloud(pts, nrm, [kp1], [kp2], cfg, frame="camera")
@@ -133,7 +156,7 @@ def test_object_frame_clouds_need_an_explicit_hand_assignment(cloud, keypoints):
     ({"first": [[np.nan, 0.0, 0.0]]}, "NaN or inf"),
     ({"points": np.zeros((3, 3))}, "bad cloud"),
 ])  # fmt: skip
-def test_bad_requests_are_refine_errors(cloud, keypoints, kwargs, words):
+def test_bad_requests_are_refine_errors(cloud, keypoints, prior, kwargs, words):
     pts, nrm = cloud
     args = {"points": pts, "normals": nrm, "first": [keypoints[0]], "second": [keypoints[1]],
             "config": SMALL}  # fmt: skip
@@ -142,7 +165,7 @@ def test_bad_requests_are_refine_errors(cloud, keypoints, kwargs, words):
         args["normals"] = None
     with pytest.raises(RefineError, match=words.replace("(", r"\(")):
         refine_cloud(args["points"], args["normals"], args["first"], args["second"],
-                     args["config"])  # fmt: skip
+                     args["config"], prior=prior)  # fmt: skip
 
 
 def test_bad_configs_are_refine_errors():
