@@ -17,6 +17,7 @@ import argparse
 import hashlib
 import json
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -164,6 +165,15 @@ def _sources(args: argparse.Namespace, methods: tuple[str, ...], object_ids: lis
             sources.labels = load_label_pairs(args.data, object_ids)
         except ValueError as exc:  # an unreadable shard: say which
             raise SystemExit(f"error: {exc}") from None
+        stale = labels_on_another_cloud(args.data, sorted(sources.labels))
+        if stale:
+            # their keypoint indices point at other points of today's cloud: an oracle on them
+            # starts off its labels, and failures would be classed against wrong regions
+            print(f"note: labels of {', '.join(stale)} were made on another sampling of the "
+                  "object's cloud and are not used (relabel them: bidex validate --dataset "
+                  f"{args.data} --objects {' '.join(stale)})", file=sys.stderr)  # fmt: skip
+            for oid in stale:
+                del sources.labels[oid]
         tags["labels"] = "labels"
     if any(uses_prior(m) for m in methods) and Path(args.prior).exists():
         from bidex_refine.grasp_prior import GraspPrior
@@ -174,6 +184,21 @@ def _sources(args: argparse.Namespace, methods: tuple[str, ...], object_ids: lis
             raise SystemExit(f"error: {exc}") from None
         tags["prior"], files["prior"] = file_tag(args.prior), Path(args.prior)
     return sources, tags, files
+
+
+def labels_on_another_cloud(data: str | Path, object_ids: list[str]) -> list[str]:
+    """The objects whose shard labels index another point cloud than the one sampled now
+    (their header's points hash differs; see bidex_affordance.datagen.points_fingerprint)."""
+    from bidex_affordance.datagen import points_fingerprint, read_shard_labels, shard_path
+    from bidex_common.objects import load_object
+
+    stale = []
+    for oid in object_ids:
+        header = read_shard_labels(shard_path(Path(data), oid))[0]
+        stored = header.get("points_hash")
+        if stored is not None and stored != points_fingerprint(load_object(oid).points):
+            stale.append(oid)
+    return stale
 
 
 def uses_prior(method: str) -> bool:

@@ -36,6 +36,12 @@ _SURFACE_NORMAL = InitConfig(normal_weight=1.0)
 # similar surface patch (bidex_refine.grasp_prior), its active contacts on the links nearest
 # the surface. The paper's ray start stays as the *-ray rows.
 _PRIOR_START = InitConfig(start="prior", contacts="nearest")
+# A start that is nearly a grasp needs a local search, not BimanGrasp's hot one (T0 = 18
+# throws the retrieved pose away in the first hundred steps). Chosen on seen objects only
+# (scripts/tune_prior_start.py, results/tune_prior_start.json: ours on six seen objects, 72
+# candidates, valid at 10/100/1K steps 6/8/21 with the default schedule, 4/25/34 with this
+# one, 3/22/33 at T0 = 0.5).
+_PRIOR_ANNEALING = AnnealingConfig(temperature=2.0, step_size=0.002, switch_probability=0.2)
 
 METHODS: dict[str, MethodConfig] = {
     "bimangrasp": MethodConfig(
@@ -49,7 +55,7 @@ METHODS: dict[str, MethodConfig] = {
     ),
     "ours": MethodConfig(
         "ours", "keypoints", keypoint_source="model", default_steps=1000,
-        init_config=_PRIOR_START,
+        init_config=_PRIOR_START, annealing=_PRIOR_ANNEALING,
         description="predicted first + conditional second keypoints, grasp-ready start from "
                     "the grasp prior, bimanual refinement",
     ),
@@ -60,12 +66,12 @@ METHODS: dict[str, MethodConfig] = {
     ),
     "ours-uni": MethodConfig(
         "ours-uni", "keypoints", keypoint_source="model", default_steps=1000,
-        energy=_INDEPENDENT, init_config=_PRIOR_START,
+        energy=_INDEPENDENT, init_config=_PRIOR_START, annealing=_PRIOR_ANNEALING,
         description="ours refined with single-hand energies",
     ),
     "ours-joint": MethodConfig(
         "ours-joint", "keypoints", keypoint_source="joint-model", default_steps=1000,
-        init_config=_PRIOR_START,
+        init_config=_PRIOR_START, annealing=_PRIOR_ANNEALING,
         description="ours with keypoints from the joint (non-sequential) affordance ablation",
     ),
     "ours-normal": MethodConfig(
@@ -81,7 +87,7 @@ METHODS: dict[str, MethodConfig] = {
     ),
     "oracle": MethodConfig(
         "oracle", "keypoints", keypoint_source="labels", default_steps=1000,
-        init_config=_PRIOR_START,
+        init_config=_PRIOR_START, annealing=_PRIOR_ANNEALING,
         description="ground-truth label keypoints, same start rule, optimiser and budget as "
                     "ours",
     ),

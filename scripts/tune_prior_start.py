@@ -19,6 +19,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from bidex.eval_cmds import labels_on_another_cloud
 from bidex.provenance import provenance, write_json
 from bidex_affordance.defaults import AFFORDANCE_CHECKPOINT as CHECKPOINT
 from bidex_affordance.defaults import GRASP_PRIOR
@@ -68,6 +69,10 @@ def main() -> None:
     from bidex_refine.grasp_prior import GraspPrior
 
     labels = load_label_pairs(ROOT / "data/affordance", args.objects)
+    stale = labels_on_another_cloud(ROOT / "data/affordance", sorted(labels))
+    if stale and "oracle" in args.methods.split(","):
+        raise SystemExit(f"error: the labels of {stale} index another sampling of their clouds; "
+                         "the oracle would start off them (bidex validate --dataset relabels)")
     sources = InitSources(model=load_checkpoint(ROOT / CHECKPOINT)[0],
                           prior=GraspPrior.load(ROOT / GRASP_PRIOR), labels=labels)
     variants = [parse_variant(v) for v in args.variant]

@@ -205,3 +205,32 @@ def test_tables_and_the_record_store_carry_provenance(tiny_dataset, tmp_path):
         assert block["command"].startswith("bidex ")
         assert set(block) >= {"commit", "dirty", "checkpoints", "data_manifest_sha256",
                               "protocol_version", "created"}  # fmt: skip
+
+
+def test_labels_made_on_another_cloud_are_not_used(tiny_dataset, tmp_path, capsys):
+    import shutil
+
+    import numpy as np
+
+    from bidex.eval_cmds import labels_on_another_cloud
+    from bidex_affordance.datagen import shard_path
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny_dataset, data)
+    assert labels_on_another_cloud(data, ["box/000", "box/010"]) == []
+    path = shard_path(data, "box/010")
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    header = json.loads(str(arrays["header"]))
+    arrays["header"] = np.array(json.dumps({**header, "points_hash": "0" * 16}))
+    np.savez(path, **arrays)
+    assert labels_on_another_cloud(data, ["box/000", "box/010"]) == ["box/010"]
+    # the oracle then has no labels for box/010: it is skipped with the reason, not run off them
+    args = ["--quick", "--data", str(data), "--results", str(tmp_path), "--threads", "1",
+            "--objects", "box/010", "--methods", "oracle"]  # fmt: skip
+    assert main(["eval", "table3", *args]) == 0
+    out, err = capsys.readouterr()
+    assert "box/010 were made on another sampling" in err
+    assert "oracle: box/010: no labels" in out + err
+    store = tmp_path / "eval_records.json"
+    assert not store.exists() or not json.loads(store.read_text())["records"]
