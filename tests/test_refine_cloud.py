@@ -90,10 +90,18 @@ def test_refine_returns_ranked_base_frame_grasps_with_finite_energies(result):
     assert set(result.timings) == {"grid_s", "optimize_s", "total_s"}
 
 
-def test_nearest_arm_gives_each_keypoint_to_the_nearer_arm(result):
+def test_nearest_arm_gives_each_keypoint_to_the_nearer_arm(result, cloud, keypoints):
+    from dataclasses import replace
+
     # first keypoint on the +y face: the left arm's base is at y = +0.35
     assert (result.grasps.first_hand == 1).all()
-    pos = result.grasps.wrist_pos
+    # where each hand then sits: the ray start puts each wrist on its keypoint's side (a
+    # retrieved grasp may wrap a corner, its wrist past the centre, so ours is not used here)
+    pts, nrm = cloud
+    plus_y, minus_y = keypoints
+    ray = refine_cloud(pts, nrm, [plus_y], [minus_y], replace(SMALL, method="ours-ray"))
+    assert (ray.grasps.first_hand == 1).all()
+    pos = ray.grasps.wrist_pos
     assert (pos[:, 0, 1] < 0).all() and (pos[:, 1, 1] > 0).all()
 
 
