@@ -175,8 +175,9 @@ def test_keypoint_refinement_returns_ranked_base_frame_grasps(probe):
     assert r["names_ok"] and r["problems"] == [None] * 4
     # the first keypoint is on the +y face, nearer the left arm (base at y = +0.35)
     assert r["first_sides"] == ["left"] * 4
+    # (which side of the box each wrist then sits on is test_refine_cloud's: a retrieved
+    # grasp may wrap a corner with its wrist past the centre)
     pos = np.array(r["wrist_pos"])  # [B, 2 (right, left), 3], base frame
-    assert (pos[:, 0, 1] < 0).all() and (pos[:, 1, 1] > 0).all()
     assert (np.linalg.norm(pos - [0.55, 0.0, 0.06], axis=-1) < 0.3).all()
 
 
