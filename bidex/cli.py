@@ -468,9 +468,10 @@ def build_parser() -> argparse.ArgumentParser:
     from bidex import eval_cmds
 
     p = sub.add_parser("eval", help="reproduce the paper's tables")
-    p.add_argument("table", choices=["table1", "table2", "steps", "table3", "labels"],
+    p.add_argument("table", choices=["table1", "table2", "steps", "table3", "labels", "targets"],
                    help="labels: the first-hand target's split-half agreement vs grasps per "
-                        "object (no model)")  # fmt: skip
+                        "object (no model); targets: the affordance start's claims with "
+                        "intervals, from the stored records (runs nothing)")  # fmt: skip
     p.add_argument("--data", default="data/affordance", type=repo_path,
                    help="labelled dataset (bidex datagen)")
     p.add_argument("--checkpoint", type=repo_path,

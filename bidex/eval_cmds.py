@@ -461,4 +461,147 @@ def _write_table(args: argparse.Namespace, got: Collected, name: str, rows: list
     return 0
 
 
-COMMANDS = {"table1": cmd_table1, "steps": cmd_steps, "table3": cmd_table3}
+def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a success rate k / n."""
+    if n == 0:
+        return (0.0, 1.0)
+    p, d = k / n, 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return (max(0.0, c - h), min(1.0, c + h))
+
+
+def _pooled(records: list[dict], method: str, steps: int, objects: set[str]) -> dict | None:
+    rows = [r for r in records if r["method"] == method and r["steps"] == steps
+            and r["object"] in objects]  # fmt: skip
+    if not rows:
+        return None
+    k, n = sum(r["n_success"] for r in rows), sum(r["n"] for r in rows)
+    lo, hi = wilson_interval(k, n)
+    cpu = sum(r["cpu_s"] for r in rows)
+    return {"method": method, "steps": steps, "n_objects": len(rows), "n_success": k, "n": n,
+            "rate": round(k / n, 4), "ci95": [round(lo, 4), round(hi, 4)],
+            "valid_per_cpu_s": round(k / cpu, 5) if cpu else None,
+            "by_object": {r["object"]: r["n_success"] for r in rows}}  # fmt: skip
+
+
+def _ratio_interval(a: dict, b: dict, key: str, draws: int = 4000, seed: int = 0
+                    ) -> list[float] | None:  # fmt: skip
+    """95 % bootstrap interval (objects resampled with replacement) of a's pooled ``key``
+    (rate or valid grasps per CPU-second) over b's, on the objects both ran."""
+    import numpy as np
+
+    common = sorted(set(a["by_object"]) & set(b["by_object"]))
+    if not common:
+        return None
+    rng = np.random.default_rng(seed)
+    pick = rng.integers(len(common), size=(draws, len(common)))
+    num_a = np.array([a["by_object"][o] for o in common], float)
+    num_b = np.array([b["by_object"][o] for o in common], float)
+    if key == "rate":  # equal candidates per object: the ratio of the summed successes
+        den_a = den_b = np.ones(len(common))
+    else:
+        den_a = np.array([a["cpu_by_object"][o] for o in common])
+        den_b = np.array([b["cpu_by_object"][o] for o in common])
+    ra = num_a[pick].sum(1) / den_a[pick].sum(1)
+    rb = num_b[pick].sum(1) / den_b[pick].sum(1)
+    ratio = np.where(rb > 0, ra / np.maximum(rb, 1e-12), np.inf)
+    lo, hi = np.percentile(ratio, [2.5, 97.5])
+    return [round(float(lo), 3), round(float(hi), 3)]
+
+
+TARGET_METHODS = ("bimangrasp", "ours", "ours-ray", "oracle", "oracle-ray")
+
+
+def cmd_targets(args: argparse.Namespace) -> int:
+    """The affordance start's claims (paper Table I and Fig. 3), each with its interval and
+    whether it holds, from the stored records (runs nothing)."""
+    methods = _methods(args, TARGET_METHODS)
+    budgets = {m: _budgets(args, m in BASELINES) for m in methods}
+    args.no_run = True
+    got = collect(args, methods, budgets)
+    records = got.records
+    groups = {"unseen": {r["object"] for r in records if r["split"] == "unseen"},
+              "novel": {r["object"] for r in records if r["split"] == "novel"}}
+    cells: dict[str, dict] = {}
+    for g, objs in groups.items():
+        for m in methods:
+            for steps in budgets[m]:
+                c = _pooled(records, m, steps, objs)
+                if c:
+                    c["cpu_by_object"] = {r["object"]: r["cpu_s"] for r in records
+                                          if r["method"] == m and r["steps"] == steps
+                                          and r["object"] in objs}  # fmt: skip
+                    cells[f"{m}@{steps}/{g}"] = c
+
+    def cell(key: str) -> dict | None:
+        return cells.get(key)
+
+    claims = []
+
+    def ratio_claim(name: str, a: str, b: str, key: str, at_least: float) -> None:
+        ca, cb = cell(a), cell(b)
+        if not (ca and cb):
+            claims.append({"claim": name, "holds": None, "why": f"no records for {a} or {b}"})
+            return
+        # both on the objects both ran (the oracle has no labels for some)
+        common = sorted(set(ca["by_object"]) & set(cb["by_object"]))
+        den = "cpu_by_object" if key == "cpu" else None
+        va, vb = (sum(c["by_object"][o] for o in common)
+                  / (sum(c[den][o] for o in common) if den else 1) for c in (ca, cb))
+        ratio = va / vb if vb else float("inf")
+        claims.append({"claim": name, "a": a, "b": b, "objects": len(common),
+                       "value": round(ratio, 3), "ci95": _ratio_interval(ca, cb, key),
+                       "target": at_least, "holds": bool(ratio >= at_least)})  # fmt: skip
+
+    def rate_claim(name: str, a: str, op: str, level: float) -> None:
+        ca = cell(a)
+        if not ca:
+            claims.append({"claim": name, "holds": None, "why": f"no records for {a}"})
+            return
+        holds = ca["rate"] >= level if op == ">=" else ca["rate"] > level
+        claims.append({"claim": name, "a": a, "value": ca["rate"], "ci95": ca["ci95"],
+                       "target": f"{op} {level}", "holds": bool(holds)})  # fmt: skip
+
+    ratio_claim("ours@1K >= bimangrasp@10K (unseen)", "ours@1000/unseen",
+                "bimangrasp@10000/unseen", "rate", 1.0)
+    ratio_claim("ours@1K >= 2.5x bimangrasp@1K (unseen)", "ours@1000/unseen",
+                "bimangrasp@1000/unseen", "rate", 2.5)
+    rate_claim("ours@100 >= 10 % (unseen)", "ours@100/unseen", ">=", 0.10)
+    rate_claim("ours@10 > 0 (unseen)", "ours@10/unseen", ">", 0.0)
+    ratio_claim("oracle@1K >= ours@1K (unseen, objects with labels)", "oracle@1000/unseen",
+                "ours@1000/unseen", "rate", 1.0)
+    ratio_claim("validated grasps per CPU-second: ours@1K >= 5x bimangrasp@10K (unseen)",
+                "ours@1000/unseen", "bimangrasp@10000/unseen", "cpu", 5.0)
+    ratio_claim("grasp-ready start vs the paper's ray start, ours@1K (unseen)",
+                "ours@1000/unseen", "ours-ray@1000/unseen", "rate", 1.0)
+    ratio_claim("grasp-ready start vs the ray start, oracle@1K (unseen)",
+                "oracle@1000/unseen", "oracle-ray@1000/unseen", "rate", 1.0)
+    nov, uns = cell("ours@1000/novel"), cell("ours@1000/unseen")
+    if nov and uns:
+        gap = uns["rate"] - nov["rate"]
+        claims.append({"claim": "novel within 5 points of unseen (ours@1K)",
+                       "value": round(gap, 4), "unseen": uns["rate"], "novel": nov["rate"],
+                       "novel_ci95": nov["ci95"], "target": "<= 0.05",
+                       "holds": bool(gap <= 0.05)})  # fmt: skip
+    lines = ["| claim | value | 95 % interval | target | holds |", "|---|---|---|---|---|"]
+    for c in claims:
+        ci = c.get("ci95") or c.get("novel_ci95")
+        ci_s = f"{ci[0]:.3g}-{ci[1]:.3g}" if ci else "—"
+        value = c.get("value", "—")
+        held = {True: "yes", False: "no", None: "not measured"}[c["holds"]]
+        lines.append(f"| {c['claim']} | {value} | {ci_s} | {c.get('target', '—')} | {held} |")
+    lines += ["", "| method | steps | split | valid | rate | 95 % interval | valid per CPU-s |",
+              "|---|---|---|---|---|---|---|"]
+    for key, c in cells.items():
+        split = key.split("/")[1]
+        lines.append(f"| {c['method']} | {c['steps']} | {split} | {c['n_success']}/{c['n']} | "
+                     f"{100 * c['rate']:.1f}% | {100 * c['ci95'][0]:.1f}-"
+                     f"{100 * c['ci95'][1]:.1f}% | {c['valid_per_cpu_s']} |")  # fmt: skip
+    for c in cells.values():
+        c.pop("cpu_by_object", None)
+    return _write_table(args, got, "targets", claims, lines, {"cells": cells})
+
+
+COMMANDS = {"table1": cmd_table1, "steps": cmd_steps, "table3": cmd_table3,
+            "targets": cmd_targets}

@@ -234,3 +234,23 @@ def test_labels_made_on_another_cloud_are_not_used(tiny_dataset, tmp_path, capsy
     assert "oracle: box/010: no labels" in out + err
     store = tmp_path / "eval_records.json"
     assert not store.exists() or not json.loads(store.read_text())["records"]
+
+
+def test_wilson_interval_and_the_ratio_bootstrap():
+    from bidex.eval_cmds import _pooled, _ratio_interval, wilson_interval
+
+    lo, hi = wilson_interval(21, 110)
+    assert lo == pytest.approx(0.1283, abs=1e-3) and hi == pytest.approx(0.2747, abs=1e-3)
+    assert wilson_interval(0, 20)[0] == 0.0 and 0.1 < wilson_interval(0, 20)[1] < 0.2
+    # a method twice as good on every one of 8 objects: the interval sits around 2
+    records = []
+    for i in range(8):
+        for method, k in (("a", 4 + i % 3), ("b", 2 + i % 3 - (i % 3) // 2)):
+            records.append({"method": method, "steps": 1000, "object": f"o/{i}", "n": 16,
+                            "n_success": k, "cpu_s": 10.0})  # fmt: skip
+    objs = {f"o/{i}" for i in range(8)}
+    a, b = (_pooled(records, m, 1000, objs) for m in ("a", "b"))
+    assert a["n"] == b["n"] == 128 and a["rate"] > b["rate"]
+    lo, hi = _ratio_interval(a, b, "rate")
+    assert lo < a["n_success"] / b["n_success"] < hi and lo > 1.5
+    assert _pooled(records, "c", 1000, objs) is None
