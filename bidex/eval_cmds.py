@@ -529,6 +529,7 @@ def cmd_targets(args: argparse.Namespace) -> int:
             for steps in budgets[m]:
                 c = _pooled(records, m, steps, objs)
                 if c:
+                    c["split"] = g
                     c["cpu_by_object"] = {r["object"]: r["cpu_s"] for r in records
                                           if r["method"] == m and r["steps"] == steps
                                           and r["object"] in objs}  # fmt: skip

@@ -323,7 +323,31 @@ def _diagnosis(data: dict) -> list[str]:
     return out
 
 
+def _targets(data: dict) -> list[str]:
+    rows = []
+    for c in data["rows"]:
+        ci = c.get("ci95") or c.get("novel_ci95")
+        held = {True: "yes", False: "no", None: "not measured"}[c.get("holds")]
+        rows.append([c["claim"], _num(c.get("value"), 3),
+                     f"{ci[0]:.3g}-{ci[1]:.3g}" if ci else "—", str(c.get("target", "—")),
+                     held])  # fmt: skip
+    out = _table(["claim", "value", "95 % interval", "target", "holds"], rows)
+    out += ["", "Ratios are of pooled success rates (or validated grasps per CPU-second) on "
+            "the objects both methods ran; their intervals resample objects (bootstrap), the "
+            "rates' are Wilson intervals.", ""]  # fmt: skip
+    cells = sorted(data.get("cells", {}).values(),
+                   key=lambda c: (c.get("split", ""), c["method"], c["steps"]))  # fmt: skip
+    out += _table(["split", "method", "steps", "objects", "valid", "rate", "95 % interval",
+                   "valid per CPU-s"],
+                  [[c.get("split", "—"), c["method"], str(c["steps"]), str(c["n_objects"]),
+                    f"{c['n_success']}/{c['n']}", f"{100 * c['rate']:.1f}%",
+                    f"{100 * c['ci95'][0]:.1f}-{100 * c['ci95'][1]:.1f}%",
+                    _num(c.get("valid_per_cpu_s"), 4)] for c in cells])  # fmt: skip
+    return out + _skipped(data)
+
+
 SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
+    "targets": ("The affordance start's claims, with intervals", _targets),
     "geometry": ("One geometry: optimiser field and collision shape", _geometry),
     "geometry_library": ("One geometry: every library object", _geometry),
     "diagnosis": ("Diagnosis: why refined starts fail", _diagnosis),
@@ -401,6 +425,18 @@ def headline_lines(results: Results) -> list[str]:
                      f"{_pct(ours['groups']['unseen'])} at 1K steps; BimanGrasp "
                      f"{_pct(base_1k['groups']['unseen'])} at 1K, "
                      f"{_pct(base_10k['groups']['unseen'])} at 10K.")  # fmt: skip
+    targets = results.get("targets")
+    claims = {c["claim"]: c for c in (targets or {}).get("rows", []) if c.get("holds") is not None}
+    cells = (targets or {}).get("cells", {})
+    vs_10k = claims.get("ours@1K >= bimangrasp@10K (unseen)")
+    if vs_10k and vs_10k.get("ci95"):
+        low, high = vs_10k["ci95"]
+        early = [cells.get(f"ours@{k}/unseen") for k in (10, 100)]
+        early_s = " and ".join(f"{100 * c['rate']:.1f} % ({c['n_success']}/{c['n']}) at "
+                               f"{c['steps']}" for c in early if c)  # fmt: skip
+        lines.append(f"- **Affordance start**, unseen objects: ours at 1K steps validates "
+                     f"{vs_10k['value']:.2f}x as often as BimanGrasp at 10K (95 % interval "
+                     f"{low:.2f}-{high:.2f}); ours {early_s} steps.")  # fmt: skip
     t2 = results.get("table2")
     first, second = _row(t2, setting="first", split="unseen"), _row(t2, setting="second_gt",
                                                                    split="unseen")  # fmt: skip
@@ -426,7 +462,7 @@ def headline_lines(results: Results) -> list[str]:
     return lines
 
 
-HEADLINE_SOURCES = ("table1", "table2", "table3", "sim_trials", "bench_graph")
+HEADLINE_SOURCES = ("table1", "targets", "table2", "table3", "sim_trials", "bench_graph")
 
 
 def headline_block(results: Results) -> str:
