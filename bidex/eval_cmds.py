@@ -506,8 +506,10 @@ def _ratio_interval(a: dict, b: dict, key: str, draws: int = 4000, seed: int = 0
     ra = num_a[pick].sum(1) / den_a[pick].sum(1)
     rb = num_b[pick].sum(1) / den_b[pick].sum(1)
     ratio = np.where(rb > 0, ra / np.maximum(rb, 1e-12), np.inf)
-    lo, hi = np.percentile(ratio, [2.5, 97.5])
-    return [round(float(lo), 3), round(float(hi), 3)]
+    # no interpolation: a draw in which b validated nothing is an infinite ratio
+    lo, hi = (float(v) for v in np.percentile(ratio, [2.5, 97.5], method="nearest"))
+    return [round(lo, 3) if math.isfinite(lo) else None,
+            round(hi, 3) if math.isfinite(hi) else None]
 
 
 TARGET_METHODS = ("bimangrasp", "ours", "ours-ray", "oracle", "oracle-ray")
@@ -588,7 +590,7 @@ def cmd_targets(args: argparse.Namespace) -> int:
     lines = ["| claim | value | 95 % interval | target | holds |", "|---|---|---|---|---|"]
     for c in claims:
         ci = c.get("ci95") or c.get("novel_ci95")
-        ci_s = f"{ci[0]:.3g}-{ci[1]:.3g}" if ci else "—"
+        ci_s = "-".join("inf" if v is None else f"{v:.3g}" for v in ci) if ci else "—"
         value = c.get("value", "—")
         held = {True: "yes", False: "no", None: "not measured"}[c["holds"]]
         lines.append(f"| {c['claim']} | {value} | {ci_s} | {c.get('target', '—')} | {held} |")

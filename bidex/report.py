@@ -329,7 +329,8 @@ def _targets(data: dict) -> list[str]:
         ci = c.get("ci95") or c.get("novel_ci95")
         held = {True: "yes", False: "no", None: "not measured"}[c.get("holds")]
         rows.append([c["claim"], _num(c.get("value"), 3),
-                     f"{ci[0]:.3g}-{ci[1]:.3g}" if ci else "—", str(c.get("target", "—")),
+                     "-".join("inf" if v is None else f"{v:.3g}" for v in ci) if ci else "—",
+                     str(c.get("target", "—")),
                      held])  # fmt: skip
     out = _table(["claim", "value", "95 % interval", "target", "holds"], rows)
     out += ["", "Ratios are of pooled success rates (or validated grasps per CPU-second) on "
@@ -430,13 +431,13 @@ def headline_lines(results: Results) -> list[str]:
     cells = (targets or {}).get("cells", {})
     vs_10k = claims.get("ours@1K >= bimangrasp@10K (unseen)")
     if vs_10k and vs_10k.get("ci95"):
-        low, high = vs_10k["ci95"]
+        low, high = ("inf" if v is None else f"{v:.2f}" for v in vs_10k["ci95"])
         early = [cells.get(f"ours@{k}/unseen") for k in (10, 100)]
         early_s = " and ".join(f"{100 * c['rate']:.1f} % ({c['n_success']}/{c['n']}) at "
                                f"{c['steps']}" for c in early if c)  # fmt: skip
         lines.append(f"- **Affordance start**, unseen objects: ours at 1K steps validates "
                      f"{vs_10k['value']:.2f}x as often as BimanGrasp at 10K (95 % interval "
-                     f"{low:.2f}-{high:.2f}); ours {early_s} steps.")  # fmt: skip
+                     f"{low}-{high}); ours {early_s} steps.")  # fmt: skip
     t2 = results.get("table2")
     first, second = _row(t2, setting="first", split="unseen"), _row(t2, setting="second_gt",
                                                                    split="unseen")  # fmt: skip
