@@ -45,6 +45,9 @@ from bidex_sim_bridge.validator import GraspValidator, ValidationConfig
 
 #: the angle below which a start counts as facing the surface (summary's start groups)
 FACING_DEG = 45.0
+#: label density (the first-hand target, max 1) at or above which a start keypoint counts as
+#: lying in a commonly grasped region
+DENSE_LABELS = 0.5
 
 
 @dataclass(frozen=True)
@@ -111,6 +114,19 @@ def start_angles(asset, keypoints: np.ndarray, pose: torch.Tensor,
             "keypoint_m": keypoints}  # fmt: skip
 
 
+def label_density(asset, label_pairs: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
+    """[B, 2] how commonly the validated grasps of the object's labels touch each start
+    keypoint: the object's multi-centre first-hand target (every label keypoint a Gaussian
+    centre, normalised to a maximum of 1) at the keypoint. Near 1: a region most grasps use;
+    near 0: a region few or none do."""
+    from bidex_affordance.labels import SIGMA_FACTOR, first_hand_target
+
+    points = np.asarray(asset.points, dtype=float)
+    target = first_hand_target(points, label_pairs, SIGMA_FACTOR * asset.bbox_diagonal)
+    nearest = cKDTree(points).query(keypoints.reshape(-1, 3))[1]
+    return target[nearest].reshape(keypoints.shape[:2])
+
+
 def filter_failures(terms: dict[str, torch.Tensor],
                     energy_filter: EnergyFilter) -> list[str | None]:  # fmt: skip
     """Per candidate, which EnergyFilter condition fails (``dis``, ``pen``, ``dis+pen``) or
@@ -155,6 +171,9 @@ def diagnose_object(method_name: str, asset, sources: InitSources,
     start: dict[str, np.ndarray] = {"palm_sdf_m": _palm_sdf(run, run.pose)}
     if run.pairs is not None:
         start.update(start_angles(asset, run.pairs.keypoints, run.pose, run.hands))
+        if asset.id in sources.labels:
+            start["keypoint_label_density"] = label_density(asset, sources.labels[asset.id],
+                                                            run.pairs.keypoints)  # fmt: skip
     weights = {name: getattr(run.energy.config, f"w_{name}") for name in ("dis", "pen", "spen",
                "joints", "fc", "hand_hand", "fingers", "table", "vew")}  # fmt: skip
     rows: list[dict] = []
@@ -247,6 +266,21 @@ def summarize(rows: Sequence[dict]) -> list[dict]:
                 a for r in group for a in r["start"]["ray_vs_normal_deg"])
             entry["start_keypoint_hull_depth_m"] = _quartiles(
                 d for r in group for d in r["start"]["keypoint_hull_depth_m"])
+            dense = [r for r in group if "keypoint_label_density" in r["start"]]
+            if dense:
+                # starts where both keypoints lie in regions most validated grasps touch,
+                # against those where one does not
+                common = [min(r["start"]["keypoint_label_density"]) >= DENSE_LABELS for r in dense]
+                entry["start_keypoint_label_density"] = _quartiles(
+                    d for r in dense for d in r["start"]["keypoint_label_density"])
+                entry["dense_starts"] = {
+                    "n": int(sum(common)),
+                    "n_valid": int(sum(r["valid"] for r, c in zip(dense, common, strict=True)
+                                       if c)),
+                    "n_other": int(len(dense) - sum(common)),
+                    "n_other_valid": int(sum(r["valid"] for r, c in
+                                             zip(dense, common, strict=True) if not c)),
+                }  # fmt: skip
             facing = [max(r["start"]["approach_vs_normal_deg"]) < FACING_DEG for r in group]
             entry["facing_starts"] = {
                 "n": int(sum(facing)),

@@ -101,6 +101,12 @@ def test_summary_counts_add_up(oracle_ray):
         facing = s["facing_starts"]
         assert facing["n"] + facing["n_other"] == s["n"]
         assert len(s["start_approach_vs_normal_deg"]) == 3
+        dense = s["dense_starts"]
+        assert dense["n"] + dense["n_other"] == s["n"]
+        assert dense["n_valid"] + dense["n_other_valid"] == s["n_valid"]
+    # label keypoints lie where the labels are: their density is positive, at most 1
+    density = np.array([r["start"]["keypoint_label_density"] for r in oracle_ray.rows])
+    assert (density > 0).all() and (density <= 1 + 1e-6).all()
 
 
 def test_blocking_terms_and_filter_conditions():
