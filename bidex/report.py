@@ -352,6 +352,7 @@ SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
     "geometry": ("One geometry: optimiser field and collision shape", _geometry),
     "geometry_library": ("One geometry: every library object", _geometry),
     "diagnosis": ("Diagnosis: why refined starts fail", _diagnosis),
+    "diagnosis_novel": ("Diagnosis: the grasp-ready start on novel categories", _diagnosis),
     "validation_sensitivity": ("What the verdicts depend on: friction and wrist stiffness",
                                _sensitivity),
     "revalidation": ("The dataset under the current protocol", _revalidation),
