@@ -497,6 +497,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--only-step-time", action="store_true", help="bench synth: step timing only")
     p.add_argument("--merge", nargs="+", metavar="JSON", help="bench synth: merge result files")
     p.add_argument("--object", help="bench graph: library id (default: the demo's object)")
+    p.add_argument("--graph-method", default=None,
+                   help="bench graph: the requests' method (default: the demo's)")
     p.add_argument("--seeds",
                    help="bench graph: one request per seed, e.g. 0-4 or 0,3 (default: the "
                         "demo's seed)")  # fmt: skip

@@ -22,14 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
-from bidex.graph_bench import CHECKPOINT, DEMO_OBJECT, DEMO_SEED
+from bidex.graph_bench import CHECKPOINT, DEMO_METHOD, DEMO_OBJECT, DEMO_SEED
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--object", default=DEMO_OBJECT, help="library id (bidex objects)")
-    parser.add_argument("--method", default="ours",
-                        help="ours (needs the trained checkpoint; else bimangrasp), "
-                             "bimangrasp, uni2bim, ours-uni, ours-joint")  # fmt: skip
+    parser.add_argument("--method", default=DEMO_METHOD,
+                        help=f"default {DEMO_METHOD} (needs the trained checkpoint; else "
+                             "bimangrasp); ours, bimangrasp, uni2bim, ours-uni")  # fmt: skip
     parser.add_argument("--steps", type=int,
                         help="optimiser steps (default: the refine node's, 600; --quick 50)")
     parser.add_argument("--candidates", type=int,

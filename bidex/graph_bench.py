@@ -28,11 +28,12 @@ from bidex.paths import ROOT, repo_path
 from bidex.rss import RssSampler
 from bidex_affordance.defaults import AFFORDANCE_CHECKPOINT
 
-#: the demo's grasp request (`make demo`, `bidex bench graph`): a seen instance and a seed whose
-#: single attempt lifts it through the graph -- of seeds 0-4, all but 3 did with the shipped
-#: checkpoint (README)
+#: the demo's grasp request (`make demo`, `bidex bench graph`): a seen instance, a seed and the
+#: method that lifted it most often through the graph (results/bench_graph.json: ours-ray 3 of
+#: seeds 0-4; results/bench_graph_ours.json: ours 1 of 5)
 DEMO_OBJECT = "bucket/000"
 DEMO_SEED = 0
+DEMO_METHOD = "ours-ray"  # config/graph.yaml says why not ours
 #: the affordance checkpoint the graph (config/graph.yaml) and the trials load
 CHECKPOINT = AFFORDANCE_CHECKPOINT
 
@@ -209,7 +210,7 @@ def bench_graph(args: argparse.Namespace) -> dict:
         seeds = parse_seeds(getattr(args, "seeds", None) or str(DEMO_SEED))
     except ValueError as exc:
         raise SystemExit(f"bidex bench graph: {exc}") from None
-    method, note = choose_method("ours")
+    method, note = choose_method(getattr(args, "graph_method", None) or DEMO_METHOD)
     steps, n = (50, 4) if quick else (0, 0)  # 0 = the refine node's defaults (graph.yaml)
     log_file = Path("out") / "bench_graph.log"
     run = requests_through_graph(

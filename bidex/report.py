@@ -366,6 +366,8 @@ SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
     "sim_trials_through_graph": ("Simulated trials in process and through the graph",
                                  _sim_trials_through_graph),
     "bench_graph": ("Grasp requests through the ROS 2 graph", _bench_graph),
+    "bench_graph_ours": ("Grasp requests through the ROS 2 graph: ours (grasp-ready start)",
+                         _bench_graph),
     "bench_synth": ("Baselines: success and cost against steps", _bench_synth),
     "bench_step_time": ("Optimiser step time", _bench_synth),
     "bench_validate": ("Validator throughput", _bench_validate),

@@ -59,7 +59,10 @@ affordance:
 
 refine:
   ros__parameters:
-    method: "ours"                # when a request names none
+    # when a request names none. ours-ray, not ours: on the arms the grasp-ready start's
+    # retrieved grasps are reachable less often (bucket/000 seeds 0-4 through the graph:
+    # ours 1/5 lifted, ours-ray 3/5; results/bench_graph.json, docs/results.md)
+    method: "ours-ray"
     steps: 600                    # when a request gives <= 0
     n_candidates: 16
     max_steps: 20000
@@ -99,7 +102,7 @@ ik_filter:
 
 executor:
   ros__parameters:
-    default_method: "ours"
+    default_method: "ours-ray"    # as refine's method (see there)
     # timeouts of the steps of a grasp request [s]
     spawn_timeout_s: 60.0
     settle_after_spawn_s: 0.5

@@ -6,8 +6,9 @@ spawn -> cloud -> affordance keypoints -> refinement (16 candidates x 600 steps)
 -> plan -> pre-grasp, approach, close, lift, hold. Success is the executor's, from the
 simulator's ground truth: lifted >= 10 cm and still held after the hold.
 
-A single grasp attempt holds or not like a real one does: `ours` lifted bucket/000 with 4 of
-the 5 seeds 0-4 (all but 3; `bidex bench graph --seeds 0-4`, README). The graph is not
+A single grasp attempt holds or not like a real one does: the graph's default method
+(`ours-ray`, bidex.graph_bench.DEMO_METHOD) lifted bucket/000 with 3 of the 5 seeds 0-4
+(`bidex bench graph --seeds 0-4`, docs/results.md). The graph is not
 deterministic for a seed: which camera frame the request's cloud comes from, and the real-time
 execution on a loaded machine, vary (the demo's seed 0 lifted in one run here and did not in
 the next three attempts, seeds 1 and 2 lifting each time). So the test sends the requests of
@@ -23,6 +24,7 @@ import json
 
 from ros_harness import domain_id, needs_ros_build
 
+from bidex.graph_bench import DEMO_METHOD
 from bidex.graph_cmds import (
     CHECKPOINT,
     DEMO_OBJECT,
@@ -44,7 +46,7 @@ def test_a_full_grasp_request_lifts_a_seen_object_and_holds_it():
     assert repo_path(CHECKPOINT).is_file(), "the shipped affordance checkpoint is missing"
     lines: list[str] = []
     run = requests_through_graph(
-        [GraphRequest(LIFT_OBJECT, "ours", seed=s) for s in SEEDS], domain_id=DOMAIN,
+        [GraphRequest(LIFT_OBJECT, DEMO_METHOD, seed=s) for s in SEEDS], domain_id=DOMAIN,
         ready_timeout=180.0, request_timeout=240.0, log=lines.append)  # fmt: skip
     tried = [{"seed": s, "success": a.get("success"), "reason": a.get("reason", ""),
               "lift_height_m": a.get("lift_height_m"), "timings": a.get("timings", {})}
@@ -79,7 +81,7 @@ def test_an_execution_past_its_timeout_is_cancelled_and_waited_for():
     go until one reaches the execution."""
     lines: list[str] = []
     run = requests_through_graph(
-        [GraphRequest(LIFT_OBJECT, "ours", seed=s) for s in SEEDS], domain_id=DOMAIN,
+        [GraphRequest(LIFT_OBJECT, DEMO_METHOD, seed=s) for s in SEEDS], domain_id=DOMAIN,
         ready_timeout=180.0, request_timeout=240.0, log=lines.append,
         parameters={"executor": {"execute_timeout_s": 10.0}},
         until=lambda answer: answer.get("reason", "").startswith("execute"))  # fmt: skip
