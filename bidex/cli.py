@@ -148,13 +148,29 @@ def _validate_dataset(args: argparse.Namespace) -> int:
         for k, n in r.get("reasons", {}).items():
             key = k.split(":")[0]
             reasons[key] = reasons.get(key, 0) + n
+    import json
+
+    import numpy as np
+
+    from bidex.provenance import provenance
+    from bidex_affordance.revalidate import shard_protocol
+
+    headers = [json.loads(str(np.load(f)["header"]))
+               for f in sorted(Path(args.dataset, "shards").glob("*.npz"))]  # fmt: skip
+    done = sum(shard_protocol(h) == PROTOCOL_VERSION for h in headers)
     summary = {"dataset": str(args.dataset), "protocol_version": PROTOCOL_VERSION,
-               "objects": len(records), "grasps_before": before, "grasps_after": after,
+               "from_protocol": ", ".join(sorted({r["from_protocol"] for r in records})),
+               "objects": len(records), "objects_done": done, "objects_total": len(headers),
+               "partial": done < len(headers),
+               "grasps_before": before, "grasps_after": after,
                "kept": round(after / before, 4) if before else None,
                "failure_reasons": dict(sorted(reasons.items()))}
     for k, v in summary.items():
         print(f"{k:>16}: {v}")
-    write_json(args.json, {**summary, "command": command_line(), "objects": records})
+    manifest = Path(args.dataset) / "manifest.json"
+    write_json(args.json, {**summary, "command": command_line(), "objects": records,
+                           "provenance": provenance(data_manifest=manifest
+                                                    if manifest.is_file() else None)})
     return 0
 
 

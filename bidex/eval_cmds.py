@@ -583,13 +583,16 @@ def cmd_targets(args: argparse.Namespace) -> int:
     nov, uns = cell("ours@1000/novel"), cell("ours@1000/unseen")
     if nov and uns:
         gap = uns["rate"] - nov["rate"]
+        # normal approximation of the difference of two independent proportions
+        se = math.sqrt(uns["rate"] * (1 - uns["rate"]) / uns["n"]
+                       + nov["rate"] * (1 - nov["rate"]) / nov["n"])  # fmt: skip
         claims.append({"claim": "novel within 5 points of unseen (ours@1K)",
                        "value": round(gap, 4), "unseen": uns["rate"], "novel": nov["rate"],
-                       "novel_ci95": nov["ci95"], "target": "<= 0.05",
-                       "holds": bool(gap <= 0.05)})  # fmt: skip
+                       "ci95": [round(gap - 1.96 * se, 4), round(gap + 1.96 * se, 4)],
+                       "target": "<= 0.05", "holds": bool(gap <= 0.05)})  # fmt: skip
     lines = ["| claim | value | 95 % interval | target | holds |", "|---|---|---|---|---|"]
     for c in claims:
-        ci = c.get("ci95") or c.get("novel_ci95")
+        ci = c.get("ci95")
         ci_s = "-".join("inf" if v is None else f"{v:.3g}" for v in ci) if ci else "—"
         value = c.get("value", "—")
         held = {True: "yes", False: "no", None: "not measured"}[c["holds"]]

@@ -326,7 +326,7 @@ def _diagnosis(data: dict) -> list[str]:
 def _targets(data: dict) -> list[str]:
     rows = []
     for c in data["rows"]:
-        ci = c.get("ci95") or c.get("novel_ci95")
+        ci = c.get("ci95")
         held = {True: "yes", False: "no", None: "not measured"}[c.get("holds")]
         rows.append([c["claim"], _num(c.get("value"), 3),
                      "-".join("inf" if v is None else f"{v:.3g}" for v in ci) if ci else "—",
@@ -418,6 +418,10 @@ def _row(data: dict | None, **match: Any) -> dict | None:
     return None
 
 
+def _pct_cell(cell: dict) -> str:
+    return f"{100 * cell['rate']:.1f} % ({cell['n_success']}/{cell['n']})"
+
+
 def headline_lines(results: Results) -> list[str]:
     """Five figures for the README, each from one results file (skipped when it is absent)."""
     lines = []
@@ -436,11 +440,16 @@ def headline_lines(results: Results) -> list[str]:
     if vs_10k and vs_10k.get("ci95"):
         low, high = ("inf" if v is None else f"{v:.2f}" for v in vs_10k["ci95"])
         early = [cells.get(f"ours@{k}/unseen") for k in (10, 100)]
-        early_s = " and ".join(f"{100 * c['rate']:.1f} % ({c['n_success']}/{c['n']}) at "
-                               f"{c['steps']}" for c in early if c)  # fmt: skip
+        early_s = " and ".join(f"{_pct_cell(c)} at {c['steps']}" for c in early if c)
         lines.append(f"- **Affordance start**, unseen objects: ours at 1K steps validates "
                      f"{vs_10k['value']:.2f}x as often as BimanGrasp at 10K (95 % interval "
                      f"{low}-{high}); ours {early_s} steps.")  # fmt: skip
+        novel = [cells.get(k) for k in ("ours@1000/novel", "bimangrasp@10000/novel")]
+        if all(novel):
+            lines.append(f"- **Novel categories** (lamp, basket): ours {_pct_cell(novel[0])} "
+                         f"at 1K steps, BimanGrasp {_pct_cell(novel[1])} at 10K"
+                         + (" (why ours falls short there: docs/diagnosis.md)."
+                            if novel[0]["rate"] < novel[1]["rate"] else "."))  # fmt: skip
     t2 = results.get("table2")
     first, second = _row(t2, setting="first", split="unseen"), _row(t2, setting="second_gt",
                                                                    split="unseen")  # fmt: skip
