@@ -142,7 +142,8 @@ def test_a_sampling_temperature_reaches_the_starts_and_tags_its_records(
     assert main(["eval", "table1", *args, "--temperature", "2"]) == 0
     assert used == [evaluation.InitSources.temperature, 2.0]
     sources = {r["source"] for r in json.loads(store.read_text())["records"]}
-    assert sources == {"untrained@T2.0"}  # they replaced the default's (one store, one config)
+    # they replaced the default's (one store, one config); ours also names the grasp prior
+    assert len(sources) == 1 and sources.pop().startswith("untrained@T2.0+grasp_prior.npz:")
     assert main(["eval", "table1", *args, "--temperature", "2"]) == 0
     assert len(used) == 2  # its records exist: nothing ran again
     assert main(["eval", "table1", *args]) == 0  # not taken for the default's records
