@@ -33,7 +33,9 @@ from bidex_affordance.defaults import AFFORDANCE_CHECKPOINT
 #: seeds 0-4; results/bench_graph_ours.json: ours 1 of 5)
 DEMO_OBJECT = "bucket/000"
 DEMO_SEED = 0
-DEMO_METHOD = "ours-ray"  # config/graph.yaml says why not ours
+# ours-ray, not ours: on the arms the grasp-ready start's retrieved grasps are reachable less
+# often (issue 26's reachability-aware starts would change that)
+DEMO_METHOD = "ours-ray"
 #: the affordance checkpoint the graph (config/graph.yaml) and the trials load
 CHECKPOINT = AFFORDANCE_CHECKPOINT
 

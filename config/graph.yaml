@@ -59,10 +59,7 @@ affordance:
 
 refine:
   ros__parameters:
-    # when a request names none. ours-ray, not ours: on the arms the grasp-ready start's
-    # retrieved grasps are reachable less often (bucket/000 seeds 0-4 through the graph:
-    # ours 1/5 lifted, ours-ray 3/5; results/bench_graph.json, docs/results.md)
-    method: "ours-ray"
+    method: "ours"                # when a request names none
     steps: 600                    # when a request gives <= 0
     n_candidates: 16
     max_steps: 20000
@@ -80,6 +77,7 @@ refine:
     base_frame: "base"
     request_timeout_s: 120.0
     torch_threads: 1
+    grasp_prior: "models/grasp_prior.npz"   # the keypoint methods' grasp-ready start
     status_period_s: 60.0
 
 ik_filter:
@@ -102,7 +100,7 @@ ik_filter:
 
 executor:
   ros__parameters:
-    default_method: "ours-ray"    # as refine's method (see there)
+    default_method: "ours"
     # timeouts of the steps of a grasp request [s]
     spawn_timeout_s: 60.0
     settle_after_spawn_s: 0.5
