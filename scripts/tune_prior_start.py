@@ -13,13 +13,12 @@ would run it (the grasp prior never retrieves the object's own grasps), and is v
 from __future__ import annotations
 
 import argparse
-import math
 from dataclasses import replace
 from pathlib import Path
 
 from tqdm import tqdm
 
-from bidex.eval_cmds import labels_on_another_cloud
+from bidex.eval_cmds import labels_on_another_cloud, wilson_interval
 from bidex.provenance import provenance, write_json
 from bidex_affordance.defaults import AFFORDANCE_CHECKPOINT as CHECKPOINT
 from bidex_affordance.defaults import GRASP_PRIOR
@@ -39,16 +38,6 @@ def parse_variant(text: str) -> tuple[str, dict[str, float]]:
         key, _, value = item.partition("=")
         overrides[key.strip()] = float(value)
     return name, overrides
-
-
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    if n == 0:
-        return (0.0, 1.0)
-    p = k / n
-    d = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return (max(0.0, c - h), min(1.0, c + h))
 
 
 def main() -> None:
@@ -95,7 +84,7 @@ def main() -> None:
         for b in BUDGETS:
             got = [r for r in records if r["method"] == full and r["steps"] == b]
             k, n = sum(r["n_success"] for r in got), sum(r["n"] for r in got)
-            lo, hi = wilson(k, n)
+            lo, hi = wilson_interval(k, n)
             row[str(b)] = {"n_success": k, "n": n, "ci95": [round(lo, 3), round(hi, 3)]}
             cells.append(f"{k:>5}/{n:<4}({100 * k / max(n, 1):4.1f}%)")
         rows.append(row)
