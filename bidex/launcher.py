@@ -13,7 +13,10 @@ its own process group, with stdout and stderr merged and every line prefixed ``[
 - :meth:`Graph.wait_ready` waits until every node printed its ``BIDEX_READY <name>`` line
   (printed once its publishers, subscriptions and services exist and it is warmed up).
 - ``respawn=True`` restarts a node that exits (after ``respawn_delay`` seconds, doubling up to
-  30 s while it keeps dying within 10 s of its start).
+  30 s while it keeps dying within 10 s of its start). The default delay outlasts the DDS
+  lease (:data:`bidex.ros_env.LEASE_S`): by then every peer has dropped the dead process, so a
+  client never sees the new server and its dead predecessor at once (a request that goes to
+  the dead one only is lost).
 - :meth:`Graph.shutdown` sends SIGINT to every node, then SIGTERM, then SIGKILL to whatever is
   left of each process group, so nothing is orphaned; it also runs at interpreter exit
   (atexit), and each child gets SIGTERM from the kernel if the launcher dies abruptly
@@ -42,7 +45,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from bidex.paths import ROOT, repo_path
-from bidex.ros_env import ros_env
+from bidex.ros_env import LEASE_S, ros_env
 from bidex_common.processes import die_with_parent
 
 #: node name -> Python module run with ``python -m``
@@ -343,6 +346,10 @@ def _resolve_config(config: str | Path | None) -> Path | None:
     return p.resolve()
 
 
+#: seconds before a dead node is started again (see the module docstring)
+RESPAWN_DELAY_S = LEASE_S + 1.0
+
+
 def launch(
     nodes: Iterable[str] = DEFAULT_NODES,
     domain_id: int | None = None,
@@ -351,7 +358,7 @@ def launch(
     log_prefix: bool = True,
     *,
     parameters: Mapping[str, Mapping] | None = None,
-    respawn_delay: float = 1.0,
+    respawn_delay: float = RESPAWN_DELAY_S,
     log: Callable[[str], None] | None = None,
     env: Mapping[str, str] | None = None,
     cwd: str | Path = ROOT,

@@ -51,6 +51,12 @@ SHM_SEGMENT_BYTES = 16 * 1024 * 1024
 #: participants (processes) per domain the loopback discovery reaches: initial peers are
 #: 127.0.0.1 at the first this-many participant ports (Fast DDS's default is 4)
 MAX_PARTICIPANTS = 32
+#: how long peers keep a silent participant (a process killed without goodbye) [s], and how
+#: often each announces itself. Fast DDS's 20 s meant a restarted node's service was still
+#: matched to its dead predecessor for that long, and a request sent meanwhile could go to the
+#: dead one only and be lost; the launcher waits this long before a respawn.
+LEASE_S = 5
+LEASE_ANNOUNCEMENT_S = 1
 #: the transport id that marks the profile as this project's loopback-only one
 #: (bidex_common.ros_node.LOOPBACK_TRANSPORT_ID reads the same word)
 LOOPBACK_TRANSPORT_ID = "bidex_udp_loopback"
@@ -81,6 +87,10 @@ FASTDDS_PROFILE = f"""<?xml version="1.0" encoding="UTF-8" ?>
       </userTransports>
       <useBuiltinTransports>false</useBuiltinTransports>
       <builtin>
+        <discovery_config>
+          <leaseDuration><sec>{LEASE_S}</sec></leaseDuration>
+          <leaseAnnouncement><sec>{LEASE_ANNOUNCEMENT_S}</sec></leaseAnnouncement>
+        </discovery_config>
         <initialPeersList>
           <locator><udpv4><address>127.0.0.1</address></udpv4></locator>
         </initialPeersList>

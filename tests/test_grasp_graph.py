@@ -628,7 +628,8 @@ def test_killing_the_executor_mid_request_stops_its_refine_job_and_it_respawns(g
     graph.wait_ready(timeout=max(1.0, respawn_deadline - time.monotonic()), names=["executor"])
     again = probe("grasp", timeout=120.0, method="bimangrasp", execute=False, **TINY)
     stats["after_executor_respawn"] = {k: again[k] for k in ("success", "reason", "timings")}
-    assert "refine" in again["timings"], again
+    assert "refine" in again["timings"], (str(again) + _log(graph, "executor")
+                                          + _log(graph, "refine"))
     assert again["success"] or again["reason"].startswith(("ik:", "plan:")), again["reason"]
 
 

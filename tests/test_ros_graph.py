@@ -79,8 +79,12 @@ PROBE = """
             samples.append((time.monotonic() - t0, q_now() - q0))
         return {"samples": samples}
 
+    def rosout_nodes(a):
+        return {"names": sorted({i.node_name
+                                 for i in bx.node.get_publishers_info_by_topic("/rosout")})}
+
     HANDLERS = {"graph": graph, "rate": rate, "cloud": cloud, "spawn": spawn,
-                "trajectory": trajectory,
+                "trajectory": trajectory, "rosout_nodes": rosout_nodes,
                 "now": lambda a: {"now": bx.now_s()}}
 """
 
@@ -285,8 +289,22 @@ def test_killed_perception_is_respawned_and_the_cloud_resumes(graph, probe, stat
     old = graph.pid("perception")
     assert graph.starts("perception") == 1
     now = probe("now")["now"]
+    from bidex.ros_env import LEASE_S
+
+    assert "perception" in probe("rosout_nodes")["names"]
     t0 = time.monotonic()
     os.kill(old, signal.SIGKILL)
+    # Peers drop the dead process within the DDS lease, before its successor starts: a client
+    # never sees the dead server beside the new one (a request to the dead one only is lost).
+    starts_when_dropped = None
+    while time.monotonic() - t0 < 30.0:
+        if "perception" not in probe("rosout_nodes")["names"]:
+            starts_when_dropped = graph.starts("perception")
+            break
+        time.sleep(0.1)
+    stats["kill_to_dropped_by_peers_s"] = round(time.monotonic() - t0, 2)
+    assert starts_when_dropped == 1, (starts_when_dropped, stats["kill_to_dropped_by_peers_s"])
+    assert stats["kill_to_dropped_by_peers_s"] < LEASE_S + 1.0
     deadline = time.monotonic() + 90.0
     while graph.starts("perception") < 2 and time.monotonic() < deadline:
         time.sleep(0.1)
