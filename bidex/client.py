@@ -17,11 +17,14 @@ install tree on the paths, ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, the grap
 Every call has a timeout and returns a typed result; the client spins its own executor in the
 calling thread only while a call runs (no background threads), on a private rclpy context, so
 it does not disturb other rclpy use in the same process. :meth:`BidexClient.request_grasp`
-asks the executor's ``/bidex/grasp`` for a grasp and returns a :class:`GraspResult`.
+asks the executor's ``/bidex/grasp`` for a grasp and returns a :class:`GraspResult`;
+:meth:`BidexClient.request_grasp_action` sends the same request as the
+``/bidex/grasp_action`` action (feedback per step, cancel).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import json
 import math
@@ -66,7 +69,9 @@ SERVICES: dict[str, dict[str, str]] = {
     "ik_filter": {"/ik_filter/filter": "bidex_interfaces/srv/FilterReachable"},
     "executor": {"/bidex/grasp": "bidex_interfaces/srv/GraspRequest",
                  "/executor/execute_grasp/_action/send_goal":
-                     "bidex_interfaces/action/ExecuteGrasp_SendGoal"},
+                     "bidex_interfaces/action/ExecuteGrasp_SendGoal",
+                 "/bidex/grasp_action/_action/send_goal":
+                     "bidex_interfaces/action/Grasp_SendGoal"},
 }  # fmt: skip
 SENSOR_TOPICS = {"/camera/color/image_raw", "/camera/depth/image_raw",
                  "/camera/color/camera_info", "/object/cloud", "/affordance/first_heatmap",
@@ -165,6 +170,9 @@ class GraspResult:
     timings: dict[str, float] = field(default_factory=dict)
     lift_height_m: float = 0.0
     seconds: float = 0.0
+    cancelled: bool = False  # the action's goal ended cancelled (request_grasp_action)
+    #: the action's feedback as it came: (step, detail, seconds since the goal was accepted)
+    feedback: list[tuple[str, str, float]] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         """JSON-friendly: the grasp as lists (wrist poses, joints, first hand), NaN -> None."""
@@ -182,7 +190,25 @@ class GraspResult:
                 "energy": num(self.energy), "score": num(self.score),
                 "timings": {k: round(v, 3) for k, v in self.timings.items()},
                 "lift_height_m": round(self.lift_height_m, 4), "seconds": round(self.seconds, 2),
-                "grasp": g}  # fmt: skip
+                "grasp": g, "cancelled": self.cancelled,
+                "feedback": [[st, de, round(t, 3)] for st, de, t in self.feedback]}  # fmt: skip
+
+
+def _grasp_result(resp, seconds: float) -> GraspResult:
+    """A GraspRequest response (or Grasp action result) as a :class:`GraspResult`."""
+    from bidex_common.ros_msgs import msg_to_grasp
+
+    grasp = None
+    if resp.grasp.first_hand.side:  # an empty message when no grasp was chosen
+        try:
+            grasp = msg_to_grasp(resp.grasp)
+        except ValueError as exc:
+            return GraspResult(False, f"the answer's grasp is malformed: {exc}", seconds=seconds)
+    return GraspResult(
+        bool(resp.success), str(resp.reason), grasp, str(resp.grasp.method),
+        float(resp.grasp.energy), float(resp.grasp.score),
+        {t.phase: float(t.seconds) for t in resp.timings}, float(resp.lift_height_m), seconds,
+    )  # fmt: skip
 
 
 def message_class(type_name: str):
@@ -436,7 +462,6 @@ class BidexClient:
                 raise ValueError(f"{name} must be >= 0 (0 = the node's default), got {v}")
         from bidex_interfaces.srv import GraspRequest
 
-        from bidex_common.ros_msgs import msg_to_grasp
 
         req = GraspRequest.Request(object_id=str(object_id), object_extent=float(object_extent),
                                    method=str(method),
@@ -447,17 +472,77 @@ class BidexClient:
         dt = time.monotonic() - t0
         if resp is None:
             return GraspResult(False, why, seconds=dt)
-        grasp = None
-        if resp.grasp.first_hand.side:  # an empty message when no grasp was chosen
-            try:
-                grasp = msg_to_grasp(resp.grasp)
-            except ValueError as exc:
-                return GraspResult(False, f"the answer's grasp is malformed: {exc}", seconds=dt)
-        return GraspResult(
-            bool(resp.success), str(resp.reason), grasp, str(resp.grasp.method),
-            float(resp.grasp.energy), float(resp.grasp.score),
-            {t.phase: float(t.seconds) for t in resp.timings}, float(resp.lift_height_m), dt,
-        )  # fmt: skip
+        return _grasp_result(resp, dt)
+
+    def request_grasp_action(self, object_id: str = "", method: str = "", steps: int = 0,
+                             n_candidates: int = 0, seed: int = 0, execute: bool = True,
+                             timeout: float = GRASP_TIMEOUT_S, object_extent: float = 0.0,
+                             on_feedback: Callable[[str, str, float], None] | None = None,
+                             cancel_when: Callable[[str, str], bool] | None = None,
+                             ) -> GraspResult:  # fmt: skip
+        """The same request as :meth:`request_grasp` through the ``/bidex/grasp_action``
+        action (bidex_interfaces/Grasp): ``on_feedback(step, detail, elapsed_s)`` as each step
+        (and execution phase) starts; the goal is cancelled once ``cancel_when(step, detail)``
+        says so, or when ``timeout`` passes. The result's ``cancelled`` says whether it ended
+        cancelled, ``feedback`` holds what came."""
+        for name, v in (("steps", steps), ("n_candidates", n_candidates)):
+            if int(v) < 0:
+                raise ValueError(f"{name} must be >= 0 (0 = the node's default), got {v}")
+        from action_msgs.msg import GoalStatus
+        from bidex_interfaces.action import Grasp
+        from rclpy.action import ActionClient
+
+        name = "/bidex/grasp_action"
+        if name not in self._clients:
+            self._clients[name] = ActionClient(self.node, Grasp, name)
+        cli = self._clients[name]
+        t0 = time.monotonic()
+        seen: list[tuple[str, str, float]] = []
+
+        def feedback(msg) -> None:
+            f = msg.feedback
+            seen.append((str(f.step), str(f.detail), float(f.elapsed_s)))
+            if on_feedback is not None:
+                on_feedback(*seen[-1])
+
+        def left() -> float:
+            return max(0.1, timeout - (time.monotonic() - t0))
+
+        if not self._spin_until(cli.server_is_ready, timeout):
+            return GraspResult(False, f"action {name} not available within {timeout:.0f} s",
+                               seconds=time.monotonic() - t0)  # fmt: skip
+        goal = Grasp.Goal(object_id=str(object_id), object_extent=float(object_extent),
+                          method=str(method), steps=int(steps), n_candidates=int(n_candidates),
+                          seed=int(seed), execute=bool(execute))  # fmt: skip
+        sent = cli.send_goal_async(goal, feedback_callback=feedback)
+        if not self._spin_until(sent.done, left()):
+            return GraspResult(False, f"no answer from {name} within {timeout:.0f} s",
+                               seconds=time.monotonic() - t0, feedback=seen)  # fmt: skip
+        handle = sent.result()
+        if not handle.accepted:
+            return GraspResult(False, f"{name} rejected the goal",
+                               seconds=time.monotonic() - t0)  # fmt: skip
+        result = handle.get_result_async()
+        asked = False
+
+        def finished_or_cancel() -> bool:
+            nonlocal asked
+            if result.done():
+                return True
+            if not asked and cancel_when is not None and seen and cancel_when(*seen[-1][:2]):
+                handle.cancel_goal_async()
+                asked = True
+            return False
+
+        if not self._spin_until(finished_or_cancel, left()):
+            handle.cancel_goal_async()
+            self._spin_until(result.done, 5.0)
+            return GraspResult(False, f"no result from {name} within {timeout:.0f} s "
+                               "(the goal was cancelled)", seconds=time.monotonic() - t0,
+                               feedback=seen)  # fmt: skip
+        out = _grasp_result(result.result().result, time.monotonic() - t0)
+        return dataclasses.replace(
+            out, cancelled=result.result().status == GoalStatus.STATUS_CANCELED, feedback=seen)
 
     def get_camera_image(self, timeout: float = 10.0) -> np.ndarray:
         """The next colour image (``/camera/color/image_raw``, rgb8) as (H, W, 3) uint8."""

@@ -261,6 +261,7 @@ class PipelineResult:
     first_keypoints: np.ndarray | None = None  # the affordance keypoints, when predicted
     second_keypoints: np.ndarray | None = None
     candidates: BimanualGrasp | None = None  # every refined grasp, ranked
+    cancelled: bool = False  # it ended because the requester cancelled it
 
     def timing_dict(self) -> dict[str, float]:
         return dict(self.timings)
@@ -299,18 +300,29 @@ def plan_executable(reachable: Reachable, points: np.ndarray, config: PipelineCo
 
 async def run_pipeline(spec: GraspRequestSpec, stages: Stages,
                        config: PipelineConfig = PipelineConfig(),
-                       log: Callable[[str], None] | None = None) -> PipelineResult:  # fmt: skip
+                       log: Callable[[str], None] | None = None,
+                       on_stage: Callable[[str, list[tuple[str, float]]], None] | None = None,
+                       cancelled: Callable[[], bool] | None = None) -> PipelineResult:  # fmt: skip
     """One grasp request, already checked (:func:`check_request`), through every stage; the
-    first failure ends it with ``"<stage>: why"``."""
+    first failure ends it with ``"<stage>: why"``. ``on_stage(name, finished)`` is called as
+    each stage starts (``finished``: the (stage, seconds) done so far); once ``cancelled()``
+    is true no further stage starts (the result says ``"<stage>: cancelled ..."``; a stage
+    that watches the same flag stops inside itself)."""
     out = PipelineResult(False, "", "")
     timings = out.timings
 
     async def timed(name: str, make):
+        if cancelled is not None and cancelled():
+            out.stage, out.reason, out.cancelled = name, f"{name}: cancelled before it began", True
+            raise StageFailure(out.reason)
+        if on_stage is not None:
+            on_stage(name, list(timings))
         t0 = time.perf_counter()
         try:
             value = await make()
         except StageFailure as exc:
             out.stage, out.reason = name, f"{name}: {exc}"
+            out.cancelled = cancelled is not None and cancelled()
             raise
         timings.append((name, time.perf_counter() - t0))
         return value
@@ -353,11 +365,18 @@ async def run_pipeline(spec: GraspRequestSpec, stages: Stages,
         if not spec.execute:
             out.success = True
             return out
+        if cancelled is not None and cancelled():
+            out.stage, out.reason, out.cancelled = ("execute", "execute: cancelled before it "
+                                                    "began", True)  # fmt: skip
+            return out
+        if on_stage is not None:
+            on_stage("execute", list(timings))
         t0 = time.perf_counter()
         try:
             ex = await stages.execution.execute(reachable, k, plan)
         except StageFailure as exc:
             out.stage, out.reason = "execute", f"execute: {exc}"
+            out.cancelled = cancelled is not None and cancelled()
             return out
         timings.extend(ex.phase_s.items())
         timings.append(("execute", time.perf_counter() - t0))
@@ -365,6 +384,7 @@ async def run_pipeline(spec: GraspRequestSpec, stages: Stages,
         if not ex.success:
             out.stage = f"execute:{ex.failed_phase}" if ex.failed_phase else "execute"
             out.reason = f"execute: {ex.reason}"
+            out.cancelled = cancelled is not None and cancelled()
             return out
         out.success = True
         return out

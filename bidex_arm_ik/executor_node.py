@@ -47,6 +47,14 @@ plan step stops after ``plan_timeout_s``. An execution that outlasts ``execute_t
 cancelled, and the request waits up to ``cancel_wait_s`` for the arms to stop before it
 answers; the reason says whether they did.
 
+Action ``/bidex/grasp_action`` (bidex_interfaces/Grasp): the same request and answer as an
+action. Feedback as each step starts (``step``; ``detail``: the execution phase; seconds since
+the goal came; the steps finished so far). A cancel lands inside every step: the call in
+flight is abandoned (a refine job is told to stop on ``/refine/cancel`` with this node's name
+and the job's id), an execution is cancelled and the arms stopped; the goal ends cancelled,
+the reason ``"<step>: cancelled ..."``. It shares the one-request-at-a-time rule with the
+service: a goal meanwhile ends aborted with "busy".
+
 Action ``/executor/execute_grasp`` (bidex_interfaces/ExecuteGrasp): goal = a base-frame
 ``grasp``, its 36 ``arm_joint_solutions`` (ik_filter's flattened layout), ``lift_height_m`` and
 ``hold_s`` (0: the parameters; each must be finite and within [0, ``max_lift_height_m``] /
@@ -81,12 +89,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 from action_msgs.msg import GoalStatus
 from bidex_interfaces.action import ExecuteGrasp
+from bidex_interfaces.action import Grasp as GraspAction
 from bidex_interfaces.msg import PhaseTiming
 from bidex_interfaces.srv import (
     FilterReachable,
@@ -272,6 +283,10 @@ class StepFailure(StageFailure):
     """A grasp request step that failed (the message is the response's reason)."""
 
 
+class Cancelled(StepFailure):
+    """The requester cancelled the grasp request (an action goal's cancel)."""
+
+
 def _duration(seconds: float) -> Duration:
     sec = int(math.floor(seconds))
     return Duration(sec=sec, nanosec=int(round((seconds - sec) * 1e9)) % 1_000_000_000)
@@ -384,6 +399,8 @@ class RosScene:
                 cloud, stamp = n._cloud, n._cloud_stamp
             if cloud is not None and stamp > self.newer_than:
                 break
+            if n.request_cancelled():
+                raise Cancelled("cancelled while waiting for a cloud")
             if time.monotonic() >= deadline:
                 what = "after the spawn" if spawned else f"of the last {p['cloud_max_age_s']} s"
                 said = n._perception_status
@@ -439,8 +456,10 @@ class RosRefiner:
                                   method=spec.method, steps=spec.steps,
                                   n_candidates=spec.n_candidates, seed=spec.seed,
                                   timeout_s=max(1.0, wait - REFINE_MARGIN_S),
-                                  requester=n.get_fully_qualified_name())  # fmt: skip
-        r = await n._call(n.cli_refine, rq, wait, "refine")
+                                  requester=n.get_fully_qualified_name(),
+                                  job_id=n.next_job_id())  # fmt: skip
+        r = await n._call(n.cli_refine, rq, wait, "refine", cancel_key=f"{rq.requester} "
+                          f"{rq.job_id}")  # fmt: skip
         if not r.success:
             raise StepFailure(clip(r.reason, 400))
         if not r.grasps:
@@ -543,6 +562,11 @@ class ExecutorNode(Node):
         self._goal_active = False
         self._own_goal = False  # the running grasp request is sending its own goal
         self.served = 0
+        self._jobs_sent = 0
+        # the running grasp request's hooks (one request at a time): whether its requester
+        # has cancelled it, and who hears of each execution phase as it starts
+        self.request_cancelled: Callable[[], bool] = _never
+        self._on_execution_phase: Callable[[str], None] = _ignore
 
         calls = ReentrantCallbackGroup()
         io = MutuallyExclusiveCallbackGroup()
@@ -564,6 +588,8 @@ class ExecutorNode(Node):
         self.cli_affordance = self.create_client(PredictAffordance, "/affordance/predict",
                                                  callback_group=calls)  # fmt: skip
         self.cli_refine = self.create_client(RefineGrasps, "/refine/grasps", callback_group=calls)
+        # a cancelled request's refine job stops at once instead of at its timeout
+        self.pub_refine_cancel = self.create_publisher(String, "/refine/cancel", RELIABLE)
         self.cli_ik = self.create_client(FilterReachable, "/ik_filter/filter",
                                          callback_group=calls)  # fmt: skip
         self.action_server = ActionServer(
@@ -580,6 +606,10 @@ class ExecutorNode(Node):
         self.create_timer(POLL_S / 2, self._tick, callback_group=MutuallyExclusiveCallbackGroup(),
                           clock=Clock(clock_type=ClockType.STEADY_TIME))  # fmt: skip
         self.create_service(GraspRequest, "/bidex/grasp", self._on_grasp, callback_group=calls)
+        self.grasp_action = ActionServer(
+            self, GraspAction, "/bidex/grasp_action", self._on_grasp_goal,
+            cancel_callback=lambda _: CancelResponse.ACCEPT, callback_group=calls,
+        )  # fmt: skip
 
     # ------------------------------------------------------------------ state
     def _on_perception_status(self, msg: String) -> None:
@@ -638,6 +668,11 @@ class ExecutorNode(Node):
     def now_s(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
 
+    def next_job_id(self) -> str:
+        """An id for a refine job, unique across this node's processes."""
+        self._jobs_sent += 1
+        return f"{os.getpid()}-{self._jobs_sent}"
+
     # ------------------------------------------------------------------ awaiting
     def _sleep(self, seconds: float) -> Future:
         """A future done after about ``seconds`` (``await node._sleep(0.1)``), completed by
@@ -665,7 +700,7 @@ class ExecutorNode(Node):
                                   f"(not advertised within {self.p['service_wait_s']} s)")
             await self._sleep(0.1)
 
-    async def _call(self, client, request, timeout: float, label: str):
+    async def _call(self, client, request, timeout: float, label: str, cancel_key: str = ""):
         """``client``'s response to ``request``, awaited with a timeout; StepFailure when the
         service is not there, does not answer in time, or its server disappears meanwhile."""
         await self._wait_service(client, label)
@@ -680,6 +715,13 @@ class ExecutorNode(Node):
         next_check = t0 + 0.5
         while not fut.done():
             now = time.monotonic()
+            if self.request_cancelled():
+                client.remove_pending_request(fut)
+                if cancel_key:  # the job would run on to its timeout
+                    self.pub_refine_cancel.publish(String(data=cancel_key))
+                    raise Cancelled(f"cancelled after {now - t0:.1f} s (the job was told to "
+                                    "stop)")  # fmt: skip
+                raise Cancelled(f"cancelled after {now - t0:.1f} s")
             if now >= deadline:
                 client.remove_pending_request(fut)
                 raise StepFailure(f"{label} did not answer within {timeout:.0f} s (the job "
@@ -727,8 +769,11 @@ class ExecutorNode(Node):
         return {tuple(i.endpoint_gid) for i in self.get_publishers_info_by_topic("/rosout")
                 if i.node_name == node_name}  # fmt: skip
 
-    async def _await_future(self, fut: Future, deadline: float, what: str):
+    async def _await_future(self, fut: Future, deadline: float, what: str,
+                            cancellable: bool = False):  # fmt: skip
         while not fut.done():
+            if cancellable and self.request_cancelled():
+                raise Cancelled("cancelled")
             if time.monotonic() >= deadline:
                 raise StepFailure(f"{what} within {self.p['execute_timeout_s']} s")
             await self._sleep(POLL_S)
@@ -738,20 +783,60 @@ class ExecutorNode(Node):
 
     # ------------------------------------------------------------------ the grasp request
     async def _on_grasp(self, req, resp):
+        await self._serve(req, resp)
+        return resp
+
+    async def _on_grasp_goal(self, goal_handle):
+        """The grasp action: the service's request, with feedback as each step (and each
+        execution phase) starts, and cancel inside every step."""
+        result = GraspAction.Result()
+        t0 = time.monotonic()
+        fb = GraspAction.Feedback()
+        finished: list[tuple[str, float]] = []
+
+        def send(step: str, detail: str = "") -> None:
+            fb.step, fb.detail, fb.elapsed_s = step, detail, time.monotonic() - t0
+            fb.finished = [PhaseTiming(phase=n, seconds=float(v)) for n, v in finished]
+            goal_handle.publish_feedback(fb)
+
+        def on_stage(step: str, done: list[tuple[str, float]]) -> None:
+            finished[:] = done
+            send(step)
+
+        cancelled = await self._serve(goal_handle.request, result, on_stage,
+                                      lambda: goal_handle.is_cancel_requested,
+                                      lambda phase: send("execute", phase))  # fmt: skip
+        if cancelled and goal_handle.is_cancel_requested:
+            goal_handle.canceled()
+        elif result.success:
+            goal_handle.succeed()
+        else:
+            goal_handle.abort()
+        return result
+
+    async def _serve(self, req, resp, on_stage=None, cancelled=None,
+                     on_execution_phase=None) -> bool:  # fmt: skip
+        """Answer one grasp request (the service's or the action's ``req``) into ``resp``;
+        True when it ended because ``cancelled()`` turned true."""
         t_all = time.perf_counter()
         timings: list[tuple[str, float]] = []
         if not self._busy.acquire(blocking=False):
             resp.success, resp.reason = False, "busy: another grasp request is running"
-            return resp
+            return False
+        was_cancelled = False
+        self.request_cancelled = cancelled or _never
+        self._on_execution_phase = on_execution_phase or _ignore
         try:
-            await self._grasp(req, resp, timings)
+            await self._grasp(req, resp, timings, on_stage)
             resp.success, resp.reason = True, ""
         except StepFailure as exc:
             resp.success, resp.reason = False, str(exc)
+            was_cancelled = self.request_cancelled()
         except Exception as exc:  # noqa: BLE001 - the node must survive any bad request
             resp.success, resp.reason = False, f"internal error: {type(exc).__name__}: {exc}"
             self.get_logger().error(resp.reason)
         finally:
+            self.request_cancelled, self._on_execution_phase = _never, _ignore
             self._busy.release()
         timings.append(("total", time.perf_counter() - t_all))
         resp.timings = [PhaseTiming(phase=n, seconds=float(s)) for n, s in timings]
@@ -766,9 +851,9 @@ class ExecutorNode(Node):
             self.get_logger().info(text)
         else:
             self.get_logger().warning(text)
-        return resp
+        return was_cancelled
 
-    async def _grasp(self, req, resp, timings: list) -> None:
+    async def _grasp(self, req, resp, timings: list, on_stage=None) -> None:
         p = self.p
         try:  # the whole request, before any work (and before "busy": a bad request is bad)
             spec = check_request(
@@ -785,7 +870,8 @@ class ExecutorNode(Node):
         stages = Stages(RosScene(self), RosAffordance(self), RosRefiner(self),
                         RosReachability(self), RosExecution(self))
         res = await run_pipeline(spec, stages, self.pipeline_config,
-                                 log=lambda m: self.get_logger().info(f"grasp request: {m}"))
+                                 log=lambda m: self.get_logger().info(f"grasp request: {m}"),
+                                 on_stage=on_stage, cancelled=self.request_cancelled)
         timings.extend(res.timings)
         self.pub_markers.publish(grasp_markers(
             res.grasp, res.candidates, res.first_keypoints, res.second_keypoints,
@@ -806,7 +892,9 @@ class ExecutorNode(Node):
         starts: dict[str, float] = {}
 
         def feedback(fb) -> None:
-            starts.setdefault(fb.feedback.phase, time.perf_counter())
+            if fb.feedback.phase not in starts:
+                starts[fb.feedback.phase] = time.perf_counter()
+                self._on_execution_phase(fb.feedback.phase)
 
         wait_until = time.monotonic() + float(p["service_wait_s"])
         while not self.action_client.server_is_ready():
@@ -830,9 +918,11 @@ class ExecutorNode(Node):
         result_future = handle.get_result_async()
         try:
             result = await self._await_future(result_future, deadline,
-                                              "the execution did not finish")
+                                              "the execution did not finish", cancellable=True)
         except StepFailure as exc:
             result, how = await self._cancel(handle, result_future)
+            if isinstance(exc, Cancelled):
+                raise Cancelled(how) from exc
             if result is None or result.status != GoalStatus.STATUS_SUCCEEDED:
                 raise StepFailure(f"{exc}; {how}") from exc
             # it finished between the deadline and the cancel: an ordinary result
@@ -948,6 +1038,14 @@ class ExecutorNode(Node):
             res.reason = (f"{res.failed_phase or 'execution'}: stopped, execute_timeout_s "
                           f"({timeout:g} s) passed")  # fmt: skip
         return res
+
+
+def _never() -> bool:
+    return False
+
+
+def _ignore(_phase: str) -> None:
+    return None
 
 
 def _cancel_if_accepted(sent: Future) -> None:

@@ -19,8 +19,11 @@ method, a budget over ``max_steps`` / ``max_candidates``, a negative seed, or an
 that does not finish within the request's ``timeout_s`` (<= 0 or above it:
 ``request_timeout_s``). Work whose requester is gone stops: a request naming its
 ``requester`` (a fully qualified node name) is stopped within ``WATCH_S`` once that node's
-process is seen to leave or to be replaced by a new one (a respawn after it died); quoted
-request strings are bounded (:func:`bidex_common.text.quote`).
+process is seen to leave or to be replaced by a new one (a respawn after it died), or once
+``"<requester> <job_id>"`` comes on ``/refine/cancel`` (std_msgs/String, reliable: the
+requester's own request was cancelled; a cancel that comes before its job is remembered, the
+last ``CANCELS_KEPT`` of them); quoted request strings are bounded
+(:func:`bidex_common.text.quote`).
 
 Threads: the service sits in its own MutuallyExclusive callback group (one optimisation at a
 time: two would only halve each other's CPU), and the optimisation itself runs in a daemon
@@ -34,6 +37,7 @@ Prints ``BIDEX_READY refine`` once set up and warmed up (the launcher waits for 
 
 from __future__ import annotations
 
+import collections
 import math
 import threading
 import time
@@ -45,6 +49,8 @@ import torch
 from bidex_interfaces.srv import RefineGrasps
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
 
 from bidex_common.ros_msgs import (
     PointCloudError,
@@ -62,6 +68,8 @@ NODE_NAME = "refine"
 READY_LINE = f"BIDEX_READY {NODE_NAME}"
 #: how often a running job looks whether its requester is still there [s]
 WATCH_S = 0.5
+#: cancels (``"<requester> <job_id>"``) remembered for jobs that have not started yet
+CANCELS_KEPT = 64
 
 PARAMETERS: dict[str, tuple[object, str]] = {
     "method": ("ours", f"method when the request names none ({', '.join(sorted(METHODS))}; "
@@ -119,6 +127,11 @@ class RefineNode(Node):
             self.prior_error = str(exc)
             self.get_logger().error(self.prior_error)
         self._worker_free = threading.Lock()  # held while an optimisation runs
+        # the running job's "<requester> <job_id>" and the event its cancel sets; cancels
+        # that came before their job (the cancel topic and the service are not ordered)
+        self._job_lock = threading.Lock()
+        self._job: tuple[str, threading.Event] | None = None
+        self._cancels: collections.deque[str] = collections.deque(maxlen=CANCELS_KEPT)
         self.served = 0
         self.failed = 0
         self.request_s: list[float] = []
@@ -128,6 +141,19 @@ class RefineNode(Node):
         self.create_service(RefineGrasps, "/refine/grasps", self._on_refine, callback_group=work)
         if float(p["status_period_s"]) > 0:
             self.create_timer(float(p["status_period_s"]), self._status, callback_group=io)
+        self.create_subscription(String, "/refine/cancel", self._on_cancel,
+                                 QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
+                                 callback_group=io)  # fmt: skip
+
+    def _on_cancel(self, msg: String) -> None:
+        """A requester cancelled its request: that job stops (another's does not)."""
+        key = msg.data.strip()
+        if not key:
+            return
+        with self._job_lock:
+            self._cancels.append(key)
+            if self._job is not None and self._job[0] == key:
+                self._job[1].set()
 
     def _config(self, method: str, steps: int, n_candidates: int, seed: int) -> RefineConfig:
         p = self.p
@@ -209,7 +235,7 @@ class RefineNode(Node):
         return {tuple(i.endpoint_gid) for i in self.get_publishers_info_by_topic("/rosout")
                 if i.node_name == name and i.node_namespace == ns}  # fmt: skip
 
-    def _in_worker(self, fn: Callable, timeout: float, requester: str = ""):
+    def _in_worker(self, fn: Callable, timeout: float, requester: str = "", job_id: str = ""):
         """``fn(should_stop)`` in a daemon worker thread; its value or exception, or
         RequestError after ``timeout`` seconds or once the node ``requester`` (a fully
         qualified name, "" = none watched) is gone. Then ``should_stop()`` turns true, and the
@@ -222,6 +248,12 @@ class RefineNode(Node):
         box: dict = {}
         done = threading.Event()
         give_up = threading.Event()
+        cancel = threading.Event()
+        key = f"{requester} {job_id}" if requester and job_id else ""
+        with self._job_lock:
+            self._job = (key, cancel) if key else None
+            if key and key in self._cancels:
+                cancel.set()
 
         def work() -> None:
             try:
@@ -229,11 +261,18 @@ class RefineNode(Node):
             except BaseException as exc:  # noqa: BLE001 - handed to the waiting callback
                 box["error"] = exc
             finally:
+                with self._job_lock:
+                    if self._job is not None and self._job[1] is cancel:
+                        self._job = None
                 self._worker_free.release()
                 done.set()
 
         threading.Thread(target=work, name="refine-worker", daemon=True).start()
         while not done.wait(max(0.0, min(WATCH_S, timeout - (time.monotonic() - t0)))):
+            if cancel.is_set():
+                give_up.set()
+                raise RequestError(f"refinement stopped after {time.monotonic() - t0:.1f} s: "
+                                   f"the requester {clip(requester)} cancelled it")  # fmt: skip
             gone = self._requester_gone(requester, known)
             if gone:
                 give_up.set()
@@ -263,7 +302,8 @@ class RefineNode(Node):
                 lambda should_stop: refine_cloud(pts, nrm, first, second, cfg,
                                                  frame=str(self.p["base_frame"]),
                                                  should_stop=should_stop, prior=self.prior),
-                min(wait, limit) if wait > 0 else limit, req.requester.strip())  # fmt: skip
+                min(wait, limit) if wait > 0 else limit, req.requester.strip(),
+                req.job_id.strip())  # fmt: skip
             resp.grasps = grasps_to_msgs(res.grasps, res.energy, res.score, res.method,
                                          stamp=req.cloud.header.stamp)  # fmt: skip
         except (RequestError, RefineError, ValueError) as exc:

@@ -97,6 +97,22 @@ PROBE = """
                              seed=0, execute=a.get("execute", False), timeout=a["timeout"])
         return r.to_dict()
 
+    def grasp_action(a):
+        cancel_at, after = a.get("cancel_at"), a.get("cancel_after_s", 0.0)
+        since = {}
+
+        def cancel_when(step, detail):
+            if step != cancel_at:
+                return False
+            return time.monotonic() - since.setdefault(step, time.monotonic()) >= after
+
+        r = bx.request_grasp_action(
+            object_id=a.get("object_id", ""), method=a.get("method", ""),
+            steps=a.get("steps", 0), n_candidates=a.get("n_candidates", 0), seed=0,
+            execute=a.get("execute", False), timeout=a["timeout"],
+            cancel_when=cancel_when if cancel_at else None)
+        return r.to_dict()
+
     def grasp_start(a):
         spin_until(grasp_cli.service_is_ready, 10.0)
         req = GraspRequest.Request(object_id=a.get("object_id", ""), method=a["method"],
@@ -224,6 +240,7 @@ PROBE = """
                 "execute_result": execute_result, "set_param": set_param,
                 "graph": graph, "rate": rate, "heatmap": heatmap, "grasp": grasp,
                 "grasp_start": grasp_start, "grasp_finish": grasp_finish, "spawn": spawn,
+                "grasp_action": grasp_action,
                 "pose": pose, "execute": execute}
 """
 
@@ -294,6 +311,7 @@ EXPECTED_TOPICS = {
     "/affordance/first_heatmap": "sensor_msgs/msg/PointCloud2",
     "/affordance/second_heatmap": "sensor_msgs/msg/PointCloud2",
     "/affordance/keypoints": "geometry_msgs/msg/PoseArray",
+    "/refine/cancel": "std_msgs/msg/String",
 }
 EXPECTED_SERVICES = {
     "/sim/spawn_object": "bidex_interfaces/srv/SpawnObject",
@@ -304,6 +322,8 @@ EXPECTED_SERVICES = {
     "/executor/execute_grasp/_action/send_goal": "bidex_interfaces/action/ExecuteGrasp_SendGoal",
     "/executor/execute_grasp/_action/get_result":
         "bidex_interfaces/action/ExecuteGrasp_GetResult",
+    "/bidex/grasp_action/_action/send_goal": "bidex_interfaces/action/Grasp_SendGoal",
+    "/bidex/grasp_action/_action/cancel_goal": "action_msgs/srv/CancelGoal",
 }  # fmt: skip
 
 
@@ -446,6 +466,46 @@ def _spawn_fixture_grasp(probe, spawn: bool = True) -> dict:
     assert reach.reachable, reach.reason
     return {"wrist_pos": gb.wrist_pos[0].tolist(), "wrist_rot": gb.wrist_rot[0].tolist(),
             "joints": gb.joints[0].tolist(), "solutions": flatten_solutions([reach]).tolist()}
+
+
+def test_the_grasp_action_reports_each_step_and_answers_like_the_service(probe, stats):
+    r = probe("grasp_action", timeout=120.0, object_id="box/000", method="bimangrasp",
+              execute=False, **TINY)  # fmt: skip
+    steps = [f[0] for f in r["feedback"]]
+    stats["grasp_action"] = {k: r[k] for k in ("success", "reason", "timings", "feedback")}
+    assert steps[:2] == ["spawn", "perception"], r
+    assert "affordance" not in steps  # a random-start baseline skips it, as in the service
+    assert steps.index("refine") < steps.index("ik"), r
+    elapsed = [f[2] for f in r["feedback"]]
+    assert elapsed == sorted(elapsed)
+    assert r["cancelled"] is False
+    assert "refine" in r["timings"], r
+    assert r["success"] or r["reason"].startswith(("ik:", "plan:")), r["reason"]
+    if r["success"]:
+        assert r["grasp"]["frame"] == "base"
+
+
+def test_cancelling_the_grasp_action_inside_refine_stops_its_job(graph, probe, stats):
+    """A cancel lands inside the longest step: the action ends cancelled at once, the refine
+    job stops (it would run on to its timeout), and the next request is served."""
+    mark = len(graph.output("refine"))
+    r = probe("grasp_action", timeout=REFINE_TIMEOUT_S + 30.0, object_id="box/000",
+              method="bimangrasp", steps=20000, n_candidates=64, cancel_at="refine",
+              cancel_after_s=3.0)  # fmt: skip
+    at_refine = next(f[2] for f in r["feedback"] if f[0] == "refine")
+    stats["grasp_action_cancel"] = {"reason": r["reason"], "seconds": r["seconds"],
+                                    "refine_began_s": at_refine}  # fmt: skip
+    assert r["cancelled"] is True and r["success"] is False, r
+    assert r["reason"].startswith("refine: cancelled"), r["reason"]
+    assert 3.0 <= r["seconds"] - at_refine < 10.0, r  # far from the 20000 steps' minutes
+    stopped = None
+    deadline = time.monotonic() + 15.0
+    while stopped is None and time.monotonic() < deadline:
+        stopped = next((ln for ln in graph.output("refine")[mark:] if "cancelled it" in ln), None)
+        time.sleep(0.2)
+    assert stopped is not None, "the refine job ran on:" + _log(graph, "refine")
+    again = probe("grasp", timeout=120.0, method="bimangrasp", execute=False, **TINY)
+    assert "refine" in again["timings"], str(again) + _log(graph, "refine")
 
 
 def test_execution_action_lifts_box000_with_a_validated_grasp(probe, stats):

@@ -20,6 +20,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "srv/GraspRequest.srv"
   "srv/SpawnObject.srv"
   "action/ExecuteGrasp.action"
+  "action/Grasp.action"
   DEPENDENCIES builtin_interfaces std_msgs geometry_msgs sensor_msgs action_msgs
 )
 
