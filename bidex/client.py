@@ -41,6 +41,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.signals import SignalHandlerOptions
 
+from bidex_common import names
 from bidex_common.pointcloud import NORMALS, XYZ, PointCloudError, unpack_msg
 from bidex_common.ros_node import loopback_only
 
@@ -227,12 +228,15 @@ def _stamp_s(stamp) -> float:
 class BidexClient:
     """One ROS node in the calling process; see the module docstring."""
 
-    def __init__(self, node_name: str = "bidex_client", domain_id: int | None = None) -> None:
+    def __init__(self, node_name: str = "bidex_client", domain_id: int | None = None,
+                 namespace: str = "") -> None:  # fmt: skip
+        """``namespace``: the graph's (``bidex launch --namespace``); "" = the root."""
         self._ctx = Context()
         loopback_only()
         rclpy.init(args=[], context=self._ctx, domain_id=domain_id,
                    signal_handler_options=SignalHandlerOptions.NO)  # fmt: skip
-        self.node = Node(node_name, context=self._ctx)
+        self.namespace = "/" + namespace.strip("/")
+        self.node = Node(node_name, namespace=self.namespace, context=self._ctx)
         self._executor = SingleThreadedExecutor(context=self._ctx)
         self._executor.add_node(self.node)
         self._subs: dict[str, tuple[object, list, list]] = {}
@@ -254,6 +258,11 @@ class BidexClient:
 
     def now_s(self) -> float:
         return self.node.get_clock().now().nanoseconds * 1e-9
+
+    def name(self, relative: str) -> str:
+        """A graph name (:mod:`bidex_common.names`, or a documented root name such as
+        ``/object/cloud``) resolved in this client's namespace."""
+        return names.resolved(relative.lstrip("/"), self.namespace)
 
     def _spin_until(self, done: Callable[[], bool], timeout: float) -> bool:
         deadline = time.monotonic() + timeout
@@ -331,14 +340,17 @@ class BidexClient:
         def ready() -> bool:
             nonlocal info, missing
             info = self.graph()
-            missing = [f"node {n}" for n in nodes if n not in info.nodes]
+            here = set(self.node.get_node_names_and_namespaces())
+            missing = [f"node {n}" for n in nodes if (n, self.namespace) not in here]
             for n in nodes:
                 for topic, typ in PUBLISHED.get(n, {}).items():
+                    topic = self.name(topic)
                     if typ not in info.topics.get(topic, []):
                         missing.append(f"topic {topic} [{typ}]")
                     elif self.node.count_publishers(topic) == 0:
                         missing.append(f"publisher of {topic}")
                 for srv, typ in SERVICES.get(n, {}).items():
+                    srv = self.name(srv)
                     if typ not in info.services.get(srv, []):
                         missing.append(f"service {srv} [{typ}]")
             return not missing
@@ -372,7 +384,7 @@ class BidexClient:
         def fresh(msg) -> bool:
             return newer_than is None or _stamp_s(msg.header.stamp) > newer_than
 
-        received, msg = self.wait_for_message("/object/cloud", PointCloud2, timeout,
+        received, msg = self.wait_for_message(self.name(names.OBJECT_CLOUD), PointCloud2, timeout,
                                               qos_profile_sensor_data, accept=fresh)  # fmt: skip
         require = XYZ + (NORMALS if require_normals else ())
         try:
@@ -387,7 +399,8 @@ class BidexClient:
         """The next ground-truth object pose from the sim (``/object/pose_gt``)."""
         from geometry_msgs.msg import PoseStamped
 
-        _, msg = self.wait_for_message("/object/pose_gt", PoseStamped, timeout, RELIABLE)
+        _, msg = self.wait_for_message(self.name(names.OBJECT_POSE_GT), PoseStamped, timeout,
+                                       RELIABLE)  # fmt: skip
         p, o = msg.pose.position, msg.pose.orientation
         return ObjectPose(np.array([p.x, p.y, p.z]), np.array([o.w, o.x, o.y, o.z]),
                           msg.header.frame_id, _stamp_s(msg.header.stamp))  # fmt: skip
@@ -429,7 +442,7 @@ class BidexClient:
             o = req.pose.orientation
             o.w, o.x, o.y, o.z = quat
         t0 = time.monotonic()
-        resp, why = self._call("/sim/spawn_object", SpawnObject, req, timeout)
+        resp, why = self._call(self.name(names.SPAWN_OBJECT), SpawnObject, req, timeout)
         dt = time.monotonic() - t0
         if resp is None:
             return ServiceResult(False, why, dt)
@@ -440,7 +453,7 @@ class BidexClient:
         from std_srvs.srv import Trigger
 
         t0 = time.monotonic()
-        resp, why = self._call("/sim/reset", Trigger, Trigger.Request(), timeout)
+        resp, why = self._call(self.name(names.RESET), Trigger, Trigger.Request(), timeout)
         dt = time.monotonic() - t0
         if resp is None:
             return ServiceResult(False, why, dt)
@@ -468,7 +481,7 @@ class BidexClient:
                                    steps=int(steps), n_candidates=int(n_candidates),
                                    seed=int(seed), execute=bool(execute))  # fmt: skip
         t0 = time.monotonic()
-        resp, why = self._call("/bidex/grasp", GraspRequest, req, timeout)
+        resp, why = self._call(self.name(names.GRASP), GraspRequest, req, timeout)
         dt = time.monotonic() - t0
         if resp is None:
             return GraspResult(False, why, seconds=dt)
@@ -492,7 +505,7 @@ class BidexClient:
         from bidex_interfaces.action import Grasp
         from rclpy.action import ActionClient
 
-        name = "/bidex/grasp_action"
+        name = self.name(names.GRASP_ACTION)
         if name not in self._clients:
             self._clients[name] = ActionClient(self.node, Grasp, name)
         cli = self._clients[name]
@@ -548,7 +561,7 @@ class BidexClient:
         """The next colour image (``/camera/color/image_raw``, rgb8) as (H, W, 3) uint8."""
         from sensor_msgs.msg import Image
 
-        _, msg = self.wait_for_message("/camera/color/image_raw", Image, timeout,
+        _, msg = self.wait_for_message(self.name(names.COLOR_IMAGE), Image, timeout,
                                        qos_profile_sensor_data)  # fmt: skip
         if msg.encoding != "rgb8":
             raise ValueError(f"camera image encoding {msg.encoding!r}, expected rgb8")
@@ -589,7 +602,8 @@ class BidexClient:
         if len(points) != len(times_s):
             raise ValueError(f"{len(points)} points but {len(times_s)} times")
         if self._cmd_pub is None:
-            self._cmd_pub = self.node.create_publisher(JointTrajectory, "/arm_hand/command",
+            self._cmd_pub = self.node.create_publisher(JointTrajectory,
+                                                      self.name(names.ARM_HAND_COMMAND),
                                                        RELIABLE)  # fmt: skip
         msg = JointTrajectory(joint_names=list(joint_names))
         for q, t in zip(points, times_s, strict=True):

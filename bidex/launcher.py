@@ -34,10 +34,13 @@ from __future__ import annotations
 import argparse
 import atexit
 import collections
+import hashlib
 import os
+import re
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -317,16 +320,47 @@ def _signal_group(pgid: int, sig: int) -> None:
 
 
 def node_argv(name: str, config: str | Path | None, parameters: Mapping | None = None,
-              python: str = sys.executable) -> list[str]:  # fmt: skip
-    """The command line of node ``name``."""
+              python: str = sys.executable, namespace: str = "") -> list[str]:  # fmt: skip
+    """The command line of node ``name`` (in ``namespace``, "" = the root)."""
     if name not in NODE_MODULES:
         raise LaunchError(f"unknown node {name!r}; known: {', '.join(NODE_MODULES)}")
     argv = [python, "-m", NODE_MODULES[name], "--ros-args", "-r", f"__node:={name}"]
+    if namespace:
+        argv += ["-r", f"__ns:={check_namespace(namespace)}"]
     if config:
         argv += ["--params-file", str(config)]
     for k, v in (parameters or {}).items():
         argv += ["-p", _param_arg(k, v)]
     return argv
+
+
+def check_namespace(namespace: str) -> str:
+    """``namespace`` as ROS accepts it ("/rig", "/lab/rig_2"), or LaunchError saying why."""
+    ns = "/" + str(namespace).strip().strip("/")
+    if not _NAMESPACE.fullmatch(ns):
+        raise LaunchError(f"namespace {namespace!r} is not a ROS namespace (tokens of letters, "
+                          "digits and _, not starting with a digit, joined by /)")
+    return ns
+
+
+_NAMESPACE = re.compile(r"(/[A-Za-z_][A-Za-z0-9_]*)+")
+
+
+def namespaced_config(config: Path, namespace: str) -> Path:
+    """``config`` with its node sections keyed by the nodes' full names in ``namespace``: a
+    parameter file's plain ``executor:`` key matches only the node ``/executor``."""
+    import yaml
+
+    data = yaml.safe_load(config.read_text())
+    out = {(k if str(k).startswith("/") else f"{namespace}/{k}"): v for k, v in data.items()}
+    text = yaml.safe_dump(out, sort_keys=False)
+    digest = hashlib.sha1(text.encode()).hexdigest()[:10]
+    path = Path(tempfile.gettempdir()) / f"bidex_params_{digest}.yaml"
+    if not path.is_file() or path.read_text() != text:
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(text)
+        tmp.replace(path)
+    return path
 
 
 def _resolve_config(config: str | Path | None) -> Path | None:
@@ -362,6 +396,7 @@ def launch(
     log: Callable[[str], None] | None = None,
     env: Mapping[str, str] | None = None,
     cwd: str | Path = ROOT,
+    namespace: str = "",
 ) -> Graph:
     """Start ``nodes`` (names of :data:`NODE_MODULES`), each as its own process.
 
@@ -370,6 +405,8 @@ def launch(
     ``parameters``: per-node overrides, ``{"sim": {"camera_rate_hz": 2.0}}``.
     ``log``: where the (prefixed) output lines go (default: print to stdout).
     ``env``: the base environment (default ``os.environ``); see :func:`bidex.ros_env.ros_env`.
+    ``namespace``: every node in it ("/rig": ``/rig/joint_states``, ``/rig/bidex/grasp``, ...;
+    the config's sections apply there); "" = the root.
     """
     names = [str(n).strip() for n in nodes if str(n).strip()]
     if not names:
@@ -384,8 +421,12 @@ def launch(
     if extra:
         raise LaunchError(f"parameters for nodes that are not launched: {sorted(extra)}")
     cfg = _resolve_config(config)
+    ns = check_namespace(namespace) if str(namespace).strip("/ ") else ""
+    if cfg is not None and ns:
+        cfg = namespaced_config(cfg, ns)
     child_env = ros_env(domain_id, base_env=env)
-    procs = [NodeProcess(n, NODE_MODULES[n], node_argv(n, cfg, (parameters or {}).get(n)),
+    procs = [NodeProcess(n, NODE_MODULES[n], node_argv(n, cfg, (parameters or {}).get(n),
+                                                       namespace=ns),
                          delay=respawn_delay) for n in names]  # fmt: skip
     sink = log or _print_line
     return Graph(procs, child_env, int(child_env["ROS_DOMAIN_ID"]), respawn, respawn_delay,
@@ -411,6 +452,9 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--domain-id", type=int, default=None,
                    help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID, else 0)")
     p.add_argument("--config", default=DEFAULT_CONFIG, help="ROS parameter file for the nodes")
+    p.add_argument("--namespace", default="",
+                   help="put every node in this namespace (e.g. /rig: /rig/bidex/grasp); "
+                        "clients name it too (BidexClient(namespace=...))")
     p.add_argument("--respawn", action=argparse.BooleanOptionalAction, default=True,
                    help="restart a node that exits (the default, so the graph stays up: a "
                         "request in flight when its node dies fails with a reason, the next "
@@ -431,7 +475,8 @@ def run(args: argparse.Namespace) -> int:
     graph = None
     try:
         graph = launch([n for n in args.nodes.split(",") if n.strip()], args.domain_id,
-                       args.config, args.respawn)  # fmt: skip
+                       args.config, args.respawn,
+                       namespace=getattr(args, "namespace", ""))  # fmt: skip
         t0 = time.monotonic()
         while not graph.is_ready():
             if stop.wait(0.2):
@@ -439,8 +484,10 @@ def run(args: argparse.Namespace) -> int:
             dead = [n for n, node in graph.nodes.items() if node.next_start == float("inf")]
             if dead or time.monotonic() - t0 > args.ready_timeout:
                 graph.wait_ready(0.0)  # raises with the late or dead nodes' output
+        where = f", namespace {args.namespace}" if getattr(args, "namespace", "") else ""
         _print_line(f"[launcher] graph ready in {time.monotonic() - graph.launched_at:.1f} s "
-                    f"(ROS_DOMAIN_ID={graph.domain_id}, pids {graph.pids()}); Ctrl-C to stop")
+                    f"(ROS_DOMAIN_ID={graph.domain_id}{where}, pids {graph.pids()}); Ctrl-C "
+                    "to stop")
         while not stop.wait(0.5):
             if not args.respawn and not any(n.alive() for n in graph.nodes.values()):
                 _print_line("[launcher] every node exited")

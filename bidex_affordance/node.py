@@ -50,6 +50,7 @@ from sensor_msgs.msg import PointCloud2
 from bidex_affordance.checkpoint import CheckpointError, load_checkpoint
 from bidex_affordance.defaults import AFFORDANCE_CHECKPOINT
 from bidex_affordance.inference import DEFAULT_TEMPERATURE
+from bidex_common import names
 from bidex_common.ros_msgs import (
     PointCloudError,
     cloud_to_numpy,
@@ -104,10 +105,10 @@ class AffordanceNode(Node):
         work = MutuallyExclusiveCallbackGroup()  # one prediction at a time: the model is shared
         io = MutuallyExclusiveCallbackGroup()
         sd = qos_profile_sensor_data
-        self.pub_first = self.create_publisher(PointCloud2, "/affordance/first_heatmap", sd)
-        self.pub_second = self.create_publisher(PointCloud2, "/affordance/second_heatmap", sd)
-        self.pub_keypoints = self.create_publisher(PoseArray, "/affordance/keypoints", RELIABLE)
-        self.create_service(PredictAffordance, "/affordance/predict", self._on_predict,
+        self.pub_first = self.create_publisher(PointCloud2, names.FIRST_HEATMAP, sd)
+        self.pub_second = self.create_publisher(PointCloud2, names.SECOND_HEATMAP, sd)
+        self.pub_keypoints = self.create_publisher(PoseArray, names.KEYPOINTS, RELIABLE)
+        self.create_service(PredictAffordance, names.PREDICT_AFFORDANCE, self._on_predict,
                             callback_group=work)  # fmt: skip
         if float(p["status_period_s"]) > 0:
             self.create_timer(float(p["status_period_s"]), self._status, callback_group=io)

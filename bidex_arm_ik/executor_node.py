@@ -153,6 +153,7 @@ from bidex_arm_ik.reachability import (
     flatten_solutions,
     unflatten_solutions,
 )
+from bidex_common import names
 from bidex_common.arm import ARM_PREFIX, SIDES, arm_joint_names
 from bidex_common.hand import HAND_PREFIX, finger_joint_names
 from bidex_common.ros_msgs import (
@@ -572,32 +573,33 @@ class ExecutorNode(Node):
         io = MutuallyExclusiveCallbackGroup()
         motion = MutuallyExclusiveCallbackGroup()
         self.calls = calls
-        self.create_subscription(JointState, "/joint_states", self._on_joints, RELIABLE,
+        self.create_subscription(JointState, names.JOINT_STATES, self._on_joints, RELIABLE,
                                  callback_group=io)  # fmt: skip
-        self.create_subscription(PoseStamped, "/object/pose_gt", self._on_pose, RELIABLE,
+        self.create_subscription(PoseStamped, names.OBJECT_POSE_GT, self._on_pose, RELIABLE,
                                  callback_group=io)  # fmt: skip
-        self.create_subscription(PointCloud2, "/object/cloud", self._on_cloud,
+        self.create_subscription(PointCloud2, names.OBJECT_CLOUD, self._on_cloud,
                                  qos_profile_sensor_data, callback_group=io)  # fmt: skip
         self._perception_status = ""  # the perception node's last word (/perception/status)
-        self.create_subscription(String, "/perception/status", self._on_perception_status,
+        self.create_subscription(String, names.PERCEPTION_STATUS, self._on_perception_status,
                                  LATCHED, callback_group=io)  # fmt: skip
-        self.pub_cmd = self.create_publisher(JointTrajectory, "/arm_hand/command", RELIABLE)
+        self.pub_cmd = self.create_publisher(JointTrajectory, names.ARM_HAND_COMMAND, RELIABLE)
         # RViz: the last request's chosen grasp, keypoints and candidates (latched)
-        self.pub_markers = self.create_publisher(MarkerArray, "/bidex/markers", LATCHED)
-        self.cli_spawn = self.create_client(SpawnObject, "/sim/spawn_object", callback_group=calls)
-        self.cli_affordance = self.create_client(PredictAffordance, "/affordance/predict",
+        self.pub_markers = self.create_publisher(MarkerArray, names.MARKERS, LATCHED)
+        self.cli_spawn = self.create_client(SpawnObject, names.SPAWN_OBJECT, callback_group=calls)
+        self.cli_affordance = self.create_client(PredictAffordance, names.PREDICT_AFFORDANCE,
                                                  callback_group=calls)  # fmt: skip
-        self.cli_refine = self.create_client(RefineGrasps, "/refine/grasps", callback_group=calls)
+        self.cli_refine = self.create_client(RefineGrasps, names.REFINE_GRASPS,
+                                             callback_group=calls)  # fmt: skip
         # a cancelled request's refine job stops at once instead of at its timeout
-        self.pub_refine_cancel = self.create_publisher(String, "/refine/cancel", RELIABLE)
-        self.cli_ik = self.create_client(FilterReachable, "/ik_filter/filter",
+        self.pub_refine_cancel = self.create_publisher(String, names.REFINE_CANCEL, RELIABLE)
+        self.cli_ik = self.create_client(FilterReachable, names.FILTER_REACHABLE,
                                          callback_group=calls)  # fmt: skip
         self.action_server = ActionServer(
-            self, ExecuteGrasp, "/executor/execute_grasp", self._execute,
+            self, ExecuteGrasp, names.EXECUTE_GRASP, self._execute,
             goal_callback=self._on_goal, cancel_callback=lambda _: CancelResponse.ACCEPT,
             callback_group=motion,
         )  # fmt: skip
-        self.action_client = ActionClient(self, ExecuteGrasp, "/executor/execute_grasp",
+        self.action_client = ActionClient(self, ExecuteGrasp, names.EXECUTE_GRASP,
                                           callback_group=calls)  # fmt: skip
         self._sleep_lock = threading.Lock()
         self._sleepers: list[tuple[float, Future]] = []
@@ -605,9 +607,9 @@ class ExecutorNode(Node):
         # a /clock publisher, a clock jump) can freeze or cut short a request's waits
         self.create_timer(POLL_S / 2, self._tick, callback_group=MutuallyExclusiveCallbackGroup(),
                           clock=Clock(clock_type=ClockType.STEADY_TIME))  # fmt: skip
-        self.create_service(GraspRequest, "/bidex/grasp", self._on_grasp, callback_group=calls)
+        self.create_service(GraspRequest, names.GRASP, self._on_grasp, callback_group=calls)
         self.grasp_action = ActionServer(
-            self, GraspAction, "/bidex/grasp_action", self._on_grasp_goal,
+            self, GraspAction, names.GRASP_ACTION, self._on_grasp_goal,
             cancel_callback=lambda _: CancelResponse.ACCEPT, callback_group=calls,
         )  # fmt: skip
 
@@ -696,7 +698,7 @@ class ExecutorNode(Node):
         deadline = time.monotonic() + float(self.p["service_wait_s"])
         while not client.service_is_ready():
             if time.monotonic() >= deadline:
-                raise StepFailure(f"service {client.srv_name} not available "
+                raise StepFailure(f"service {client.service_name} not available "
                                   f"(not advertised within {self.p['service_wait_s']} s)")
             await self._sleep(0.1)
 
@@ -704,9 +706,9 @@ class ExecutorNode(Node):
         """``client``'s response to ``request``, awaited with a timeout; StepFailure when the
         service is not there, does not answer in time, or its server disappears meanwhile."""
         await self._wait_service(client, label)
-        self.get_logger().info(f"grasp request: calling {label} ({client.srv_name}, timeout "
+        self.get_logger().info(f"grasp request: calling {label} ({client.service_name}, timeout "
                                f"{timeout:.0f} s)")  # fmt: skip
-        server = self._server_node(client.srv_name)
+        server = self._server_node(client.service_name)
         known = self._rosout_gids(server)
         fut = client.call_async(request)
         t0 = time.monotonic()
@@ -730,7 +732,8 @@ class ExecutorNode(Node):
                 next_check = now + 0.5
                 if self._rosout_gids(server) - known:
                     client.remove_pending_request(fut)
-                    raise StepFailure(f"{label} restarted during the request (node {server!r} "
+                    who = f"{server[1].rstrip('/')}/{server[0]}"
+                    raise StepFailure(f"{label} restarted during the request (node {who!r} "
                                       f"came back as a new process: the old one died) after "
                                       f"{now - t0:.0f} s")  # fmt: skip
             if client.service_is_ready():
@@ -739,7 +742,7 @@ class ExecutorNode(Node):
                 gone_since = now
             elif now - gone_since > float(self.p["server_gone_s"]):
                 client.remove_pending_request(fut)
-                raise StepFailure(f"{label} service {client.srv_name} went away during the "
+                raise StepFailure(f"{label} service {client.service_name} went away during the "
                                   f"request (the node died?) after {now - deadline + timeout:.0f}"
                                   " s")  # fmt: skip
             await self._sleep(POLL_S)
@@ -747,27 +750,29 @@ class ExecutorNode(Node):
             raise StepFailure(f"{label} call failed: {fut.exception()}")
         return fut.result()
 
-    def _server_node(self, srv_name: str) -> str | None:
-        """Name of the node that offers ``srv_name`` now (None when none or several)."""
+    def _server_node(self, srv_name: str) -> tuple[str, str] | None:
+        """(name, namespace) of the node that offers ``srv_name`` (a resolved name) now (None
+        when none or several)."""
         found = []
         for name, ns in self.get_node_names_and_namespaces():
-            if name == self.get_name():
+            if (name, ns) == (self.get_name(), self.get_namespace()):
                 continue
             try:
                 services = self.get_service_names_and_types_by_node(name, ns)
             except Exception:  # noqa: BLE001 - a node that left meanwhile
                 continue
             if any(s == srv_name for s, _ in services):
-                found.append(name)
+                found.append((name, ns))
         return found[0] if len(set(found)) == 1 else None
 
-    def _rosout_gids(self, node_name: str | None) -> set[tuple[int, ...]]:
-        """Endpoint ids of ``node_name``'s /rosout publishers: a new one means a new process
-        of that node (a respawn), long before discovery drops the dead one's endpoints."""
-        if not node_name:
+    def _rosout_gids(self, node: tuple[str, str] | None) -> set[tuple[int, ...]]:
+        """Endpoint ids of the /rosout publishers of ``node`` (name, namespace): a new one
+        means a new process of that node (a respawn), long before discovery drops the dead
+        one's endpoints."""
+        if not node:
             return set()
         return {tuple(i.endpoint_gid) for i in self.get_publishers_info_by_topic("/rosout")
-                if i.node_name == node_name}  # fmt: skip
+                if (i.node_name, i.node_namespace) == node}  # fmt: skip
 
     async def _await_future(self, fut: Future, deadline: float, what: str,
                             cancellable: bool = False):  # fmt: skip

@@ -41,6 +41,7 @@ from rclpy.node import Node
 
 from bidex_arm_ik.ik import homogeneous
 from bidex_arm_ik.reachability import ReachabilityChecker, ReachabilityConfig, flatten_solutions
+from bidex_common import names
 from bidex_common.ros_msgs import GraspError, msg_to_grasp
 from bidex_common.ros_node import declare_parameters, exit_process, spin_node
 from bidex_common.text import quote
@@ -89,7 +90,7 @@ class IKFilterNode(Node):
 
         work = MutuallyExclusiveCallbackGroup()  # one request at a time: one Pinocchio data
         io = MutuallyExclusiveCallbackGroup()
-        self.create_service(FilterReachable, "/ik_filter/filter", self._on_filter,
+        self.create_service(FilterReachable, names.FILTER_REACHABLE, self._on_filter,
                             callback_group=work)  # fmt: skip
         if float(p["status_period_s"]) > 0:
             self.create_timer(float(p["status_period_s"]), self._status, callback_group=io)

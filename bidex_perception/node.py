@@ -41,6 +41,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profi
 from sensor_msgs.msg import CameraInfo, Image, JointState, PointCloud2, PointField
 from std_msgs.msg import Header, String
 
+from bidex_common import names
 from bidex_common.arm import ARM_PREFIX, SIDES, arm_joint_names
 from bidex_common.pointcloud import pack_cloud, to_msg
 from bidex_common.ros_node import declare_parameters, exit_process, spin_node, wait_idle
@@ -164,21 +165,21 @@ class PerceptionNode(Node):
         io = MutuallyExclusiveCallbackGroup()
         work = MutuallyExclusiveCallbackGroup()
         sd = qos_profile_sensor_data
-        self.create_subscription(Image, "/camera/color/image_raw",
+        self.create_subscription(Image, names.COLOR_IMAGE,
                                  lambda m: self._store(self._rgb, m), sd, callback_group=io)
-        self.create_subscription(Image, "/camera/depth/image_raw",
+        self.create_subscription(Image, names.DEPTH_IMAGE,
                                  lambda m: self._store(self._depth, m), sd, callback_group=io)
-        self.create_subscription(CameraInfo, "/camera/color/camera_info", self._on_info, sd,
+        self.create_subscription(CameraInfo, names.CAMERA_INFO, self._on_info, sd,
                                  callback_group=io)
-        self.create_subscription(JointState, "/joint_states", self._on_joints, RELIABLE,
+        self.create_subscription(JointState, names.JOINT_STATES, self._on_joints, RELIABLE,
                                  callback_group=io)
         if p["extrinsic_source"] == "topic":
-            self.create_subscription(TransformStamped, "/camera/extrinsic", self._on_extrinsic,
+            self.create_subscription(TransformStamped, names.CAMERA_EXTRINSIC, self._on_extrinsic,
                                      LATCHED, callback_group=io)
-        self.pub = self.create_publisher(PointCloud2, "/object/cloud", sd)
+        self.pub = self.create_publisher(PointCloud2, names.OBJECT_CLOUD, sd)
         # why there is no cloud, for whoever waits for one (the executor puts it in its
         # failure reason); latched, and only sent when it changes
-        self.pub_status = self.create_publisher(String, "/perception/status", LATCHED)
+        self.pub_status = self.create_publisher(String, names.PERCEPTION_STATUS, LATCHED)
         self._last_status = ""
         # processing runs when a frame arrives (a guard condition), never in the I/O group
         self._new_frame = self.create_guard_condition(self._process, callback_group=work)

@@ -52,6 +52,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String
 
+from bidex_common import names
 from bidex_common.ros_msgs import (
     PointCloudError,
     cloud_to_numpy,
@@ -138,10 +139,10 @@ class RefineNode(Node):
 
         work = MutuallyExclusiveCallbackGroup()
         io = MutuallyExclusiveCallbackGroup()
-        self.create_service(RefineGrasps, "/refine/grasps", self._on_refine, callback_group=work)
+        self.create_service(RefineGrasps, names.REFINE_GRASPS, self._on_refine, callback_group=work)
         if float(p["status_period_s"]) > 0:
             self.create_timer(float(p["status_period_s"]), self._status, callback_group=io)
-        self.create_subscription(String, "/refine/cancel", self._on_cancel,
+        self.create_subscription(String, names.REFINE_CANCEL, self._on_cancel,
                                  QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
                                  callback_group=io)  # fmt: skip
 

@@ -88,6 +88,7 @@ from std_msgs.msg import Header  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
+from bidex_common import names
 from bidex_common.arm import SIDES  # noqa: E402
 from bidex_common.objects import ObjectError, UnknownObjectError, load_object  # noqa: E402
 from bidex_common.objects.library import all_ids  # noqa: E402
@@ -222,16 +223,16 @@ class SimNode(Node):
         self.render_error: BaseException | None = None
         self._jobs: queue.Queue = queue.Queue()
 
-        self.pub_rgb = self.create_publisher(Image, "/camera/color/image_raw",
+        self.pub_rgb = self.create_publisher(Image, names.COLOR_IMAGE,
                                              qos_profile_sensor_data)  # fmt: skip
-        self.pub_depth = self.create_publisher(Image, "/camera/depth/image_raw",
+        self.pub_depth = self.create_publisher(Image, names.DEPTH_IMAGE,
                                                qos_profile_sensor_data)  # fmt: skip
-        self.pub_info = self.create_publisher(CameraInfo, "/camera/color/camera_info",
+        self.pub_info = self.create_publisher(CameraInfo, names.CAMERA_INFO,
                                               qos_profile_sensor_data)  # fmt: skip
-        self.pub_extr = self.create_publisher(TransformStamped, "/camera/extrinsic", LATCHED)
-        self.pub_joints = self.create_publisher(JointState, "/joint_states", RELIABLE)
-        self.pub_pose = self.create_publisher(PoseStamped, "/object/pose_gt", RELIABLE)
-        self.create_subscription(JointTrajectory, "/arm_hand/command", self._on_command,
+        self.pub_extr = self.create_publisher(TransformStamped, names.CAMERA_EXTRINSIC, LATCHED)
+        self.pub_joints = self.create_publisher(JointState, names.JOINT_STATES, RELIABLE)
+        self.pub_pose = self.create_publisher(PoseStamped, names.OBJECT_POSE_GT, RELIABLE)
+        self.create_subscription(JointTrajectory, names.ARM_HAND_COMMAND, self._on_command,
                                  RELIABLE)  # fmt: skip
         from bidex_interfaces.srv import SpawnObject
 

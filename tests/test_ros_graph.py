@@ -320,6 +320,59 @@ def test_killed_perception_is_respawned_and_the_cloud_resumes(graph, probe, stat
     assert all(ln.startswith("[") for ln in graph.test_lines)  # every line is prefixed
 
 
+RIG_PRELUDE = CLIENT_PRELUDE.replace('BidexClient("bidex_test_probe")',
+                                     'BidexClient("bidex_test_rig_probe", namespace="/rig")')
+RIG_PROBE = PROBE.replace('    HANDLERS = {', """    def param(a):
+        from rclpy.parameter_client import AsyncParameterClient
+
+        c = AsyncParameterClient(bx.node, a["node"])
+        if not c.wait_for_services(timeout_sec=10.0):
+            return {"error_": "no parameter services"}
+        fut = c.get_parameters([a["name"]])
+        bx._spin_until(fut.done, 10.0)
+        return {"value": fut.result().values[0].string_value}
+
+    HANDLERS = {"param": param,""")
+
+
+def test_a_namespaced_graph_runs_beside_the_root_one_with_its_config(graph, stats, tmp_path):
+    """Every name is relative: `bidex launch --namespace /rig` puts the nodes, their topics and
+    services under /rig, the parameter file's sections still apply, and a client in /rig
+    talks to that graph only."""
+    import yaml
+
+    from bidex.launcher import DEFAULT_CONFIG, launch
+    from bidex.paths import repo_path
+    from bidex.ros_env import ros_env
+
+    cfg = yaml.safe_load(repo_path(DEFAULT_CONFIG).read_text())
+    cfg["sim"]["ros__parameters"]["object_id"] = "box/000"  # not the root graph's pot/003
+    path = tmp_path / "rig.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    rig = launch(["sim", "perception"], domain_id=DOMAIN, config=path, namespace="/rig",
+                 log=lambda line: None)  # fmt: skip
+    try:
+        stats["rig_ready_s"] = round(rig.wait_ready(timeout=120.0), 2)
+        p = Probe(RIG_PROBE, ros_env(DOMAIN), prelude=RIG_PRELUDE)
+        try:
+            g = p("graph", timeout=60.0)
+            assert g["topics"].get("/rig/object/cloud") == ["sensor_msgs/msg/PointCloud2"], g
+            assert g["topics"].get("/object/cloud") == ["sensor_msgs/msg/PointCloud2"], g
+            assert "/rig/sim/spawn_object" in g["services"] and "/sim/spawn_object" in \
+                g["services"]  # fmt: skip
+            got = p("param", timeout=20.0, node="/rig/sim", name="object_id")
+            assert got.get("value") == "box/000", got
+            c = p("cloud", timeout=60.0)
+            assert c["n"] == 8192 and c["frame"] == "base", c
+            stats["rig_cloud_centroid"] = c["centroid"]
+            r = p("spawn", timeout=60.0, object_id="bucket/000")
+            assert r["success"], r
+        finally:
+            p.close()
+    finally:
+        rig.shutdown()
+
+
 def test_shutdown_leaves_no_processes(graph, probe, stats):
     probe.close()
     pids = [p for p in graph.pids().values() if p]
