@@ -627,7 +627,9 @@ class Robot(Protocol):
 
     def wait(self, seconds: float) -> None: ...
 
-    def object_position(self) -> np.ndarray: ...
+    def object_position(self, fresh: bool = False) -> np.ndarray:
+        """Where the object is; ``fresh``: sensed after this call (a check that decides the
+        run; a robot that senses it slower than it moves waits for that)."""
 
     def palm_positions(self) -> dict[str, np.ndarray]: ...
 
@@ -647,7 +649,7 @@ class SimRobot:
     def wait(self, seconds: float) -> None:
         self.sim.step(int(math.ceil(seconds / self.sim.dt)))
 
-    def object_position(self) -> np.ndarray:
+    def object_position(self, fresh: bool = False) -> np.ndarray:
         return self.sim.object_pose()[0]
 
     def palm_positions(self) -> dict[str, np.ndarray]:
@@ -714,14 +716,14 @@ def run_plan(robot: Robot, plan: ExecutionPlan, config: ExecutionConfig = Execut
     stop = should_stop or (lambda: False)
     t_start = time.perf_counter()
     sim_time = getattr(robot, "sim_time", None)
-    start = np.asarray(robot.object_position(), dtype=float).copy()
+    start = np.asarray(robot.object_position(fresh=True), dtype=float).copy()
     reports: list[PhaseReport] = []
     max_lift = 0.0
     hold_slip: float | None = None
     targets: dict[str, np.ndarray] = {}
 
-    def state() -> tuple[np.ndarray, float, float]:
-        p = np.asarray(robot.object_position(), dtype=float)
+    def state(fresh: bool = False) -> tuple[np.ndarray, float, float]:
+        p = np.asarray(robot.object_position(fresh=fresh), dtype=float)
         return p, float(np.linalg.norm(p - start)), float(p[2] - start[2])
 
     def arm_error() -> tuple[float, str]:
@@ -751,7 +753,7 @@ def run_plan(robot: Robot, plan: ExecutionPlan, config: ExecutionConfig = Execut
         return ""
 
     def finish(reason: str, phase: str | None) -> ExecutionResult:
-        p, _, lift = state()
+        p, _, lift = state(fresh=True)
         return ExecutionResult(not reason, reason, lift, max(max_lift, lift), hold_slip, reports,
                                phase, time.perf_counter() - t_start)  # fmt: skip
 
@@ -761,7 +763,8 @@ def run_plan(robot: Robot, plan: ExecutionPlan, config: ExecutionConfig = Execut
             on_progress(phase.name, 0.0)
         rel0 = None
         if phase.name == "hold":
-            rel0 = np.asarray(robot.object_position()) - _palm_frame(robot.palm_positions())
+            rel0 = (np.asarray(robot.object_position(fresh=True))
+                    - _palm_frame(robot.palm_positions()))  # fmt: skip
         for k, wp in enumerate(phase.waypoints):
             if stop():
                 return finish(f"{phase.name}: cancelled", phase.name)
@@ -785,7 +788,7 @@ def run_plan(robot: Robot, plan: ExecutionPlan, config: ExecutionConfig = Execut
                     reports.append(report(phase.name, t0, s0))
                     return finish(why, phase.name)
         reports.append(report(phase.name, t0, s0))
-        _, disp, lift = state()
+        _, disp, lift = state(fresh=phase.name in ("lift", "hold"))
         if phase.name == "lift" and lift < config.success_lift_m:
             rose = f"rose only {100 * lift:.1f} cm" if lift >= 0.0005 else "did not rise"
             return finish(f"lift: the object {rose} (needs {100 * config.success_lift_m:.0f} cm): "

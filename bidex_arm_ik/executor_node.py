@@ -65,8 +65,12 @@ ramp and the hold are loops of short waits; a stopped ramp is held where the arm
 the plan from the arms' current joint states
 (:func:`bidex_arm_ik.execution.build_plan`), publishes each waypoint as a
 ``/arm_hand/command`` JointTrajectory (the sim ramps it over ``time_from_start``), waits for
-the arms to arrive (``/joint_states``), and judges every phase from ``/object/pose_gt`` (the
-ground truth, as the issue asks) with the palms from the arms' forward kinematics. Feedback:
+the arms to arrive (``/joint_states``), and judges every phase from where the object is, with
+the palms from the arms' forward kinematics. Where the object is comes from ``/object/pose_gt``
+(the sim's ground truth) or, without it (a real rig; ``object_tracking``), from
+``/object/cloud``: each cloud registered to the first one after the goal
+(:class:`bidex_perception.tracking.CloudTracker`), the checks that decide the run (start, end
+of lift, hold) on a cloud sensed after them. Feedback:
 ``phase`` and ``progress`` (0..1 within it) per waypoint. Result: success (object lifted
 >= ``success_lift_m`` and still held after the hold), reason, lift height. Durations are wall
 seconds: the sim node runs in real time (it falls behind, never ahead, on a loaded machine).
@@ -169,6 +173,7 @@ from bidex_common.ros_msgs import (
 )
 from bidex_common.ros_node import declare_parameters, exit_process, spin_node
 from bidex_common.text import clip
+from bidex_perception.tracking import CloudTracker, TrackingError
 
 NODE_NAME = "executor"
 READY_LINE = f"BIDEX_READY {NODE_NAME}"
@@ -243,6 +248,12 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "executor_threads": (3, "MultiThreadedExecutor threads (one blocks while the robot "
                          "moves; more cost CPU while idle)"),
     "base_frame": ("base", "frame of clouds, grasps and poses"),
+    "object_tracking": ("auto", "how the execution checks see the object: 'pose_gt' (the "
+                        "sim's /object/pose_gt), 'cloud' (/object/cloud registered to the "
+                        "first one: a rig without ground truth), 'auto' (pose_gt while it is "
+                        "published, else cloud)"),
+    "cloud_track_wait_s": (3.0, "object_tracking cloud: a check waits this long for a cloud "
+                           "sensed after it [s]"),
     **{f.name: (getattr(_EXEC_DEFAULTS, f.name), _EXEC_TEXT[f.name])
        for f in dataclasses.fields(ExecutionConfig)},
 }  # fmt: skip
@@ -255,6 +266,7 @@ RANGES: dict[str, tuple[float, float]] = {
         "service_wait_s", "server_gone_s", "joint_state_timeout_s")},
     "settle_after_spawn_s": (0.0, 60.0),
     "cloud_max_age_s": (0.0, 60.0),
+    "cloud_track_wait_s": (0.1, 60.0),
     "max_hold_s": (0.1, 600.0),
     "max_lift_height_m": (0.01, 2.0),
     "max_steps": (1, 1_000_000),
@@ -296,9 +308,13 @@ def _duration(seconds: float) -> Duration:
 class RosRobot:
     """:class:`bidex_arm_ik.execution.Robot` over the sim node's topics."""
 
-    def __init__(self, node: ExecutorNode, should_stop=None) -> None:
+    def __init__(self, node: ExecutorNode, should_stop=None,
+                 tracker: CloudTracker | None = None) -> None:  # fmt: skip
+        """``tracker``: see the object in the cloud (None: ``/object/pose_gt``)."""
         self.node = node
         self.should_stop = should_stop or (lambda: False)
+        self.tracker = tracker
+        self._tracked: tuple[float, np.ndarray] | None = None  # (cloud received at, position)
 
     def _sleep(self, seconds: float) -> bool:
         """Sleep ``seconds`` in short steps; False (at once) when asked to stop."""
@@ -361,8 +377,20 @@ class RosRobot:
     def wait(self, seconds: float) -> None:
         self._sleep(seconds)
 
-    def object_position(self) -> np.ndarray:
-        return self.node.latest_pose()
+    def object_position(self, fresh: bool = False) -> np.ndarray:
+        if self.tracker is None:
+            return self.node.latest_pose()
+        cloud, at = self.node.cloud_after(self.node.now_s() if fresh else -math.inf,
+                                          self.should_stop)  # fmt: skip
+        if self._tracked is not None and self._tracked[0] == at:
+            return self._tracked[1].copy()
+        try:
+            points, _ = cloud_to_numpy(cloud, min_points=10)
+            pos = self.tracker.position(points)
+        except (PointCloudError, TrackingError) as exc:
+            raise StepFailure(f"cannot follow the object in /object/cloud: {exc}") from exc
+        self._tracked = (at, pos)
+        return pos.copy()
 
     def arm_q(self, side: str) -> np.ndarray:
         return self.node.latest_joints(ARM_JOINTS[side])
@@ -534,6 +562,9 @@ class ExecutorNode(Node):
                              "with one, the thread a moving robot blocks is the only one, and "
                              "no timeout could fire")  # fmt: skip
         self.base_frame = str(p["base_frame"])
+        if str(p["object_tracking"]) not in ("auto", "pose_gt", "cloud"):
+            raise ValueError(f"object_tracking must be auto, pose_gt or cloud, got "
+                             f"{p['object_tracking']!r}")  # fmt: skip
         self.goal_limits = GoalLimits(max_hold_s=float(p["max_hold_s"]),
                                       max_lift_height_m=float(p["max_lift_height_m"]))
         self.request_limits = RequestLimits(max_steps=int(p["max_steps"]),
@@ -554,6 +585,7 @@ class ExecutorNode(Node):
         self._pose_at = 0.0
         self._cloud: PointCloud2 | None = None
         self._cloud_stamp = -math.inf
+        self._cloud_at = -math.inf
         self._busy = threading.Lock()  # one grasp request at a time
         self._ik_lock = threading.Lock()  # the plans' IK (one Pinocchio data) in two threads
         # the execution action: one goal at a time, and none beside a grasp request's other
@@ -631,6 +663,23 @@ class ExecutorNode(Node):
     def _on_cloud(self, msg: PointCloud2) -> None:
         with self._state_lock:
             self._cloud, self._cloud_stamp = msg, stamp_to_s(msg.header.stamp)
+            self._cloud_at = time.monotonic()
+
+    def cloud_after(self, since: float, should_stop=None) -> tuple[PointCloud2, float]:
+        """The last /object/cloud sensed after ``since`` (its stamp, ROS time: the camera
+        frame's capture, not the cloud's arrival, which comes a processing time later) and
+        when it came (time.monotonic), waiting ``cloud_track_wait_s`` for one."""
+        wait = float(self.p["cloud_track_wait_s"])
+        t0 = time.monotonic()
+        while True:
+            with self._state_lock:
+                cloud, stamp, at = self._cloud, self._cloud_stamp, self._cloud_at
+            if cloud is not None and stamp > since:
+                return cloud, at
+            if time.monotonic() - t0 > wait or (should_stop is not None and should_stop()):
+                raise StepFailure(f"no fresh /object/cloud within {wait:g} s to see the object "
+                                  "(object_tracking: cloud)")  # fmt: skip
+            time.sleep(0.02)
 
     def _fresh(self, at: float, what: str) -> None:
         age = time.monotonic() - at
@@ -645,14 +694,14 @@ class ExecutorNode(Node):
             except KeyError as exc:
                 raise StepFailure(f"/joint_states lacks joint {exc}") from None
 
-    def wait_fresh_state(self, since: float) -> None:
-        """Wait (at most ``joint_state_timeout_s``) for a ``/joint_states`` and an
-        ``/object/pose_gt`` message received after ``since`` (time.monotonic)."""
+    def wait_fresh_state(self, since: float, need_pose: bool = True) -> None:
+        """Wait (at most ``joint_state_timeout_s``) for a ``/joint_states`` and (``need_pose``)
+        an ``/object/pose_gt`` message received after ``since`` (time.monotonic)."""
         limit = float(self.p["joint_state_timeout_s"])
         while True:
             with self._state_lock:
                 joints, pose = self._joints_at, self._pose_at if self._pose is not None else 0.0
-            if joints > since and pose > since:
+            if joints > since and (pose > since or not need_pose):
                 return
             if time.monotonic() - since > limit:
                 what = "/object/pose_gt" if joints > since else "/joint_states"
@@ -669,6 +718,17 @@ class ExecutorNode(Node):
 
     def now_s(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
+
+    def object_tracking(self) -> str:
+        """How this execution sees the object: "pose_gt" or "cloud" (``object_tracking``;
+        "auto": pose_gt while it is being published)."""
+        mode = str(self.p["object_tracking"])
+        if mode != "auto":
+            return mode
+        with self._state_lock:
+            live = self._pose is not None and \
+                time.monotonic() - self._pose_at <= float(self.p["joint_state_timeout_s"])
+        return "pose_gt" if live else "cloud"
 
     def next_job_id(self) -> str:
         """An id for a refine job, unique across this node's processes."""
@@ -1020,12 +1080,22 @@ class ExecutorNode(Node):
                 return True
             return False
 
-        robot = RosRobot(self, should_stop)
+        tracking = self.object_tracking()
+        tracker = None
+        t_goal = time.monotonic()
+        if tracking == "cloud":  # the first cloud after the goal came is the reference
+            self.get_logger().info("execution: following the object in /object/cloud")
+            cloud, _ = self.cloud_after(self.now_s(), should_stop)
+            try:
+                tracker = CloudTracker(cloud_to_numpy(cloud, min_points=10)[0])
+            except (PointCloudError, TrackingError) as exc:
+                raise StepFailure(f"cannot follow the object in /object/cloud: {exc}") from exc
+        robot = RosRobot(self, should_stop, tracker)
         # the checks measure from the object's pose at the start: one received after the goal
         # came, not one of a world that a spawn just replaced (seen on a loaded machine: a
         # pose 15 cm up in the old world's hands read as the start, the run then failed with
         # "the object moved 15 cm")
-        self.wait_fresh_state(time.monotonic())
+        self.wait_fresh_state(t_goal, need_pose=tracker is None)
         start = {s: robot.arm_q(s) for s in SIDES}
         with self._ik_lock:
             plan = build_plan(grasp, sols[0], cfg, start_q=start)

@@ -156,10 +156,15 @@ def crop(points, workspace: tuple | None = None) -> np.ndarray:
 
 def segment_object(points_base, table_height: float = 0.0, workspace: tuple | None = None,
                    config: SegmentConfig = SegmentConfig(), arm_q: Mapping | None = None,
-                   layout: DualArmLayout = DEFAULT_LAYOUT) -> np.ndarray:  # fmt: skip
+                   layout: DualArmLayout = DEFAULT_LAYOUT,
+                   near: np.ndarray | None = None, near_radius: float = 0.0,
+                   ) -> np.ndarray:  # fmt: skip
     """The object's points among base-frame ``points_base`` (N, 3): workspace crop, table plane
     removal, the robot's own points when ``arm_q`` (side -> 6 joint angles) is given, and the
     clusters that stand on the table (hands and arms hover, small clusters are outliers).
+    When none stands on the table and ``near`` (3,) is given (where the object was last
+    seen), the clusters whose centroid lies within ``near_radius`` of it are the object: held
+    up by the hands, it no longer stands on anything.
     Raises :class:`PerceptionError` ("no object on the table") when nothing is left."""
     pts = crop(points_base, workspace)
     if len(pts) == 0:
@@ -186,10 +191,21 @@ def segment_object(points_base, table_height: float = 0.0, workspace: tuple | No
     lowest = np.full(n_labels + 1, np.inf)
     np.minimum.at(lowest, point_label, height)
     keep = voxels >= config.min_cluster_voxels
+    big = keep.copy()
     if config.require_support:
         keep &= lowest <= config.support_tol
-    keep[0] = False
+    keep[0] = big[0] = False
     out = pts[keep[point_label]]
+    if len(out) == 0 and near is not None and near_radius > 0:
+        sums = np.zeros((n_labels + 1, 3))
+        np.add.at(sums, point_label, pts.astype(np.float64))
+        counts = np.bincount(point_label, minlength=n_labels + 1)
+        centroids = sums / np.maximum(counts, 1)[:, None]
+        close = np.linalg.norm(centroids - np.asarray(near, dtype=float), axis=1) <= near_radius
+        out = pts[(big & close)[point_label]]
+        if len(out) == 0:
+            raise PerceptionError(f"no object on the table, and none within {near_radius:g} m "
+                                  "of where it was last seen")  # fmt: skip
     if len(out) == 0:
         raise PerceptionError("no object on the table: no cluster stands on the table")
     return out
@@ -294,13 +310,15 @@ def object_cloud(rgb, depth, intrinsics, camera_to_base, n_points: int = N_POINT
                  config: SegmentConfig = SegmentConfig(), normal_radius: float = 0.02,
                  orient: str = "centroid", seed: int = 0, max_depth: float = 5.0,
                  arm_q: Mapping | None = None, layout: DualArmLayout = DEFAULT_LAYOUT,
+                 near: np.ndarray | None = None, near_radius: float = 0.0,
                  ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """The object's cloud in the base frame: (points (n, 3) float32, unit normals (n, 3)).
 
     ``rgb`` (H, W, 3) may be None (only its shape is checked); ``depth`` (H, W) metres with
     0/inf/nan for no return; ``intrinsics`` a CameraInfo-like mapping (fx, fy, cx, cy) or K;
     ``camera_to_base`` the 4x4 ``T_base_camera`` of the optical frame; ``arm_q`` (side -> 6
-    joint angles, optional) removes the robot's own points first (:func:`robot_self_filter`).
+    joint angles, optional) removes the robot's own points first (:func:`robot_self_filter`);
+    ``near`` / ``near_radius``: a lifted object (:func:`segment_object`).
     Raises ValueError (:class:`PerceptionError`) for an empty depth image or no object."""
     depth = _check_depth(depth)
     if rgb is not None and np.asarray(rgb).shape[:2] != depth.shape:
@@ -312,7 +330,8 @@ def object_cloud(rgb, depth, intrinsics, camera_to_base, n_points: int = N_POINT
         raise PerceptionError("empty depth image: no valid depth pixels")
     T = np.asarray(camera_to_base, dtype=float)
     base = transform_points(cam, T)
-    obj = segment_object(base, table_height, workspace, config, arm_q, layout)
+    obj = segment_object(base, table_height, workspace, config, arm_q, layout, near,
+                         near_radius)  # fmt: skip
     idx = sample_points(obj, n_points, seed)
     # Normals on the distinct points that are kept: the sampled ones when there were more than
     # enough (evenly spread, cheap), else the whole segment.

@@ -62,6 +62,9 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "table_height": (0.0, "table top z in the base frame [m]"),
     "normal_radius": (0.02, "normal estimation radius [m]"),
     "seed": (0, "farthest point sampling start index seed"),
+    "track_lifted_m": (0.15, "when no cluster stands on the table, publish the one within this "
+                       "of the last cloud's centroid (an object the hands lifted) [m]; 0 = off"),
+    "track_max_age_s": (5.0, "that last centroid counts for this long [s]"),
     "sync_slop_s": (0.01, "colour and depth stamps closer than this form a pair [s]"),
     "max_rate_hz": (0.0, "process at most this many pairs per second (0 = every new pair)"),
     "base_frame": ("base", "frame of the published cloud"),
@@ -148,6 +151,7 @@ class PerceptionNode(Node):
             self.T_base_camera = load_extrinsic(path)
             self.get_logger().info(f"camera-to-base extrinsic from {path}")
         self._lock = threading.Lock()
+        self._last_centroid: tuple[float, np.ndarray] | None = None  # (monotonic s, xyz)
         self._rgb: dict[float, Image] = {}
         self._depth: dict[float, Image] = {}
         self._info: CameraInfo | None = None
@@ -290,11 +294,16 @@ class PerceptionNode(Node):
                 age = time.monotonic() - self._arm_q[0]
                 if age <= float(self.p["joint_state_max_age_s"]):
                     arm_q = self._arm_q[1]
+            near = None
+            if self._last_centroid is not None and \
+                    time.monotonic() - self._last_centroid[0] <= float(self.p["track_max_age_s"]):
+                near = self._last_centroid[1]
             pts, nrm = object_cloud(rgb, depth, intrinsics_of(self._info), self.T_base_camera,
                                     n_points=int(self.p["n_points"]),
                                     table_height=float(self.p["table_height"]),
                                     normal_radius=float(self.p["normal_radius"]),
-                                    seed=int(self.p["seed"]), arm_q=arm_q)  # fmt: skip
+                                    seed=int(self.p["seed"]), arm_q=arm_q, near=near,
+                                    near_radius=float(self.p["track_lifted_m"]))  # fmt: skip
             packed = pack_cloud(pts, normals=nrm)
         except (PerceptionError, FrameError, ValueError) as exc:
             self._throttled(str(exc))
@@ -307,6 +316,7 @@ class PerceptionNode(Node):
                 return
             raise
         self.published += 1
+        self._last_centroid = (time.monotonic(), pts.astype(np.float64).mean(0))
         self._report("publishing /object/cloud")
         self.cloud_s.append(time.perf_counter() - t0)
         del self.cloud_s[:-1000]

@@ -39,6 +39,9 @@ perception:
     table_height: 0.0
     normal_radius: 0.02
     seed: 0
+    track_lifted_m: 0.15          # no cluster on the table: keep the one this close to the
+                                  # last cloud's centroid (a lifted object); 0 = off
+    track_max_age_s: 5.0
     sync_slop_s: 0.01             # colour/depth stamps closer than this form a pair
     max_rate_hz: 1.0              # clouds per second at most (0 = every new RGB-D pair); the
                                   # executor takes one cloud per grasp request
@@ -130,6 +133,10 @@ executor:
     arrive_slack_s: 3.0
     executor_threads: 3            # more threads only cost CPU when idle (measured)
     base_frame: "base"
+    object_tracking: "auto"        # execution checks see the object in: "pose_gt" (the sim's
+                                   # truth), "cloud" (/object/cloud: a real rig), "auto"
+                                   # (pose_gt while it is published)
+    cloud_track_wait_s: 3.0
     # execution (bidex_arm_ik.execution.ExecutionConfig)
     pregrasp_s: 2.5
     approach_s: 1.5

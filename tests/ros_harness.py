@@ -29,7 +29,7 @@ import tempfile
 import textwrap
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -149,10 +149,12 @@ class NodeUnderTest:
     """One node process; see the module docstring."""
 
     def __init__(self, module: str, name: str, env: dict[str, str],
-                 params: dict[str, object] | None = None) -> None:  # fmt: skip
+                 params: dict[str, object] | None = None,
+                 ros_args: Sequence[str] = ()) -> None:  # fmt: skip
         argv = [sys.executable, "-m", module, "--ros-args", "-r", f"__node:={name}"]
         for k, v in (params or {}).items():
             argv += ["-p", param_arg(k, v)]
+        argv += list(ros_args)  # e.g. "-r", "__ns:=/rig", "-r", "from:=to"
         self.name = name
         self.lines: list[str] = []
         self.ready = threading.Event()
@@ -270,9 +272,10 @@ class Probe:
 
 @contextmanager
 def running_node(module: str, name: str, domain: int, params: dict[str, object] | None = None,
-                 ready_timeout: float = 120.0) -> Iterator[NodeUnderTest]:  # fmt: skip
+                 ready_timeout: float = 120.0,
+                 ros_args: Sequence[str] = ()) -> Iterator[NodeUnderTest]:  # fmt: skip
     """A ready node in ``domain``, stopped cleanly (checked) at the end."""
-    node = NodeUnderTest(module, name, ros_test_env(domain), params)
+    node = NodeUnderTest(module, name, ros_test_env(domain), params, ros_args)
     try:
         node.wait_ready(ready_timeout)
         yield node

@@ -299,7 +299,7 @@ class _ClockRobot:
         self.waits.append(seconds)
         self.t += seconds
 
-    def object_position(self):
+    def object_position(self, fresh=False):
         return np.zeros(3)
 
     def palm_positions(self):

@@ -143,19 +143,26 @@ PROBE = """
         p = bx.get_object_pose(timeout=a["timeout"])
         return {"position": p.position.tolist()}
 
+    other_actions = {}
+
     def send_goal(a):
         g = BimanualGrasp(np.array([a["wrist_pos"]]), np.array([a["wrist_rot"]]),
                           np.array([a["joints"]]), np.array([0]), "base")
         goal = ExecuteGrasp.Goal(grasp=grasp_to_msg(g), arm_joint_solutions=a["solutions"],
                                  hold_s=float(a.get("hold_s", 0.0)),
                                  lift_height_m=float(a.get("lift_height_m", 0.0)))
-        if not action.wait_for_server(timeout_sec=10.0):
+        cli = action
+        if a.get("action"):  # another executor's execution action
+            if a["action"] not in other_actions:
+                other_actions[a["action"]] = ActionClient(node, ExecuteGrasp, a["action"])
+            cli = other_actions[a["action"]]
+        if not cli.wait_for_server(timeout_sec=10.0):
             return None, "no action server"
         phases = []
         def fb(m):
             if not phases or phases[-1] != m.feedback.phase:
                 phases.append(m.feedback.phase)
-        gf = action.send_goal_async(goal, feedback_callback=fb)
+        gf = cli.send_goal_async(goal, feedback_callback=fb)
         spin_until(gf.done, 10.0)
         if not gf.done() or not gf.result().accepted:
             return None, "goal rejected"
@@ -466,6 +473,36 @@ def _spawn_fixture_grasp(probe, spawn: bool = True) -> dict:
     assert reach.reachable, reach.reason
     return {"wrist_pos": gb.wrist_pos[0].tolist(), "wrist_rot": gb.wrist_rot[0].tolist(),
             "joints": gb.joints[0].tolist(), "solutions": flatten_solutions([reach]).tolist()}
+
+
+#: a second executor that sees no ground truth: in its own namespace, the sim's and the
+#: perception's topics remapped in, /object/pose_gt remapped to a topic nobody publishes
+BLIND_EXECUTOR_ARGS = ["-r", "__ns:=/blind"] + [
+    a for name in ("joint_states", "object/cloud", "perception/status", "arm_hand/command")
+    for a in ("-r", f"{name}:=/{name}")] + ["-r", "object/pose_gt:=/blind/no_pose_gt"]
+
+
+def test_without_ground_truth_the_execution_is_judged_from_the_cloud(probe, stats):
+    """A rig has no /object/pose_gt: the executor (object_tracking auto) follows the object in
+    /object/cloud instead, and the lift it measures there agrees with the sim's truth."""
+    from ros_harness import running_node
+
+    goal = _spawn_fixture_grasp(probe)
+    start = probe("pose", timeout=10.0)["position"]
+    with running_node("bidex_arm_ik.executor_node", "executor", DOMAIN,
+                      params={"execute_timeout_s": 90.0},
+                      ros_args=BLIND_EXECUTOR_ARGS) as blind:  # fmt: skip
+        r = probe("execute", timeout=120.0, action="/blind/executor/execute_grasp", **goal)
+        log = "\n".join(blind.lines[-20:])
+    end = probe("pose", timeout=10.0)["position"]  # the truth the blind executor never saw
+    gt_lift = end[2] - start[2]
+    stats["blind_execution"] = {**{k: r.get(k) for k in ("success", "reason", "lift_height_m",
+                                                         "seconds")}, "gt_lift_m": gt_lift}
+    assert "error_" not in r, r
+    assert "following the object in /object/cloud" in log, log
+    assert r["success"], f"{r}, truth: {gt_lift:.3f} m\n{log}"
+    assert gt_lift >= 0.10, (gt_lift, r)
+    assert abs(r["lift_height_m"] - gt_lift) < 0.03, (r["lift_height_m"], gt_lift)
 
 
 def test_the_grasp_action_reports_each_step_and_answers_like_the_service(probe, stats):
