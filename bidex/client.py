@@ -355,13 +355,53 @@ class BidexClient:
                         missing.append(f"service {srv} [{typ}]")
             return not missing
 
+        active: set[str] = set()
+
+        def ready_and_active() -> bool:
+            if not ready():
+                return False
+            for n in nodes:  # readiness is the lifecycle state, as any ROS tool reads it
+                if n not in active:
+                    state = self.lifecycle_state(n, timeout=2.0)
+                    if state != "active":
+                        missing.append(f"node {n} is {state or 'not answering get_state'}")
+                        return False
+                    active.add(n)
+            return True
+
         deadline = time.monotonic() + timeout
-        while not ready():
+        while not ready_and_active():
             if time.monotonic() >= deadline:
                 raise GraphTimeout(f"graph not up after {timeout:.0f} s; missing: "
                                    + ", ".join(missing))  # fmt: skip
             self._executor.spin_once(timeout_sec=0.2)
         return GraphInfo(info.nodes, info.topics, info.services, time.monotonic() - t0)
+
+    def lifecycle_state(self, node: str, timeout: float = 5.0) -> str:
+        """The lifecycle state of graph node ``node`` ("active", "inactive", "unconfigured",
+        "finalized"; "" when its ``get_state`` service does not answer)."""
+        from lifecycle_msgs.srv import GetState
+
+        resp, _ = self._call(self.name(f"{node}/get_state"), GetState, GetState.Request(),
+                             timeout)  # fmt: skip
+        return "" if resp is None else str(resp.current_state.label)
+
+    def set_lifecycle(self, node: str, transition: str, timeout: float = 30.0) -> bool:
+        """Ask ``node`` for a lifecycle transition ("configure", "activate", "deactivate",
+        "cleanup", "shutdown"); whether it succeeded."""
+        from lifecycle_msgs.msg import Transition
+        from lifecycle_msgs.srv import ChangeState
+
+        ids = {"configure": Transition.TRANSITION_CONFIGURE,
+               "activate": Transition.TRANSITION_ACTIVATE,
+               "deactivate": Transition.TRANSITION_DEACTIVATE,
+               "cleanup": Transition.TRANSITION_CLEANUP,
+               "shutdown": Transition.TRANSITION_UNCONFIGURED_SHUTDOWN}  # fmt: skip
+        if transition not in ids:
+            raise ValueError(f"unknown transition {transition!r}; known: {', '.join(ids)}")
+        req = ChangeState.Request(transition=Transition(id=ids[transition]))
+        resp, _ = self._call(self.name(f"{node}/change_state"), ChangeState, req, timeout)
+        return bool(resp is not None and resp.success)
 
     def topic_rate(self, topic: str, duration: float = 3.0, msg_cls=None) -> RateSample:
         """Count the messages on ``topic`` arriving over ``duration`` seconds."""

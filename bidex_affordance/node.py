@@ -43,7 +43,6 @@ from bidex_interfaces.msg import AffordanceResult
 from bidex_interfaces.srv import PredictAffordance
 from geometry_msgs.msg import PoseArray
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import PointCloud2
 
@@ -59,7 +58,7 @@ from bidex_common.ros_msgs import (
     keypoints_to_points,
     numpy_to_cloud,
 )
-from bidex_common.ros_node import declare_parameters, exit_process, spin_node
+from bidex_common.ros_node import ManagedNode, declare_parameters, exit_process, spin_node
 from bidex_common.text import quote
 
 NODE_NAME = "affordance"
@@ -86,7 +85,7 @@ class RequestError(ValueError):
     """A request the node answers with success=false (the message is the reason)."""
 
 
-class AffordanceNode(Node):
+class AffordanceNode(ManagedNode):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
         self.p = p = declare_parameters(self, PARAMETERS)
@@ -194,6 +193,8 @@ class AffordanceNode(Node):
         return out
 
     def _on_predict(self, req, resp):
+        if not self.active:
+            return self._fail(resp, self.inactive_reason())
         with self.busy:
             t0 = time.perf_counter()
             try:

@@ -115,7 +115,6 @@ from geometry_msgs.msg import PoseStamped
 from rclpy.action import ActionClient, ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.task import Future
 from sensor_msgs.msg import JointState, PointCloud2
@@ -171,7 +170,7 @@ from bidex_common.ros_msgs import (
     points_to_keypoints,
     stamp_to_s,
 )
-from bidex_common.ros_node import declare_parameters, exit_process, spin_node
+from bidex_common.ros_node import ManagedNode, declare_parameters, exit_process, spin_node
 from bidex_common.text import clip
 from bidex_perception.tracking import CloudTracker, TrackingError
 
@@ -547,7 +546,7 @@ class RosExecution:
                         float(result.lift_height_m), phase_s)  # fmt: skip
 
 
-class ExecutorNode(Node):
+class ExecutorNode(ManagedNode):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
         self.p = p = declare_parameters(self, PARAMETERS, RANGES)
@@ -885,6 +884,9 @@ class ExecutorNode(Node):
         True when it ended because ``cancelled()`` turned true."""
         t_all = time.perf_counter()
         timings: list[tuple[str, float]] = []
+        if not self.active:
+            resp.success, resp.reason = False, self.inactive_reason()
+            return False
         if not self._busy.acquire(blocking=False):
             resp.success, resp.reason = False, "busy: another grasp request is running"
             return False
@@ -1017,6 +1019,8 @@ class ExecutorNode(Node):
 
     # ------------------------------------------------------------------ the action
     def _on_goal(self, goal) -> GoalResponse:
+        if not self.active:
+            return GoalResponse.REJECT
         with self._goal_lock:
             if self._goal_active:  # one execution at a time
                 return GoalResponse.REJECT

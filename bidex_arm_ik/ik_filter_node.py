@@ -37,13 +37,12 @@ import time
 import numpy as np
 from bidex_interfaces.srv import FilterReachable
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.node import Node
 
 from bidex_arm_ik.ik import homogeneous
 from bidex_arm_ik.reachability import ReachabilityChecker, ReachabilityConfig, flatten_solutions
 from bidex_common import names
 from bidex_common.ros_msgs import GraspError, msg_to_grasp
-from bidex_common.ros_node import declare_parameters, exit_process, spin_node
+from bidex_common.ros_node import ManagedNode, declare_parameters, exit_process, spin_node
 from bidex_common.text import quote
 
 NODE_NAME = "ik_filter"
@@ -75,7 +74,7 @@ PARAMETERS: dict[str, tuple[object, str]] = {
 }  # fmt: skip
 
 
-class IKFilterNode(Node):
+class IKFilterNode(ManagedNode):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
         self.p = p = declare_parameters(self, PARAMETERS)
@@ -111,6 +110,9 @@ class IKFilterNode(Node):
                                f"{ms:.0f} ms per grasp")  # fmt: skip
 
     def _on_filter(self, req, resp):
+        if not self.active:
+            resp.success, resp.reason = False, self.inactive_reason()
+            return resp
         with self.busy:
             try:
                 return self._filter(req, resp)

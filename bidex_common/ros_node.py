@@ -6,9 +6,15 @@ its callbacks; what was the same in all of them lives here once:
 
 - :func:`declare_parameters`: declare every entry of the table with its description (so
   ``ros2 param describe`` documents it) and return the values as a dict;
+- :class:`ManagedNode`: every node of the graph is a ROS 2 lifecycle node
+  (``rclpy.lifecycle``): ``/<node>/get_state``, ``/<node>/change_state`` and the other
+  lifecycle services, ``ros2 lifecycle set /refine deactivate`` works; configure runs the
+  node's ``warm_up()``; while not active a node serves nothing (its services answer "not
+  active", the sim's clock and sensors stop) and says so;
 - :func:`spin_node`: ``rclpy.init``; build the node (a bad parameter is an exit status 2 with
-  the reason on stderr, not a traceback); ``warm_up()`` if the node has one; print the ready
-  line the launcher waits for; spin a MultiThreadedExecutor (:func:`spin_until_shutdown`: its
+  the reason on stderr, not a traceback); configure and, with ``autostart`` (a parameter,
+  default true), activate it; print the ready line the launcher waits for once it is active;
+  spin a MultiThreadedExecutor (:func:`spin_until_shutdown`: its
   waits are bounded, so a lost wake-up cannot keep it from seeing the shutdown); on Ctrl-C or
   an external shutdown let ``before_stop`` wait for a request in progress, then shut down in
   order;
@@ -26,6 +32,7 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 import rclpy
+from lifecycle_msgs.msg import State
 from rcl_interfaces.msg import (
     FloatingPointRange,
     IntegerRange,
@@ -34,6 +41,7 @@ from rcl_interfaces.msg import (
 )
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
 
 EXIT_BAD_PARAMETERS = 2
@@ -69,6 +77,94 @@ def loopback_only() -> None:
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SYSTEM_DEFAULT" if ours else "LOCALHOST"
 
 
+#: the parameters every managed node declares besides its own table
+LIFECYCLE_PARAMETERS: dict[str, tuple[Any, str]] = {
+    "autostart": (True, "configure and activate at start (false: stay unconfigured until "
+                  "`ros2 lifecycle set <node> configure`, then activate)"),
+}
+_STATE_LABELS = {State.PRIMARY_STATE_UNCONFIGURED: "unconfigured",
+                 State.PRIMARY_STATE_INACTIVE: "inactive", State.PRIMARY_STATE_ACTIVE: "active",
+                 State.PRIMARY_STATE_FINALIZED: "finalized"}  # fmt: skip
+
+
+class ManagedNode(LifecycleNode):
+    """A graph node with the ROS 2 managed life cycle (module docstring). Subclasses build
+    their entities in ``__init__`` as before, may define ``warm_up()`` (run on configure), and
+    start each request handler with ``if not self.active: ...`` (:meth:`inactive_reason`)."""
+
+    def __init__(self, node_name: str, **kwargs) -> None:
+        super().__init__(node_name, **kwargs)
+        self._active = False
+        self._state = State.PRIMARY_STATE_UNCONFIGURED
+        self.ready_line = ""  # printed on the first activation (spin_node sets it)
+
+    @property
+    def active(self) -> bool:
+        return self._active
+
+    def lifecycle_state(self) -> str:
+        return _STATE_LABELS.get(self._state, str(self._state))
+
+    def inactive_reason(self) -> str:
+        """Why a request is refused now ("" while active)."""
+        if self._active:
+            return ""
+        name = self.get_fully_qualified_name()
+        return (f"node {name} is not active (lifecycle state {self.lifecycle_state()}): "
+                f"`ros2 lifecycle set {name} activate`")
+
+    def on_configure(self, state) -> TransitionCallbackReturn:
+        warm_up = getattr(self, "warm_up", None)
+        if warm_up is not None:
+            warm_up()
+        self._state = State.PRIMARY_STATE_INACTIVE
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state) -> TransitionCallbackReturn:
+        result = super().on_activate(state)
+        self._active = True
+        self._state = State.PRIMARY_STATE_ACTIVE
+        self.get_logger().info("active")
+        if self.ready_line:
+            print(self.ready_line, flush=True)
+            self.ready_line = ""
+        return result
+
+    def on_deactivate(self, state) -> TransitionCallbackReturn:
+        self._active = False
+        self._state = State.PRIMARY_STATE_INACTIVE
+        self.get_logger().info("inactive: requests are refused until activated")
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state) -> TransitionCallbackReturn:
+        self._state = State.PRIMARY_STATE_UNCONFIGURED
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state) -> TransitionCallbackReturn:
+        self._active = False
+        self._state = State.PRIMARY_STATE_FINALIZED
+        return TransitionCallbackReturn.SUCCESS
+
+
+def start_managed(node: Node, ready_line: str) -> None:
+    """Configure and (``autostart``) activate a :class:`ManagedNode`; the ready line comes on
+    activation, now or when ``ros2 lifecycle set`` activates it. A plain node: print it now."""
+    if not isinstance(node, ManagedNode):
+        print(ready_line, flush=True)
+        return
+    node.ready_line = ready_line
+    autostart = bool(node.get_parameter("autostart").value) if node.has_parameter(
+        "autostart") else True  # fmt: skip
+    if not autostart:
+        node.get_logger().info("autostart false: unconfigured until `ros2 lifecycle set "
+                               f"{node.get_fully_qualified_name()} configure`")  # fmt: skip
+        return
+    if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+        raise RuntimeError("configure failed")
+    if node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
+        raise RuntimeError("activate failed")
+
+
 def declare_parameters(node: Node, parameters: Mapping[str, tuple[Any, str]],
                        ranges: Mapping[str, tuple[float, float]] | None = None
                        ) -> dict[str, Any]:  # fmt: skip
@@ -84,6 +180,8 @@ def declare_parameters(node: Node, parameters: Mapping[str, tuple[Any, str]],
     clocks, but their message stamps and timers would stop)."""
     if node.get_parameter("use_sim_time").value:
         raise ValueError(SIM_TIME_REFUSED)
+    if isinstance(node, ManagedNode):
+        parameters = {**parameters, **LIFECYCLE_PARAMETERS}
     for name, (default, text) in parameters.items():
         desc = ParameterDescriptor(description=text, read_only=True)
         if ranges and name in ranges:
@@ -133,13 +231,14 @@ def spin_node(make_node: Callable[[], Node], name: str, ready_line: str, *,
         except (*start_errors, ParameterException) as exc:  # e.g. a parameter of wrong type
             print(f"{name}: cannot start: {exc}", file=sys.stderr, flush=True)
             return EXIT_BAD_PARAMETERS
-        warm_up = getattr(node, "warm_up", None)
-        if warm_up is not None:
-            warm_up()
+        if not isinstance(node, ManagedNode):
+            warm_up = getattr(node, "warm_up", None)
+            if warm_up is not None:
+                warm_up()
         executor = MultiThreadedExecutor(num_threads=threads(node) if callable(threads)
                                          else threads)  # fmt: skip
         executor.add_node(node)
-        print(ready_line, flush=True)
+        start_managed(node, ready_line)
         spin_until_shutdown(executor)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

@@ -36,7 +36,6 @@ from pathlib import Path
 import numpy as np
 from geometry_msgs.msg import TransformStamped
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image, JointState, PointCloud2, PointField
 from std_msgs.msg import Header, String
@@ -44,7 +43,13 @@ from std_msgs.msg import Header, String
 from bidex_common import names
 from bidex_common.arm import ARM_PREFIX, SIDES, arm_joint_names
 from bidex_common.pointcloud import pack_cloud, to_msg
-from bidex_common.ros_node import declare_parameters, exit_process, spin_node, wait_idle
+from bidex_common.ros_node import (
+    ManagedNode,
+    declare_parameters,
+    exit_process,
+    spin_node,
+    wait_idle,
+)
 from bidex_perception.calibration import load_extrinsic
 from bidex_perception.cloud import N_POINTS, PerceptionError, object_cloud
 
@@ -138,7 +143,7 @@ def transform_of(msg: TransformStamped) -> np.ndarray:
     return T
 
 
-class PerceptionNode(Node):
+class PerceptionNode(ManagedNode):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
         self.p = p = declare_parameters(self, PARAMETERS)
@@ -262,7 +267,7 @@ class PerceptionNode(Node):
 
     # ------------------------------------------------------------------ work
     def _process(self) -> None:
-        if self.stopping or not self.busy.acquire(blocking=False):
+        if self.stopping or not self.active or not self.busy.acquire(blocking=False):
             return
         try:
             self._process_newest()

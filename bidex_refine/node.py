@@ -48,7 +48,6 @@ import numpy as np
 import torch
 from bidex_interfaces.srv import RefineGrasps
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String
 
@@ -59,7 +58,7 @@ from bidex_common.ros_msgs import (
     grasps_to_msgs,
     points_to_keypoints,
 )
-from bidex_common.ros_node import declare_parameters, exit_process, spin_node
+from bidex_common.ros_node import ManagedNode, declare_parameters, exit_process, spin_node
 from bidex_common.text import clip, quote
 from bidex_refine.grasp_prior import load_prior_cached
 from bidex_refine.methods import METHODS
@@ -109,7 +108,7 @@ class RequestError(ValueError):
     """A request the node answers with success=false (the message is the reason)."""
 
 
-class RefineNode(Node):
+class RefineNode(ManagedNode):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
         self.p = p = declare_parameters(self, PARAMETERS)
@@ -289,6 +288,8 @@ class RefineNode(Node):
         return box["value"]
 
     def _on_refine(self, req, resp):
+        if not self.active:
+            return self._fail(resp, self.inactive_reason())
         t0 = time.perf_counter()
         try:
             cfg = self._request_config(req)

@@ -76,7 +76,6 @@ import rclpy  # noqa: E402
 from geometry_msgs.msg import PoseStamped, TransformStamped  # noqa: E402
 from rclpy.exceptions import ParameterException  # noqa: E402
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor  # noqa: E402
-from rclpy.node import Node  # noqa: E402
 from rclpy.qos import (  # noqa: E402
     DurabilityPolicy,
     QoSProfile,
@@ -95,10 +94,12 @@ from bidex_common.objects.library import all_ids  # noqa: E402
 from bidex_common.objects.user import MESH_SUFFIXES  # noqa: E402
 from bidex_common.ros_node import (  # noqa: E402
     EXIT_BAD_PARAMETERS,
+    ManagedNode,
     declare_parameters,
     ended_by_shutdown,
     exit_process,
     loopback_only,
+    start_managed,
 )
 from bidex_common.text import clip, quote  # noqa: E402
 from bidex_sim_bridge.robot_scene import resting_pose  # noqa: E402
@@ -192,7 +193,7 @@ class Ramp:
         self.idx, self.pos = self.idx[keep], self.pos[:, keep]
 
 
-class SimNode(Node):
+class SimNode(ManagedNode):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
         self.p = p = declare_parameters(self, PARAMETERS)
@@ -259,7 +260,13 @@ class SimNode(Node):
         """Tie simulated time to wall time now (after start, spawn, reset, or a stall)."""
         self._wall0, self._sim0 = time.perf_counter(), self.sim.time
 
+    def on_activate(self, state):
+        self._anchor()  # the clock resumes where it stopped, without a catch-up burst
+        return super().on_activate(state)
+
     def _physics_tick(self) -> None:
+        if not self.active:  # the simulated world stands still while inactive
+            return
         sim, factor = self.sim, float(self.p["realtime_factor"])
         now = time.perf_counter()
         if factor > 0:
@@ -324,8 +331,8 @@ class SimNode(Node):
                         box.append((False, exc))
                     done.set()
                     continue
-                self._camera_tick()
-                self.first_frame.set()
+                if self._camera_tick():
+                    self.first_frame.set()
                 due += period
                 if due < time.monotonic():  # late (a slow render, a loaded CPU): no burst
                     due = time.monotonic()
@@ -361,7 +368,10 @@ class SimNode(Node):
         self._jobs.put((None, None, None))
         self._render_thread.join(timeout=timeout)
 
-    def _camera_tick(self) -> None:
+    def _camera_tick(self) -> bool:
+        """Render and publish one RGB-D frame (False: inactive, nothing published)."""
+        if not self.active:
+            return False
         t = time.perf_counter()
         hdr = self._header(self.camera_frame)
         with self._world_lock:
@@ -379,8 +389,11 @@ class SimNode(Node):
         self.pub_depth.publish(image_msg(depth.astype(np.float32), "32FC1", hdr))
         self.pub_info.publish(msg)
         self.frames += 1
+        return True
 
     def _joint_tick(self) -> None:
+        if not self.active:
+            return
         js = self.sim.joint_state()
         msg = JointState(header=self._header(self.base_frame), name=js["names"])
         msg.position = array.array("d", np.asarray(js["positions"], dtype=float).tobytes())
@@ -388,7 +401,7 @@ class SimNode(Node):
         self.pub_joints.publish(msg)
 
     def _pose_tick(self) -> None:
-        if self.sim.scene.object_qpos is None:
+        if not self.active or self.sim.scene.object_qpos is None:
             return
         pos, quat = self.sim.object_pose()
         msg = PoseStamped(header=self._header(self.base_frame))
@@ -419,6 +432,9 @@ class SimNode(Node):
 
     def _on_command(self, msg: JointTrajectory) -> None:
         log = self.get_logger()
+        if not self.active:
+            log.warning(f"command rejected: {self.inactive_reason()}")
+            return
         if not msg.points:
             log.warning("command rejected: the trajectory has no points")
             return
@@ -540,6 +556,9 @@ class SimNode(Node):
         raise ValueError(f"mesh path outside the allowed mesh_dirs ({len(dirs)} configured)")
 
     def _on_spawn(self, req, resp):
+        if not self.active:
+            resp.success, resp.reason = False, self.inactive_reason()
+            return resp
         oid = req.object_id.strip()
         shown = quote(oid)
         t0 = time.perf_counter()
@@ -570,6 +589,9 @@ class SimNode(Node):
         return resp
 
     def _on_reset(self, req, resp):
+        if not self.active:
+            resp.success, resp.message = False, self.inactive_reason()
+            return resp
         try:
             self._in_render_thread(self.sim.reset)
         except Exception as exc:  # noqa: BLE001 - answer, do not take the simulation down
@@ -595,6 +617,7 @@ def main(argv: list[str] | None = None) -> int:
             # and exit status 2, like every other node (bidex_common.ros_node.spin_node)
             print(f"sim: cannot start: {exc}", file=sys.stderr, flush=True)
             return EXIT_BAD_PARAMETERS
+        start_managed(node, "")  # configure and activate (autostart); ready after a frame
         deadline = time.monotonic() + 300.0  # the renderer is up and the first frame is out
         while not node.first_frame.wait(0.5) and rclpy.ok() and time.monotonic() < deadline:
             pass

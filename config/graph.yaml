@@ -8,6 +8,7 @@
 
 sim:
   ros__parameters:
+    autostart: true               # configure + activate at start (lifecycle)
     object_id: "pot/003"          # library id (bidex objects) or mesh path; "" = empty table
     object_extent: 0.0            # metres, for mesh paths (0 = as stored)
     mesh_dirs: ""                 # ':'-separated directories a spawn request may name meshes
@@ -31,6 +32,7 @@ sim:
 
 perception:
   ros__parameters:
+    autostart: true               # configure + activate at start (lifecycle)
     extrinsic_source: "file"      # "file" (calibrated YAML) or "topic" (/camera/extrinsic)
     extrinsic_file: "config/camera_extrinsic.yaml"
     n_points: 8192
@@ -51,6 +53,7 @@ perception:
 
 affordance:
   ros__parameters:
+    autostart: true               # configure + activate at start (lifecycle)
     checkpoint: "models/affordance.pt"  # bidex train; missing -> every request fails with why
     base_frame: "base"
     min_points: 128
@@ -62,6 +65,7 @@ affordance:
 
 refine:
   ros__parameters:
+    autostart: true               # configure + activate at start (lifecycle)
     method: "ours"                # when a request names none
     steps: 600                    # when a request gives <= 0
     n_candidates: 16
@@ -85,6 +89,7 @@ refine:
 
 ik_filter:
   ros__parameters:
+    autostart: true               # configure + activate at start (lifecycle)
     pregrasp_offset: 0.10         # m along the palm's +y (away from the object)
     lift_height: 0.15
     pos_tol: 0.001
@@ -103,6 +108,7 @@ ik_filter:
 
 executor:
   ros__parameters:
+    autostart: true               # configure + activate at start (lifecycle)
     default_method: "ours"
     # timeouts of the steps of a grasp request [s]
     spawn_timeout_s: 60.0

@@ -97,6 +97,10 @@ PROBE = """
                              seed=0, execute=a.get("execute", False), timeout=a["timeout"])
         return r.to_dict()
 
+    def lifecycle(a):
+        changed = bx.set_lifecycle(a["node"], a["transition"]) if a.get("transition") else None
+        return {"changed": changed, "state": bx.lifecycle_state(a["node"])}
+
     def grasp_action(a):
         cancel_at, after = a.get("cancel_at"), a.get("cancel_after_s", 0.0)
         since = {}
@@ -247,7 +251,7 @@ PROBE = """
                 "execute_result": execute_result, "set_param": set_param,
                 "graph": graph, "rate": rate, "heatmap": heatmap, "grasp": grasp,
                 "grasp_start": grasp_start, "grasp_finish": grasp_finish, "spawn": spawn,
-                "grasp_action": grasp_action,
+                "grasp_action": grasp_action, "lifecycle": lifecycle,
                 "pose": pose, "execute": execute}
 """
 
@@ -331,6 +335,9 @@ EXPECTED_SERVICES = {
         "bidex_interfaces/action/ExecuteGrasp_GetResult",
     "/bidex/grasp_action/_action/send_goal": "bidex_interfaces/action/Grasp_SendGoal",
     "/bidex/grasp_action/_action/cancel_goal": "action_msgs/srv/CancelGoal",
+    **{f"/{n}/{srv}": f"lifecycle_msgs/srv/{typ}"
+       for n in ("sim", "perception", "affordance", "refine", "ik_filter", "executor")
+       for srv, typ in (("get_state", "GetState"), ("change_state", "ChangeState"))},
 }  # fmt: skip
 
 
@@ -503,6 +510,24 @@ def test_without_ground_truth_the_execution_is_judged_from_the_cloud(probe, stat
     assert r["success"], f"{r}, truth: {gt_lift:.3f} m\n{log}"
     assert gt_lift >= 0.10, (gt_lift, r)
     assert abs(r["lift_height_m"] - gt_lift) < 0.03, (r["lift_height_m"], gt_lift)
+
+
+def test_a_deactivated_node_refuses_with_a_reason_and_serves_again_once_activated(probe):
+    """Every node is a lifecycle node: `ros2 lifecycle set /refine deactivate` takes it out of
+    service (a request fails at its step, saying so), activate brings it back."""
+    assert probe("lifecycle", node="refine")["state"] == "active"
+    off = probe("lifecycle", timeout=30.0, node="refine", transition="deactivate")
+    assert off == {**off, "changed": True, "state": "inactive"}, off
+    try:
+        r = probe("grasp", timeout=120.0, object_id="box/000", method="bimangrasp",
+                  execute=False, **TINY)  # fmt: skip
+        assert r["reason"].startswith("refine: node /refine is not active"), r["reason"]
+        assert "lifecycle set /refine activate" in r["reason"]
+    finally:
+        on = probe("lifecycle", timeout=30.0, node="refine", transition="activate")
+    assert on == {**on, "changed": True, "state": "active"}, on
+    again = probe("grasp", timeout=120.0, method="bimangrasp", execute=False, **TINY)
+    assert "refine" in again["timings"], again
 
 
 def test_the_grasp_action_reports_each_step_and_answers_like_the_service(probe, stats):

@@ -59,9 +59,10 @@ def test_bad_launch_requests_fail_with_a_reason():
 
 DUMP = """
 import importlib, json, sys
+from bidex_common.ros_node import LIFECYCLE_PARAMETERS  # every node is a managed one
 out = {}
 for name, module in json.loads(sys.argv[1]).items():
-    params = importlib.import_module(module).PARAMETERS
+    params = {**importlib.import_module(module).PARAMETERS, **LIFECYCLE_PARAMETERS}
     out[name] = {k: [type(v[0]).__name__, v[0]] for k, v in params.items()}
 print(json.dumps(out))
 """
