@@ -34,13 +34,11 @@ from __future__ import annotations
 import argparse
 import atexit
 import collections
-import hashlib
 import os
 import re
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -48,7 +46,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from bidex.paths import ROOT, repo_path
-from bidex.ros_env import LEASE_S, ros_env
+from bidex.ros_env import LEASE_S, content_named_file, ros_env
 from bidex_common.processes import die_with_parent
 
 #: node name -> Python module run with ``python -m``
@@ -353,14 +351,7 @@ def namespaced_config(config: Path, namespace: str) -> Path:
 
     data = yaml.safe_load(config.read_text())
     out = {(k if str(k).startswith("/") else f"{namespace}/{k}"): v for k, v in data.items()}
-    text = yaml.safe_dump(out, sort_keys=False)
-    digest = hashlib.sha1(text.encode()).hexdigest()[:10]
-    path = Path(tempfile.gettempdir()) / f"bidex_params_{digest}.yaml"
-    if not path.is_file() or path.read_text() != text:
-        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(text)
-        tmp.replace(path)
-    return path
+    return content_named_file("bidex_params", ".yaml", yaml.safe_dump(out, sort_keys=False))
 
 
 def _resolve_config(config: str | Path | None) -> Path | None:

@@ -200,15 +200,21 @@ def claim_slot(group: str, slots: int) -> int:
     return start
 
 
-def fastdds_profile_path() -> Path:
-    """:data:`FASTDDS_PROFILE` written (once, atomically) to a content-named temp file."""
-    digest = hashlib.sha1(FASTDDS_PROFILE.encode()).hexdigest()[:10]
-    path = Path(tempfile.gettempdir()) / f"bidex_fastdds_{digest}.xml"
-    if not path.is_file() or path.read_text() != FASTDDS_PROFILE:
+def content_named_file(stem: str, suffix: str, text: str) -> Path:
+    """``text`` written (once, atomically) to a temp file named by its content: every process
+    that needs the same text shares one file, and none sees a half-written one."""
+    digest = hashlib.sha1(text.encode()).hexdigest()[:10]
+    path = Path(tempfile.gettempdir()) / f"{stem}_{digest}{suffix}"
+    if not path.is_file() or path.read_text() != text:
         tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(FASTDDS_PROFILE)
+        tmp.write_text(text)
         tmp.replace(path)
     return path
+
+
+def fastdds_profile_path() -> Path:
+    """:data:`FASTDDS_PROFILE` in a content-named temp file."""
+    return content_named_file("bidex_fastdds", ".xml", FASTDDS_PROFILE)
 
 
 def is_loopback_profile(path: str | os.PathLike | None) -> bool:

@@ -193,3 +193,16 @@ def test_bidex_launch_respawns_dead_nodes_by_default():
     assert parser.parse_args([]).respawn is True
     assert parser.parse_args(["--no-respawn"]).respawn is False
     assert parser.parse_args(["--respawn"]).respawn is True
+
+
+def test_a_namespace_is_checked_and_the_config_is_keyed_by_full_node_names():
+    from bidex.launcher import check_namespace, namespaced_config, node_argv
+
+    assert check_namespace("rig") == "/rig" and check_namespace("/lab/rig_2/") == "/lab/rig_2"
+    for bad in ("/2rig", "/a b", "/rig/-x"):
+        with pytest.raises(LaunchError, match="not a ROS namespace"):
+            check_namespace(bad)
+    cfg = yaml.safe_load(namespaced_config(_resolve_config(DEFAULT_CONFIG), "/rig").read_text())
+    assert set(cfg) == {f"/rig/{n}" for n in NODE_MODULES}
+    assert cfg["/rig/sim"] == yaml.safe_load((ROOT / DEFAULT_CONFIG).read_text())["sim"]
+    assert node_argv("sim", None, namespace="/rig")[-2:] == ["-r", "__ns:=/rig"]
