@@ -74,6 +74,12 @@ SERVICES: dict[str, dict[str, str]] = {
                  "/bidex/grasp_action/_action/send_goal":
                      "bidex_interfaces/action/Grasp_SendGoal"},
 }  # fmt: skip
+def lifecycle_services(node: str) -> dict[str, str]:
+    """The lifecycle services every graph node offers (bidex_common.ros_node.ManagedNode)."""
+    return {f"/{node}/get_state": "lifecycle_msgs/srv/GetState",
+            f"/{node}/change_state": "lifecycle_msgs/srv/ChangeState"}
+
+
 SENSOR_TOPICS = {"/camera/color/image_raw", "/camera/depth/image_raw",
                  "/camera/color/camera_info", "/object/cloud", "/affordance/first_heatmap",
                  "/affordance/second_heatmap"}  # fmt: skip
@@ -349,7 +355,7 @@ class BidexClient:
                         missing.append(f"topic {topic} [{typ}]")
                     elif self.node.count_publishers(topic) == 0:
                         missing.append(f"publisher of {topic}")
-                for srv, typ in SERVICES.get(n, {}).items():
+                for srv, typ in {**SERVICES.get(n, {}), **lifecycle_services(n)}.items():
                     srv = self.name(srv)
                     if typ not in info.services.get(srv, []):
                         missing.append(f"service {srv} [{typ}]")
