@@ -79,6 +79,7 @@ def test_the_ray_start_puts_the_palm_centre_five_cm_out_along_the_ray(asset, sou
     np.testing.assert_allclose(np.linalg.norm(palm - pairs.keypoints, axis=-1), offset,
                                atol=1e-5)  # fmt: skip
     starts = [r for r in oracle_ray.rows if r["steps"] == 0]
+    half = np.abs(asset.mesh.vertices).max(0)  # box/000 is axis-aligned at the origin
     for r in starts:
         # outside the object, no farther from it than from the keypoint on its surface
         assert all(0 < d <= offset + 2e-3 for d in r["palm_sdf_m"]), r["palm_sdf_m"]
@@ -86,9 +87,14 @@ def test_the_ray_start_puts_the_palm_centre_five_cm_out_along_the_ray(asset, sou
         np.testing.assert_allclose(r["start"]["approach_vs_ray_deg"], 0.0, atol=0.05)
         np.testing.assert_allclose(r["start"]["approach_vs_normal_deg"],
                                    r["start"]["ray_vs_normal_deg"], atol=0.05)  # fmt: skip
-        # on a box face the palm is offset * cos(angle to the normal) off the face's plane
+        # over its keypoint's box face the palm is offset * cos(angle to the normal) off the
+        # face's plane (beyond an edge its nearest box point is on the edge or on another
+        # face, farther than that)
         expected = offset * np.cos(np.radians(r["start"]["approach_vs_normal_deg"]))
-        assert np.all(np.asarray(r["palm_sdf_m"]) <= expected + 2e-3)
+        out = np.abs(palm[r["candidate"]]) > half
+        face = np.abs(np.abs(pairs.keypoints[r["candidate"]]) - half) < 1e-3
+        same_face = (out.sum(-1) == 1) & (out == face).all(-1)
+        assert np.all((np.asarray(r["palm_sdf_m"]) <= expected + 2e-3)[same_face])
 
 
 def test_summary_counts_add_up(oracle_ray):
