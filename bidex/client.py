@@ -247,7 +247,7 @@ class BidexClient:
         self._executor.add_node(self.node)
         self._subs: dict[str, tuple[object, list, list]] = {}
         self._clients: dict[str, object] = {}
-        self._cmd_pub = None
+        self._cmd_pubs: dict = {}  # topic -> JointTrajectory publisher
 
     # ------------------------------------------------------------------ plumbing
     def close(self) -> None:
@@ -638,26 +638,27 @@ class BidexClient:
 
     def send_joint_trajectory(self, joint_names: Sequence[str],
                               points: Sequence[Sequence[float]],
-                              times_s: Sequence[float]) -> None:  # fmt: skip
-        """Publish a timed trajectory on ``/arm_hand/command``: ``points[k]`` (one position per
-        joint name) reached ``times_s[k]`` seconds after it arrives (increasing), as a
-        ros2_control joint trajectory controller takes it."""
+                              times_s: Sequence[float],
+                              topic: str = names.ARM_HAND_COMMAND) -> None:  # fmt: skip
+        """Publish a timed trajectory on ``topic`` (``/arm_hand/command``, or a controller's
+        of a controllers file): ``points[k]`` (one position per joint name) reached
+        ``times_s[k]`` seconds after it arrives (increasing), as a ros2_control joint
+        trajectory controller takes it."""
         from builtin_interfaces.msg import Duration
         from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
         if len(points) != len(times_s):
             raise ValueError(f"{len(points)} points but {len(times_s)} times")
-        if self._cmd_pub is None:
-            self._cmd_pub = self.node.create_publisher(JointTrajectory,
-                                                      self.name(names.ARM_HAND_COMMAND),
-                                                       RELIABLE)  # fmt: skip
+        if topic not in self._cmd_pubs:
+            self._cmd_pubs[topic] = self.node.create_publisher(JointTrajectory, self.name(topic),
+                                                               RELIABLE)  # fmt: skip
         msg = JointTrajectory(joint_names=list(joint_names))
         for q, t in zip(points, times_s, strict=True):
             sec = int(math.floor(t))
             msg.points.append(JointTrajectoryPoint(
                 positions=[float(v) for v in q],
                 time_from_start=Duration(sec=sec, nanosec=int((t - sec) * 1e9) % 1_000_000_000)))
-        self._cmd_pub.publish(msg)
+        self._cmd_pubs[topic].publish(msg)
 
 
 def _pose_args(pose) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:

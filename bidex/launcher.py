@@ -388,6 +388,7 @@ def launch(
     env: Mapping[str, str] | None = None,
     cwd: str | Path = ROOT,
     namespace: str = "",
+    controllers: str | Path = "",
 ) -> Graph:
     """Start ``nodes`` (names of :data:`NODE_MODULES`), each as its own process.
 
@@ -398,6 +399,9 @@ def launch(
     ``env``: the base environment (default ``os.environ``); see :func:`bidex.ros_env.ros_env`.
     ``namespace``: every node in it ("/rig": ``/rig/joint_states``, ``/rig/bidex/grasp``, ...;
     the config's sections apply there); "" = the root.
+    ``controllers``: a rig's trajectory controllers file (:mod:`bidex_common.controllers`),
+    given to every node that commands or reads joints (:data:`CONTROLLER_NODES`); checked
+    here, so a bad file fails the launch instead of every node's start.
     """
     names = [str(n).strip() for n in nodes if str(n).strip()]
     if not names:
@@ -411,6 +415,8 @@ def launch(
     extra = set(parameters or {}) - set(names)
     if extra:
         raise LaunchError(f"parameters for nodes that are not launched: {sorted(extra)}")
+    if controllers:
+        parameters = _with_controllers(names, parameters, controllers)
     cfg = _resolve_config(config)
     ns = check_namespace(namespace) if str(namespace).strip("/ ") else ""
     if cfg is not None and ns:
@@ -422,6 +428,26 @@ def launch(
     sink = log or _print_line
     return Graph(procs, child_env, int(child_env["ROS_DOMAIN_ID"]), respawn, respawn_delay,
                  log_prefix, sink, Path(cwd))  # fmt: skip
+
+
+#: the nodes that command the arms and hands or read their joint states by name
+CONTROLLER_NODES = ("sim", "perception", "executor")
+
+
+def _with_controllers(names: list[str], parameters: Mapping[str, Mapping] | None,
+                      controllers: str | Path) -> dict[str, dict]:  # fmt: skip
+    from bidex_common.controllers import ControllerConfigError, load_controllers
+
+    path = repo_path(controllers)
+    try:
+        load_controllers(path)
+    except ControllerConfigError as exc:
+        raise LaunchError(str(exc)) from None
+    out = {k: dict(v) for k, v in (parameters or {}).items()}
+    for n in CONTROLLER_NODES:
+        if n in names:
+            out.setdefault(n, {})["controllers_file"] = str(path.resolve())
+    return out
 
 
 _print_lock = threading.Lock()
@@ -446,6 +472,10 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--namespace", default="",
                    help="put every node in this namespace (e.g. /rig: /rig/bidex/grasp); "
                         "clients name it too (BidexClient(namespace=...))")
+    p.add_argument("--controllers", default="",
+                   help="a rig's trajectory controllers (YAML: topic, joints and joint names "
+                        "per arm and hand controller; bidex_common/controllers.py): the "
+                        "executor commands them, the sim follows them")
     p.add_argument("--respawn", action=argparse.BooleanOptionalAction, default=True,
                    help="restart a node that exits (the default, so the graph stays up: a "
                         "request in flight when its node dies fails with a reason, the next "
@@ -467,7 +497,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         graph = launch([n for n in args.nodes.split(",") if n.strip()], args.domain_id,
                        args.config, args.respawn,
-                       namespace=getattr(args, "namespace", ""))  # fmt: skip
+                       namespace=getattr(args, "namespace", ""),
+                       controllers=getattr(args, "controllers", ""))  # fmt: skip
         t0 = time.monotonic()
         while not graph.is_ready():
             if stop.wait(0.2):

@@ -64,7 +64,8 @@ straight to the action; a cancel or the timeout is seen within 0.1 s in every ph
 ramp and the hold are loops of short waits; a stopped ramp is held where the arms are). Builds
 the plan from the arms' current joint states
 (:func:`bidex_arm_ik.execution.build_plan`), publishes each waypoint as a
-``/arm_hand/command`` JointTrajectory (the sim ramps it over ``time_from_start``), waits for
+``/arm_hand/command`` JointTrajectory (the sim ramps it over ``time_from_start``; with
+``controllers_file``, one per arm and hand controller of a rig, under its joint names), waits for
 the arms to arrive (``/joint_states``), and judges every phase from where the object is, with
 the palms from the arms' forward kinematics. Where the object is comes from ``/object/pose_gt``
 (the sim's ground truth) or, without it (a real rig; ``object_tracking``), from
@@ -122,6 +123,7 @@ from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from visualization_msgs.msg import MarkerArray
 
+from bidex.paths import repo_path
 from bidex.pipeline import (
     Executed,
     GraspRequestSpec,
@@ -157,8 +159,8 @@ from bidex_arm_ik.reachability import (
     unflatten_solutions,
 )
 from bidex_common import names
-from bidex_common.arm import ARM_PREFIX, SIDES, arm_joint_names
-from bidex_common.hand import HAND_PREFIX, finger_joint_names
+from bidex_common.arm import SIDES
+from bidex_common.controllers import arm_joints, hand_joints, load_controllers
 from bidex_common.ros_msgs import (
     GraspError,
     PointCloudError,
@@ -176,10 +178,9 @@ from bidex_perception.tracking import CloudTracker, TrackingError
 
 NODE_NAME = "executor"
 READY_LINE = f"BIDEX_READY {NODE_NAME}"
-#: joint names of the sim's /joint_states (the robot model's prefixes + the MJCF names)
-ARM_JOINTS = {s: tuple(f"{ARM_PREFIX[s]}{n}" for n in arm_joint_names()) for s in SIDES}
-HAND_JOINTS = {s: tuple(f"{HAND_PREFIX[s]}{n}" for n in finger_joint_names(s))
-               for s in SIDES}  # fmt: skip
+#: the model's joint names (the sim's /joint_states; a rig's are mapped by controllers_file)
+ARM_JOINTS = {s: arm_joints(s) for s in SIDES}
+HAND_JOINTS = {s: hand_joints(s) for s in SIDES}
 #: methods the graph serves, and which of them start from affordance keypoints
 SERVED_METHODS = _served_methods()
 
@@ -247,6 +248,10 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "executor_threads": (3, "MultiThreadedExecutor threads (one blocks while the robot "
                          "moves; more cost CPU while idle)"),
     "base_frame": ("base", "frame of clouds, grasps and poses"),
+    "controllers_file": ("", "YAML of the rig's trajectory controllers (topic, joints and the "
+                             "rig's joint names per arm/hand controller; see "
+                             "bidex_common/controllers.py); '' = every joint on "
+                             "arm_hand/command under the model's names"),
     "object_tracking": ("auto", "how the execution checks see the object: 'pose_gt' (the "
                         "sim's /object/pose_gt), 'cloud' (/object/cloud registered to the "
                         "first one: a rig without ground truth), 'auto' (pose_gt while it is "
@@ -336,11 +341,7 @@ class RosRobot:
         for side, q in (hands or {}).items():
             names += HAND_JOINTS[side]
             values += [float(v) for v in q]
-        point = JointTrajectoryPoint(positions=values, time_from_start=_duration(duration_s))
-        msg = JointTrajectory(joint_names=names, points=[point])
-        msg.header.frame_id = node.base_frame
-        msg.header.stamp = node.get_clock().now().to_msg()
-        node.pub_cmd.publish(msg)
+        node.command(names, values, duration_s)
         if not self._sleep(duration_s):
             self.hold_still()
             return
@@ -367,11 +368,7 @@ class RosRobot:
         for side, q in here.items():
             names += ARM_JOINTS[side]
             values += [float(v) for v in q]
-        point = JointTrajectoryPoint(positions=values, time_from_start=_duration(0.0))
-        msg = JointTrajectory(joint_names=names, points=[point])
-        msg.header.frame_id = self.node.base_frame
-        msg.header.stamp = self.node.get_clock().now().to_msg()
-        self.node.pub_cmd.publish(msg)
+        self.node.command(names, values, 0.0)
 
     def wait(self, seconds: float) -> None:
         self._sleep(seconds)
@@ -561,6 +558,8 @@ class ExecutorNode(ManagedNode):
                              "with one, the thread a moving robot blocks is the only one, and "
                              "no timeout could fire")  # fmt: skip
         self.base_frame = str(p["base_frame"])
+        path = str(p["controllers_file"])
+        self.controllers = load_controllers(repo_path(path) if path else None)
         if str(p["object_tracking"]) not in ("auto", "pose_gt", "cloud"):
             raise ValueError(f"object_tracking must be auto, pose_gt or cloud, got "
                              f"{p['object_tracking']!r}")  # fmt: skip
@@ -613,7 +612,9 @@ class ExecutorNode(ManagedNode):
         self._perception_status = ""  # the perception node's last word (/perception/status)
         self.create_subscription(String, names.PERCEPTION_STATUS, self._on_perception_status,
                                  LATCHED, callback_group=io)  # fmt: skip
-        self.pub_cmd = self.create_publisher(JointTrajectory, names.ARM_HAND_COMMAND, RELIABLE)
+        # one JointTrajectory publisher per controller of the rig (the sim: one for all)
+        self.pub_cmd = {c.topic: self.create_publisher(JointTrajectory, c.topic, RELIABLE)
+                        for c in self.controllers.controllers}  # fmt: skip
         # RViz: the last request's chosen grasp, keypoints and candidates (latched)
         self.pub_markers = self.create_publisher(MarkerArray, names.MARKERS, LATCHED)
         self.cli_spawn = self.create_client(SpawnObject, names.SPAWN_OBJECT, callback_group=calls)
@@ -648,9 +649,23 @@ class ExecutorNode(ManagedNode):
     def _on_perception_status(self, msg: String) -> None:
         self._perception_status = msg.data
 
+    def command(self, joint_names: list[str], positions: list[float], duration_s: float) -> None:
+        """Send one timed trajectory point for model joints ``joint_names``: split by
+        controller, in each controller's joint order and under the rig's joint names."""
+        stamp = self.get_clock().now().to_msg()
+        for ctrl, idx in self.controllers.split(joint_names):
+            point = JointTrajectoryPoint(positions=[positions[i] for i in idx],
+                                         time_from_start=_duration(duration_s))
+            msg = JointTrajectory(joint_names=self.controllers.to_rig(joint_names[i] for i in idx),
+                                  points=[point])  # fmt: skip
+            msg.header.frame_id = self.base_frame
+            msg.header.stamp = stamp
+            self.pub_cmd[ctrl.topic].publish(msg)
+
     def _on_joints(self, msg: JointState) -> None:
+        names = self.controllers.to_model(msg.name)
         with self._state_lock:
-            self._joints.update(zip(msg.name, msg.position, strict=False))
+            self._joints.update(zip(names, msg.position, strict=False))
             self._joints_at = time.monotonic()
 
     def _on_pose(self, msg: PoseStamped) -> None:

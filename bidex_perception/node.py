@@ -40,8 +40,10 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profi
 from sensor_msgs.msg import CameraInfo, Image, JointState, PointCloud2, PointField
 from std_msgs.msg import Header, String
 
+from bidex.paths import repo_path
 from bidex_common import names
-from bidex_common.arm import ARM_PREFIX, SIDES, arm_joint_names
+from bidex_common.arm import SIDES
+from bidex_common.controllers import arm_joints, load_controllers
 from bidex_common.pointcloud import pack_cloud, to_msg
 from bidex_common.ros_node import (
     ManagedNode,
@@ -73,6 +75,8 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "sync_slop_s": (0.01, "colour and depth stamps closer than this form a pair [s]"),
     "max_rate_hz": (0.0, "process at most this many pairs per second (0 = every new pair)"),
     "base_frame": ("base", "frame of the published cloud"),
+    "controllers_file": ("", "the rig's controllers YAML (as the executor's), for its joint "
+                             "names in /joint_states; '' = the model's names"),
     "log_throttle_s": (5.0, "log a repeated failure reason at most this often [s]"),
     "status_period_s": (60.0, "log clouds published and their cost this often (0 = off)"),
 }  # fmt: skip
@@ -168,8 +172,9 @@ class PerceptionNode(ManagedNode):
         self.stopping = False
         self.busy = threading.Lock()  # held while a frame is processed
         self.cloud_s: list[float] = []
-        self._arm_names = {s: tuple(f"{ARM_PREFIX[s]}{n}" for n in arm_joint_names())
-                           for s in SIDES}  # fmt: skip
+        self._arm_names = {s: arm_joints(s) for s in SIDES}
+        path = str(p["controllers_file"])  # a rig's joint names in /joint_states
+        self.controllers = load_controllers(repo_path(path) if path else None)
 
         io = MutuallyExclusiveCallbackGroup()
         work = MutuallyExclusiveCallbackGroup()
@@ -220,7 +225,7 @@ class PerceptionNode(ManagedNode):
         self._info = msg
 
     def _on_joints(self, msg: JointState) -> None:
-        pos = dict(zip(msg.name, msg.position, strict=False))
+        pos = dict(zip(self.controllers.to_model(msg.name), msg.position, strict=False))
         try:
             q = {s: np.array([pos[n] for n in names]) for s, names in self._arm_names.items()}
         except KeyError:

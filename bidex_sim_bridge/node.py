@@ -28,10 +28,13 @@ camera frame is the OpenCV optical frame (x right, y down, z forward); depth is 
 
 Subscribes ``/arm_hand/command`` (trajectory_msgs/JointTrajectory, reliable): any subset of
 the 56 joint names and one or more timed points, as ros2_control's joint trajectory
-controllers take them: the servo targets (clipped to the limits) follow the whole trajectory,
-piecewise linear from the current targets through each point at its ``time_from_start``
-(simulated seconds from the message's arrival; ``interpolate_commands``), and stay at the last
-point; a single point at time 0 (or ``interpolate_commands`` false) jumps to the last point. A
+controllers take them (with ``controllers_file``, one such topic per controller of the file,
+each taking its own joints under the rig's names, which ``/joint_states`` then uses too:
+:mod:`bidex_common.controllers`): the servo targets (clipped to the limits) follow the whole
+trajectory, piecewise linear from the current targets through each point at its
+``time_from_start`` (simulated seconds from the message's arrival; ``interpolate_commands``),
+and stay at the last point; a single point at time 0 (or ``interpolate_commands`` false)
+jumps to the last point. A
 new command takes its joints off any trajectory they were following. Unknown names, a length
 mismatch, NaN or times that do not increase reject the whole message (logged).
 
@@ -52,7 +55,7 @@ Parameters (all declared with descriptions; see ``config/graph.yaml``): ``object
 ``object_extent``, ``seed``, ``physics_rate_hz``, ``realtime_factor``, ``camera_rate_hz``,
 ``joint_state_rate_hz``, ``pose_rate_hz``, ``depth_noise_std_m``, ``extrinsic_error_deg``,
 ``extrinsic_error_m``, ``interpolate_commands``, ``base_frame``, ``camera_frame``,
-``status_period_s``.
+``controllers_file``, ``status_period_s``.
 
 Prints ``BIDEX_READY sim`` on stdout once everything is advertised and the first frame is
 out (the launcher waits for it).
@@ -87,8 +90,10 @@ from std_msgs.msg import Header  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
+from bidex.paths import repo_path  # noqa: E402
 from bidex_common import names
 from bidex_common.arm import SIDES  # noqa: E402
+from bidex_common.controllers import Controller, load_controllers  # noqa: E402
 from bidex_common.objects import ObjectError, UnknownObjectError, load_object  # noqa: E402
 from bidex_common.objects.library import all_ids  # noqa: E402
 from bidex_common.objects.user import MESH_SUFFIXES  # noqa: E402
@@ -140,6 +145,9 @@ PARAMETERS: dict[str, tuple[object, str]] = {
                              "time_from_start (else jump)"),
     "base_frame": ("base", "frame of poses and joint states"),
     "camera_frame": ("camera", "optical frame of the images"),
+    "controllers_file": ("", "YAML of the rig's trajectory controllers, as the executor's: "
+                             "one command topic per controller and the rig's joint names in "
+                             "/joint_states; '' = every joint on arm_hand/command"),
     "status_period_s": (60.0, "log simulated vs wall time and render cost this often (0 = off)"),
 }  # fmt: skip
 
@@ -198,6 +206,8 @@ class SimNode(ManagedNode):
         super().__init__(NODE_NAME)
         self.p = p = declare_parameters(self, PARAMETERS)
         self.base_frame, self.camera_frame = str(p["base_frame"]), str(p["camera_frame"])
+        path = str(p["controllers_file"])
+        self.controllers = load_controllers(repo_path(path) if path else None)
         self.extent = float(p["object_extent"]) or None
         t0 = time.perf_counter()
         obj = str(p["object_id"]).strip() or None
@@ -233,8 +243,9 @@ class SimNode(ManagedNode):
         self.pub_extr = self.create_publisher(TransformStamped, names.CAMERA_EXTRINSIC, LATCHED)
         self.pub_joints = self.create_publisher(JointState, names.JOINT_STATES, RELIABLE)
         self.pub_pose = self.create_publisher(PoseStamped, names.OBJECT_POSE_GT, RELIABLE)
-        self.create_subscription(JointTrajectory, names.ARM_HAND_COMMAND, self._on_command,
-                                 RELIABLE)  # fmt: skip
+        for ctrl in self.controllers.controllers:  # one trajectory topic per controller
+            self.create_subscription(JointTrajectory, ctrl.topic,
+                                     lambda m, c=ctrl: self._on_command(m, c), RELIABLE)
         from bidex_interfaces.srv import SpawnObject
 
         self.create_service(SpawnObject, "~/spawn_object", self._on_spawn)
@@ -395,7 +406,8 @@ class SimNode(ManagedNode):
         if not self.active:
             return
         js = self.sim.joint_state()
-        msg = JointState(header=self._header(self.base_frame), name=js["names"])
+        msg = JointState(header=self._header(self.base_frame),
+                         name=self.controllers.to_rig(js["names"]))
         msg.position = array.array("d", np.asarray(js["positions"], dtype=float).tobytes())
         msg.velocity = array.array("d", np.asarray(js["velocities"], dtype=float).tobytes())
         self.pub_joints.publish(msg)
@@ -430,7 +442,7 @@ class SimNode(ManagedNode):
             for i, n in enumerate(sc.hand_joint_names[side]):
                 self._joint_index[n] = ("hand", side, i)
 
-    def _on_command(self, msg: JointTrajectory) -> None:
+    def _on_command(self, msg: JointTrajectory, ctrl: Controller) -> None:
         log = self.get_logger()
         if not self.active:
             log.warning(f"command rejected: {self.inactive_reason()}")
@@ -438,11 +450,12 @@ class SimNode(ManagedNode):
         if not msg.points:
             log.warning("command rejected: the trajectory has no points")
             return
-        names = list(msg.joint_names)
-        unknown = [n for n in names if n not in self._joint_index]
+        # like a ros2_control trajectory controller: only the joints it drives, its names
+        unknown = [n for n in msg.joint_names if n not in ctrl.rig_joints]
+        names = self.controllers.to_model(msg.joint_names)
         times, rows = [], []
-        why = (f"unknown joints {[clip(n) for n in unknown[:4]]}" if unknown
-               else "no joints" if not names else "")  # fmt: skip
+        why = (f"unknown joints {[clip(n) for n in unknown[:4]]} for controller {ctrl.name}"
+               if unknown else "no joints" if not names else "")  # fmt: skip
         for k, point in enumerate(msg.points):
             if why:
                 break

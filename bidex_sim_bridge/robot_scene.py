@@ -50,11 +50,11 @@ from bidex_common.arm import (
     FLANGE_BODY,
     SIDES,
     DualArmLayout,
-    arm_joint_names,
     arm_spec,
     pose_to_matrix,
 )
-from bidex_common.hand import HandActuation, finger_joint_limits, finger_joint_names
+from bidex_common.controllers import arm_joints, hand_joints
+from bidex_common.hand import HandActuation, finger_joint_limits
 from bidex_sim_bridge.scene import (
     HAND_BITS,
     HAND_PREFIX,
@@ -298,8 +298,8 @@ def build_robot_scene(
 
 
 def _index(model, layout, camera, pose0, board, board_T) -> RobotScene:
-    names = {s: tuple(f"{ARM_PREFIX[s]}{n}" for n in arm_joint_names()) for s in SIDES}
-    hnames = {s: tuple(f"{HAND_PREFIX[s]}{n}" for n in finger_joint_names(s)) for s in SIDES}
+    names = {s: arm_joints(s) for s in SIDES}
+    hnames = {s: hand_joints(s) for s in SIDES}
 
     def jq(n):
         return int(model.joint(n).qposadr[0])

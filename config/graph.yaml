@@ -28,6 +28,9 @@ sim:
     interpolate_commands: true    # ramp /arm_hand/command over time_from_start
     base_frame: "base"
     camera_frame: "camera"
+    controllers_file: ""          # a rig's controllers YAML (config/controllers_split.yaml;
+                                  # bidex launch --controllers sets it for sim, perception,
+                                  # executor); "" = every joint on arm_hand/command
     status_period_s: 60.0         # log sim vs wall time and render cost (0 = off)
 
 perception:
@@ -48,6 +51,7 @@ perception:
     max_rate_hz: 1.0              # clouds per second at most (0 = every new RGB-D pair); the
                                   # executor takes one cloud per grasp request
     base_frame: "base"
+    controllers_file: ""          # as the sim's (bidex launch --controllers)
     log_throttle_s: 5.0
     status_period_s: 60.0         # log clouds published and their cost (0 = off)
 
@@ -139,6 +143,7 @@ executor:
     arrive_slack_s: 3.0
     executor_threads: 3            # more threads only cost CPU when idle (measured)
     base_frame: "base"
+    controllers_file: ""          # as the sim's (bidex launch --controllers)
     object_tracking: "auto"        # execution checks see the object in: "pose_gt" (the sim's
                                    # truth), "cloud" (/object/cloud: a real rig), "auto"
                                    # (pose_gt while it is published)

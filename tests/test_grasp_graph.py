@@ -30,6 +30,8 @@ import pytest
 from grasp_fixtures import fixture_grasp, placed_pose
 from ros_harness import domain_id, needs_ros_build, running_probe
 
+from bidex.paths import repo_path
+
 pytestmark = needs_ros_build
 
 DOMAIN = domain_id("test_grasp_graph")
@@ -54,6 +56,12 @@ PROBE = """
     grasp_cli = node.create_client(GraspRequest, "/bidex/grasp")
     action = ActionClient(node, ExecuteGrasp, "/executor/execute_grasp")
     pending = {}
+
+    def joint_names(a):
+        from sensor_msgs.msg import JointState
+
+        _, m = bx.wait_for_message("/joint_states", JointState, timeout=10.0)
+        return {"names": list(m.name)}
 
     def graph(a):
         g = bx.wait_for_graph(timeout=a["timeout"], nodes=GRAPH_NODES)
@@ -252,7 +260,7 @@ PROBE = """
                 "graph": graph, "rate": rate, "heatmap": heatmap, "grasp": grasp,
                 "grasp_start": grasp_start, "grasp_finish": grasp_finish, "spawn": spawn,
                 "grasp_action": grasp_action, "lifecycle": lifecycle,
-                "pose": pose, "execute": execute}
+                "pose": pose, "execute": execute, "joint_names": joint_names}
 """
 
 
@@ -295,7 +303,7 @@ def graph(tmp_path_factory, stats):
     lines: list[str] = []
     t0 = time.monotonic()
     g = launch(DEFAULT_NODES, domain_id=DOMAIN, respawn=True, parameters=params,
-               log=lines.append)  # fmt: skip
+               log=lines.append, controllers=CONTROLLERS)  # fmt: skip
     g.test_lines = lines
     try:
         stats["ready_s"] = round(g.wait_ready(timeout=180.0), 1)
@@ -311,6 +319,12 @@ def probe(graph):
         yield p
 
 
+#: the graph runs as on a rig with one trajectory controller per arm and per hand, the arms'
+#: joints under the rig's names (config/graph.yaml's single arm_hand/command: test_graph_lift)
+CONTROLLERS = "config/controllers_split.yaml"
+CONTROLLER_TOPICS = tuple(f"{side}_{part}_controller/joint_trajectory"
+                          for side in ("right", "left") for part in ("arm", "hand"))
+
 EXPECTED_TOPICS = {
     "/camera/color/image_raw": "sensor_msgs/msg/Image",
     "/camera/depth/image_raw": "sensor_msgs/msg/Image",
@@ -318,7 +332,7 @@ EXPECTED_TOPICS = {
     "/object/pose_gt": "geometry_msgs/msg/PoseStamped",
     "/object/cloud": "sensor_msgs/msg/PointCloud2",
     "/perception/status": "std_msgs/msg/String",
-    "/arm_hand/command": "trajectory_msgs/msg/JointTrajectory",
+    **{f"/{t}": "trajectory_msgs/msg/JointTrajectory" for t in CONTROLLER_TOPICS},
     "/affordance/first_heatmap": "sensor_msgs/msg/PointCloud2",
     "/affordance/second_heatmap": "sensor_msgs/msg/PointCloud2",
     "/affordance/keypoints": "geometry_msgs/msg/PoseArray",
@@ -347,8 +361,23 @@ def test_every_node_is_up_with_typed_topics_and_services(graph, probe, stats):
     assert set(graph.nodes) <= set(g["nodes"])
     for topic, typ in EXPECTED_TOPICS.items():
         assert g["topics"].get(topic) == [typ], (topic, g["topics"].get(topic))
+    assert "/arm_hand/command" not in g["topics"]  # the controllers file's topics instead
     for srv, typ in EXPECTED_SERVICES.items():
         assert g["services"].get(srv) == [typ], (srv, g["services"].get(srv))
+
+
+def test_joint_states_use_the_rig_names_of_the_controllers_file(probe):
+    """With a controllers file that renames the arms' joints, /joint_states carries the rig's
+    names (the hands keep the model's): the executor, which moves the arms in every execution
+    test below, and the perception's self-filter read them through the same file."""
+    import yaml
+
+    spec = yaml.safe_load(repo_path(CONTROLLERS).read_text())["controllers"]
+    rig = spec["right_arm_controller"]["rig_joints"] + spec["left_arm_controller"]["rig_joints"]
+    got = probe("joint_names", timeout=20.0)["names"]
+    assert len(got) == 56 and set(rig) <= set(got), got[:12]
+    assert not any(n.startswith(("right_", "left_")) for n in got), got[:12]
+    assert "rh_FFJ3" in got and "lh_THJ0" in got
 
 
 def test_joint_states_camera_and_cloud_rates(probe, stats):
@@ -485,7 +514,7 @@ def _spawn_fixture_grasp(probe, spawn: bool = True) -> dict:
 #: a second executor that sees no ground truth: in its own namespace, the sim's and the
 #: perception's topics remapped in, /object/pose_gt remapped to a topic nobody publishes
 BLIND_EXECUTOR_ARGS = ["-r", "__ns:=/blind"] + [
-    a for name in ("joint_states", "object/cloud", "perception/status", "arm_hand/command")
+    a for name in ("joint_states", "object/cloud", "perception/status", *CONTROLLER_TOPICS)
     for a in ("-r", f"{name}:=/{name}")] + ["-r", "object/pose_gt:=/blind/no_pose_gt"]
 
 
@@ -497,7 +526,8 @@ def test_without_ground_truth_the_execution_is_judged_from_the_cloud(probe, stat
     goal = _spawn_fixture_grasp(probe)
     start = probe("pose", timeout=10.0)["position"]
     with running_node("bidex_arm_ik.executor_node", "executor", DOMAIN,
-                      params={"execute_timeout_s": 90.0},
+                      params={"execute_timeout_s": 90.0,
+                              "controllers_file": str(repo_path(CONTROLLERS))},
                       ros_args=BLIND_EXECUTOR_ARGS) as blind:  # fmt: skip
         r = probe("execute", timeout=120.0, action="/blind/executor/execute_grasp", **goal)
         log = "\n".join(blind.lines[-20:])
