@@ -206,6 +206,18 @@ class GraspPrior:
 
         ``exclude_object`` leaves out the records of that object (choosing settings on a seen
         object without retrieving its own grasps)."""
+        pos, rot, q = self.retrieve_top(points, normals, keypoints, top_k, exclude_object)
+        b, _, k = pos.shape[:3]
+        rng = np.random.default_rng(seed)
+        pick = np.stack([rng.integers(k, size=b) for _ in (0, 1)], axis=1)  # [B, 2]
+        return choose(pos, rot, q, pick)
+
+    def retrieve_top(self, points: np.ndarray, normals: np.ndarray, keypoints: np.ndarray,
+                     top_k: int = 8, exclude_object: str | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+        """Every one of the ``top_k`` most similar records per candidate and hand, transferred
+        as :meth:`retrieve` does -> pos [B, 2, k, 3], rot [B, 2, k, 3, 3], joints
+        [B, 2, k, 22] (k = ``top_k``, or fewer where the prior holds fewer records)."""
         keypoints = np.asarray(keypoints, dtype=np.float64)
         b = keypoints.shape[0]
         nearest = cKDTree(points).query(keypoints.reshape(-1, 3))[1]
@@ -214,25 +226,33 @@ class GraspPrior:
         points = np.asarray(points, dtype=np.float64)
         frames = surface_frames(normals_at, keypoints, points.mean(0)).reshape(b, 2, 3, 3)
         desc = desc.reshape(b, 2, -1)
-        rng = np.random.default_rng(seed)
-        pos, rot, q = np.empty((b, 2, 3)), np.empty((b, 2, 3, 3)), np.empty((b, 2, 22))
         keep = np.ones(len(self), dtype=bool)
         if exclude_object is not None:
             keep &= self.object_ids != exclude_object
-        for h in (0, 1):
-            rows = np.flatnonzero(keep & (self.side == h))
-            if len(rows) == 0:
-                raise ValueError(f"the grasp prior has no {('right', 'left')[h]}-hand records "
-                                 "left to retrieve from")  # fmt: skip
-            k = min(top_k, len(rows))
+        rows_per_hand = [np.flatnonzero(keep & (self.side == h)) for h in (0, 1)]
+        if min(len(r) for r in rows_per_hand) == 0:
+            h = int(np.argmin([len(r) for r in rows_per_hand]))
+            raise ValueError(f"the grasp prior has no {('right', 'left')[h]}-hand records "
+                             "left to retrieve from")  # fmt: skip
+        k = min(top_k, *(len(r) for r in rows_per_hand))
+        pos, rot, q = np.empty((b, 2, k, 3)), np.empty((b, 2, k, 3, 3)), np.empty((b, 2, k, 22))
+        for h, rows in enumerate(rows_per_hand):
             d2 = ((desc[:, h, None, :] - self.descriptors[rows][None]) ** 2).sum(-1)  # [B, R]
-            best = np.argpartition(d2, k - 1, axis=1)[:, :k]  # [B, k]
-            pick = rows[best[np.arange(b), rng.integers(k, size=b)]]
-            f = frames[:, h]
-            rot[:, h] = f @ self.local_rot[pick]
-            pos[:, h] = keypoints[:, h] + np.einsum("bij,bj->bi", f, self.local_pos[pick])
-            q[:, h] = self.joints[pick]
+            best = rows[np.argpartition(d2, k - 1, axis=1)[:, :k]]  # [B, k]
+            f = frames[:, h, None]  # [B, 1, 3, 3]
+            rot[:, h] = f @ self.local_rot[best]
+            pos[:, h] = keypoints[:, h, None] + np.einsum("bkij,bkj->bki", f, self.local_pos[best])
+            q[:, h] = self.joints[best]
         return pos, rot, q
+
+
+def choose(pos: np.ndarray, rot: np.ndarray, q: np.ndarray, pick: np.ndarray
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """Record ``pick[b, h]`` of :meth:`GraspPrior.retrieve_top`'s k per candidate and hand ->
+    pos [B, 2, 3], rot [B, 2, 3, 3], joints [B, 2, 22]."""
+    b = np.arange(pos.shape[0])[:, None]
+    h = np.arange(2)[None, :]
+    return pos[b, h, pick], rot[b, h, pick], q[b, h, pick]
 
 
 _CACHE: dict[tuple[str, int], GraspPrior] = {}

@@ -36,6 +36,10 @@ class InitConfig:
     # surface patch (bidex_refine.grasp_prior), pre-shaped, at its standoff
     start: str = "ray"
     prior_top_k: int = 8  # prior: draw among this many most similar records
+    # prior: instead of drawing one of the top_k at random, take the one whose transferred
+    # hand penetrates the object least (summed probe depth, as E_pen measures it): a grasp of
+    # another object may overlap this one, most on thin walls and stems
+    prior_rerank: bool = False
     prior_backoff: float = 0.0  # prior: m the hand is moved out along the surface normal
     prior_open: float = 0.0  # prior: fraction of the way from the stored joints to open_pose
     # active contacts at the start: "random" (DexGraspNet) or "nearest" (the contact
@@ -214,8 +218,14 @@ def _prior_init(asset, keypoints: np.ndarray, seed: int, config: InitConfig, pri
         raise ValueError("the prior start needs a grasp prior (bidex train --model prior)")
     points = np.asarray(asset.points, dtype=float)
     normals = np.asarray(asset.normals, dtype=float)
-    pos, rot, q = prior.retrieve(points, normals, keypoints, seed, config.prior_top_k,
-                                 exclude_object)  # fmt: skip
+    if config.prior_rerank:
+        from bidex_refine.grasp_prior import choose
+
+        top = prior.retrieve_top(points, normals, keypoints, config.prior_top_k, exclude_object)
+        pos, rot, q = choose(*top, least_penetrating(*top, asset.signed_distance))
+    else:
+        pos, rot, q = prior.retrieve(points, normals, keypoints, seed, config.prior_top_k,
+                                     exclude_object)  # fmt: skip
     if config.prior_backoff:
         nearest = cKDTree(points).query(keypoints.reshape(-1, 3))[1]
         pos = pos + config.prior_backoff * normals[nearest].reshape(keypoints.shape)
@@ -223,6 +233,38 @@ def _prior_init(asset, keypoints: np.ndarray, seed: int, config: InitConfig, pri
         for h, side in enumerate(SIDES):
             q[:, h] += config.prior_open * (open_pose(side, config) - q[:, h])
     return pos, rot, q
+
+
+def least_penetrating(pos: np.ndarray, rot: np.ndarray, joints: np.ndarray,
+                      signed_distance) -> np.ndarray:
+    """Per candidate and hand, which of k hand poses (pos [B, 2, k, 3], rot [B, 2, k, 3, 3],
+    joints [B, 2, k, 22]) penetrates the object least -> [B, 2] indices. The depth is the
+    hand's penetration probes' (radius - signed distance)+ summed, as ``E_pen`` sums it;
+    ``signed_distance`` maps [P, 3] numpy points to [P] (positive outside)."""
+    b, _, k = pos.shape[:3]
+    hands = _hand_pair()
+
+    def pairs(a: np.ndarray) -> torch.Tensor:  # [B, 2, k, ...] -> [B*k, 2, ...]
+        return torch.as_tensor(np.moveaxis(a, 2, 1).reshape(b * k, 2, *a.shape[3:]),
+                               dtype=hands.dtype)  # fmt: skip
+
+    pose = hands.pack(pairs(pos), pairs(rot), pairs(joints))
+    with torch.no_grad():
+        probes = hands.forward(pose, torch.zeros(b * k, 2, N_ACTIVE_CONTACTS,
+                                                 dtype=torch.long)).probes  # fmt: skip
+    pts = probes.reshape(-1, 3).numpy().astype(np.float64)
+    sdf = np.asarray(signed_distance(pts), dtype=np.float64).reshape(probes.shape[:3])
+    depth = np.maximum(hands.probe_radius.numpy()[None] - sdf, 0.0).sum(-1)  # [B*k, 2]
+    return depth.reshape(b, k, 2).argmin(1)
+
+
+_HANDS: list[HandPair] = []
+
+
+def _hand_pair() -> HandPair:
+    if not _HANDS:  # the kinematics are read once per process
+        _HANDS.append(HandPair())
+    return _HANDS[0]
 
 
 def nearest_contacts(hands: HandPair, pose: torch.Tensor, signed_distance) -> torch.Tensor:

@@ -34,8 +34,12 @@ _INDEPENDENT = EnergyConfig(coupling="independent")
 _SURFACE_NORMAL = InitConfig(normal_weight=1.0)
 # The grasp-ready start: each hand placed as a validated grasp of a seen object held the most
 # similar surface patch (bidex_refine.grasp_prior), its active contacts on the links nearest
-# the surface. The paper's ray start stays as the *-ray rows.
-_PRIOR_START = InitConfig(start="prior", contacts="nearest")
+# the surface. The paper's ray start stays as the *-ray rows. Of the 8 most similar records a
+# hand takes the one that penetrates the object least (prior_rerank). Chosen on seen objects
+# only (scripts/tune_prior_start.py, results/tune_prior_rerank.json: six seen objects, 72
+# candidates, valid at 10/100/1K steps, random draw -> rerank: ours 8/29/45 -> 31/41/43,
+# oracle 7/14/29 -> 17/29/44).
+_PRIOR_START = InitConfig(start="prior", contacts="nearest", prior_rerank=True)
 # A start that is nearly a grasp needs a local search, not BimanGrasp's hot one (T0 = 18
 # throws the retrieved pose away in the first hundred steps). Chosen on seen objects only
 # (scripts/tune_prior_start.py, results/tune_prior_start.json: ours on six seen objects, 72

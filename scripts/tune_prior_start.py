@@ -1,13 +1,14 @@
-"""Annealing schedules for the grasp-ready start, compared on seen objects only.
+"""Annealing schedules and start settings for the grasp-ready start, compared on seen objects.
 
 Each variant is a keypoint method (default: ours and oracle) with some AnnealingConfig fields
-overridden; every variant runs on the same objects, seeds and start poses as `bidex eval`
-would run it (the grasp prior never retrieves the object's own grasps), and is validated at
-10, 100 and 1000 steps. Prints a table and writes every record.
+overridden (``init.<field>`` overrides an InitConfig field instead); every variant runs on the
+same objects, seeds and start poses as `bidex eval` would run it (the grasp prior never
+retrieves the object's own grasps), and is validated at 10, 100 and 1000 steps. Prints a
+table and writes every record.
 
     .venv/bin/python scripts/tune_prior_start.py --objects box/008 pot/009 ... \
         --variant default --variant hot2:temperature=2,step_size=0.002,switch_probability=0.2 \
-        --json results/tune_prior_start.json
+        --variant rerank:init.prior_rerank=1 --json results/tune_prior_start.json
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ BUDGETS = (10, 100, 1000)
 
 
 def parse_variant(text: str) -> tuple[str, dict[str, float]]:
-    """``name`` or ``name:field=value,field=value`` (AnnealingConfig fields)."""
+    """``name`` or ``name:field=value,field=value`` (AnnealingConfig fields; ``init.field``:
+    an InitConfig field)."""
     name, _, spec = text.partition(":")
     overrides = {}
     for item in filter(None, spec.split(",")):
@@ -47,6 +49,8 @@ def main() -> None:
     p.add_argument("--variant", action="append", required=True)
     p.add_argument("--candidates", type=int, default=12)
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--checkpoint", default=CHECKPOINT, help="affordance checkpoint")
+    p.add_argument("--prior", default=GRASP_PRIOR, help="grasp prior")
     p.add_argument("--json", metavar="PATH")
     args = p.parse_args()
     split_of = {i.id: i.split for i in list_objects(None)}
@@ -62,16 +66,22 @@ def main() -> None:
     if stale and "oracle" in args.methods.split(","):
         raise SystemExit(f"error: the labels of {stale} index another sampling of their clouds; "
                          "the oracle would start off them (bidex validate --dataset relabels)")
-    sources = InitSources(model=load_checkpoint(ROOT / CHECKPOINT)[0],
-                          prior=GraspPrior.load(ROOT / GRASP_PRIOR), labels=labels)
+    checkpoint, prior = ROOT / args.checkpoint, ROOT / args.prior
+    sources = InitSources(model=load_checkpoint(checkpoint)[0], prior=GraspPrior.load(prior),
+                          labels=labels)
     variants = [parse_variant(v) for v in args.variant]
     jobs = []
     for base in args.methods.split(","):
         m = method_table.get_method(base)
         for name, overrides in variants:
             full = f"{base}@{name}"
+            init = {k.removeprefix("init."): v for k, v in overrides.items()
+                    if k.startswith("init.")}  # fmt: skip
+            anneal = {k: v for k, v in overrides.items() if not k.startswith("init.")}
+            init = {k: type(getattr(m.init_config, k))(v) for k, v in init.items()}
             method_table.METHODS[full] = replace(m, name=full,
-                                                 annealing=replace(m.annealing, **overrides))
+                                                 annealing=replace(m.annealing, **anneal),
+                                                 init_config=replace(m.init_config, **init))
             jobs += [(full, oid) for oid in args.objects]
     settings = EvalSettings(candidates=args.candidates, seed=args.seed)
     records = []
@@ -93,8 +103,7 @@ def main() -> None:
         write_json(args.json, {"variants": dict(variants), "objects": args.objects,
                                "candidates": args.candidates, "seed": args.seed, "rows": rows,
                                "records": records,
-                               "provenance": provenance(checkpoints=[ROOT / CHECKPOINT,
-                                                                     ROOT / GRASP_PRIOR])})
+                               "provenance": provenance(checkpoints=[checkpoint, prior])})
 
 
 if __name__ == "__main__":

@@ -189,3 +189,38 @@ def test_prior_start_places_hands_and_nearest_contacts_face_the_surface():
     expected = per_link.sort(-1).values[..., :N_ACTIVE_CONTACTS]
     torch.testing.assert_close(near.sort(-1).values, expected)
     assert torch.isfinite(pose).all()
+
+
+def test_rerank_takes_the_least_penetrating_of_the_top_k_records():
+    """Two records per hand match the keypoint's patch equally (the same patch): one 2 cm out
+    along the normal, one 2 cm inside the box. A random draw takes either; the rerank always
+    takes the one outside, and the depth it ranks by is E_pen's."""
+    from bidex_common.objects import load_object
+    from bidex_refine.initializations import InitConfig, keypoint_init, least_penetrating
+
+    box = load_object("box/000")
+    rng = np.random.default_rng(0)
+    kp_idx = rng.choice(len(box.points), size=(6, 2), replace=False)
+    frames = surface_frames(box.normals[kp_idx.reshape(-1)]).reshape(6, 2, 3, 3)
+    face_in = np.stack([frames[..., 0], -frames[..., 2], np.cross(frames[..., 0],
+                        -frames[..., 2])], axis=-1)  # fmt: skip
+    out = box.points[kp_idx] + 0.02 * box.normals[kp_idx]
+    inside = box.points[kp_idx] - 0.02 * box.normals[kp_idx]
+    joints = np.full((6, 2, 22), 0.3)
+    prior = GraspPrior.concatenate([
+        GraspPrior.from_grasps("box/000", box.points, box.normals, kp_idx, out, face_in, joints),
+        GraspPrior.from_grasps("box/001", box.points, box.normals, kp_idx, inside, face_in,
+                               joints)])  # fmt: skip
+    keypoints = box.points[kp_idx]
+    top = prior.retrieve_top(box.points, box.normals, keypoints, top_k=2)
+    assert top[0].shape == (6, 2, 2, 3)
+    depth_pick = least_penetrating(*top, box.signed_distance)  # [6, 2]
+    chosen = np.take_along_axis(top[0], depth_pick[..., None, None], axis=2)[:, :, 0]
+    np.testing.assert_allclose(chosen, out, atol=1e-6)
+    p, _, _ = keypoint_init(box, keypoints, 0, InitConfig(start="prior", prior_top_k=2,
+                                                          prior_rerank=True), prior)  # fmt: skip
+    np.testing.assert_allclose(p, out, atol=1e-6)
+    drawn = [keypoint_init(box, keypoints, s, InitConfig(start="prior", prior_top_k=2), prior)[0]
+             for s in range(4)]  # fmt: skip
+    # the random draw does take the inside records for some hands
+    assert any((np.abs(d - inside).max(-1) < 1e-6).any() for d in drawn)
