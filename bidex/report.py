@@ -146,6 +146,19 @@ def _table3(data: dict) -> list[str]:
     return out + _skipped(data)
 
 
+def _tune(data: dict) -> list[str]:
+    budgets = [k for k in data["rows"][0] if k != "variant"] if data.get("rows") else []
+    def cell(c: dict) -> str:
+        lo, hi = c.get("ci95", (None, None))
+        ci = f" [{100 * lo:.0f}-{100 * hi:.0f}]" if lo is not None else ""
+        return f"{c['n_success']}/{c['n']} ({100 * c['n_success'] / max(c['n'], 1):.1f} %){ci}"
+
+    rows = [[r["variant"]] + [cell(r[b]) for b in budgets] for r in data.get("rows", [])]
+    return _table(["variant", *(f"valid at {b} steps" for b in budgets)], rows) + [
+        "", f"Seen objects only: {', '.join(data.get('objects', []))}; "
+        f"{data.get('candidates')} candidates each, seed {data.get('seed')}."]
+
+
 def _sim_trials(data: dict) -> list[str]:
     rows = [[r["method"], f"{r['successes']}/{r['trials']}",
              ", ".join(f"{k} {v}" for k, v in sorted((r.get("failures_by_stage") or {}).items()))]
@@ -382,6 +395,12 @@ SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
                                _table2),
     "table2_density_trained": ("Table II of an unshipped model: density-trained", _table2),
     "table2_previous": ("Table II of an earlier model: 32-candidate labels", _table2),
+    "table2_protocol1": ("Table II of the model trained on protocol-1 labels", _table2),
+    "sim_trials_protocol1": ("Simulated trials under validation protocol 1 (earlier model)",
+                             _sim_trials),
+    "tune_prior_rerank": ("Choosing the grasp-ready start's record: random draw or least "
+                          "penetrating (seen objects)", _tune),
+    "tune_prior_start": ("Choosing the grasp-ready start's annealing (seen objects)", _tune),
 }
 #: merged into another file (listed in its provenance, not given a section of their own)
 MERGED_PARTS = ("bench_synth_bimangrasp", "bench_synth_uni2bim")

@@ -14,6 +14,7 @@ table and writes every record.
 from __future__ import annotations
 
 import argparse
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -103,7 +104,10 @@ def main() -> None:
         write_json(args.json, {"variants": dict(variants), "objects": args.objects,
                                "candidates": args.candidates, "seed": args.seed, "rows": rows,
                                "records": records,
-                               "provenance": provenance(checkpoints=[checkpoint, prior])})
+                               "provenance": provenance(
+                                   checkpoints=[checkpoint, prior],
+                                   command="python scripts/tune_prior_start.py "
+                                           + " ".join(sys.argv[1:]))})
 
 
 if __name__ == "__main__":
