@@ -148,19 +148,26 @@ def test_a_prior_needs_records_of_both_hands():
                    prior.local_pos[right], prior.joints[right], prior.object_ids[right])
 
 
-def test_prior_start_places_hands_and_nearest_contacts_face_the_surface():
+def _box_keypoints_facing_in(n: int):
+    """box/000, n random keypoint pairs on it, and at each a wrist rotation whose palm (-y)
+    faces the surface (the surface frame's z turned onto -y)."""
     from bidex_common.objects import load_object
+
+    box = load_object("box/000")
+    kp_idx = np.random.default_rng(0).choice(len(box.points), size=(n, 2), replace=False)
+    frames = surface_frames(box.normals[kp_idx.reshape(-1)]).reshape(n, 2, 3, 3)
+    face_in = np.stack([frames[..., 0], -frames[..., 2], np.cross(frames[..., 0],
+                        -frames[..., 2])], axis=-1)  # fmt: skip
+    return box, kp_idx, face_in
+
+
+def test_prior_start_places_hands_and_nearest_contacts_face_the_surface():
     from bidex_refine.hand_pair import N_ACTIVE_CONTACTS, HandPair
     from bidex_refine.initializations import InitConfig, initial_state, keypoint_init
     from bidex_refine.object_model import ObjectModel
 
-    box = load_object("box/000")
-    rng = np.random.default_rng(0)
-    kp_idx = rng.choice(len(box.points), size=(4, 2), replace=False)
     # records: hands 2 cm out along the normal, palm (-y) facing the surface, fingers bent
-    frames = surface_frames(box.normals[kp_idx.reshape(-1)]).reshape(4, 2, 3, 3)
-    face_in = np.stack([frames[..., 0], -frames[..., 2], np.cross(frames[..., 0],
-                        -frames[..., 2])], axis=-1)  # fmt: skip
+    box, kp_idx, face_in = _box_keypoints_facing_in(4)
     pos = box.points[kp_idx] + 0.02 * box.normals[kp_idx]
     prior = GraspPrior.from_grasps("box/000", box.points, box.normals, kp_idx, pos, face_in,
                                    np.full((4, 2, 22), 0.3))  # fmt: skip
@@ -195,15 +202,9 @@ def test_rerank_takes_the_least_penetrating_of_the_top_k_records():
     """Two records per hand match the keypoint's patch equally (the same patch): one 2 cm out
     along the normal, one 2 cm inside the box. A random draw takes either; the rerank always
     takes the one outside, and the depth it ranks by is E_pen's."""
-    from bidex_common.objects import load_object
     from bidex_refine.initializations import InitConfig, keypoint_init, least_penetrating
 
-    box = load_object("box/000")
-    rng = np.random.default_rng(0)
-    kp_idx = rng.choice(len(box.points), size=(6, 2), replace=False)
-    frames = surface_frames(box.normals[kp_idx.reshape(-1)]).reshape(6, 2, 3, 3)
-    face_in = np.stack([frames[..., 0], -frames[..., 2], np.cross(frames[..., 0],
-                        -frames[..., 2])], axis=-1)  # fmt: skip
+    box, kp_idx, face_in = _box_keypoints_facing_in(6)
     out = box.points[kp_idx] + 0.02 * box.normals[kp_idx]
     inside = box.points[kp_idx] - 0.02 * box.normals[kp_idx]
     joints = np.full((6, 2, 22), 0.3)
