@@ -387,8 +387,10 @@ SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
     "bench_predict": ("Affordance inference latency", _bench_predict),
     "label_curve": ("Label agreement against grasps per object", _label_curve),
     "placements_box_000": ("Arm placements of box/000's validated grasps", _placements),
-    "table2_compatible": ("Table II: runs against the compatible second-hand targets",
-                          _table2_runs),
+    "table2_compatible": ("Table II: the shipped model against the compatible second-hand "
+                          "targets", _table2),
+    "table2_compatible_protocol1": ("Table II on protocol-1 labels: runs against the "
+                                    "compatible second-hand targets", _table2_runs),
     "table2_joint": ("Table II: the joint ablation model (ours-joint)", _table2),
     "table2_pair6k": ("Table II of an earlier model: pair-trained, 6000 steps", _table2),
     "table2_full512_trained": ("Table II of an earlier model: pair-trained, 3000 steps",
@@ -396,6 +398,8 @@ SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
     "table2_density_trained": ("Table II of an unshipped model: density-trained", _table2),
     "table2_previous": ("Table II of an earlier model: 32-candidate labels", _table2),
     "table2_protocol1": ("Table II of the model trained on protocol-1 labels", _table2),
+    "sim_trials_ours_draw": ("Simulated trials: ours drawing the start's record at random "
+                             "(three objects)", _sim_trials),
     "sim_trials_protocol1": ("Simulated trials under validation protocol 1 (earlier model)",
                              _sim_trials),
     "tune_prior_rerank": ("Choosing the grasp-ready start's record: random draw or least "

@@ -68,6 +68,12 @@ METHODS: dict[str, MethodConfig] = {
         description="ours with the paper's start: palm 5 cm out on the ray to the centre of "
                     "mass, open hand, random twist, random active contacts",
     ),
+    "ours-draw": MethodConfig(
+        "ours-draw", "keypoints", keypoint_source="model", default_steps=1000,
+        init_config=replace(_PRIOR_START, prior_rerank=False), annealing=_PRIOR_ANNEALING,
+        description="ours drawing the start's record at random among the 8 most similar "
+                    "instead of the least penetrating",
+    ),
     "ours-uni": MethodConfig(
         "ours-uni", "keypoints", keypoint_source="model", default_steps=1000,
         energy=_INDEPENDENT, init_config=_PRIOR_START, annealing=_PRIOR_ANNEALING,
