@@ -69,7 +69,8 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "table_height": (0.0, "table top z in the base frame [m]"),
     "normal_radius": (0.02, "normal estimation radius [m]"),
     "seed": (0, "farthest point sampling start index seed"),
-    "track_lifted_m": (0.15, "when no cluster stands on the table, publish the one within this "
+    # above the default lift (0.15 m): at 1 cloud/s a whole lift can fall between two clouds
+    "track_lifted_m": (0.3, "when no cluster stands on the table, publish the one within this "
                        "of the last cloud's centroid (an object the hands lifted) [m]; 0 = off"),
     "track_max_age_s": (5.0, "that last centroid counts for this long [s]"),
     "sync_slop_s": (0.01, "colour and depth stamps closer than this form a pair [s]"),

@@ -44,8 +44,9 @@ perception:
     table_height: 0.0
     normal_radius: 0.02
     seed: 0
-    track_lifted_m: 0.15          # no cluster on the table: keep the one this close to the
-                                  # last cloud's centroid (a lifted object); 0 = off
+    track_lifted_m: 0.3           # no cluster on the table: keep the one this close to the
+                                  # last cloud's centroid (a lifted object; a whole 15 cm lift
+                                  # can fall between two clouds); 0 = off
     track_max_age_s: 5.0
     sync_slop_s: 0.01             # colour/depth stamps closer than this form a pair
     max_rate_hz: 1.0              # clouds per second at most (0 = every new RGB-D pair); the
