@@ -175,6 +175,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         return cmd_train_ddpm(args)
     if args.model == "prior":
         return cmd_build_prior(args)
+    if args.model == "reach":
+        from bidex.reach_cmds import cmd_build_reach
+
+        return cmd_build_reach(args)
     torch.set_num_threads(args.threads)
     samples = load_samples(args.data, _split_ids("seen"), second_target=args.second_target)
     if not samples:

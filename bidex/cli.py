@@ -437,16 +437,26 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="train the affordance model (or the DDPM baseline, or "
                                      "build the grasp prior of the grasp-ready start)")
-    p.add_argument("--model", choices=["affordance", "ddpm", "prior"], default="affordance",
+    p.add_argument("--model", choices=["affordance", "ddpm", "prior", "reach"],
+                   default="affordance",
                    help="prior: the grasp-ready start's records from the seen objects' "
                         "validated grasps, written to --export (default "
-                        "models/grasp_prior.npz)")  # fmt: skip
+                        "models/grasp_prior.npz); reach: the arms' reachability field, "
+                        "labelled by the IK filter (default models/reach_field.pt, "
+                        "results/reach_field.json, docs/reach_map.png)")  # fmt: skip
     p.add_argument("--data", default="data/affordance", type=repo_path)
     p.add_argument("--out", default=None,
                    help="default out/affordance_train (joint: out/affordance_train_joint) "
                         "or out/ddpm_train")  # fmt: skip
     p.add_argument("--mode", choices=["sequential", "joint"], default="sequential")
-    p.add_argument("--steps", type=int, default=None, help="default 4000 (affordance)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="default 4000 (affordance), 6000 (reach)")
+    p.add_argument("--samples", type=int, default=None,
+                   help="reach: palm poses labelled per arm (default 100000)")
+    p.add_argument("--png", metavar="PATH", help="reach: the map picture (default "
+                   "docs/reach_map.png)")
+    p.add_argument("--json", metavar="PATH", help="reach: the fit's summary (default "
+                   "results/reach_field.json)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--fresh", action="store_true", help="ignore an existing last.pt")

@@ -334,6 +334,93 @@ class ReachabilityChecker:
         return out
 
     # --- the filter -------------------------------------------------------------------------
+    def _workspace_reason(self, side: str, poses: dict[str, np.ndarray]) -> str:
+        """Why one arm's phase poses leave the workspace box, or "" when they do not."""
+        lo, hi = np.asarray(self.layout.workspace_lo), np.asarray(self.layout.workspace_hi)
+        for phase in PHASES:
+            palm = poses[phase]
+            flange = palm @ self.mount_inv[side]
+            for what, p in (("palm", palm[:3, 3]), ("flange", flange[:3, 3])):
+                bad = np.flatnonzero((p < lo) | (p > hi))
+                if len(bad):
+                    k = int(bad[0])
+                    lim, rel = (lo[k], "<") if p[k] < lo[k] else (hi[k], ">")
+                    return (f"{side} arm: {_PHASE_LABEL[phase]} pose outside the workspace "
+                            f"({what} {'xyz'[k]} = {p[k]:.2f} m {rel} {lim:.2f} m)")
+        return ""
+
+    def _ik_reason(self, side: str, poses: dict[str, np.ndarray], q_init,
+                   res: BimanualReachability) -> str:  # fmt: skip
+        """IK of one arm's three phases in order, each seeded from the previous (the first
+        from ``q_init`` or home), with the joint-jump check; solutions and errors go into
+        ``res``. The failure reason, or "" when every phase is solved."""
+        q_prev = self.home if q_init is None else np.asarray(q_init, dtype=float)
+        res.q[side], res.pos_err_m[side], res.rot_err_rad[side] = {}, {}, {}
+        for phase in PHASES:
+            T = self.flange_target(side, poses[phase])
+            r: IKResult = self.ik.solve(T[:3, 3], T[:3, :3], q_prev)
+            res.q[side][phase] = r.q
+            res.pos_err_m[side][phase] = r.pos_err_m
+            res.rot_err_rad[side][phase] = r.rot_err_rad
+            if not r.success:
+                note = f"; {r.message}" if r.message else ""
+                return (f"{side} arm: {_PHASE_LABEL[phase]} pose unreachable (pos err "
+                        f"{r.pos_err_m:.3f} m, rot err {math.degrees(r.rot_err_rad):.1f} deg"
+                        f"{note})")  # fmt: skip
+            if phase != "pregrasp":
+                jump = float(np.abs(r.q - q_prev).max())
+                if jump > self.config.max_joint_jump:
+                    return (f"{side} arm: {_PHASE_LABEL[phase]} needs a joint jump of "
+                            f"{jump:.2f} rad from the previous phase (IK branch change)")
+            q_prev = r.q
+        return ""
+
+    def _phase_path(self, q: dict[str, np.ndarray]) -> tuple[list[str], np.ndarray]:
+        """The configurations of one arm checked for collisions: each phase and
+        ``interp_steps`` joint-space points between consecutive ones; (labels, qs [K, 6])."""
+        steps = np.linspace(0.0, 1.0, self.config.interp_steps + 2)
+        labels, qs = [], []
+        for k, phase in enumerate(PHASES):
+            nxt = PHASES[k + 1] if k + 1 < len(PHASES) else None
+            for s in steps[:-1] if nxt else steps[:1]:
+                labels.append(_PHASE_LABEL[phase] if s == 0 else (
+                    f"{_PHASE_LABEL[phase]} -> {_PHASE_LABEL[nxt]} ({s:.0%})"))  # fmt: skip
+                qs.append(q[phase] if s == 0 else (1 - s) * q[phase] + s * q[nxt])
+        return labels, np.array(qs)
+
+    def check_arm(self, side: str, palm_pose, q_init: np.ndarray | None = None
+                  ) -> BimanualReachability:  # fmt: skip
+        """The single-arm part of :meth:`check_bimanual` for one palm pose of ``side``
+        (base frame): workspace, IK of the three phases, joint jumps, and this arm's and
+        hand's clearance from the table along its path; the other arm is not checked. The
+        reachability field (:mod:`bidex_arm_ik.reach_field`) learns this verdict."""
+        t0 = time.perf_counter()
+        res = BimanualReachability(reachable=False, reason="")
+        poses = self.phase_palm_poses(palm_pose)
+        res.palm_poses = {side: poses}
+        reason = (self._workspace_reason(side, poses)
+                  or self._ik_reason(side, poses, q_init, res))  # fmt: skip
+        if not reason:
+            labels, qs = self._phase_path(res.q[side])
+            c = self.clearances_batch(qs, qs)  # only this side's entries are read
+            arm, hand = c["arm_table"][side], c["hand_table"][side]
+            res.table_clearance_m = float(min(arm.min(), hand.min()))
+            names = self.geometry[side].names
+            for k, where in enumerate(labels):
+                n = int(np.argmin(arm[k]))
+                for dist, margin, part in ((float(arm[k, n]), self.config.table_margin,
+                                            names[n]),
+                                           (float(hand[k]), self.config.hand_table_margin,
+                                            "hand")):  # fmt: skip
+                    if dist < margin and not reason:
+                        reason = (f"{side} {part} hits the table at {where} (clearance "
+                                  f"{dist:.3f} m < {margin:.3f} m)")
+                if reason:
+                    break
+        res.reason, res.reachable = reason, not reason
+        res.time_s = time.perf_counter() - t0
+        return res
+
     def check_bimanual(
         self, right_palm_pose, left_palm_pose, q_init: dict[str, np.ndarray] | None = None
     ) -> BimanualReachability:
@@ -351,58 +438,19 @@ class ReachabilityChecker:
             res.time_s = time.perf_counter() - t0
             return res
 
-        lo, hi = np.asarray(self.layout.workspace_lo), np.asarray(self.layout.workspace_hi)
         for side in SIDES:
-            for phase in PHASES:
-                palm = poses[side][phase]
-                flange = palm @ self.mount_inv[side]
-                for what, p in (("palm", palm[:3, 3]), ("flange", flange[:3, 3])):
-                    bad = np.flatnonzero((p < lo) | (p > hi))
-                    if len(bad):
-                        k = int(bad[0])
-                        lim, rel = (lo[k], "<") if p[k] < lo[k] else (hi[k], ">")
-                        return done(
-                            f"{side} arm: {_PHASE_LABEL[phase]} pose outside the workspace "
-                            f"({what} {'xyz'[k]} = {p[k]:.2f} m {rel} {lim:.2f} m)"
-                        )
-
+            reason = self._workspace_reason(side, poses[side])
+            if reason:
+                return done(reason)
         for side in SIDES:
-            q_prev = self.home if q_init is None else np.asarray(q_init[side], dtype=float)
-            res.q[side], res.pos_err_m[side], res.rot_err_rad[side] = {}, {}, {}
-            for phase in PHASES:
-                T = self.flange_target(side, poses[side][phase])
-                r: IKResult = self.ik.solve(T[:3, 3], T[:3, :3], q_prev)
-                res.q[side][phase] = r.q
-                res.pos_err_m[side][phase] = r.pos_err_m
-                res.rot_err_rad[side][phase] = r.rot_err_rad
-                if not r.success:
-                    note = f"; {r.message}" if r.message else ""
-                    return done(
-                        f"{side} arm: {_PHASE_LABEL[phase]} pose unreachable (pos err "
-                        f"{r.pos_err_m:.3f} m, rot err {math.degrees(r.rot_err_rad):.1f} deg"
-                        f"{note})"
-                    )
-                if phase != "pregrasp":
-                    jump = float(np.abs(r.q - q_prev).max())
-                    if jump > cfg.max_joint_jump:
-                        return done(
-                            f"{side} arm: {_PHASE_LABEL[phase]} needs a joint jump of "
-                            f"{jump:.2f} rad from the previous phase (IK branch change)"
-                        )
-                q_prev = r.q
+            reason = self._ik_reason(side, poses[side], None if q_init is None
+                                     else q_init[side], res)  # fmt: skip
+            if reason:
+                return done(reason)
 
-        steps = np.linspace(0.0, 1.0, cfg.interp_steps + 2)
-        labels, qs = [], {"right": [], "left": []}
-        for k, phase in enumerate(PHASES):
-            nxt = PHASES[k + 1] if k + 1 < len(PHASES) else None
-            for s in steps[:-1] if nxt else steps[:1]:
-                where = _PHASE_LABEL[phase] if s == 0 else (
-                    f"{_PHASE_LABEL[phase]} -> {_PHASE_LABEL[nxt]} ({s:.0%})")  # fmt: skip
-                labels.append(where)
-                for side in SIDES:
-                    a = res.q[side][phase]
-                    qs[side].append(a if s == 0 else (1 - s) * a + s * res.q[side][nxt])
-        c = self.clearances_batch(np.array(qs["right"]), np.array(qs["left"]))
+        labels, q_right = self._phase_path(res.q["right"])
+        _, q_left = self._phase_path(res.q["left"])
+        c = self.clearances_batch(q_right, q_left)
         aa = c["arm_arm"].min(axis=(1, 2))
         table = np.min([np.min(c["arm_table"][s], axis=1) for s in SIDES]
                        + [c["hand_table"][s] for s in SIDES], axis=0)  # fmt: skip
