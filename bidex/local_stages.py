@@ -77,23 +77,40 @@ class ModelAffordance:
 
 
 class LocalRefiner:
-    """:func:`bidex_refine.refine.refine_cloud` with the refine node's defaults."""
+    """:func:`bidex_refine.refine.refine_cloud` with the refine node's defaults; methods with
+    the arms in generation check their starts with ``checker`` (the IK filter's)."""
+
+    def __init__(self, checker=None) -> None:
+        self.checker = checker
 
     async def refine(self, cloud: Perceived, first, second, spec: GraspRequestSpec) -> Ranked:
         from bidex.paths import ROOT
         from bidex_affordance.defaults import GRASP_PRIOR
+        from bidex_arm_ik.reach_field import REACH_FIELD, ReachFieldError, load_field_cached
         from bidex_refine.grasp_prior import load_prior_cached
+        from bidex_refine.methods import METHODS
         from bidex_refine.refine import RefineConfig, RefineError, refine_cloud
 
         try:
             prior = load_prior_cached(ROOT / GRASP_PRIOR)
         except ValueError:  # prior-start methods then fail with refine_cloud's reason
             prior = None
+        reach_field = pair_check = None
+        if METHODS.get(spec.method) is not None and METHODS[spec.method].reach is not None:
+            from bidex_arm_ik.reachability import pairs_reachable
+
+            def pair_check(pos, rot):
+                return pairs_reachable(pos, rot, self.checker)
+
+            try:
+                reach_field = load_field_cached(ROOT / REACH_FIELD)
+            except ReachFieldError as exc:
+                raise StageFailure(f"method {spec.method!r} places the arms: {exc}") from exc
         try:
             res = refine_cloud(cloud.points, cloud.normals, first, second,
                                RefineConfig(method=spec.method, steps=spec.steps,
                                             n_candidates=spec.n_candidates, seed=spec.seed),
-                               prior=prior)
+                               prior=prior, reach_field=reach_field, pair_check=pair_check)
         except RefineError as exc:
             raise StageFailure(str(exc)) from exc
         return Ranked(res.grasps, np.asarray(res.energy, dtype=float))

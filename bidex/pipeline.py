@@ -267,6 +267,14 @@ class PipelineResult:
         return dict(self.timings)
 
 
+def reach_oversample(method: str) -> int:
+    """Keypoint pairs per candidate that ``method`` ranks by reachability (1: none)."""
+    from bidex_refine.methods import METHODS
+
+    reach = METHODS[method].reach if method in METHODS else None
+    return reach.oversample if reach is not None else 1
+
+
 def keypoint_method(method: str) -> bool:
     from bidex_refine.methods import METHODS
 
@@ -339,6 +347,8 @@ async def run_pipeline(spec: GraspRequestSpec, stages: Stages,
                 return out
             n_pairs = (min(spec.n_candidates, config.affordance_max_pairs)
                        if spec.n_candidates > 0 else config.affordance_pairs)  # fmt: skip
+            # methods with the arms in generation rank more pairs than they refine
+            n_pairs = min(n_pairs * reach_oversample(spec.method), config.affordance_max_pairs)
             first, second = await timed("affordance", lambda: stages.affordance.keypoints(
                 cloud, n_pairs, spec.seed))
             out.first_keypoints, out.second_keypoints = first, second

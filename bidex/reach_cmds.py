@@ -23,8 +23,9 @@ def cmd_build_reach(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(max(int(args.threads), 1))
     config = ReachFieldConfig(seed=args.seed)
-    if args.samples:
-        config = replace(config, samples_per_arm=int(args.samples))
+    if args.samples:  # pairs: 0.3 per arm pose, as the defaults
+        config = replace(config, samples_per_arm=int(args.samples),
+                         pair_samples=int(0.3 * args.samples))  # fmt: skip
     if args.steps:
         config = replace(config, train_steps=int(args.steps))
     t0 = time.perf_counter()
@@ -35,11 +36,13 @@ def cmd_build_reach(args: argparse.Namespace) -> int:
     field.save(out, meta)
     print(f"reachability field -> {out} ({fit.n_train} training poses, {fit.n_holdout} held "
           f"out, {meta['wall_s']:.0f} s)")  # fmt: skip
-    for side in fit.accuracy:
-        print(f"  {side} arm: {fit.reachable_share[side]:.1%} of the drawn poses reachable; "
-              f"held-out accuracy {fit.accuracy[side]:.1%} (unreachable called reachable "
-              f"{fit.false_reachable[side]:.1%}, reachable called unreachable "
-              f"{fit.false_unreachable[side]:.1%})")  # fmt: skip
+    for part in fit.accuracy:
+        what = ("pairs (each arm reaching its pose): arms clear of each other" if part == "pair"
+                else f"{part} arm: drawn poses reachable")  # fmt: skip
+        print(f"  {what} {fit.reachable_share[part]:.1%}; held-out accuracy "
+              f"{fit.accuracy[part]:.1%} (unreachable called reachable "
+              f"{fit.false_reachable[part]:.1%}, reachable called unreachable "
+              f"{fit.false_unreachable[part]:.1%})")  # fmt: skip
     png = Path(args.png) if args.png else (ROOT / REACH_MAP_PNG if not args.export
                                             else out.with_suffix(".png"))  # fmt: skip
     print(f"wrote {reach_map_png(field, png)}")

@@ -141,7 +141,7 @@ class TrialRunner:
                       seed=seed) as sim:  # fmt: skip
             sim.step(int(0.3 / sim.dt))  # let it settle on the table
             stages = Stages(SimScene(sim, seed), ModelAffordance(self.model, self.model_error),
-                            LocalRefiner(), LocalReachability(self.checker),
+                            LocalRefiner(self.checker), LocalReachability(self.checker),
                             SimExecution(sim, self.exec_config))  # fmt: skip
             res = run_sync(run_pipeline(spec, stages, self.pipeline_config))
         return trial_record(res)

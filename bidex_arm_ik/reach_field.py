@@ -39,7 +39,7 @@ from bidex_common.arm import DEFAULT_LAYOUT, SIDES, DualArmLayout, arm_mjcf
 
 #: where the shipped field lives (relative to the repository root)
 REACH_FIELD = "models/reach_field.pt"
-_FORMAT = "bidex-reach-field/1"
+_FORMAT = "bidex-reach-field/2"
 _DEFAULT_CHECKER = ReachabilityConfig()
 
 
@@ -51,7 +51,7 @@ class ReachFieldError(ValueError):
 class ReachFieldConfig:
     """How the field's training poses are drawn and how the MLP is fitted."""
 
-    samples_per_arm: int = 100000
+    samples_per_arm: int = 100000  # per arm
     # palm positions are drawn uniformly in this box of the base frame: every palm of a
     # grasp of an object up to 0.7 m on the table (its centre within 0.1 m of (0.55, 0))
     lo: tuple[float, float, float] = (0.05, -0.65, -0.05)
@@ -62,6 +62,10 @@ class ReachFieldConfig:
     batch: int = 2048
     lr: float = 2e-3
     holdout: float = 0.1  # share of the samples kept out of training to measure accuracy
+    # pairs of individually reachable poses, judged by the bimanual check (arm-arm clearance)
+    pair_samples: int = 30000
+    pair_min_m: float = 0.1
+    pair_max_m: float = 0.8
     seed: int = 0
 
 
@@ -89,14 +93,15 @@ class ReachField(nn.Module):
         super().__init__()
         self.config = config
 
-        def mlp() -> nn.Sequential:
-            dims = [12] + [config.hidden] * config.layers
+        def mlp(inputs: int = 12) -> nn.Sequential:
+            dims = [inputs] + [config.hidden] * config.layers
             mods: list[nn.Module] = []
             for a, b in zip(dims[:-1], dims[1:], strict=True):
                 mods += [nn.Linear(a, b), nn.SiLU()]
             return nn.Sequential(*mods, nn.Linear(dims[-1], 1))
 
         self.arms = nn.ModuleList([mlp() for _ in SIDES])
+        self.pair = mlp(2 * 12)
         self.meta: dict = {}
 
     def logit(self, pos: torch.Tensor, rot: torch.Tensor, side: int | None = None) -> torch.Tensor:
@@ -108,10 +113,19 @@ class ReachField(nn.Module):
         return torch.stack([self.arms[h](f[..., h, :]).squeeze(-1) for h in range(len(SIDES))],
                            dim=-1)  # fmt: skip
 
-    def energy(self, pos: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
-        """-log p(reachable) per hand [..., 2]: ~0 where the field is sure, grows linearly
-        with the logit where it is not."""
-        return nn.functional.softplus(-self.logit(pos, rot))
+    def pair_logit(self, pos: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
+        """Logit that the two arms, each reaching its pose (pos [..., 2, 3], rot
+        [..., 2, 3, 3]), also clear each other through the three phases -> [...]."""
+        return self.pair(pose_features(pos, rot, self.config).flatten(-2)).squeeze(-1)
+
+    def energy(self, pos: torch.Tensor, rot: torch.Tensor, margin: float = 0.0) -> torch.Tensor:
+        """softplus(margin - logit) per hand [..., 2], the pair head's term split evenly over
+        the two hands; at margin 0 each is -log p: ~0 where the field is sure, growing
+        linearly with the logit where it is not. A positive margin keeps pushing poses that
+        are only just reachable (the field's boundary is where its errors are)."""
+        arm = nn.functional.softplus(margin - self.logit(pos, rot))
+        pair = nn.functional.softplus(margin - self.pair_logit(pos, rot))
+        return arm + pair.unsqueeze(-1) / 2
 
     # --- files ------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike, meta: dict) -> Path:
@@ -237,10 +251,13 @@ def label_poses(side: str, pos: np.ndarray, rot: np.ndarray, workers: int = 2,
 
 # -------------------------------------------------------------------------------- training
 
+#: the field's parts: one head per arm, and the pair head (the two arms clear of each other)
+PARTS: tuple[str, ...] = (*SIDES, "pair")
+
 
 @dataclass
 class FieldFit:
-    """Held-out agreement of a fitted field with the checker, per arm."""
+    """Held-out agreement of a fitted field with the checker, per part (arm, or the pair)."""
 
     reachable_share: dict[str, float]
     accuracy: dict[str, float]
@@ -250,55 +267,116 @@ class FieldFit:
     n_holdout: int
 
 
+def _fit_head(net: nn.Module, feats: torch.Tensor, y: torch.Tensor, config: ReachFieldConfig,
+              gen: torch.Generator, fit: FieldFit, part: str, progress: bool) -> None:  # fmt: skip
+    """Binary cross-entropy, Adam, cosine decay; the held-out agreement goes into ``fit``."""
+    perm = torch.randperm(len(y), generator=gen)
+    n_hold = int(round(config.holdout * len(y)))
+    hold, train = perm[:n_hold], perm[n_hold:]
+    opt = torch.optim.Adam(net.parameters(), lr=config.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, config.train_steps)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.train_steps, desc=f"fit {part}", unit="step", mininterval=1.0)
+    for _ in range(config.train_steps):
+        batch = train[torch.randint(len(train), (config.batch,), generator=gen)]
+        loss = nn.functional.binary_cross_entropy_with_logits(net(feats[batch]).squeeze(-1),
+                                                              y[batch])  # fmt: skip
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss.item():.3f}", refresh=False)
+    if bar is not None:
+        bar.close()
+    with torch.no_grad():
+        pred = net(feats[hold]).squeeze(-1) > 0
+    truth = y[hold] > 0.5
+    fit.reachable_share[part] = float(y.mean())
+    fit.accuracy[part] = float((pred == truth).float().mean())
+    fit.false_reachable[part] = float((pred & ~truth).sum() / max(int((~truth).sum()), 1))
+    fit.false_unreachable[part] = float((~pred & truth).sum() / max(int(truth.sum()), 1))
+    fit.n_train, fit.n_holdout = fit.n_train + len(train), fit.n_holdout + n_hold
+
+
 def fit_field(poses: dict[str, tuple[np.ndarray, np.ndarray]], labels: dict[str, np.ndarray],
               config: ReachFieldConfig = ReachFieldConfig(),
               progress: bool = False) -> tuple[ReachField, FieldFit]:  # fmt: skip
-    """Fit one MLP per arm to the checker's verdicts (binary cross-entropy, Adam, cosine
-    decay); returns the field and its agreement on the held-out share."""
+    """Fit the heads to the checker's verdicts: ``poses[side]`` = (pos [N, 3], rot [N, 3, 3])
+    with ``labels[side]`` [N] per arm, and ``poses["pair"]`` = (pos [M, 2, 3], rot
+    [M, 2, 3, 3]) with ``labels["pair"]`` [M] (both arms reach and clear each other; without
+    a "pair" entry the pair head stays untrained). The field and its held-out agreement."""
     torch.manual_seed(config.seed)
     field = ReachField(config)
     gen = torch.Generator().manual_seed(config.seed)
     fit = FieldFit({}, {}, {}, {}, 0, 0)
-    for h, side in enumerate(SIDES):
-        pos, rot = (torch.as_tensor(a, dtype=torch.float32) for a in poses[side])
-        y = torch.as_tensor(labels[side], dtype=torch.float32)
-        n = len(y)
-        perm = torch.randperm(n, generator=gen)
-        n_hold = int(round(config.holdout * n))
-        hold, train = perm[:n_hold], perm[n_hold:]
+    for part in PARTS:
+        if part not in poses:
+            continue
+        pos, rot = (torch.as_tensor(a, dtype=torch.float32) for a in poses[part])
         feats = pose_features(pos, rot, config)
-        net = field.arms[h]
-        opt = torch.optim.Adam(net.parameters(), lr=config.lr)
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, config.train_steps)
-        bar = None
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=config.train_steps, desc=f"fit {side} arm", unit="step",
-                       mininterval=1.0)  # fmt: skip
-        for _ in range(config.train_steps):
-            batch = train[torch.randint(len(train), (config.batch,), generator=gen)]
-            loss = nn.functional.binary_cross_entropy_with_logits(
-                net(feats[batch]).squeeze(-1), y[batch])
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            sched.step()
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(loss=f"{loss.item():.3f}", refresh=False)
-        if bar is not None:
-            bar.close()
-        with torch.no_grad():
-            pred = net(feats[hold]).squeeze(-1) > 0
-        truth = y[hold] > 0.5
-        fit.reachable_share[side] = float(y.mean())
-        fit.accuracy[side] = float((pred == truth).float().mean())
-        fit.false_reachable[side] = float((pred & ~truth).sum() / max(int((~truth).sum()), 1))
-        fit.false_unreachable[side] = float((~pred & truth).sum() / max(int(truth.sum()), 1))
-        fit.n_train, fit.n_holdout = fit.n_train + len(train), fit.n_holdout + n_hold
+        if part == "pair":
+            feats, net = feats.flatten(-2), field.pair
+        else:
+            net = field.arms[SIDES.index(part)]
+        y = torch.as_tensor(labels[part], dtype=torch.float32)
+        _fit_head(net, feats, y, config, gen, fit, part, progress)
     field.eval()
     return field, fit
+
+
+def sample_pairs(poses: dict[str, tuple[np.ndarray, np.ndarray]], labels: dict[str, np.ndarray],
+                 n: int, config: ReachFieldConfig, rng: np.random.Generator
+                 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """n hand pairs (pos [n, 2, 3], rot [n, 2, 3, 3]) made of poses each arm reaches alone,
+    their palms ``pair_min_m``-``pair_max_m`` apart (the span of a bimanual grasp)."""
+    ok = {s: np.flatnonzero(labels[s]) for s in SIDES}
+    if any(len(v) == 0 for v in ok.values()):
+        raise ValueError("no reachable pose of one arm to pair")
+    pos_out, rot_out, have = [], [], 0
+    while have < n:
+        i = rng.choice(ok["right"], 4 * n)
+        j = rng.choice(ok["left"], 4 * n)
+        gap = np.linalg.norm(poses["right"][0][i] - poses["left"][0][j], axis=-1)
+        keep = (gap >= config.pair_min_m) & (gap <= config.pair_max_m)
+        i, j = i[keep], j[keep]
+        pos_out.append(np.stack([poses["right"][0][i], poses["left"][0][j]], 1))
+        rot_out.append(np.stack([poses["right"][1][i], poses["left"][1][j]], 1))
+        have += len(i)
+    return np.concatenate(pos_out)[:n], np.concatenate(rot_out)[:n]
+
+
+def _label_pair_chunk(args: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    global _WORKER_CHECKER
+    from bidex_arm_ik.reachability import ReachabilityChecker, pairs_reachable
+
+    if _WORKER_CHECKER is None:
+        _WORKER_CHECKER = ReachabilityChecker()
+    return pairs_reachable(*args, checker=_WORKER_CHECKER)
+
+
+def label_pairs(pos: np.ndarray, rot: np.ndarray, workers: int = 2, progress: bool = False,
+                chunk: int = 250) -> np.ndarray:  # fmt: skip
+    """The exact bimanual verdict of every pair (bool [M]), over ``workers`` processes."""
+    jobs = [(pos[i:i + chunk], rot[i:i + chunk]) for i in range(0, len(pos), chunk)]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(pos), desc="label pairs", unit="pair", mininterval=1.0)
+    parts = []
+    with ProcessPoolExecutor(max(workers, 1)) as pool:
+        for part in pool.map(_label_pair_chunk, jobs):
+            parts.append(part)
+            if bar is not None:
+                bar.update(len(part))
+    if bar is not None:
+        bar.close()
+    return np.concatenate(parts) if parts else np.zeros(0, dtype=bool)
 
 
 def build_field(config: ReachFieldConfig = ReachFieldConfig(), workers: int = 2,
@@ -309,6 +387,9 @@ def build_field(config: ReachFieldConfig = ReachFieldConfig(), workers: int = 2,
     for side in SIDES:
         poses[side] = sample_palm_poses(config.samples_per_arm, config, rng)
         labels[side] = label_poses(side, *poses[side], workers=workers, progress=progress)
+    if config.pair_samples:
+        poses["pair"] = sample_pairs(poses, labels, config.pair_samples, config, rng)
+        labels["pair"] = label_pairs(*poses["pair"], workers=workers, progress=progress)
     field, fit = fit_field(poses, labels, config, progress=progress)
     field.meta = {"arm_fingerprint": arm_fingerprint(), "fit": asdict(fit)}
     return field, fit, {"poses": poses, "labels": labels}

@@ -528,3 +528,17 @@ def check_bimanual(
 ) -> BimanualReachability:
     """Check one bimanual grasp with ``checker`` (default: a cached default-config checker)."""
     return (checker or _default_checker()).check_bimanual(right_palm_pose, left_palm_pose, q_init)
+
+
+def pairs_reachable(pos: np.ndarray, rot: np.ndarray,
+                    checker: ReachabilityChecker | None = None) -> np.ndarray:  # fmt: skip
+    """The exact filter's verdict on M hand pairs (pos [M, 2, 3], rot [M, 2, 3, 3], base frame,
+    hand order right, left) -> bool [M]. IK is per pose (Pinocchio), so this loops; callers
+    check only the pairs a cheaper test (the reachability field) leaves in."""
+    checker = checker or _default_checker()
+    pos, rot = np.asarray(pos, dtype=float), np.asarray(rot, dtype=float)
+    out = np.zeros(len(pos), dtype=bool)
+    for i in range(len(pos)):
+        right, left = homogeneous(pos[i, 0], rot[i, 0]), homogeneous(pos[i, 1], rot[i, 1])
+        out[i] = checker.check_bimanual(right, left).reachable
+    return out

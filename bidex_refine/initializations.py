@@ -8,6 +8,7 @@ face of the palm's largest collision box, read from the model.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import torch
@@ -167,7 +168,7 @@ def random_init(asset, n: int, seed: int, config: InitConfig = InitConfig()
 
 
 def keypoint_init(asset, keypoints: np.ndarray, seed: int, config: InitConfig = InitConfig(),
-                  prior=None, exclude_object: str | None = None
+                  prior=None, exclude_object: str | None = None, pick=None
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """Paper section II-D: per candidate and hand a surface keypoint x_h [B, 2, 3] (hand order
     right, left). Approach a_h = (c_O - x_h)/|c_O - x_h|, palm normal along a_h, random twist
@@ -182,14 +183,17 @@ def keypoint_init(asset, keypoints: np.ndarray, seed: int, config: InitConfig = 
     ``config.start == "prior"`` instead retrieves each hand's pose from ``prior`` (a
     :class:`bidex_refine.grasp_prior.GraspPrior`; ``exclude_object`` leaves out one object's
     records), backed off ``config.prior_backoff`` along the normal and opened by
-    ``config.prior_open``."""
+    ``config.prior_open``. With ``config.prior_rerank`` a hand takes, of its
+    ``config.prior_top_k`` most similar records, the least penetrating one, or the one
+    ``pick(pos, rot, q, depth)`` chooses ([B, 2, k] arrays and penetration depths -> [B, 2]
+    indices; e.g. the arms' reachability, ``bidex_refine.reach``)."""
     keypoints = np.asarray(keypoints, dtype=float)
     if keypoints.ndim != 3 or keypoints.shape[1:] != (2, 3):
         raise ValueError(f"keypoints must be [B, 2, 3], got {keypoints.shape}")
     if not np.isfinite(keypoints).all():
         raise ValueError("keypoints contain NaN or inf")
     if config.start == "prior":
-        return _prior_init(asset, keypoints, seed, config, prior, exclude_object)
+        return _prior_init(asset, keypoints, seed, config, prior, exclude_object, pick)
     rng = np.random.default_rng(seed)
     center = np.asarray(asset.com, dtype=float)
     approach = center - keypoints
@@ -213,7 +217,8 @@ def keypoint_init(asset, keypoints: np.ndarray, seed: int, config: InitConfig = 
 
 
 def _prior_init(asset, keypoints: np.ndarray, seed: int, config: InitConfig, prior,
-                exclude_object: str | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                exclude_object: str | None, pick=None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     if prior is None:
         raise ValueError("the prior start needs a grasp prior (bidex train --model prior)")
     points = np.asarray(asset.points, dtype=float)
@@ -222,7 +227,8 @@ def _prior_init(asset, keypoints: np.ndarray, seed: int, config: InitConfig, pri
         from bidex_refine.grasp_prior import choose
 
         top = prior.retrieve_top(points, normals, keypoints, config.prior_top_k, exclude_object)
-        pos, rot, q = choose(*top, least_penetrating(*top, asset.signed_distance))
+        depth = penetration_depths(*top, asset.signed_distance)
+        pos, rot, q = choose(*top, depth.argmin(-1) if pick is None else pick(*top, depth))
     else:
         pos, rot, q = prior.retrieve(points, normals, keypoints, seed, config.prior_top_k,
                                      exclude_object)  # fmt: skip
@@ -235,12 +241,13 @@ def _prior_init(asset, keypoints: np.ndarray, seed: int, config: InitConfig, pri
     return pos, rot, q
 
 
-def least_penetrating(pos: np.ndarray, rot: np.ndarray, joints: np.ndarray,
-                      signed_distance) -> np.ndarray:
-    """Per candidate and hand, which of k hand poses (pos [B, 2, k, 3], rot [B, 2, k, 3, 3],
-    joints [B, 2, k, 22]) penetrates the object least -> [B, 2] indices. The depth is the
+def penetration_depths(pos: np.ndarray, rot: np.ndarray, joints: np.ndarray,
+                       signed_distance) -> np.ndarray:
+    """Per candidate and hand, how deep each of k hand poses (pos [B, 2, k, 3], rot
+    [B, 2, k, 3, 3], joints [B, 2, k, 22]) penetrates the object -> [B, 2, k] metres: the
     hand's penetration probes' (radius - signed distance)+ summed, as ``E_pen`` sums it;
-    ``signed_distance`` maps [P, 3] numpy points to [P] (positive outside)."""
+    ``signed_distance`` maps [P, 3] numpy points to [P] (positive outside). Its argmin over
+    the last axis is the least penetrating pose (the grasp-ready start's rerank)."""
     b, _, k = pos.shape[:3]
     hands = _hand_pair()
 
@@ -255,16 +262,13 @@ def least_penetrating(pos: np.ndarray, rot: np.ndarray, joints: np.ndarray,
     pts = probes.reshape(-1, 3).numpy().astype(np.float64)
     sdf = np.asarray(signed_distance(pts), dtype=np.float64).reshape(probes.shape[:3])
     depth = np.maximum(hands.probe_radius.numpy()[None] - sdf, 0.0).sum(-1)  # [B*k, 2]
-    return depth.reshape(b, k, 2).argmin(1)
+    return np.moveaxis(depth.reshape(b, k, 2), 1, 2)
 
 
-_HANDS: list[HandPair] = []
-
-
+@lru_cache(maxsize=1)
 def _hand_pair() -> HandPair:
-    if not _HANDS:  # the kinematics are read once per process
-        _HANDS.append(HandPair())
-    return _HANDS[0]
+    """The hand kinematics, read once per process."""
+    return HandPair()
 
 
 def nearest_contacts(hands: HandPair, pose: torch.Tensor, signed_distance) -> torch.Tensor:

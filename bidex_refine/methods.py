@@ -9,6 +9,7 @@ from dataclasses import asdict, dataclass, field, replace
 from bidex_refine.energy import EnergyConfig
 from bidex_refine.initializations import InitConfig
 from bidex_refine.optimizer import AnnealingConfig
+from bidex_refine.reach import ReachConfig
 
 INITS = ("random", "keypoints", "poses")
 
@@ -23,6 +24,8 @@ class MethodConfig:
     annealing: AnnealingConfig = field(default_factory=AnnealingConfig)
     init_config: InitConfig = field(default_factory=InitConfig)
     description: str = ""
+    # the arms in generation (bidex_refine.reach): None = object-frame refinement, no arms
+    reach: ReachConfig | None = None
 
 
 _INDEPENDENT = EnergyConfig(coupling="independent")
@@ -74,6 +77,13 @@ METHODS: dict[str, MethodConfig] = {
         description="ours drawing the start's record at random among the 8 most similar "
                     "instead of the least penetrating",
     ),
+    "ours-reach": MethodConfig(
+        "ours-reach", "keypoints", keypoint_source="model", default_steps=1000,
+        init_config=_PRIOR_START, annealing=_PRIOR_ANNEALING, reach=ReachConfig(),
+        description="ours with the arms in generation: keypoint pairs and hand assignments "
+                    "ranked by the arms' reachability field, which also enters the energy "
+                    "(base-frame clouds only: the graph and bidex trials)",
+    ),
     "ours-uni": MethodConfig(
         "ours-uni", "keypoints", keypoint_source="model", default_steps=1000,
         energy=_INDEPENDENT, init_config=_PRIOR_START, annealing=_PRIOR_ANNEALING,
@@ -121,6 +131,8 @@ def method_fingerprint(method: MethodConfig) -> str:
     fields = asdict(method)
     for key in ("name", "description", "default_steps"):
         fields.pop(key)
+    if fields["reach"] is None:  # methods without the arms hash as they did before it existed
+        fields.pop("reach")
     text = json.dumps(fields, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:12]
 

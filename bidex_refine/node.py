@@ -51,6 +51,8 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String
 
+from bidex_arm_ik.reach_field import ReachFieldError, load_field_cached
+from bidex_arm_ik.reachability import pairs_reachable
 from bidex_common import names
 from bidex_common.ros_msgs import (
     PointCloudError,
@@ -101,6 +103,10 @@ PARAMETERS: dict[str, tuple[object, str]] = {
                     "grasp-ready start (bidex train --model prior); relative paths are from "
                     "the checkout; missing or unreadable: those methods' requests fail with "
                     "the reason, random-init ones are still served"),
+    "reach_field": ("models/reach_field.pt", "the arms' reachability field of the methods "
+                    "with the arms in generation (ours-reach; bidex train --model reach); "
+                    "relative paths are from the checkout; missing, unreadable or built for "
+                    "another arm: those methods' requests fail with the reason"),
 }  # fmt: skip
 
 
@@ -126,6 +132,16 @@ class RefineNode(ManagedNode):
         except ValueError as exc:  # requests of prior-start methods fail with this reason
             self.prior_error = str(exc)
             self.get_logger().error(self.prior_error)
+        self.reach_field, self.reach_error = None, ""
+        field_path = Path(str(p["reach_field"]))
+        if not field_path.is_absolute():
+            field_path = Path(__file__).resolve().parents[1] / field_path
+        try:
+            self.reach_field = load_field_cached(field_path)
+            self.get_logger().info(f"reachability field: {field_path}")
+        except ReachFieldError as exc:  # requests of reach methods fail with this reason
+            self.reach_error = str(exc)
+            self.get_logger().warning(self.reach_error)
         self._worker_free = threading.Lock()  # held while an optimisation runs
         # the running job's "<requester> <job_id>" and the event its cancel sets; cancels
         # that came before their job (the cancel topic and the service are not ordered)
@@ -198,6 +214,8 @@ class RefineNode(ManagedNode):
         if m.init == "keypoints" and m.init_config.start == "prior" and self.prior is None:
             raise RequestError(f"method {method!r} starts from the grasp prior: "
                                f"{self.prior_error}")  # fmt: skip
+        if m.reach is not None and self.reach_field is None:
+            raise RequestError(f"method {method!r} places the arms: {self.reach_error}")
         steps = int(req.steps) if req.steps > 0 else self.defaults.steps
         n = int(req.n_candidates) if req.n_candidates > 0 else self.defaults.n_candidates
         if steps > int(p["max_steps"]):
@@ -303,7 +321,9 @@ class RefineNode(ManagedNode):
             res = self._in_worker(
                 lambda should_stop: refine_cloud(pts, nrm, first, second, cfg,
                                                  frame=str(self.p["base_frame"]),
-                                                 should_stop=should_stop, prior=self.prior),
+                                                 should_stop=should_stop, prior=self.prior,
+                                                 reach_field=self.reach_field,
+                                                 pair_check=pairs_reachable),
                 min(wait, limit) if wait > 0 else limit, req.requester.strip(),
                 req.job_id.strip())  # fmt: skip
             resp.grasps = grasps_to_msgs(res.grasps, res.energy, res.score, res.method,

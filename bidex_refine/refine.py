@@ -42,6 +42,14 @@ from bidex_refine.initializations import initial_state, keypoint_init, random_in
 from bidex_refine.methods import METHODS, get_method
 from bidex_refine.object_model import CloudGeometry, ObjectModel
 from bidex_refine.optimizer import optimize
+from bidex_refine.reach import (
+    UNCHECKED_PENALTY,
+    ReachAwareEnergy,
+    checked_pairs,
+    rank_starts,
+    reachable_pick,
+    start_reach_energy,
+)
 
 HAND_ASSIGNMENTS = ("nearest_arm", "first_right", "first_left", "by_y")
 # Torch intra-op threads of the optimiser. One: torch's workers meet at a barrier after every
@@ -156,7 +164,7 @@ def refine_cloud(points, normals, first_keypoints=(), second_keypoints=(),
                  geometry: CloudGeometry | None = None,
                  layout: DualArmLayout = DEFAULT_LAYOUT,
                  should_stop: Callable[[], bool] | None = None,
-                 prior=None) -> RefineResult:  # fmt: skip
+                 prior=None, reach_field=None, pair_check=None) -> RefineResult:  # fmt: skip
     """Optimise ``config.n_candidates`` hand pairs on the cloud; ranked grasps in ``frame``.
 
     ``points`` (N, 3) and ``normals`` (N, 3) or None (estimated) are the object's cloud in
@@ -166,7 +174,15 @@ def refine_cloud(points, normals, first_keypoints=(), second_keypoints=(),
     :class:`RefineError` (a ValueError) for input that cannot be refined, and
     :class:`~bidex_refine.optimizer.OptimizationStopped` when ``should_stop`` (asked before
     every optimiser step) says to stop. Methods with the grasp-ready start (``ours``) need
-    ``prior``, a :class:`bidex_refine.grasp_prior.GraspPrior`."""
+    ``prior``, a :class:`bidex_refine.grasp_prior.GraspPrior`; methods with the arms in
+    generation (``ours-reach``) need ``reach_field``, a
+    :class:`bidex_arm_ik.reach_field.ReachField`, and a cloud in the base frame: every keypoint
+    pair is tried in both hand assignments (``hand_assignment`` does not apply), the starts are
+    ranked by the field (:func:`bidex_refine.reach.rank_starts`) and the field's term joins
+    the energy. ``pair_check`` (pos [M, 2, 3], rot [M, 2, 3, 3] -> bool [M], e.g.
+    :func:`bidex_arm_ik.reachability.pairs_reachable`) is the exact filter on both arms at
+    once: the starts it passes are refined first (the field knows one arm at a time, not the
+    arms' clearance from each other)."""
     t0 = time.perf_counter()
     try:
         method = get_method(config.method)
@@ -182,6 +198,14 @@ def refine_cloud(points, normals, first_keypoints=(), second_keypoints=(),
     if method.init == "keypoints" and method.init_config.start == "prior" and prior is None:
         raise RefineError(f"method {method.name!r} starts from the grasp prior, and none is "
                           "loaded (bidex train --model prior writes models/grasp_prior.npz)")
+    if method.reach is not None:
+        if frame != "base":
+            raise RefineError(f"method {method.name!r} places the arms, which needs a cloud in "
+                              f"the robot base frame, got {frame!r}")  # fmt: skip
+        if reach_field is None:
+            raise RefineError(f"method {method.name!r} needs the arms' reachability field, and "
+                              "none is loaded (bidex train --model reach writes "
+                              "models/reach_field.pt)")  # fmt: skip
     if config.hand_assignment == "nearest_arm" and frame != "base":
         raise RefineError(f"hand_assignment 'nearest_arm' needs clouds in the base frame, got "
                           f"{frame!r}")  # fmt: skip
@@ -207,19 +231,36 @@ def refine_cloud(points, normals, first_keypoints=(), second_keypoints=(),
                 raise RefineError(f"{name} keypoint {k} is {gap[k]:.3f} m from the cloud "
                                   f"(> {config.max_keypoint_distance} m): not on this "
                                   "object")  # fmt: skip
-        pairs, pair_first = assign_hands(first, second, config.hand_assignment, layout)
-        take = np.arange(n) % len(pairs)
+        if method.reach is not None:  # every pair in both assignments; ranked after the init
+            both = [assign_hands(first, second, mode, layout)
+                    for mode in ("first_right", "first_left")]  # fmt: skip
+            pairs = np.concatenate([b[0] for b in both])
+            pair_first = np.concatenate([b[1] for b in both])
+            take = np.arange(max(n, len(pairs))) % len(pairs)
+        else:
+            pairs, pair_first = assign_hands(first, second, config.hand_assignment, layout)
+            take = np.arange(n) % len(pairs)
         keypoints, first_hand = pairs[take], pair_first[take]
     t_grid = time.perf_counter()
     obj = object_model or ObjectModel.from_geometry(geo, config.grid_resolution, config.grid_pad)
     grid_s = time.perf_counter() - t_grid
     try:
         if method.init == "keypoints":
-            pos, rot, q = keypoint_init(geo, keypoints, config.seed, method.init_config, prior)
+            pick = (None if method.reach is None
+                    else reachable_pick(reach_field, method.reach.margin))  # fmt: skip
+            pos, rot, q = keypoint_init(geo, keypoints, config.seed, method.init_config, prior,
+                                        pick=pick)  # fmt: skip
         else:
             pos, rot, q = random_init(geo, n, config.seed, method.init_config)
     except ValueError as exc:
         raise RefineError(f"cannot initialise the hands: {exc}") from exc
+    if method.reach is not None and len(pos) > n:
+        energy = start_reach_energy(reach_field, pos, rot, method.reach.margin)
+        if pair_check is not None:
+            energy = energy + np.where(checked_pairs(pair_check, pos, rot, energy, n), 0.0,
+                                       UNCHECKED_PENALTY)  # fmt: skip
+        keep = rank_starts(energy, take, n)
+        pos, rot, q, first_hand = pos[keep], rot[keep], q[keep], first_hand[keep]
     energy_config = method.energy
     if config.table_height is not None and config.w_table > 0:
         energy_config = replace(energy_config, w_table=float(config.w_table),
@@ -233,8 +274,12 @@ def refine_cloud(points, normals, first_keypoints=(), second_keypoints=(),
     if config.torch_threads:
         torch.set_num_threads(config.torch_threads)
     try:
-        opt = optimize(GraspEnergy(obj, energy_config, hands), pose, idx, config.steps,
-                       method.annealing, seed=config.seed, should_stop=should_stop)  # fmt: skip
+        energy_fn = GraspEnergy(obj, energy_config, hands)
+        if method.reach is not None and method.reach.weight > 0:
+            energy_fn = ReachAwareEnergy(energy_fn, reach_field, method.reach.weight,
+                                         method.reach.margin)  # fmt: skip
+        opt = optimize(energy_fn, pose, idx, config.steps, method.annealing, seed=config.seed,
+                       should_stop=should_stop)  # fmt: skip
     finally:
         torch.set_num_threads(threads_before)
     optimize_s = time.perf_counter() - t_opt

@@ -202,7 +202,7 @@ def test_rerank_takes_the_least_penetrating_of_the_top_k_records():
     """Two records per hand match the keypoint's patch equally (the same patch): one 2 cm out
     along the normal, one 2 cm inside the box. A random draw takes either; the rerank always
     takes the one outside, and the depth it ranks by is E_pen's."""
-    from bidex_refine.initializations import InitConfig, keypoint_init, least_penetrating
+    from bidex_refine.initializations import InitConfig, keypoint_init, penetration_depths
 
     box, kp_idx, face_in = _box_keypoints_facing_in(6)
     out = box.points[kp_idx] + 0.02 * box.normals[kp_idx]
@@ -215,7 +215,9 @@ def test_rerank_takes_the_least_penetrating_of_the_top_k_records():
     keypoints = box.points[kp_idx]
     top = prior.retrieve_top(box.points, box.normals, keypoints, top_k=2)
     assert top[0].shape == (6, 2, 2, 3)
-    depth_pick = least_penetrating(*top, box.signed_distance)  # [6, 2]
+    depth = penetration_depths(*top, box.signed_distance)  # [6, 2, 2]
+    assert depth.shape == (6, 2, 2) and (depth >= 0).all()
+    depth_pick = depth.argmin(-1)
     chosen = np.take_along_axis(top[0], depth_pick[..., None, None], axis=2)[:, :, 0]
     np.testing.assert_allclose(chosen, out, atol=1e-6)
     p, _, _ = keypoint_init(box, keypoints, 0, InitConfig(start="prior", prior_top_k=2,
@@ -225,3 +227,8 @@ def test_rerank_takes_the_least_penetrating_of_the_top_k_records():
              for s in range(4)]  # fmt: skip
     # the random draw does take the inside records for some hands
     assert any((np.abs(d - inside).max(-1) < 1e-6).any() for d in drawn)
+    # a pick of its own (the arms' reachability, bidex_refine.reach) overrides the depth
+    p, _, _ = keypoint_init(box, keypoints, 0, InitConfig(start="prior", prior_top_k=2,
+                                                          prior_rerank=True), prior,
+                            pick=lambda pos, rot, q, d: d.argmax(-1))  # fmt: skip
+    np.testing.assert_allclose(p, inside, atol=1e-6)
