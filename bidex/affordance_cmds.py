@@ -56,7 +56,7 @@ def cmd_train_ddpm(args: argparse.Namespace) -> int:
     import torch
 
     from bidex.provenance import command_line
-    from bidex_affordance.ddpm import (
+    from bidex_baselines.ddpm import (
         DDPMConfig,
         DDPMTrainConfig,
         GraspDiffusion,
@@ -81,7 +81,7 @@ def cmd_train_ddpm(args: argparse.Namespace) -> int:
         raise SystemExit(f"error: {exc}") from None
     print({k: v for k, v in result.items() if not isinstance(v, list)})
     if args.export:
-        from bidex_affordance.ddpm import save_ddpm
+        from bidex_baselines.ddpm import save_ddpm
 
         provenance = {"command": command_line(), "steps": result.get("step"),
                       "num_grasps": n, "num_objects": len(dataset)}  # fmt: skip
@@ -149,7 +149,7 @@ def method_keypoints(method, asset, batch: int, seed: int, checkpoint: str | Non
 
 
 def ddpm_init_poses(checkpoint: str | None, asset, batch: int, seed: int):
-    from bidex_affordance.ddpm import load_ddpm, sample_grasps
+    from bidex_baselines.ddpm import load_ddpm, sample_grasps
 
     path = Path(checkpoint or DEFAULT_DDPM_CHECKPOINT)
     if not path.exists():

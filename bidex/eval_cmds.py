@@ -153,7 +153,7 @@ def _sources(args: argparse.Namespace, methods: tuple[str, ...], object_ids: lis
         tags["joint-model"] = file_tag(args.joint_checkpoint)
         files["joint-model"] = Path(args.joint_checkpoint)
     if "poses" in needs and Path(args.ddpm_checkpoint).exists():
-        from bidex_affordance.ddpm import load_ddpm
+        from bidex_baselines.ddpm import load_ddpm
 
         sources.ddpm = load_ddpm(args.ddpm_checkpoint)[0]
         tags["poses"], files["poses"] = file_tag(args.ddpm_checkpoint), Path(args.ddpm_checkpoint)
@@ -218,7 +218,7 @@ def _untrained_sources(sources, methods: tuple[str, ...]):
     if sources.joint_model is None and "ours-joint" in methods:
         sources.joint_model = AffordanceNet(AffordanceConfig(mode="joint"))
     if sources.ddpm is None and "ddpm" in methods:
-        from bidex_affordance.ddpm import DDPMConfig, GraspDiffusion
+        from bidex_baselines.ddpm import DDPMConfig, GraspDiffusion
 
         sources.ddpm = GraspDiffusion(DDPMConfig())
     return sources

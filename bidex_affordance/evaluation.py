@@ -95,10 +95,8 @@ def start_poses(method_name: str, asset, n: int, seed: int, sources: InitSources
         raise ValueError(f"method {method_name!r} cannot run: {why}")
     if method.init == "random":
         return random_init(asset, n, seed, method.init_config), np.zeros(n, np.int64), None
-    if method.init == "poses":
-        from bidex_affordance.ddpm import sample_grasps
-
-        return sample_grasps(sources.ddpm, asset, n, seed), np.zeros(n, np.int64), None
+    if method.init == "poses":  # sources.ddpm: a bidex_baselines.ddpm.GraspDiffusion
+        return sources.ddpm.sample(asset, n, seed), np.zeros(n, np.int64), None
     if method.keypoint_source == "labels":
         if asset.id not in sources.labels:
             raise ValueError(f"oracle needs ground-truth labels for {asset.id} (bidex datagen)")

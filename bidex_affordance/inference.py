@@ -31,15 +31,16 @@ class KeypointPairs:
         return len(self.keypoints)
 
 
-def assign_hands(points: np.ndarray, first_index: np.ndarray, second_index: np.ndarray
-                 ) -> KeypointPairs:  # fmt: skip
-    """(first, second) keypoint indices -> (right, left) keypoints by the object-frame rule
-    of :func:`bidex_refine.refine.assign_hands` (``by_y``)."""
-    from bidex_refine.refine import assign_hands as assign
+def pairs_by_y(points: np.ndarray, first_index: np.ndarray, second_index: np.ndarray
+               ) -> KeypointPairs:  # fmt: skip
+    """(first, second) keypoint indices -> (right, left) keypoints by the project's one
+    hand-assignment policy, :func:`bidex_refine.refine.assign_hands`, in its object-frame mode
+    (``by_y``)."""
+    from bidex_refine.refine import assign_hands
 
     first_index = np.asarray(first_index, dtype=np.int64).reshape(-1)
     second_index = np.asarray(second_index, dtype=np.int64).reshape(-1)
-    pairs, first_hand = assign(points[first_index], points[second_index], "by_y")
+    pairs, first_hand = assign_hands(points[first_index], points[second_index], "by_y")
     return KeypointPairs(pairs.astype(np.float64), first_hand, first_index, second_index)
 
 
@@ -54,8 +55,8 @@ def model_keypoint_pairs(model: AffordanceNet, points: np.ndarray, normals: np.n
     out = model.predict_pairs(points, normals, n, selection, temperature,
                               torch.Generator().manual_seed(int(seed)))  # fmt: skip
     # predict_pairs has validated the cloud; the same float32 points it indexed
-    return assign_hands(np.asarray(points, dtype=np.float32), out["first_indices"],
-                        out["second_indices"])  # fmt: skip
+    return pairs_by_y(np.asarray(points, dtype=np.float32), out["first_indices"],
+                      out["second_indices"])  # fmt: skip
 
 
 def label_keypoint_pairs(points: np.ndarray, label_pairs: np.ndarray, n: int, seed: int = 0

@@ -149,7 +149,7 @@ def synthesize(asset, method: MethodConfig, steps: int, batch: int, seed: int = 
             raise ValueError(
                 f"method {method.name!r} refines given poses; pass init_poses (wrist_pos "
                 "[B,2,3], wrist_rot [B,2,3,3], joints [B,2,22]), e.g. from "
-                "bidex_affordance.ddpm.sample_grasps"
+                "bidex_baselines.ddpm.sample_grasps"
             )
         pos, rot, q = (np.asarray(a, dtype=float) for a in init_poses)
         if not (len(pos) == len(rot) == len(q) == batch):

@@ -7,7 +7,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ["bidex_common", "bidex_refine", "bidex_sim_bridge", "bidex_perception",
-            "bidex_arm_ik", "bidex_affordance", "bidex"]  # fmt: skip
+            "bidex_arm_ik", "bidex_affordance", "bidex_baselines", "bidex"]  # fmt: skip
 # ROS node adapters: ``node.py``, or ``<name>_node.py`` where a package runs several nodes
 # (bidex_arm_ik: ik_filter, executor). They may import anything, ROS included.
 NODE_SUFFIX = "_node.py"
@@ -26,6 +26,9 @@ ALLOWED = {
     "bidex_perception": {"bidex_common"},
     "bidex_arm_ik": {"bidex_common"},
     "bidex_affordance": {"bidex_common", "bidex_refine", "bidex_sim_bridge"},
+    # baselines with machinery of their own (DDPM+Opt) reuse the affordance package's
+    # checkpoint and sampling helpers; nothing below imports them
+    "bidex_baselines": {"bidex_common", "bidex_affordance"},
     "bidex": set(PACKAGES),
 }
 

@@ -1,4 +1,4 @@
-"""DDPM grasp prior (bidex_affordance.ddpm): data, sampler, training, checkpoints.
+"""DDPM grasp prior (bidex_baselines.ddpm): data, sampler, training, checkpoints.
 
 The training test uses a synthetic task whose answer is known: two boxes with the same bbox
 diagonal and centre (so the normalised frames coincide and only the encoder can tell them
@@ -18,7 +18,7 @@ import pytest
 import torch
 
 from bidex_affordance import datagen
-from bidex_affordance.ddpm import (
+from bidex_baselines.ddpm import (
     POSE_DIM,
     DDPMConfig,
     DDPMTrainConfig,

@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 
 from bidex_affordance.evaluation import FAILURE_MODES, aggregate, classify_failures
-from bidex_affordance.inference import assign_hands, label_keypoint_pairs, model_keypoint_pairs
+from bidex_affordance.inference import label_keypoint_pairs, model_keypoint_pairs, pairs_by_y
 from bidex_affordance.model import AffordanceConfig, AffordanceNet
 from bidex_common.objects import load_object
 
 
 def test_right_hand_takes_the_lower_y_keypoint():
     pts = np.array([[0, -0.1, 0], [0, 0.1, 0], [0.1, 0, 0]], float)
-    pairs = assign_hands(pts, [0, 1], [1, 0])
+    pairs = pairs_by_y(pts, [0, 1], [1, 0])
     np.testing.assert_allclose(pairs.keypoints[:, 0], pts[[0, 0]])  # right = y -0.1
     np.testing.assert_allclose(pairs.keypoints[:, 1], pts[[1, 1]])
     assert pairs.first_hand.tolist() == [0, 1]  # the 2nd candidate's first keypoint is left
@@ -50,12 +50,12 @@ def test_model_pairs_shapes_and_bad_cloud():
 def test_failure_modes_partition_the_failures():
     asset = load_object("box/000")
     gt = np.array([[10, 2000]])
-    near = assign_hands(asset.points, [10, 10, 10, 10], [2000, 2000, 2000, 2000])
+    near = pairs_by_y(asset.points, [10, 10, 10, 10], [2000, 2000, 2000, 2000])
     far_idx = int(np.argmax(np.linalg.norm(asset.points - asset.points[10], axis=1)))
     reasons = ["", "slip:+z", "penetration", "energy_filter"]
     counts = classify_failures(asset, reasons, near, gt, 0.1)
     assert counts == {"wrong_region": 0, "collision": 2, "slip": 1}
-    far = assign_hands(asset.points, [far_idx] * 4, [far_idx] * 4)
+    far = pairs_by_y(asset.points, [far_idx] * 4, [far_idx] * 4)
     counts = classify_failures(asset, reasons, far, gt, 0.1)
     assert counts == {"wrong_region": 3, "collision": 0, "slip": 0}
     assert set(counts) == set(FAILURE_MODES)

@@ -398,6 +398,11 @@ class GraspDiffusion(nn.Module):
         self._abar64 = abar  # float64 copy for the sampler's coefficients
 
     # --- pieces ------------------------------------------------------------------------
+    def sample(self, asset, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:func:`sample_grasps` of this model: the start poses of DDPM+Opt (the evaluation
+        calls this, so the affordance package needs no import of the baseline)."""
+        return sample_grasps(self, asset, n, seed)
+
     def set_stats(self, mean, std) -> None:
         mean = torch.as_tensor(np.asarray(mean, dtype=np.float32)).reshape(POSE_DIM)
         std = torch.as_tensor(np.asarray(std, dtype=np.float32)).reshape(POSE_DIM)
