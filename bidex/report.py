@@ -160,11 +160,23 @@ def _tune(data: dict) -> list[str]:
 
 
 def _sim_trials(data: dict) -> list[str]:
-    rows = [[r["method"], f"{r['successes']}/{r['trials']}",
+    from bidex.trials import ARM_STAGES
+
+    def arm(r: dict) -> str:
+        stages = r.get("failures_by_stage") or {}
+        return str(r.get("arm_failures", sum(stages.get(s, 0) for s in ARM_STAGES)))
+
+    def rejected(r: dict) -> str:
+        share = r.get("ik_rejected_share")
+        return "—" if share is None else f"{100 * share:.0f} %"
+
+    rows = [[r["method"], f"{r['successes']}/{r['trials']}", arm(r), rejected(r),
              ", ".join(f"{k} {v}" for k, v in sorted((r.get("failures_by_stage") or {}).items()))]
             for r in data["rows"]]  # fmt: skip
-    out = _table(["method", "successes / trials", "failures by stage"], rows)
-    return out + ["", f"Pipeline: {data.get('pipeline', '—')}"]
+    out = _table(["method", "successes / trials", "arm failures", "grasps the IK filter "
+                  "rejected", "failures by stage"], rows)  # fmt: skip
+    return out + ["", f"Arm failures: {', '.join(ARM_STAGES)}. "
+                  f"Pipeline: {data.get('pipeline', '—')}"]
 
 
 def _sim_trials_through_graph(data: dict) -> list[str]:

@@ -255,7 +255,7 @@ def run_trials(cfg: TrialConfig, log=print) -> dict:
         "model_sources": {m: runner.model_tag for m in cfg.methods if _needs_keypoints(m)},
         "affordance_model": runner.model_error or "loaded",
         "rows": trial_rows(records, cfg.methods, runner.model_error if runner.model is None
-                           else ""),
+                           else "", cfg.n_candidates),
         "trials": records,
         "wall_s": round(time.perf_counter() - t_all, 1),
     }  # fmt: skip
@@ -328,8 +328,16 @@ def trials_through_graph(cfg: TrialConfig, records: list[dict], count: int,
     }  # fmt: skip
 
 
-def trial_rows(records: list[dict], methods: tuple[str, ...], model_error: str = "") -> list[dict]:
-    """Results-contract rows ``{method, trials, successes}``, plus failures by stage."""
+#: failed stages that are the arms' and not the grasp's: no refined grasp reachable, no plan
+#: that keeps the arms off the object, an arm blocked on its way to pre-grasp or the approach
+ARM_STAGES = ("ik", "plan", "execute:pre-grasp", "execute:approach")
+
+
+def trial_rows(records: list[dict], methods: tuple[str, ...], model_error: str = "",
+               n_candidates: int | None = None) -> list[dict]:  # fmt: skip
+    """Results-contract rows ``{method, trials, successes}``, plus failures by stage, the
+    arm-related failures and, given ``n_candidates``, the share of refined grasps the IK
+    filter rejected (over the trials whose refinement returned grasps)."""
     rows = []
     for m in methods:
         if _needs_keypoints(m) and model_error:
@@ -339,9 +347,15 @@ def trial_rows(records: list[dict], methods: tuple[str, ...], model_error: str =
             continue
         mine = [r for r in records if r["method"] == m]
         stages = Counter(r["stage"] for r in mine if not r["success"])
-        rows.append({"method": m, "trials": len(mine),
-                     "successes": sum(r["success"] for r in mine),
-                     "failures_by_stage": dict(sorted(stages.items()))})  # fmt: skip
+        row = {"method": m, "trials": len(mine), "successes": sum(r["success"] for r in mine),
+               "failures_by_stage": dict(sorted(stages.items())),
+               "arm_failures": sum(stages[s] for s in ARM_STAGES)}  # fmt: skip
+        if n_candidates:
+            filtered = [r for r in mine if "n_reachable" in r or r["stage"] == "ik"]
+            rejected = sum(n_candidates - r.get("n_reachable", 0) for r in filtered)
+            row["ik_rejected_share"] = (round(rejected / (n_candidates * len(filtered)), 4)
+                                        if filtered else None)  # fmt: skip
+        rows.append(row)
     return rows
 
 
@@ -402,7 +416,8 @@ def merge_trial_results(results: list[dict],
         "method_configs": fingerprints,
         "model_sources": model_sources,
         "affordance_model": errors[0] if errors else "loaded",
-        "rows": trial_rows(records, tuple(methods), errors[0] if errors else ""),
+        "rows": trial_rows(records, tuple(methods), errors[0] if errors else "",
+                           base.get("n_candidates")),
         "trials": records,
         "wall_s": round(sum(r["wall_s"] for r in results), 1),
         "merged_from": [r.get("command", "") for r in results],

@@ -369,11 +369,17 @@ def label_pairs(pos: np.ndarray, rot: np.ndarray, workers: int = 2, progress: bo
 
         bar = tqdm(total=len(pos), desc="label pairs", unit="pair", mininterval=1.0)
     parts = []
-    with ProcessPoolExecutor(max(workers, 1)) as pool:
-        for part in pool.map(_label_pair_chunk, jobs):
-            parts.append(part)
+    if workers <= 1:
+        for job in jobs:
+            parts.append(_label_pair_chunk(job))
             if bar is not None:
-                bar.update(len(part))
+                bar.update(len(parts[-1]))
+    else:
+        with ProcessPoolExecutor(workers) as pool:
+            for part in pool.map(_label_pair_chunk, jobs):
+                parts.append(part)
+                if bar is not None:
+                    bar.update(len(part))
     if bar is not None:
         bar.close()
     return np.concatenate(parts) if parts else np.zeros(0, dtype=bool)

@@ -90,6 +90,7 @@ refine:
     request_timeout_s: 120.0
     torch_threads: 1
     grasp_prior: "models/grasp_prior.npz"   # the keypoint methods' grasp-ready start
+    reach_field: "models/reach_field.pt"    # ours-reach: the arms' reachability field
     status_period_s: 60.0
 
 ik_filter:

@@ -18,14 +18,11 @@ from dataclasses import asdict, replace
 
 from bidex.eval_cmds import wilson_interval
 from bidex.provenance import provenance, write_json
-from bidex.trials import TRIAL_OBJECTS, TrialConfig, run_trials
+from bidex.trials import ARM_STAGES, TRIAL_OBJECTS, TrialConfig, run_trials
 from bidex_arm_ik.reach_field import REACH_FIELD
 from bidex_common.objects import list_objects
 from bidex_refine.methods import METHODS
 from bidex_refine.reach import ReachConfig
-
-#: the failed stages that are the arms' and not the grasp's
-ARM_STAGES = ("ik", "plan", "execute:pre-grasp", "execute:approach")
 
 
 def parse_variant(text: str) -> tuple[str, dict[str, float]]:

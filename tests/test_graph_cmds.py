@@ -167,3 +167,20 @@ def test_runs_of_a_keypoint_method_with_two_checkpoints_do_not_merge():
     assert merged["model_sources"] == {"ours": "affordance.pt:aaa"}
     with pytest.raises(ValueError, match="different checkpoints"):
         merge_trial_results([run(0, "affordance.pt:aaa"), run(1, "affordance.pt:bbb")])
+
+
+def test_trial_rows_count_arm_failures_and_the_grasps_the_ik_filter_rejected():
+    from bidex.trials import trial_rows
+
+    records = [
+        {"method": "ours", "success": True, "stage": "", "n_reachable": 4},
+        {"method": "ours", "success": False, "stage": "ik"},  # all 16 rejected
+        {"method": "ours", "success": False, "stage": "execute:pre-grasp", "n_reachable": 8},
+        {"method": "ours", "success": False, "stage": "execute:lift", "n_reachable": 16},
+        {"method": "ours", "success": False, "stage": "refine"},  # never reached the filter
+    ]
+    (row,) = trial_rows(records, ("ours",), n_candidates=16)
+    assert row["successes"] == 1 and row["trials"] == 5
+    assert row["arm_failures"] == 2  # ik and pre-grasp; lift and refine are not the arms'
+    assert row["ik_rejected_share"] == round((12 + 16 + 8 + 0) / 64, 4)
+    assert "ik_rejected_share" not in trial_rows(records, ("ours",))[0]

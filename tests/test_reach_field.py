@@ -14,10 +14,11 @@ from bidex_arm_ik.reach_field import (
     ReachFieldConfig,
     ReachFieldError,
     build_field,
+    sample_pairs,
     sample_palm_poses,
     top_down_rotation,
 )
-from bidex_arm_ik.reachability import ReachabilityChecker
+from bidex_arm_ik.reachability import ReachabilityChecker, pairs_reachable
 from bidex_common.arm import DualArmLayout
 
 
@@ -67,7 +68,8 @@ def test_uniform_rotations_are_rotations():
 
 @pytest.fixture(scope="module")
 def small_field(tmp_path_factory):
-    cfg = ReachFieldConfig(samples_per_arm=1500, train_steps=300, hidden=64, layers=2)
+    cfg = ReachFieldConfig(samples_per_arm=1500, pair_samples=400, train_steps=300, hidden=64,
+                           layers=2)  # fmt: skip
     field, fit, data = build_field(cfg, workers=1)
     path = field.save(tmp_path_factory.mktemp("reach") / "field.pt", field.meta)
     return field, fit, data, path
@@ -80,6 +82,12 @@ def test_a_small_field_beats_guessing_the_majority(small_field):
         assert fit.accuracy[side] > majority, (side, fit.accuracy[side], majority)
         assert 0.05 < fit.reachable_share[side] < 0.95
     assert len(data["labels"]["right"]) == 1500
+    # the pairs are made of poses each arm reaches alone, a grasp's span apart
+    pos, _ = data["poses"]["pair"]
+    assert pos.shape == (400, 2, 3) and len(data["labels"]["pair"]) == 400
+    gap = np.linalg.norm(pos[:, 0] - pos[:, 1], axis=-1)
+    assert gap.min() >= 0.1 and gap.max() <= 0.8
+    assert 0.05 < fit.reachable_share["pair"] < 0.95, "some pairs collide, some do not"
 
 
 def test_a_saved_field_loads_with_the_same_logits_and_refuses_another_arm(small_field, tmp_path):
@@ -108,6 +116,23 @@ def test_the_field_energy_has_a_finite_gradient(small_field):
     assert e.shape == (1, 2) and (e >= 0).all()
     (grad,) = torch.autograd.grad(e.sum(), pos)
     assert torch.isfinite(grad).all()
+
+
+def test_the_pair_head_agrees_with_the_bimanual_check_on_grasps_it_never_saw(checker):
+    field = ReachField.load(ROOT / REACH_FIELD)
+    rng = np.random.default_rng(54321)
+    poses = {s: sample_palm_poses(3000, field.config, rng) for s in ("right", "left")}
+    with torch.no_grad():
+        alone = {s: field.logit(*(torch.as_tensor(a, dtype=torch.float32) for a in poses[s]),
+                                side=h).numpy() > 3  # fmt: skip
+                 for h, s in enumerate(("right", "left"))}
+    pos, rot = sample_pairs(poses, alone, 200, field.config, rng)
+    truth = pairs_reachable(pos, rot, checker)
+    with torch.no_grad():
+        pred = field.pair_logit(torch.as_tensor(pos, dtype=torch.float32),
+                                torch.as_tensor(rot, dtype=torch.float32)).numpy() > 0
+    agree = float((pred == truth).mean())
+    assert agree >= 0.8, f"the pair head agrees with the bimanual check on {agree:.0%}"
 
 
 def test_the_shipped_field_agrees_with_the_ik_check_on_fresh_poses(checker):
