@@ -159,6 +159,33 @@ def _tune(data: dict) -> list[str]:
         f"{data.get('candidates')} candidates each, seed {data.get('seed')}."]
 
 
+def _tune_reach(data: dict) -> list[str]:
+    rows = [[r["variant"], f"{r['successes']}/{r['trials']}",
+             f"{100 * r['interval95'][0]:.0f}-{100 * r['interval95'][1]:.0f} %",
+             str(r["arm_failures"]), f"{100 * r['ik_rejected_share']:.1f} %",
+             f"{r['refine_s_mean']:.1f} s"] for r in data.get("table", [])]  # fmt: skip
+    out = _table(["variant", "lifted", "95 % interval", "arm failures",
+                  "grasps the IK filter rejected", "refine (mean)"], rows)  # fmt: skip
+    base = data.get("baseline_same_poses") or {}
+    return out + ["", f"Seen objects only: {', '.join(data.get('objects', []))}; "
+                  f"{data.get('config', {}).get('trials')} trials each. Same poses "
+                  f"({base.get('source', '')}): ours {base.get('ours', '—')}, bimangrasp "
+                  f"{base.get('bimangrasp', '—')}. Choice: {data.get('choice', '—')}."]
+
+
+def _reach_field(data: dict) -> list[str]:
+    fit = data["fit"]
+    names = {"right": "right arm", "left": "left arm",
+             "pair": "both arms clear of each other (pairs each arm reaches)"}
+    rows = [[names.get(p, p), f"{100 * fit['reachable_share'][p]:.1f} %",
+             f"{100 * fit['accuracy'][p]:.1f} %", f"{100 * fit['false_reachable'][p]:.1f} %",
+             f"{100 * fit['false_unreachable'][p]:.1f} %"] for p in fit["accuracy"]]
+    out = _table(["head", "reachable in the draw", "held-out agreement with IK",
+                  "unreachable called reachable", "reachable called unreachable"], rows)
+    return out + ["", f"{fit['n_train']} training and {fit['n_holdout']} held-out poses; "
+                  f"the map: [reach_map.png](reach_map.png)."]
+
+
 def _sim_trials(data: dict) -> list[str]:
     from bidex.trials import ARM_STAGES
 
@@ -391,6 +418,8 @@ SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
     "sim_trials_through_graph": ("Simulated trials in process and through the graph",
                                  _sim_trials_through_graph),
     "bench_graph": ("Grasp requests through the ROS 2 graph", _bench_graph),
+    "bench_graph_ours_reach": ("Grasp requests through the ROS 2 graph: ours-reach (the arms "
+                               "in generation)", _bench_graph),
     "bench_graph_ours": ("Grasp requests through the ROS 2 graph: ours (grasp-ready start)",
                          _bench_graph),
     "bench_synth": ("Baselines: success and cost against steps", _bench_synth),
@@ -417,6 +446,8 @@ SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
     "tune_prior_rerank": ("Choosing the grasp-ready start's record: random draw or least "
                           "penetrating (seen objects)", _tune),
     "tune_prior_start": ("Choosing the grasp-ready start's annealing (seen objects)", _tune),
+    "reach_field": ("The arms' reachability field (ours-reach)", _reach_field),
+    "tune_reach": ("Choosing ours-reach's reach weight (seen objects' trials)", _tune_reach),
 }
 #: merged into another file (listed in its provenance, not given a section of their own)
 MERGED_PARTS = ("bench_synth_bimangrasp", "bench_synth_uni2bim")

@@ -447,7 +447,10 @@ def cmd_trials(args: argparse.Namespace) -> int:
             raise SystemExit(f"bidex trials --merge: {exc}") from None
         for row in merged["rows"]:
             print(f"[trials] {row['method']}: {row['successes']}/{row['trials']}")
-        write_result(args.json or "results/sim_trials.json", merged)
+        cfg = TrialConfig(**{k: tuple(v) if isinstance(v, list) else v
+                             for k, v in merged["config"].items()
+                             if k in TrialConfig.__dataclass_fields__})  # fmt: skip
+        write_result(args.json or "results/sim_trials.json", merged, trial_models(cfg))
         return 0
 
     objects = tuple(o for o in args.objects.split(",") if o) if args.objects else (
@@ -495,8 +498,24 @@ def cmd_trials(args: argparse.Namespace) -> int:
         print(f"[trials] {row['method']}: {row['successes']}/{row['trials']} "
               f"(failures by stage {row['failures_by_stage']})")
     path = args.json or ("out/sim_trials.json" if args.quick else "results/sim_trials.json")
-    write_result(path, result, [cfg.checkpoint] if result["model_sources"] else [])
+    write_result(path, result, trial_models(cfg))
     return 0
+
+
+def trial_models(cfg: TrialConfig) -> list[str]:
+    """The model files the trial methods read: the affordance checkpoint, the grasp prior of
+    the grasp-ready start, the arms' reachability field (for the provenance block)."""
+    from bidex_affordance.defaults import GRASP_PRIOR
+    from bidex_arm_ik.reach_field import REACH_FIELD
+    from bidex_refine.methods import METHODS
+
+    used = [METHODS[m] for m in cfg.methods if m in METHODS]
+    out = [cfg.checkpoint] if any(m.init == "keypoints" for m in used) else []
+    if any(m.init == "keypoints" and m.init_config.start == "prior" for m in used):
+        out.append(GRASP_PRIOR)
+    if any(m.reach is not None for m in used):
+        out.append(REACH_FIELD)
+    return out
 
 
 
