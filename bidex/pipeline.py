@@ -283,8 +283,9 @@ def keypoint_method(method: str) -> bool:
 
 def plan_executable(reachable: Reachable, points: np.ndarray, config: PipelineConfig,
                     start_q: dict | None) -> tuple[int, ExecutionPlan, list[str]]:  # fmt: skip
-    """The first reachable grasp whose plan keeps the arms off the object's cloud (the IK
-    filter checks arm-arm and arm-table clearance only): (index, plan, reasons before it)."""
+    """The first reachable grasp whose plan keeps the arms off the object's cloud and the
+    fingers off the table on the way to the grasp (the IK filter checks arm-arm, arm-table and
+    palm-table clearance only): (index, plan, reasons before it)."""
     from bidex_arm_ik.execution import PlanError, select_executable
 
     if len(reachable.solutions) != len(reachable.grasps):
@@ -301,8 +302,8 @@ def plan_executable(reachable: Reachable, points: np.ndarray, config: PipelineCo
     if k is None and reasons and reasons[-1].startswith("stopped"):
         raise StageFailure(f"no executable grasp found within {limit:.0f} s ({reasons[-1]})")
     if k is None:
-        raise StageFailure(f"none of {len(reachable.grasps)} reachable grasps keeps the arms "
-                           f"off the object; {reasons[0] if reasons else 'no reason given'}")
+        raise StageFailure(f"none of {len(reachable.grasps)} reachable grasps has a clear way "
+                           f"to the grasp; {reasons[0] if reasons else 'no reason given'}")
     return k, plan, reasons
 
 

@@ -329,7 +329,7 @@ def trials_through_graph(cfg: TrialConfig, records: list[dict], count: int,
 
 
 #: failed stages that are the arms' and not the grasp's: no refined grasp reachable, no plan
-#: that keeps the arms off the object, an arm blocked on its way to pre-grasp or the approach
+#: with a clear way to the grasp, an arm blocked on its way to pre-grasp or the approach
 ARM_STAGES = ("ik", "plan", "execute:pre-grasp", "execute:approach")
 
 

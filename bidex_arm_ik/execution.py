@@ -42,6 +42,7 @@ Success = every check passed (object lifted >= 10 cm and still held at the end o
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -98,6 +99,9 @@ class ExecutionConfig:
     # planning check: the arm links (not the hands) stay this far from the object's points on
     # the way to the grasp (the IK filter checks arm-arm and arm-table only)
     arm_object_margin_m: float = 0.0
+    # the fingers' clearance from the table top on the way to the grasp (pre-grasp and
+    # approach waypoints, at their hand targets); the IK filter checks only the palm boxes
+    finger_table_margin_m: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("pregrasp_s", "approach_s", "close_s", "lift_s"):
@@ -576,24 +580,81 @@ def hand_hand_clearance(plan: ExecutionPlan, layout: DualArmLayout = DEFAULT_LAY
     return best, where
 
 
+@functools.lru_cache(maxsize=2)
+def _hand_kinematics(side: str):
+    from bidex_common.hand_kinematics import HandKinematics
+
+    return HandKinematics(side)
+
+
+def finger_table_clearance(plan: ExecutionPlan, layout: DualArmLayout = DEFAULT_LAYOUT,
+                           phases: tuple[str, ...] = ("pre-grasp", "approach")
+                           ) -> tuple[float, str]:  # fmt: skip
+    """Smallest height [m] of either hand's surface (its penetration probes, radius included)
+    above the table top over the waypoints of ``phases``, each at its arm and hand targets,
+    and where. A finger that drags on the table stops the arm short of its target."""
+    import torch
+
+    checker = _cached_checker(layout)
+    arms: dict[str, np.ndarray] = {}
+    hands: dict[str, np.ndarray] = {}
+    poses: dict[str, list[np.ndarray]] = {s: [] for s in SIDES}
+    joints: dict[str, list[np.ndarray]] = {s: [] for s in SIDES}
+    labels: list[str] = []
+    for phase in plan.phases:
+        for k, wp in enumerate(phase.waypoints):
+            arms = {**arms, **(wp.arms or {})}
+            hands = {**hands, **(wp.hands or {})}
+            if phase.name not in phases or len(arms) < 2 or len(hands) < 2:
+                continue
+            labels.append(f"{phase.name} {k + 1}/{len(phase.waypoints)}")
+            for side in SIDES:
+                pos, rot = checker.ik.fk(arms[side])
+                poses[side].append(checker.base[side] @ homogeneous(pos, rot)
+                                   @ checker.mount[side])  # fmt: skip
+                joints[side].append(np.asarray(hands[side], dtype=float))
+    if not labels:
+        return math.inf, ""
+    best, where = math.inf, ""
+    for side in SIDES:
+        hk = _hand_kinematics(side)
+        T = torch.as_tensor(np.stack(poses[side]), dtype=hk.dtype)
+        with torch.no_grad():
+            rot, pos = hk.forward(T[:, :3, 3], T[:, :3, :3],
+                                  torch.as_tensor(np.stack(joints[side]), dtype=hk.dtype))
+            probes = hk.transform(rot, pos, hk.probe_body, hk.probe_local)
+            height = (probes[..., 2] - hk.probe_radius).min(-1).values.numpy()
+        k = int(np.argmin(height))
+        if height[k] - layout.table_top_z < best:
+            best, where = float(height[k] - layout.table_top_z), f"{side} hand at {labels[k]}"
+    return best, where
+
+
 def select_executable(grasps: BimanualGrasp, solutions: list, points,
                       config: ExecutionConfig = ExecutionConfig(),
                       layout: DualArmLayout = DEFAULT_LAYOUT,
                       start_q: Mapping[str, np.ndarray] | None = None,
                       should_stop: Callable[[], bool] | None = None,
                       ) -> tuple[int | None, ExecutionPlan | None, list[str]]:  # fmt: skip
-    """The first grasp (in the given order, e.g. ranked and IK-filtered) whose plan builds and
-    keeps the arm links ``config.arm_object_margin_m`` clear of the object's ``points``:
-    (index, plan, one reason per grasp rejected before it); (None, None, reasons) if none.
+    """The first grasp (in the given order, e.g. ranked and IK-filtered) whose plan builds,
+    keeps the hands off each other, the arm links ``config.arm_object_margin_m`` clear of the
+    object's ``points`` and the fingers ``config.finger_table_margin_m`` above the table:
+    (index, plan, one reason per grasp passed over before it); (None, None, reasons) if none.
+    When every grasp that passes the other checks would drag a finger on the table, the one
+    whose fingers go least deep is taken (its reason stays in ``reasons``): a light touch
+    often still executes, and the table is a hard limit only for the palms (the IK filter).
 
     ``should_stop()`` (e.g. a deadline) is asked before each grasp: when it says stop, the
     search ends there with (None, None, reasons), the last reason saying how far it got."""
     if len(solutions) != len(grasps):
         raise PlanError(f"{len(grasps)} grasps but {len(solutions)} arm solutions")
     reasons: list[str] = []
+    touching: tuple[float, int, ExecutionPlan] | None = None  # the best finger-table only fail
     for i in range(len(grasps)):
         if should_stop is not None and should_stop():
             reasons.append(f"stopped after {i} of {len(grasps)} grasps")
+            if touching is not None:
+                return touching[1], touching[2], reasons
             return None, None, reasons
         try:
             plan = build_plan(grasps, solutions[i], config, i, layout, start_q)
@@ -611,7 +672,16 @@ def select_executable(grasps: BimanualGrasp, solutions: list, points,
                            f"the object" if clearance < 0 else f"grasp {i}: the {where} "
                            f"would pass {100 * clearance:.1f} cm from the object")
             continue
+        fingers, at = finger_table_clearance(plan, layout)
+        if fingers < config.finger_table_margin_m:
+            reasons.append(f"grasp {i}: the {at} would touch the table "
+                           f"({100 * fingers:.1f} cm clearance)")  # fmt: skip
+            if touching is None or fingers > touching[0]:
+                touching = (fingers, i, plan)
+            continue
         return i, plan, reasons
+    if touching is not None:  # every clear way drags a finger: the one that drags least
+        return touching[1], touching[2], reasons
     return None, None, reasons
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -26,7 +27,7 @@ from bidex_arm_ik.execution import (
     transform_grasp,
 )
 from bidex_arm_ik.reachability import ReachabilityChecker
-from bidex_common.arm import SIDES
+from bidex_common.arm import DEFAULT_LAYOUT, SIDES
 from bidex_common.grasp import BimanualGrasp
 from bidex_sim_bridge.fixtures import box_asset, palm_half_thickness
 from bidex_sim_bridge.robot_sim import RobotSim
@@ -361,3 +362,31 @@ def test_goal_overrides_in_bounds_replace_the_defaults():
     assert config_for_goal(base, 0.0, 0.0) == base
     cfg = config_for_goal(base, 0.05, 4.0)
     assert (cfg.lift_height_m, cfg.success_lift_m, cfg.hold_s) == (0.05, 0.05, 4.0)
+
+
+def test_finger_table_clearance_follows_the_hands_to_the_grasp(clamp_sim, checker):
+    from bidex_arm_ik.execution import ExecutionConfig, finger_table_clearance, select_executable
+
+    clamp_sim.reset()
+    g = clamp_grasp(clamp_sim, 0.003)
+    q = solutions(checker, g)
+    plan = build_plan(g, q)
+    clear, where = finger_table_clearance(plan)
+    # the clamp holds the box's sides above the table: its fingers stay off the table top
+    assert 0.0 < clear < 0.5, (clear, where)
+    assert where.split(" hand at ")[1].split(" ")[0] in ("pre-grasp", "approach"), where
+    # the lowest point of either hand is what is measured: a table raised to it is touched
+    raised = finger_table_clearance(plan, replace(DEFAULT_LAYOUT,
+                                                  table_top_z=clear + 0.01))[0]  # fmt: skip
+    assert raised == pytest.approx(-0.01, abs=1e-6)
+    box = np.asarray(clamp_sim.asset.points) + clamp_sim.object_pose()[0]
+    strict = ExecutionConfig(finger_table_margin_m=clear + 0.01)
+    # the only grasp would drag a finger: it is still taken, with the reason said
+    k, chosen, why = select_executable(g, [q], box, strict)
+    assert k == 0 and chosen is not None and "would touch the table" in why[0], why
+    # of two such grasps the one whose fingers stay higher is taken
+    low = BimanualGrasp(g.wrist_pos - [0, 0, 0.02], g.wrist_rot, g.joints, g.first_hand,
+                        g.frame, g.object_id)  # fmt: skip
+    q_low = solutions(checker, low)
+    k, _, why = select_executable(BimanualGrasp.concatenate([low, g]), [q_low, q], box, strict)
+    assert k == 1 and len(why) == 2, (k, why)
