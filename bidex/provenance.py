@@ -53,7 +53,11 @@ def _json_default(obj: Any) -> Any:
 
 
 def command_line() -> str:
-    """The command as the user typed it (``bidex`` and its arguments)."""
+    """The command as the user typed it: ``bidex`` and its arguments, or for a script of the
+    checkout (``scripts/*.py``) ``python scripts/<name>.py`` and its arguments."""
+    script = Path(sys.argv[0]) if sys.argv and sys.argv[0] else None
+    if script is not None and script.suffix == ".py" and script.parent.name == "scripts":
+        return " ".join(["python", f"scripts/{script.name}", *sys.argv[1:]])
     return "bidex " + " ".join(sys.argv[1:])
 
 

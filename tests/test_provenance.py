@@ -125,3 +125,12 @@ def test_shared_defaults_load_without_torch():
 
     assert (inference.DEFAULT_SELECTION, inference.DEFAULT_TEMPERATURE,
             model.DEFAULT_TEMPERATURE) == ("sample", 0.05, 0.05)  # fmt: skip
+
+
+def test_a_script_of_the_checkout_is_recorded_as_the_script(monkeypatch):
+    from bidex.provenance import command_line
+
+    monkeypatch.setattr("sys.argv", [str(ROOT / "scripts" / "tune_reach.py"), "--trials", "4"])
+    assert command_line() == "python scripts/tune_reach.py --trials 4"
+    monkeypatch.setattr("sys.argv", ["/usr/bin/bidex", "eval", "table1"])
+    assert command_line() == "bidex eval table1"
