@@ -223,30 +223,37 @@ def _label_chunk(args: tuple[str, np.ndarray, np.ndarray]) -> np.ndarray:
     return out
 
 
-def label_poses(side: str, pos: np.ndarray, rot: np.ndarray, workers: int = 2,
-                progress: bool = False, chunk: int = 500) -> np.ndarray:  # fmt: skip
-    """The single-arm verdict of every palm pose (bool [N]), over ``workers`` processes."""
-    jobs = [(side, pos[i:i + chunk], rot[i:i + chunk]) for i in range(0, len(pos), chunk)]
+def _run_chunks(fn, jobs: list[tuple], workers: int, desc: str, total: int,
+                progress: bool) -> np.ndarray:  # fmt: skip
+    """``fn`` over ``jobs`` in ``workers`` processes (1: here), the bool results joined."""
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(pos), desc=f"label {side} arm", unit="pose", mininterval=1.0)
+        bar = tqdm(total=total, desc=desc, unit="pose", mininterval=1.0)
     parts = []
-    if workers <= 1:
-        for job in jobs:
-            parts.append(_label_chunk(job))
+
+    def collect(results) -> None:
+        for part in results:
+            parts.append(part)
             if bar is not None:
-                bar.update(len(job[1]))
+                bar.update(len(part))
+
+    if workers <= 1:
+        collect(fn(job) for job in jobs)
     else:
         with ProcessPoolExecutor(workers) as pool:
-            for part in pool.map(_label_chunk, jobs):
-                parts.append(part)
-                if bar is not None:
-                    bar.update(len(part))
+            collect(pool.map(fn, jobs))
     if bar is not None:
         bar.close()
     return np.concatenate(parts) if parts else np.zeros(0, dtype=bool)
+
+
+def label_poses(side: str, pos: np.ndarray, rot: np.ndarray, workers: int = 2,
+                progress: bool = False, chunk: int = 500) -> np.ndarray:  # fmt: skip
+    """The single-arm verdict of every palm pose (bool [N]), over ``workers`` processes."""
+    jobs = [(side, pos[i:i + chunk], rot[i:i + chunk]) for i in range(0, len(pos), chunk)]
+    return _run_chunks(_label_chunk, jobs, workers, f"label {side} arm", len(pos), progress)
 
 
 # -------------------------------------------------------------------------------- training
@@ -363,26 +370,7 @@ def label_pairs(pos: np.ndarray, rot: np.ndarray, workers: int = 2, progress: bo
                 chunk: int = 250) -> np.ndarray:  # fmt: skip
     """The exact bimanual verdict of every pair (bool [M]), over ``workers`` processes."""
     jobs = [(pos[i:i + chunk], rot[i:i + chunk]) for i in range(0, len(pos), chunk)]
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(pos), desc="label pairs", unit="pair", mininterval=1.0)
-    parts = []
-    if workers <= 1:
-        for job in jobs:
-            parts.append(_label_pair_chunk(job))
-            if bar is not None:
-                bar.update(len(parts[-1]))
-    else:
-        with ProcessPoolExecutor(workers) as pool:
-            for part in pool.map(_label_pair_chunk, jobs):
-                parts.append(part)
-                if bar is not None:
-                    bar.update(len(part))
-    if bar is not None:
-        bar.close()
-    return np.concatenate(parts) if parts else np.zeros(0, dtype=bool)
+    return _run_chunks(_label_pair_chunk, jobs, workers, "label pairs", len(pos), progress)
 
 
 def build_field(config: ReachFieldConfig = ReachFieldConfig(), workers: int = 2,

@@ -51,7 +51,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String
 
-from bidex_arm_ik.reach_field import ReachFieldError, load_field_cached
+from bidex_arm_ik.reach_field import load_field_cached
 from bidex_arm_ik.reachability import pairs_reachable
 from bidex_common import names
 from bidex_common.ros_msgs import (
@@ -122,26 +122,10 @@ class RefineNode(ManagedNode):
             torch.set_num_threads(int(p["torch_threads"]))
         # bad parameters (an unknown hand_assignment, a negative budget) fail here, at start
         self.defaults = self._config(str(p["method"]), int(p["steps"]), int(p["n_candidates"]), 0)
-        self.prior, self.prior_error = None, ""
-        prior_path = Path(str(p["grasp_prior"]))
-        if not prior_path.is_absolute():
-            prior_path = Path(__file__).resolve().parents[1] / prior_path
-        try:
-            self.prior = load_prior_cached(prior_path)
-            self.get_logger().info(f"grasp prior: {len(self.prior)} records from {prior_path}")
-        except ValueError as exc:  # requests of prior-start methods fail with this reason
-            self.prior_error = str(exc)
-            self.get_logger().error(self.prior_error)
-        self.reach_field, self.reach_error = None, ""
-        field_path = Path(str(p["reach_field"]))
-        if not field_path.is_absolute():
-            field_path = Path(__file__).resolve().parents[1] / field_path
-        try:
-            self.reach_field = load_field_cached(field_path)
-            self.get_logger().info(f"reachability field: {field_path}")
-        except ReachFieldError as exc:  # requests of reach methods fail with this reason
-            self.reach_error = str(exc)
-            self.get_logger().warning(self.reach_error)
+        # ReachFieldError is a ValueError: a missing or unreadable model fails only the
+        # requests of the methods that need it, with this reason
+        self.prior, self.prior_error = self._load_model("grasp_prior", load_prior_cached)
+        self.reach_field, self.reach_error = self._load_model("reach_field", load_field_cached)
         self._worker_free = threading.Lock()  # held while an optimisation runs
         # the running job's "<requester> <job_id>" and the event its cancel sets; cancels
         # that came before their job (the cancel topic and the service are not ordered)
@@ -182,6 +166,20 @@ class RefineNode(ManagedNode):
             max_keypoint_distance=float(p["max_keypoint_distance"]),
             max_grasps=int(p["max_grasps"]),
         )  # fmt: skip
+
+    def _load_model(self, parameter: str, load) -> tuple[object | None, str]:
+        """(model, "") from the file the parameter names (relative to the checkout), or
+        (None, why) logged as an error."""
+        path = Path(str(self.p[parameter]))
+        if not path.is_absolute():
+            path = Path(__file__).resolve().parents[1] / path
+        try:
+            model = load(path)
+        except ValueError as exc:
+            self.get_logger().error(str(exc))
+            return None, str(exc)
+        self.get_logger().info(f"{parameter}: {path}")
+        return model, ""
 
     def warm_up(self) -> None:
         """A one-step refinement of a small sphere: builds the hand models and grid code paths

@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from bidex.eval_cmds import labels_on_another_cloud, wilson_interval
 from bidex.provenance import provenance, write_json
+from bidex.tuning import parse_variant
 from bidex_affordance.defaults import AFFORDANCE_CHECKPOINT as CHECKPOINT
 from bidex_affordance.defaults import GRASP_PRIOR
 from bidex_affordance.evaluation import EvalSettings, InitSources, load_label_pairs, run_object
@@ -30,17 +31,6 @@ from bidex_refine import methods as method_table
 
 ROOT = Path(__file__).resolve().parents[1]
 BUDGETS = (10, 100, 1000)
-
-
-def parse_variant(text: str) -> tuple[str, dict[str, float]]:
-    """``name`` or ``name:field=value,field=value`` (AnnealingConfig fields; ``init.field``:
-    an InitConfig field)."""
-    name, _, spec = text.partition(":")
-    overrides = {}
-    for item in filter(None, spec.split(",")):
-        key, _, value = item.partition("=")
-        overrides[key.strip()] = float(value)
-    return name, overrides
 
 
 def main() -> None:

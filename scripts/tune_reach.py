@@ -19,20 +19,11 @@ from dataclasses import asdict, replace
 from bidex.eval_cmds import wilson_interval
 from bidex.provenance import provenance, write_json
 from bidex.trials import ARM_STAGES, TRIAL_OBJECTS, TrialConfig, run_trials
+from bidex.tuning import parse_variant
 from bidex_arm_ik.reach_field import REACH_FIELD
 from bidex_common.objects import list_objects
 from bidex_refine.methods import METHODS
 from bidex_refine.reach import ReachConfig
-
-
-def parse_variant(text: str) -> tuple[str, dict[str, float]]:
-    """``name`` or ``name:field=value,...`` (ReachConfig fields)."""
-    name, _, spec = text.partition(":")
-    overrides = {}
-    for item in filter(None, spec.split(",")):
-        key, _, value = item.partition("=")
-        overrides[key.strip()] = float(value)
-    return name, overrides
 
 
 def main() -> None:

@@ -1,5 +1,6 @@
-"""The synthesized box/000 grasp of tests/data/box000_grasp.json and its table placement
-(not a test module; imported by test_execution.py and test_grasp_graph.py)."""
+"""The synthesized box/000 grasp of tests/data/box000_grasp.json and its table placement, and
+the fixture box's cloud on the table (not a test module; imported by the tests that need
+them)."""
 
 from __future__ import annotations
 
@@ -38,3 +39,19 @@ def placed_pose(asset, placement: dict) -> tuple[np.ndarray, np.ndarray]:
     quat = np.zeros(4)
     mujoco.mju_mat2Quat(quat, R.ravel())
     return T, quat
+
+
+#: the fixture box's centre resting on the table (z = 0) at the table centre
+BOX_ON_TABLE = np.array([0.55, 0.0, 0.06])
+
+
+def box_cloud_on_table() -> tuple[np.ndarray, np.ndarray]:
+    """The fixture box as the camera sees it: base frame, no bottom face, every third point
+    (~2k): (points, normals)."""
+    from bidex_sim_bridge.fixtures import box_asset
+
+    box = box_asset()
+    pts = np.asarray(box.points, float) + BOX_ON_TABLE
+    nrm = np.asarray(box.normals, float)
+    seen = nrm[:, 2] > -0.5
+    return pts[seen][::3], nrm[seen][::3]

@@ -38,6 +38,8 @@ from bidex_common.grasp import BimanualGrasp
 from bidex_refine.initializations import rotation_from_approach
 from bidex_sim_bridge.fixtures import box_asset
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 LIM = joint_limits()  # [2, 22, 2]
 SIZES = {"box": (0.16, 0.12, 0.12), "long_box": (0.10, 0.10, 0.1868)}  # equal diagonals
 # per object: modes of (right wrist, left wrist, joint position as a fraction of the range)
@@ -104,14 +106,6 @@ def assert_valid(pos, rot, q, n):
     assert (q >= LIM[None, ..., 0]).all() and (q <= LIM[None, ..., 1]).all()
     assert all(p is None for p in BimanualGrasp(pos, rot, q).problems())
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """The CPU is shared with background benchmarks: one intra-op thread (restored after)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")

@@ -220,6 +220,14 @@ def test_a_synthesized_validated_grasp_lifts_box000(checker):
         assert "world" not in touching  # off the table
 
 
+def clamp_plan(clamp_sim, checker):
+    """The clamp grasp on the reset sim, its arm solutions and its plan."""
+    clamp_sim.reset()
+    g = clamp_grasp(clamp_sim, 0.003)
+    q = solutions(checker, g)
+    return g, q, build_plan(g, q)
+
+
 def test_transform_grasp_rejects_base_frame_input():
     g, _ = fixture_grasp()
     gb = transform_grasp(g, np.eye(4))
@@ -232,10 +240,7 @@ def test_transform_grasp_rejects_base_frame_input():
 def test_arm_object_clearance_finds_a_link_through_the_points(clamp_sim, checker):
     from bidex_arm_ik.execution import arm_object_clearance, select_executable
 
-    clamp_sim.reset()
-    g = clamp_grasp(clamp_sim, 0.003)
-    q = solutions(checker, g)
-    plan = build_plan(g, q)
+    g, q, plan = clamp_plan(clamp_sim, checker)
     box = np.asarray(clamp_sim.asset.points) + clamp_sim.object_pose()[0]
     clear, where = arm_object_clearance(plan, box)
     assert clear > 0.0, where  # the clamp's arms stay off the box (the palms touch it)
@@ -266,10 +271,7 @@ def test_arm_object_clearance_finds_a_link_through_the_points(clamp_sim, checker
 def test_hand_hand_clearance_flags_hands_in_one_place(clamp_sim, checker):
     from bidex_arm_ik.execution import ExecutionPlan, Phase, Waypoint, hand_hand_clearance
 
-    clamp_sim.reset()
-    g = clamp_grasp(clamp_sim, 0.003)
-    q = solutions(checker, g)
-    plan = build_plan(g, q)
+    g, q, plan = clamp_plan(clamp_sim, checker)
     apart, _ = hand_hand_clearance(plan)
     assert apart > 0.05  # the clamp's pre-grasp hands are ~30 cm apart
     # the left palm where the right one is: overlap
@@ -367,10 +369,7 @@ def test_goal_overrides_in_bounds_replace_the_defaults():
 def test_finger_table_clearance_follows_the_hands_to_the_grasp(clamp_sim, checker):
     from bidex_arm_ik.execution import ExecutionConfig, finger_table_clearance, select_executable
 
-    clamp_sim.reset()
-    g = clamp_grasp(clamp_sim, 0.003)
-    q = solutions(checker, g)
-    plan = build_plan(g, q)
+    g, q, plan = clamp_plan(clamp_sim, checker)
     clear, where = finger_table_clearance(plan)
     # the clamp holds the box's sides above the table: its fingers stay off the table top
     assert 0.0 < clear < 0.5, (clear, where)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from grasp_fixtures import BOX_ON_TABLE, box_cloud_on_table
 
 from bidex.paths import ROOT
 from bidex.pipeline import reach_oversample
@@ -16,17 +17,10 @@ from bidex_refine.methods import METHODS, get_method, method_fingerprint
 from bidex_refine.object_model import CloudGeometry, ObjectModel
 from bidex_refine.reach import ReachAwareEnergy, ReachConfig, rank_starts, start_reach_energy
 from bidex_refine.refine import RefineConfig, RefineError, refine_cloud
-from bidex_sim_bridge.fixtures import box_asset
 
-CENTRE = np.array([0.55, 0.0, 0.06])
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+CENTRE = BOX_ON_TABLE
 
 
 @pytest.fixture(scope="module")
@@ -44,11 +38,7 @@ def prior():
 
 @pytest.fixture(scope="module")
 def cloud():
-    box = box_asset()
-    pts = np.asarray(box.points, float) + CENTRE
-    nrm = np.asarray(box.normals, float)
-    seen = nrm[:, 2] > -0.5
-    return pts[seen][::3], nrm[seen][::3]
+    return box_cloud_on_table()
 
 
 def test_rank_starts_takes_each_option_once_before_any_twice_lowest_energy_first():

@@ -6,35 +6,22 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
+from grasp_fixtures import BOX_ON_TABLE, box_cloud_on_table
 
 from bidex_common.arm import DEFAULT_LAYOUT
 from bidex_refine.object_model import CloudGeometry
 from bidex_refine.refine import RefineConfig, RefineError, assign_hands, refine_cloud
-from bidex_sim_bridge.fixtures import box_asset
 
-CENTRE = np.array([0.55, 0.0, 0.06])  # the 0.12 m high box resting on the table (z = 0)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+CENTRE = BOX_ON_TABLE  # the 0.12 m high box resting on the table (z = 0)
 SMALL = RefineConfig(steps=20, n_candidates=4, grid_resolution=40)
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """One intra-op thread, as the refine node runs: with the cores busy (other tests, a
-    background job) two threads made these small batches ~10x slower here."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")
 def cloud():
-    """The fixture box as the camera sees it: base frame, no bottom face, 2k points."""
-    box = box_asset()
-    pts = np.asarray(box.points, float) + CENTRE
-    nrm = np.asarray(box.normals, float)
-    seen = nrm[:, 2] > -0.5
-    return pts[seen][::3], nrm[seen][::3]
+    return box_cloud_on_table()
 
 
 def _nearest(points, target):
