@@ -186,6 +186,14 @@ def test_cloud_without_normals_is_refined(probe):
     assert r["success"] is True and r["n"] == 2, r["reason"]
 
 
+def test_the_node_serves_the_arms_in_generation(probe):
+    """ours-reach through the node: its field is loaded at start, and the exact IK filter
+    ranks its starts (the box at the table centre is held by reachable grasps)."""
+    r = _answered(probe("refine", timeout=TIMEOUT, method="ours-reach", n_candidates=2))
+    assert r["success"] is True and r["methods"] == ["ours-reach"], r["reason"]
+    assert r["n"] == 2 and r["frames"] == ["base"]
+
+
 def test_random_init_baseline_needs_no_keypoints(probe):
     r = _answered(probe("refine", timeout=TIMEOUT, method="bimangrasp", keypoints="none",
                         n_candidates=2))  # fmt: skip
