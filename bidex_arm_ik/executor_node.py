@@ -207,6 +207,8 @@ _EXEC_TEXT = {
     "max_push_m": "failure: the object moved more than this before the fingers closed [m]",
     "max_arm_error_rad": "failure: an arm this far from its target after a phase [rad]",
     "arm_object_margin_m": "planning: arm links at least this far from the object cloud [m]",
+    "finger_table_margin_m": "planning: prefer grasps whose fingers stay this far above the "
+                             "table on the way to the grasp [m]",
 }  # fmt: skip
 PARAMETERS: dict[str, tuple[object, str]] = {
     "default_method": ("ours", "method when a request names none"),

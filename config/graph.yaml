@@ -172,3 +172,4 @@ executor:
     max_push_m: 0.03
     max_arm_error_rad: 0.08
     arm_object_margin_m: 0.0
+    finger_table_margin_m: 0.0
