@@ -94,16 +94,23 @@ def atomic_torch_save(payload: dict, path: Path) -> Path:
     return path
 
 
+def load_torch_payload(path: str | os.PathLike, what: str = "checkpoint") -> object:
+    """``torch.load`` of a weights-only file, or CheckpointError naming ``what`` and ``path``
+    (missing, truncated, corrupt)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{what} {path}: file not found")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # zip, pickle, EOF, unsupported-global errors...
+        raise CheckpointError(f"{what} {path}: not a readable torch checkpoint (truncated "
+                              f"or corrupt?): {type(exc).__name__}: {exc}") from exc
+
+
 def read_checkpoint(path: str | os.PathLike) -> dict:
     """The validated raw payload of a checkpoint (format and version checked)."""
     path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint {path}: file not found")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # zip, pickle, EOF, unsupported-global errors...
-        raise CheckpointError(f"checkpoint {path}: not a readable torch checkpoint (truncated "
-                              f"or corrupt?): {type(exc).__name__}: {exc}") from exc
+    payload = load_torch_payload(path)
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {path}: not a {FORMAT} checkpoint")
     version = payload.get("format_version")

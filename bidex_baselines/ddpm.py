@@ -65,7 +65,12 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from bidex_affordance.checkpoint import CheckpointError, atomic_torch_save, load_weights
+from bidex_affordance.checkpoint import (
+    CheckpointError,
+    atomic_torch_save,
+    load_torch_payload,
+    load_weights,
+)
 from bidex_affordance.model import farthest_point_sample
 from bidex_common.hand import SIDES, finger_joint_limits
 
@@ -524,13 +529,7 @@ def save_ddpm(path: str | os.PathLike, model: GraspDiffusion, extra: dict | None
 def read_ddpm_checkpoint(path: str | os.PathLike) -> dict:
     """The raw payload, with format, version and entries checked (CheckpointError)."""
     path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"DDPM checkpoint {path}: file not found")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise CheckpointError(f"DDPM checkpoint {path}: not a readable torch checkpoint "
-                              f"(truncated or corrupt?): {type(exc).__name__}: {exc}") from exc
+    payload = load_torch_payload(path, "DDPM checkpoint")
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise CheckpointError(f"DDPM checkpoint {path}: not a {FORMAT} checkpoint "
