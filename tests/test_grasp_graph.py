@@ -383,7 +383,7 @@ def test_joint_states_use_the_rig_names_of_the_controllers_file(probe):
 def test_joint_states_camera_and_cloud_rates(probe, stats):
     joints = probe("rate", topic="/joint_states", duration=2.0)
     cam = probe("rate", topic="/camera/color/image_raw", duration=3.0)
-    cloud = probe("rate", topic="/object/cloud", duration=3.0)
+    cloud = probe("rate", topic="/object/cloud", duration=6.0)  # several periods of a 1 Hz stream
     stats["hz"] = {"joint_states": round(joints["hz"], 1), "camera": round(cam["hz"], 1),
                    "cloud": round(cloud["hz"], 1)}  # fmt: skip
     assert joints["hz"] > 5.0, joints

@@ -214,9 +214,11 @@ def test_cloud_is_the_object_in_the_base_frame(probe, stats):
     radius = float(np.linalg.norm(np.asarray(load_object(OBJECT).mesh.vertices), axis=1).max())
     assert c["dist_max"] < radius + 0.015, (c["dist_max"], radius, c["pose"])
     assert np.linalg.norm(np.subtract(c["centroid"], c["pose"])) < radius
-    cloud_rate = probe("rate", topic="/object/cloud", duration=3.0)
+    # 1 Hz at most, and one cloud costs up to a second or two of a loaded core: a window of
+    # several periods so that a slow frame is not read as a stopped stream
+    cloud_rate = probe("rate", topic="/object/cloud", duration=6.0)
     stats["cloud_hz"] = round(cloud_rate["hz"], 2)
-    assert cloud_rate["count"] >= 1
+    assert cloud_rate["count"] >= 1, cloud_rate
 
 
 def test_unknown_object_fails_with_a_reason_and_the_graph_keeps_publishing(probe):
