@@ -450,6 +450,12 @@ def cmd_table3(args: argparse.Namespace) -> int:
 
 def _write_table(args: argparse.Namespace, got: Collected, name: str, rows: list,
                  lines: list[str], extra: dict | None = None) -> int:  # fmt: skip
+    if getattr(args, "no_run", False) and any("--no-run" in v for v in got.skipped.values()):
+        # a partial tabulation must not replace a complete table: print it, write nothing
+        print("\n".join(lines))
+        print(f"{name}: records are missing (see the notes above); {got.results / name}.json "
+              "and .md are left as they were: run without --no-run to fill them")
+        return 0
     payload = {"candidates_per_object": args.candidates, "quick": bool(args.quick),
                "rows": rows, "skipped": got.skipped, **(extra or {})}  # fmt: skip
     write_result(got.results / f"{name}.json", payload, got.checkpoints, got.data_manifest)

@@ -94,17 +94,24 @@ def test_editing_a_method_config_invalidates_its_records(tiny_dataset, tmp_path,
         methods.method_fingerprint(edited)
 
 
-def test_no_run_tabulates_only_what_is_stored(tiny_dataset, tmp_path):
-    store = tmp_path / "eval_records.json"
+def test_no_run_tabulates_only_what_is_stored(tiny_dataset, tmp_path, capsys):
+    store, table = tmp_path / "eval_records.json", tmp_path / "table1.json"
     args = _args(tiny_dataset, tmp_path, "--methods", "bimangrasp")
     assert main(["eval", "table1", *args, "--objects", "box/010"]) == 0
-    before = json.loads(store.read_text())["records"]
+    before, table_before = json.loads(store.read_text())["records"], table.read_text()
+    row = next(r for r in json.loads(table_before)["rows"] if r["method"] == "bimangrasp")
+    assert row["groups"]["unseen"]["n"] == 2 and row["groups"]["seen"] is None
+    capsys.readouterr()
     assert main(["eval", "table1", *args, "--objects", "box/010", "box/000", "--no-run"]) == 0
     assert json.loads(store.read_text())["records"] == before  # nothing ran
-    t1 = json.loads((tmp_path / "table1.json").read_text())
-    assert "box/000" in t1["skipped"]["bimangrasp"] and "--no-run" in t1["skipped"]["bimangrasp"]
-    row = next(r for r in t1["rows"] if r["method"] == "bimangrasp")
-    assert row["groups"]["unseen"]["n"] == 2 and row["groups"]["seen"] is None
+    out = capsys.readouterr().out
+    assert "bimangrasp: --no-run: 1 objects lack" in out and "box/000" in out
+    # the partial tabulation is printed; the complete table on disk is not replaced by it
+    assert "left as they were" in out and table.read_text() == table_before
+    table.unlink()
+    assert main(["eval", "table1", *args, "--objects", "box/010", "--no-run"]) == 0
+    # nothing missing: written, from the stored records alone
+    assert json.loads(table.read_text())["rows"] == json.loads(table_before)["rows"]
 
 
 def test_failure_modes_of_ours_do_not_depend_on_the_table_that_ran_it(tiny_dataset, tmp_path):
@@ -155,7 +162,7 @@ def test_a_sampling_temperature_reaches_the_starts_and_tags_its_records(
 
 
 def test_a_change_to_the_record_code_or_protocol_invalidates_records(
-        tiny_dataset, tmp_path, monkeypatch):  # fmt: skip
+        tiny_dataset, tmp_path, monkeypatch, capsys):  # fmt: skip
     import bidex.eval_cmds as eval_cmds
 
     code = tmp_path / "energy_stand_in.py"  # one more file of the record code, edited below
@@ -174,17 +181,18 @@ def test_a_change_to_the_record_code_or_protocol_invalidates_records(
     assert json.loads(table.read_text())["skipped"] == {}
 
     code.write_text("WEIGHT = 2.0\n")
+    capsys.readouterr()
     assert main(["eval", "table1", *args, "--no-run"]) == 0
-    t1 = json.loads(table.read_text())
-    assert "--no-run" in t1["skipped"]["bimangrasp"]  # stale: not tabulated
-    assert next(r for r in t1["rows"] if r["method"] == "bimangrasp")["groups"]["unseen"] is None
+    assert "bimangrasp: --no-run: 1 objects lack" in capsys.readouterr().out  # stale
+    assert json.loads(table.read_text())["skipped"] == {}  # the last full table stays
     assert main(["eval", "table1", *args]) == 0  # runs them again
     second = fingerprints()
     assert len(second) == 1 and second != first
 
     monkeypatch.setattr(eval_cmds, "protocol_version", lambda: "protocol-under-test")
+    capsys.readouterr()
     assert main(["eval", "table1", *args, "--no-run"]) == 0
-    assert "--no-run" in json.loads(table.read_text())["skipped"]["bimangrasp"]
+    assert "bimangrasp: --no-run: 1 objects lack" in capsys.readouterr().out
 
 
 def test_the_fingerprint_covers_checkpoint_and_labels():
