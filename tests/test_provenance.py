@@ -134,3 +134,24 @@ def test_a_script_of_the_checkout_is_recorded_as_the_script(monkeypatch):
     assert command_line() == "python scripts/tune_reach.py --trials 4"
     monkeypatch.setattr("sys.argv", ["/usr/bin/bidex", "eval", "table1"])
     assert command_line() == "bidex eval table1"
+
+
+def test_dirty_means_changed_code_not_a_result_being_written(tmp_path, monkeypatch):
+    import bidex.provenance as provenance_module
+
+    def git(*args: str) -> None:
+        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
+
+    git("init", "-q")
+    (tmp_path / "results").mkdir()
+    (tmp_path / "code.py").write_text("X = 1\n")
+    (tmp_path / "results" / "table.json").write_text("{}\n")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "c")
+    monkeypatch.setattr(provenance_module, "ROOT", tmp_path)
+    assert provenance_module.git_dirty() is False
+    (tmp_path / "results" / "table.json").write_text('{"rows": []}\n')  # a run writing
+    (tmp_path / "notes.txt").write_text("untracked\n")
+    assert provenance_module.git_dirty() is False
+    (tmp_path / "code.py").write_text("X = 2\n")
+    assert provenance_module.git_dirty() is True
