@@ -10,6 +10,7 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 #: resting orientations of an object: which of its axes points down (rotation about x or y)
 RESTING_FACES = {"up": (0.0, 0.0), "down": (180.0, 0.0), "x+": (90.0, 0.0), "x-": (-90.0, 0.0),
@@ -77,37 +78,39 @@ def run_placements(object_id: str, grasp_file: str, yaws: int = 12,
                                         "an arm link in the object": Counter()}
     successes = []
     t0 = time.perf_counter()
-    with RobotSim(asset, seed=0) as sim:
-        for face in RESTING_FACES:
-            for yaw in np.arange(yaws) * 360.0 / yaws:
-                for xy in positions:
-                    T = placement_pose(asset, face, float(yaw), xy)
-                    gb = transform_grasp(grasps, T)
-                    points = np.asarray(asset.points) @ T[:3, :3].T + T[:3, 3]
-                    quat = Rotation.from_matrix(T[:3, :3]).as_quat()[[3, 0, 1, 2]]
-                    for i in range(len(grasps)):
-                        palms = palm_poses_of(gb, i)
-                        r = checker.check_bimanual(palms["right"], palms["left"])
-                        if not r.reachable:
-                            outcomes["ik filter: unreachable"] += 1
-                            ik_reasons[r.reason.split(" (")[0]] += 1
-                            continue
-                        sim.reset(object_pose=(T[:3, 3], quat))
-                        try:
-                            plan, res = execute_on_sim(sim, gb, r.q, cfg, index=i)
-                        except PlanError as exc:
-                            outcomes["plan: " + str(exc).split(" (")[0]] += 1
-                            continue
-                        clear = arm_object_clearance(plan, points)[0] >= cfg.arm_object_margin_m
-                        by_clearance["arms clear" if clear else "an arm link in the object"][
-                            "success" if res.success else "failure"] += 1
-                        key = "executed: success" if res.success else (
-                            "executed: " + res.reason.split(" (")[0].split(" cm")[0])
-                        outcomes[_bucket(key)] += 1
-                        if res.success:
-                            successes.append({"grasp": i, "face": face, "yaw_deg": float(yaw),
-                                              "xy": list(xy),
-                                              "lift_height_m": round(res.lift_height_m, 4)})
+    placements = [(face, float(yaw), xy) for face in RESTING_FACES
+                  for yaw in np.arange(yaws) * 360.0 / yaws for xy in positions]  # fmt: skip
+    with RobotSim(asset, seed=0) as sim, \
+            tqdm(total=len(placements) * len(grasps), desc="placements", unit="grasp") as bar:
+        for face, yaw, xy in placements:
+            T = placement_pose(asset, face, yaw, xy)
+            gb = transform_grasp(grasps, T)
+            points = np.asarray(asset.points) @ T[:3, :3].T + T[:3, 3]
+            quat = Rotation.from_matrix(T[:3, :3]).as_quat()[[3, 0, 1, 2]]
+            for i in range(len(grasps)):
+                palms = palm_poses_of(gb, i)
+                r = checker.check_bimanual(palms["right"], palms["left"])
+                if not r.reachable:
+                    outcomes["ik filter: unreachable"] += 1
+                    ik_reasons[r.reason.split(" (")[0]] += 1
+                    continue
+                sim.reset(object_pose=(T[:3, 3], quat))
+                try:
+                    plan, res = execute_on_sim(sim, gb, r.q, cfg, index=i)
+                except PlanError as exc:
+                    outcomes["plan: " + str(exc).split(" (")[0]] += 1
+                    continue
+                clear = arm_object_clearance(plan, points)[0] >= cfg.arm_object_margin_m
+                by_clearance["arms clear" if clear else "an arm link in the object"][
+                    "success" if res.success else "failure"] += 1
+                key = "executed: success" if res.success else (
+                    "executed: " + res.reason.split(" (")[0].split(" cm")[0])
+                outcomes[_bucket(key)] += 1
+                if res.success:
+                    successes.append({"grasp": i, "face": face, "yaw_deg": yaw,
+                                      "xy": list(xy),
+                                      "lift_height_m": round(res.lift_height_m, 4)})
+            bar.update(len(grasps))
     n = len(grasps) * len(RESTING_FACES) * yaws * len(positions)
     reachable = n - outcomes["ik filter: unreachable"]
     if log is not None:
