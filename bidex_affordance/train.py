@@ -25,20 +25,18 @@ end (atomically; it carries the optimiser state, step, history and the command),
 
 from __future__ import annotations
 
-import json
 import math
-import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from bidex_affordance.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from bidex_affordance.metrics import aggregate, heatmap_metrics
 from bidex_affordance.model import AffordanceNet
+from bidex_common.training import TrainingState, run_training
 
 REQUIRED_KEYS = ("points", "normals", "first_heatmap", "first_index", "second_heatmap")
 LAST = "last.pt"
@@ -249,7 +247,7 @@ def train(model: AffordanceNet, samples: Sequence[dict], config: TrainConfig | N
     total = int(cfg.steps)
     tp = cfg.train_points or model.config.train_points
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    step, history, elapsed = 0, [], 0.0
+    state = TrainingState()
     fingerprint = samples_fingerprint(samples)
     if resume and last.exists():
         ck_model, ck_config, extra = load_checkpoint(last)
@@ -264,75 +262,41 @@ def train(model: AffordanceNet, samples: Sequence[dict], config: TrainConfig | N
         model.load_state_dict(ck_model.state_dict())
         if "optimizer" in extra:
             opt.load_state_dict(extra["optimizer"])
-        step = int(extra.get("step", 0))
-        history = list(extra.get("history", []))
-        elapsed = float(extra.get("seconds", 0.0))
+        state = TrainingState(int(extra.get("step", 0)), float(extra.get("seconds", 0.0)),
+                              list(extra.get("history", [])))  # fmt: skip
     else:  # a fresh run starts a fresh log and leaves no old state to resume
         (out_dir / LOG).unlink(missing_ok=True)
         last.unlink(missing_ok=True)
-    start_step = step
-    saved = [step if last.exists() else -1]
+    start_step = state.step
+    state.saved_step = state.step if last.exists() else -1
 
-    def save():
-        saved[0] = step
+    def save() -> None:
         save_checkpoint(last, model, model.config, {
-            "kind": "train_state", "step": step, "total_steps": total,
-            "epoch": step * cfg.batch_size / len(samples), "train_config": asdict(cfg),
-            "optimizer": opt.state_dict(), "history": history, "command": command,
-            "num_samples": len(samples), "samples_hash": fingerprint, "seconds": elapsed,
+            "kind": "train_state", "step": state.step, "total_steps": total,
+            "epoch": state.step * cfg.batch_size / len(samples), "train_config": asdict(cfg),
+            "optimizer": opt.state_dict(), "history": state.history, "command": command,
+            "num_samples": len(samples), "samples_hash": fingerprint,
+            "seconds": state.elapsed_s,
         })
 
-    model.train()
-    window: list[tuple[float, float, float]] = []
-    t_run = time.perf_counter()
-    bar = tqdm(total=total, initial=step, disable=not progress, desc="train", dynamic_ncols=True)
-    try:
-        while step < total:
-            if stop_after is not None and step - start_step >= stop_after:
-                break
-            t0 = time.perf_counter()
-            rng = np.random.default_rng([cfg.seed, 11, step])
-            torch.manual_seed(cfg.seed * 1_000_003 + step)
-            batch = make_batch(samples, _batch_indices(step, len(samples), cfg), tp, rng)
-            lr = _lr_at(step, total, cfg)
-            for g in opt.param_groups:
-                g["lr"] = lr
-            loss, l1, l2 = compute_loss(model, batch, cfg)
-            if not torch.isfinite(loss):  # stop before the update: last.pt stays usable
-                kept = f"{last} holds step {saved[0]}" if saved[0] >= 0 else "nothing saved"
-                raise FloatingPointError(f"training loss is {loss.item()} at step {step} "
-                                         f"({kept})")  # fmt: skip
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            opt.step()
-            step += 1
-            elapsed += time.perf_counter() - t0
-            window.append((loss.item(), l1, l2))
-            bar.update(1)
-            if step % cfg.log_every == 0 or step == total:
-                m = np.mean(window, axis=0)
-                entry = {"step": step, "loss": float(m[0]), "loss_first": float(m[1]),
-                         "loss_second": float(m[2]), "lr": lr, "seconds": round(elapsed, 2)}
-                history.append(entry)
-                window.clear()
-                bar.set_postfix(loss=f"{m[0]:.4f}", l1=f"{m[1]:.4f}", l2=f"{m[2]:.4f}")
-                with open(out_dir / LOG, "a") as f:
-                    f.write(json.dumps(entry) + "\n")
-            if step % cfg.checkpoint_every == 0 or step == total:
-                save()
-    finally:
-        bar.close()
-    if saved[0] != step:
-        save()
-    final = history[-1] if history else {}
+    def loss_at(step: int) -> tuple[torch.Tensor, dict[str, float]]:
+        rng = np.random.default_rng([cfg.seed, 11, step])
+        torch.manual_seed(cfg.seed * 1_000_003 + step)
+        batch = make_batch(samples, _batch_indices(step, len(samples), cfg), tp, rng)
+        loss, l1, l2 = compute_loss(model, batch, cfg)
+        return loss, {"loss_first": l1, "loss_second": l2}
+
+    run_s = run_training(model, opt, state, total_steps=total,
+                         lr_at=lambda k: _lr_at(k, total, cfg), loss_at=loss_at, save=save,
+                         checkpoint=last, log_path=out_dir / LOG, log_every=cfg.log_every,
+                         checkpoint_every=cfg.checkpoint_every, grad_clip=cfg.grad_clip,
+                         stop_after=stop_after, progress=progress, desc="train")  # fmt: skip
+    final = state.history[-1] if state.history else {}
     return {
-        "step": step, "start_step": start_step, "total_steps": total,
+        "step": state.step, "start_step": start_step, "total_steps": total,
         "loss": final.get("loss", math.nan), "loss_first": final.get("loss_first", math.nan),
-        "loss_second": final.get("loss_second", math.nan), "history": history,
-        "checkpoint": str(last), "seconds": elapsed,
-        "seconds_this_run": time.perf_counter() - t_run,
+        "loss_second": final.get("loss_second", math.nan), "history": state.history,
+        "checkpoint": str(last), "seconds": state.elapsed_s, "seconds_this_run": run_s,
     }
 
 

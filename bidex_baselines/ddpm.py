@@ -56,7 +56,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -73,6 +72,7 @@ from bidex_affordance.checkpoint import (
 )
 from bidex_affordance.model import farthest_point_sample
 from bidex_common.hand import SIDES, finger_joint_limits
+from bidex_common.training import TrainingState, run_training
 
 FORMAT = "bidex-ddpm"
 FORMAT_VERSION = 1
@@ -629,7 +629,7 @@ def train_ddpm(model: GraspDiffusion, dataset: Sequence[dict],
     total = int(cfg.steps)
     fingerprint = dataset_fingerprint(dataset)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    step, history, elapsed = 0, [], 0.0
+    state = TrainingState()
     if resume and last.exists():
         ck_model, ck_config, _ = load_ddpm(last)
         extra = read_ddpm_checkpoint(last)["extra"]
@@ -648,85 +648,55 @@ def train_ddpm(model: GraspDiffusion, dataset: Sequence[dict],
             except (ValueError, KeyError) as exc:
                 raise CheckpointError(f"DDPM checkpoint {last}: optimiser state does not "
                                       f"match the model: {exc}") from exc  # fmt: skip
-        step = int(extra.get("step", 0))
-        history = list(extra.get("history", []))
-        elapsed = float(extra.get("seconds", 0.0))
+        state = TrainingState(int(extra.get("step", 0)), float(extra.get("seconds", 0.0)),
+                              list(extra.get("history", [])))  # fmt: skip
     else:
         stats = pose_stats(dataset, model.config.min_std)
         model.set_stats(stats["mean"], stats["std"])
         (out_dir / LOG).unlink(missing_ok=True)
-    start_step = step
-    saved = [step if last.exists() and resume else -1]
+    start_step = state.step
+    state.saved_step = state.step if last.exists() and resume else -1
 
     def save() -> None:
-        saved[0] = step
         save_ddpm(last, model, {
-            "kind": "train_state", "step": step, "total_steps": total,
-            "train_config": asdict(cfg), "optimizer": opt.state_dict(), "history": history,
-            "dataset": fingerprint, "command": command, "seconds": elapsed,
+            "kind": "train_state", "step": state.step, "total_steps": total,
+            "train_config": asdict(cfg), "optimizer": opt.state_dict(),
+            "history": state.history, "dataset": fingerprint, "command": command,
+            "seconds": state.elapsed_s,
         })  # fmt: skip
 
     sizes = np.array([len(e["poses"]) for e in dataset], dtype=np.int64)
     poses = [torch.as_tensor(np.asarray(e["poses"], dtype=np.float32)) for e in dataset]
     views = _fps_views(dataset, model.config, cfg.fps_views, cfg.seed)
     n_timesteps = model.config.timesteps
-    from tqdm import tqdm
 
-    model.train()
-    window: list[float] = []
-    t_run = time.perf_counter()
-    bar = tqdm(total=total, initial=step, disable=not progress, desc="train ddpm",
-               dynamic_ncols=True)  # fmt: skip
-    try:
-        while step < total:
-            if stop_after is not None and step - start_step >= stop_after:
-                break
-            t0 = time.perf_counter()
-            rng = np.random.default_rng([cfg.seed, 13, step])
-            gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
-            torch.manual_seed(int(rng.integers(2**62)))  # dropout
-            obj, grasp = _draw_batch(dataset, sizes, cfg, rng)
-            uniq, inverse = np.unique(obj, return_inverse=True)
-            view = rng.integers(cfg.fps_views, size=len(uniq))
-            cloud = views[torch.as_tensor(uniq), torch.as_tensor(view)]
-            x0 = torch.stack([poses[o][g] for o, g in zip(obj, grasp, strict=True)])
-            t = torch.as_tensor(rng.integers(n_timesteps, size=cfg.batch))
-            noise = torch.randn(cfg.batch, POSE_DIM, generator=gen)
-            lr = _lr_at(step, total, cfg)
-            for g in opt.param_groups:
-                g["lr"] = lr
-            emb = model.encode(cloud)[torch.as_tensor(inverse)]
-            loss = model.loss(model.standardise(x0), emb, t, noise)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            opt.step()
-            step += 1
-            elapsed += time.perf_counter() - t0
-            window.append(loss.item())
-            bar.update(1)
-            if step % cfg.log_every == 0 or step == total:
-                entry = {"step": step, "loss": float(np.mean(window)), "lr": lr,
-                         "seconds": round(elapsed, 2)}  # fmt: skip
-                history.append(entry)
-                window.clear()
-                bar.set_postfix(loss=f"{entry['loss']:.4f}")
-                with open(out_dir / LOG, "a") as f:
-                    f.write(json.dumps(entry) + "\n")
-            if step % cfg.checkpoint_every == 0 or step == total:
-                save()
-    finally:
-        bar.close()
-    if saved[0] != step:
-        save()
+    def loss_at(step: int) -> tuple[torch.Tensor, dict[str, float]]:
+        rng = np.random.default_rng([cfg.seed, 13, step])
+        gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        torch.manual_seed(int(rng.integers(2**62)))  # dropout
+        obj, grasp = _draw_batch(dataset, sizes, cfg, rng)
+        uniq, inverse = np.unique(obj, return_inverse=True)
+        view = rng.integers(cfg.fps_views, size=len(uniq))
+        cloud = views[torch.as_tensor(uniq), torch.as_tensor(view)]
+        x0 = torch.stack([poses[o][g] for o, g in zip(obj, grasp, strict=True)])
+        t = torch.as_tensor(rng.integers(n_timesteps, size=cfg.batch))
+        noise = torch.randn(cfg.batch, POSE_DIM, generator=gen)
+        emb = model.encode(cloud)[torch.as_tensor(inverse)]
+        return model.loss(model.standardise(x0), emb, t, noise), {}
+
+    run_s = run_training(model, opt, state, total_steps=total,
+                         lr_at=lambda k: _lr_at(k, total, cfg), loss_at=loss_at, save=save,
+                         checkpoint=last, log_path=out_dir / LOG, log_every=cfg.log_every,
+                         checkpoint_every=cfg.checkpoint_every, grad_clip=cfg.grad_clip,
+                         stop_after=stop_after, progress=progress,
+                         desc="train ddpm")  # fmt: skip
     model.eval()
-    run_steps = step - start_step
     return {
-        "step": step, "start_step": start_step, "total_steps": total,
-        "loss": history[-1]["loss"] if history else math.nan, "history": history,
-        "checkpoint": str(last), "seconds": elapsed,
-        "seconds_this_run": time.perf_counter() - t_run,
-        "step_s": (elapsed / step) if step else math.nan, "run_steps": run_steps,
+        "step": state.step, "start_step": start_step, "total_steps": total,
+        "loss": state.history[-1]["loss"] if state.history else math.nan,
+        "history": state.history, "checkpoint": str(last), "seconds": state.elapsed_s,
+        "seconds_this_run": run_s,
+        "step_s": (state.elapsed_s / state.step) if state.step else math.nan,
+        "run_steps": state.step - start_step,
         "num_objects": len(dataset), "num_grasps": int(sizes.sum()),
     }  # fmt: skip
