@@ -37,6 +37,7 @@ import numpy as np
 
 from bidex.graph_bench import CHECKPOINT
 from bidex.paths import repo_path
+from bidex.tuning import parse_variant
 
 #: seen (000, 001 instances) and unseen (010) objects of the trial protocol
 TRIAL_OBJECTS = ("box/000", "pot/000", "bucket/000", "basin/001", "kettle/000",
@@ -68,12 +69,29 @@ class TrialConfig:
     # close squeeze of the execution (default: ExecutionConfig's; recorded, so runs with
     # another squeeze do not merge)
     squeeze_rad: float = field(default_factory=lambda: _execution_default("squeeze_rad"))
+    # more ExecutionConfig fields set for these trials, (name, value) pairs (tuning runs; the
+    # executor node gets the same as parameters through the graph)
+    execution: tuple[tuple[str, float], ...] = ()
 
 
 def _execution_default(name: str):
     from bidex_arm_ik.execution import ExecutionConfig
 
     return getattr(ExecutionConfig(), name)
+
+
+def execution_config(cfg: TrialConfig):
+    """The ExecutionConfig of ``cfg``'s trials: its squeeze and its ``execution`` overrides
+    (an unknown field or a bad value is a ValueError naming it)."""
+    from dataclasses import fields
+
+    from bidex_arm_ik.execution import ExecutionConfig
+
+    known = {f.name for f in fields(ExecutionConfig)}
+    bad = [name for name, _ in cfg.execution if name not in known]
+    if bad:
+        raise ValueError(f"unknown ExecutionConfig field(s) {bad}; known: {sorted(known)}")
+    return ExecutionConfig(**{"squeeze_rad": cfg.squeeze_rad, **dict(cfg.execution)})
 
 
 def trial_pose(asset, cfg: TrialConfig, obj_index: int, trial: int):
@@ -95,13 +113,12 @@ class TrialRunner:
         import torch
 
         from bidex.pipeline import PipelineConfig
-        from bidex_arm_ik.execution import ExecutionConfig
         from bidex_arm_ik.reachability import ReachabilityChecker
 
         torch.set_num_threads(cfg.torch_threads)
         self.cfg = cfg
         self.checker = ReachabilityChecker()
-        self.exec_config = ExecutionConfig(squeeze_rad=cfg.squeeze_rad)
+        self.exec_config = execution_config(cfg)
         self.pipeline_config = PipelineConfig(execution=self.exec_config)
         self.model = None
         self.model_error = ""
@@ -296,7 +313,7 @@ def trials_through_graph(cfg: TrialConfig, records: list[dict], count: int,
                 "extrinsic_error_m": cfg.extrinsic_error_m, "status_period_s": 0.0},
         "perception": {"extrinsic_source": "topic", "status_period_s": 0.0},
         "affordance": {"checkpoint": str(repo_path(cfg.checkpoint)), "status_period_s": 0.0},
-        "executor": {"squeeze_rad": cfg.squeeze_rad},
+        "executor": {"squeeze_rad": cfg.squeeze_rad, **dict(cfg.execution)},
     }  # fmt: skip
     t0 = time.perf_counter()
     run = requests_through_graph(requests, parameters=params, log=log)
@@ -375,10 +392,16 @@ def merge_trial_results(results: list[dict],
     if not results:
         raise ValueError("nothing to merge")
     keep = list(keep or [None] * len(results))
-    base = results[0]["config"]
+    # a field a run's config lacks was added later and ran at its default (JSON form)
+    def as_json(value):
+        return json.loads(json.dumps(value))
+
+    defaults = as_json(asdict(TrialConfig()))
+    base = {**defaults, **as_json(results[0]["config"])}
     for r in results[1:]:
-        diff = sorted(k for k in set(base) | set(r["config"])
-                      if k not in _MERGE_FREE and base.get(k) != r["config"].get(k))  # fmt: skip
+        other = {**defaults, **as_json(r["config"])}
+        diff = sorted(k for k in set(base) | set(other)
+                      if k not in _MERGE_FREE and base.get(k) != other.get(k))  # fmt: skip
         if diff:
             raise ValueError(f"runs differ in {diff}: not the same protocol")
     methods: list[str] = []
@@ -466,7 +489,12 @@ def cmd_trials(args: argparse.Namespace) -> int:
         extrinsic_error_deg=args.extrinsic_error_deg, extrinsic_error_m=args.extrinsic_error_m,
         checkpoint=args.checkpoint, workers=args.workers, first_trial=args.first_trial,
         **({} if args.squeeze_rad is None else {"squeeze_rad": args.squeeze_rad}),
+        execution=tuple(sorted(parse_variant(":" + (args.execution or ""))[1].items())),
     )  # fmt: skip
+    try:
+        execution_config(cfg)
+    except (TypeError, ValueError) as exc:
+        raise SystemExit(f"bidex trials: --execution: {exc}") from None
     if (cfg.trials < 1 or cfg.first_trial < 0 or cfg.workers < 1 or cfg.steps < 0
             or cfg.n_candidates < 1 or not cfg.squeeze_rad >= 0):
         raise SystemExit("bidex trials: need --trials >= 1, --first-trial >= 0, --steps >= 0, "
@@ -537,6 +565,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--merge", nargs="+", metavar="JSON[:METHODS]",
                    help="combine the results of runs over disjoint trials, or of different "
                         "methods, into --json (JSON:m1,m2 takes only those methods of a run)")
+    p.add_argument("--execution", metavar="FIELD=VALUE,...",
+                   help="more ExecutionConfig fields for these trials (e.g. palm_squeeze_m=0.01); "
+                        "recorded, so runs with other values do not merge")  # fmt: skip
     p.add_argument("--squeeze-rad", type=float, default=None,
                    help="close squeeze of the execution [rad] (default: ExecutionConfig's)")
     p.add_argument("--workers", type=int, default=1,

@@ -13,15 +13,12 @@ registered here, not in worker processes).
 from __future__ import annotations
 
 import argparse
-from collections import Counter
 from dataclasses import asdict, replace
 
-from bidex.eval_cmds import wilson_interval
 from bidex.provenance import provenance, write_json
-from bidex.trials import ARM_STAGES, TRIAL_OBJECTS, TrialConfig, run_trials
-from bidex.tuning import parse_variant
+from bidex.trials import TrialConfig, run_trials
+from bidex.tuning import parse_variant, seen_trial_objects, trial_variant_row
 from bidex_arm_ik.reach_field import REACH_FIELD
-from bidex_common.objects import list_objects
 from bidex_refine.methods import METHODS
 from bidex_refine.reach import ReachConfig
 
@@ -34,11 +31,7 @@ def main() -> None:
     p.add_argument("--trials", type=int, default=4)
     p.add_argument("--json", metavar="PATH")
     args = p.parse_args()
-    split_of = {i.id: i.split for i in list_objects(None)}
-    objects = args.objects or [o for o in TRIAL_OBJECTS if split_of.get(o) == "seen"]
-    bad = [o for o in objects if split_of.get(o) != "seen"]
-    if bad:
-        raise SystemExit(f"error: settings are chosen on seen objects only; not seen: {bad}")
+    objects = seen_trial_objects(args.objects)
     base = METHODS["ours-reach"]
     names = []
     for text in args.variant:
@@ -52,16 +45,8 @@ def main() -> None:
     out = run_trials(cfg)
     table = []
     for name in names:
-        recs = [r for r in out["trials"] if r["method"] == name]
-        ok = sum(r["success"] for r in recs)
-        stages = Counter(r["stage"] for r in recs if not r["success"])
-        arm = sum(stages[s] for s in ARM_STAGES)
-        lo, hi = wilson_interval(ok, len(recs))
-        table.append({"variant": name, "reach": asdict(METHODS[name].reach), "trials": len(recs),
-                      "successes": ok, "interval95": [lo, hi], "arm_failures": arm,
-                      "failures_by_stage": dict(stages)})  # fmt: skip
-        print(f"{name:28s} {ok:3d}/{len(recs)} lifted [{lo:.0%}-{hi:.0%}], arm failures {arm}, "
-              f"{dict(stages)}")  # fmt: skip
+        row = trial_variant_row(name, [r for r in out["trials"] if r["method"] == name])
+        table.append({**row, "reach": asdict(METHODS[name].reach)})
     write_json(args.json, {"objects": objects, "table": table, "trials": out["trials"],
                            "config": out["config"], "wall_s": out["wall_s"],
                            "provenance": provenance([cfg.checkpoint, REACH_FIELD,

@@ -184,3 +184,29 @@ def test_trial_rows_count_arm_failures_and_the_grasps_the_ik_filter_rejected():
     assert row["arm_failures"] == 2  # ik and pre-grasp; lift and refine are not the arms'
     assert row["ik_rejected_share"] == round((12 + 16 + 8 + 0) / 64, 4)
     assert "ik_rejected_share" not in trial_rows(records, ("ours",))[0]
+
+
+def test_execution_overrides_reach_the_trials_and_keep_runs_apart():
+    from bidex.trials import execution_config, merge_trial_results
+
+    tuned = TrialConfig(execution=(("palm_squeeze_m", 0.01),))
+    assert execution_config(tuned).palm_squeeze_m == 0.01
+    assert execution_config(tuned).squeeze_rad == tuned.squeeze_rad
+    with pytest.raises(ValueError, match="unknown ExecutionConfig field"):
+        execution_config(TrialConfig(execution=(("palm_squeez_m", 0.01),)))
+    config = {**asdict(TrialConfig(objects=("box/000",), methods=("bimangrasp",), trials=1)),
+              "objects": ["box/000"], "methods": ["bimangrasp"]}  # fmt: skip
+
+    def run(trial: int, cfg: dict) -> dict:
+        return {"pipeline": "in-process", "config": {**cfg, "first_trial": trial},
+                "method_configs": {"bimangrasp": "fp"}, "model_sources": {},
+                "affordance_model": "loaded", "wall_s": 1.0,
+                "trials": [{"object": "box/000", "trial": trial, "method": "bimangrasp",
+                            "success": False, "stage": "ik", "reason": "ik: none"}]}  # fmt: skip
+
+    older = {k: v for k, v in config.items() if k != "execution"}  # written before the field
+    merged = merge_trial_results([run(0, older), run(1, config)])
+    assert [t["trial"] for t in merged["trials"]] == [0, 1]
+    with pytest.raises(ValueError, match="execution"):
+        merge_trial_results([run(0, config),
+                             run(1, {**config, "execution": [["palm_squeeze_m", 0.01]]})])
