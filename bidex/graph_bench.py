@@ -29,13 +29,13 @@ from bidex.rss import RssSampler
 from bidex_affordance.defaults import AFFORDANCE_CHECKPOINT
 
 #: the demo's grasp request (`make demo`, `bidex bench graph`): a seen instance, a seed and the
-#: method that lifted it most often through the graph (results/bench_graph.json: ours-ray 3 of
-#: seeds 0-4; results/bench_graph_ours.json: ours 1 of 5)
+#: method with the arms in generation, which lifted the demo's seed through the graph
+#: (results/bench_graph_ours_reach.json: 6 of seeds 0-9, seed 0 among them; the paper's start,
+#: ours-ray, 6 of 10 without seed 0, results/bench_graph.json) and most often in the trials
+#: (results/sim_trials.json)
 DEMO_OBJECT = "bucket/000"
 DEMO_SEED = 0
-# ours-ray, not ours: on the arms the grasp-ready start's retrieved grasps are reachable less
-# often (issue 26's reachability-aware starts would change that)
-DEMO_METHOD = "ours-ray"
+DEMO_METHOD = "ours-reach"
 #: the affordance checkpoint the graph (config/graph.yaml) and the trials load
 CHECKPOINT = AFFORDANCE_CHECKPOINT
 
@@ -173,19 +173,38 @@ def requests_through_graph(requests: list[GraphRequest], domain_id: int | None =
 
 
 def choose_method(method: str, checkpoint: str | os.PathLike = CHECKPOINT,
-                  log=print) -> tuple[str, str]:  # fmt: skip
-    """(method to run, note): ``ours`` without a trained checkpoint falls back to bimangrasp."""
+                  log=print, prior: str | os.PathLike | None = None,
+                  reach_field: str | os.PathLike | None = None) -> tuple[str, str]:  # fmt: skip
+    """(method to run, note): a method whose model files are missing falls back to the nearest
+    one that can run, saying so -- without the affordance checkpoint to ``bimangrasp``
+    (random starts), without the reachability field from ``ours-reach`` to ``ours``, without
+    the grasp prior from the grasp-ready start to the paper's ray start (``ours-ray``)."""
+    from bidex_affordance.defaults import GRASP_PRIOR
+    from bidex_arm_ik.reach_field import REACH_FIELD
     from bidex_refine.methods import METHODS
 
-    if method in METHODS and METHODS[method].init == "keypoints":
-        path = repo_path(checkpoint)
-        if not path.is_file():
-            note = (f"no trained affordance checkpoint at {path} (`bidex datagen` then "
-                    f"`bidex train` make one): method {method} needs it; falling back to "
-                    "bimangrasp (random initialisation)")  # fmt: skip
-            if log is not None:
-                log(f"[graph] NOTE: {note}")
-            return "bimangrasp", note
+    def fall_back(to: str, why: str) -> tuple[str, str]:
+        note = f"{why}: method {method} needs it; falling back to {to}"
+        if log is not None:
+            log(f"[graph] NOTE: {note}")
+        return to, note
+
+    m = METHODS.get(method)
+    if m is None or m.init != "keypoints":
+        return method, ""
+    path = repo_path(checkpoint)
+    if not path.is_file():
+        return fall_back("bimangrasp",
+                         f"no trained affordance checkpoint at {path} (`bidex datagen` then "
+                         "`bidex train` make one)")  # fmt: skip
+    field_path = repo_path(reach_field or REACH_FIELD)
+    if m.reach is not None and not field_path.is_file():
+        return fall_back("ours", f"no reachability field at {field_path} (`bidex train "
+                         "--model reach` makes one)")  # fmt: skip
+    prior_path = repo_path(prior or GRASP_PRIOR)
+    if m.init_config.start == "prior" and not prior_path.is_file():
+        return fall_back("ours-ray", f"no grasp prior at {prior_path} (`bidex train --model "
+                         "prior` makes one)")  # fmt: skip
     return method, ""
 
 

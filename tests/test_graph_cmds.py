@@ -210,3 +210,20 @@ def test_execution_overrides_reach_the_trials_and_keep_runs_apart():
     with pytest.raises(ValueError, match="execution"):
         merge_trial_results([run(0, config),
                              run(1, {**config, "execution": [["palm_squeeze_m", 0.01]]})])
+
+
+def test_a_method_whose_model_files_are_missing_falls_back_and_says_why(tmp_path):
+    from bidex.graph_bench import CHECKPOINT, choose_method
+
+    missing = tmp_path / "missing"
+    notes: list[str] = []
+    assert choose_method("bimangrasp", missing, log=notes.append) == ("bimangrasp", "")
+    assert choose_method("ours-reach", CHECKPOINT, log=None) == ("ours-reach", "")
+    method, note = choose_method("ours-reach", missing, log=notes.append)
+    assert method == "bimangrasp" and "no trained affordance checkpoint" in note
+    method, note = choose_method("ours-reach", CHECKPOINT, log=None, reach_field=missing)
+    assert method == "ours" and "no reachability field" in note
+    method, note = choose_method("ours", CHECKPOINT, log=None, prior=missing)
+    assert method == "ours-ray" and "no grasp prior" in note
+    assert choose_method("ours-ray", CHECKPOINT, log=None, prior=missing) == ("ours-ray", "")
+    assert len(notes) == 1 and notes[0].startswith("[graph] NOTE: ")

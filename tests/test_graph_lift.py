@@ -7,13 +7,12 @@ spawn -> cloud -> affordance keypoints -> refinement (16 candidates x 600 steps)
 simulator's ground truth: lifted >= 10 cm and still held after the hold.
 
 A single grasp attempt holds or not like a real one does: the graph's default method
-(`ours-ray`, bidex.graph_bench.DEMO_METHOD) lifted bucket/000 with 6 of the 10 seeds 0-9
-(`bidex bench graph --seeds 0-9`, docs/results.md; the demo's seed 0 failed there). The graph is not
-deterministic for a seed: which camera frame the request's cloud comes from, and the real-time
-execution on a loaded machine, vary (the demo's seed 0 lifted in one run here and did not in
-the next three attempts, seeds 1 and 2 lifting each time). So the test sends the requests of
-seeds 0 (the demo's), 1 and 2, reports each seed's outcome, and fails when none lifts and
-holds; that the demo's own seed lifts is not asserted (it did not, here, under load).
+(`ours-reach`, bidex.graph_bench.DEMO_METHOD) lifted bucket/000 with 6 of the 10 seeds 0-9,
+the demo's seed 0 among them (`bidex bench graph --seeds 0-9 --graph-method ours-reach`,
+docs/results.md). The graph is not deterministic for a seed: which camera frame the request's
+cloud comes from, and the real-time execution on a loaded machine, vary. So the test sends the
+requests of seeds 0 (the demo's), 1 and 2, reports each seed's outcome, and fails when none
+lifts and holds; that the demo's own seed lifts is reported, not asserted.
 
 Skipped only when ros_ws/install does not exist.
 """
