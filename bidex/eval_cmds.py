@@ -281,13 +281,18 @@ def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[st
             stamp[r["method"]]  # fmt: skip
 
     skipped: dict[str, str] = {}
-    todo = []
+    runnable = []
     for method in methods:
         why = sources.missing(method)
         if why:
             skipped[method] = why
-            continue
-        for oid, split in objects:
+        else:
+            runnable.append(method)
+    todo = []
+    # object by object, every method on it: a run stopped part-way leaves whole objects done,
+    # which tabulate together (a method-major order would leave some methods on no object)
+    for oid, split in objects:
+        for method in runnable:
             if get_method(method).keypoint_source == "labels" and oid not in sources.labels:
                 skipped.setdefault(method, "")
                 skipped[method] += f"{oid}: no labels; "
