@@ -307,8 +307,17 @@ def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[st
         for method, oid, _ in todo:
             missing.setdefault(method, []).append(oid)
         for method, oids in missing.items():
+            # what is left, from the stored runs: a run's cost is about its record at the
+            # largest budget (the whole optimisation and that budget's validation)
+            costs = [r["cpu_s"] for r in records
+                     if r["method"] == method and r["steps"] == max(budgets[method])
+                     and current(r) and r["n"] == settings.candidates]  # fmt: skip
+            left = (f"about {len(oids) * sum(costs) / len(costs) / 60:.0f} CPU-min left at "
+                    f"the mean of {len(costs)} stored runs" if costs else "no stored run to "
+                    "estimate the time from")  # fmt: skip
             skipped[method] = (skipped.get(method, "") + f"--no-run: {len(oids)} objects lack "
-                               f"some budgets of {budgets[method]} ({', '.join(oids)}); ")
+                               f"some budgets of {budgets[method]} ({', '.join(oids)}; "
+                               f"{left}); ")  # fmt: skip
         todo = []
     t0 = time.perf_counter()
     for method, oid, split in tqdm(todo, desc="eval", unit="run"):
