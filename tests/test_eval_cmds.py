@@ -106,6 +106,7 @@ def test_no_run_tabulates_only_what_is_stored(tiny_dataset, tmp_path, capsys):
     assert json.loads(store.read_text())["records"] == before  # nothing ran
     out = capsys.readouterr().out
     assert "bimangrasp: --no-run: 1 objects lack" in out and "box/000" in out
+    assert "CPU-min left at the mean of 1 stored runs" in out  # box/010's run prices box/000's
     # the partial tabulation is printed; the complete table on disk is not replaced by it
     assert "left as they were" in out and table.read_text() == table_before
     table.unlink()
