@@ -86,10 +86,9 @@ class ExecutionConfig:
     line_step_rad: float = 0.25  # ... and this much palm rotation
     max_step_jump_rad: float = 0.6  # a larger joint change between waypoints = IK branch change
     open_rad: float = 0.3  # pre-shape: every flexion joint this much more open than the grasp
-    # close: flexion joints this much past the grasp. The validator squeezes 0.05 rad; with
-    # that, 24 of the 90 ours trials (results/sim_trials.json before this change) dropped the
-    # object at the lift; rerun with 0.15 rad, 11 of those 24 lifted and held it (0.05 rad
-    # again: 1 of 24): the arms lift the object's weight through the fingers alone.
+    # close: flexion joints this much past the grasp. More than the validator's 0.05 rad: the
+    # arms lift the object's weight through the fingers alone (of 24 ours trials that dropped
+    # the object at 0.05 rad, 11 lifted and held it at 0.15 rad; 1 of 24 on a rerun at 0.05).
     squeeze_rad: float = 0.15
     palm_squeeze_m: float = 0.0  # close: palms this much further along their normals
     success_lift_m: float = 0.10
