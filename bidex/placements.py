@@ -60,6 +60,7 @@ def run_placements(object_id: str, grasp_file: str, yaws: int = 12,
         PlanError,
         arm_object_clearance,
         execute_on_sim,
+        hand_object_clearance,
         palm_poses_of,
         transform_grasp,
     )
@@ -77,6 +78,7 @@ def run_placements(object_id: str, grasp_file: str, yaws: int = 12,
     by_clearance: dict[str, Counter] = {"arms clear": Counter(),
                                         "an arm link in the object": Counter()}
     successes = []
+    executed: list[dict] = []  # every executed placement: its outcome and plan clearances
     t0 = time.perf_counter()
     placements = [(face, float(yaw), xy) for face in RESTING_FACES
                   for yaw in np.arange(yaws) * 360.0 / yaws for xy in positions]  # fmt: skip
@@ -86,6 +88,7 @@ def run_placements(object_id: str, grasp_file: str, yaws: int = 12,
             T = placement_pose(asset, face, yaw, xy)
             gb = transform_grasp(grasps, T)
             points = np.asarray(asset.points) @ T[:3, :3].T + T[:3, 3]
+            normals = np.asarray(asset.normals) @ T[:3, :3].T
             quat = Rotation.from_matrix(T[:3, :3]).as_quat()[[3, 0, 1, 2]]
             for i in range(len(grasps)):
                 palms = palm_poses_of(gb, i)
@@ -100,12 +103,18 @@ def run_placements(object_id: str, grasp_file: str, yaws: int = 12,
                 except PlanError as exc:
                     outcomes["plan: " + str(exc).split(" (")[0]] += 1
                     continue
-                clear = arm_object_clearance(plan, points)[0] >= cfg.arm_object_margin_m
+                arm_gap = arm_object_clearance(plan, points)[0]
+                clear = arm_gap >= cfg.arm_object_margin_m
                 by_clearance["arms clear" if clear else "an arm link in the object"][
                     "success" if res.success else "failure"] += 1
                 key = "executed: success" if res.success else (
                     "executed: " + res.reason.split(" (")[0].split(" cm")[0])
                 outcomes[_bucket(key)] += 1
+                executed.append({"grasp": i, "face": face, "yaw_deg": yaw, "xy": list(xy),
+                                 "outcome": _bucket(key),
+                                 "arm_object_clearance_m": round(arm_gap, 4),
+                                 "hand_object_clearance_m": round(hand_object_clearance(
+                                     plan, points, normals)[0], 4)})  # fmt: skip
                 if res.success:
                     successes.append({"grasp": i, "face": face, "yaw_deg": yaw,
                                       "xy": list(xy),
@@ -125,6 +134,7 @@ def run_placements(object_id: str, grasp_file: str, yaws: int = 12,
             "ik_rejections": dict(ik_reasons.most_common(12)),
             "executed_by_arm_clearance": {k: dict(v) for k, v in by_clearance.items()},
             "successes": successes,
+            "executed": executed,
             "wall_s": round(time.perf_counter() - t0, 1)}  # fmt: skip
 
 

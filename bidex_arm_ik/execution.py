@@ -586,12 +586,10 @@ def _hand_kinematics(side: str):
     return HandKinematics(side)
 
 
-def finger_table_clearance(plan: ExecutionPlan, layout: DualArmLayout = DEFAULT_LAYOUT,
-                           phases: tuple[str, ...] = ("pre-grasp", "approach")
-                           ) -> tuple[float, str]:  # fmt: skip
-    """Smallest height [m] of either hand's surface (its penetration probes, radius included)
-    above the table top over the waypoints of ``phases``, each at its arm and hand targets,
-    and where. A finger that drags on the table stops the arm short of its target."""
+def _hand_probes(plan: ExecutionPlan, layout: DualArmLayout, phases: tuple[str, ...]
+                 ) -> tuple[list[str], dict[str, np.ndarray], dict[str, np.ndarray]]:  # fmt: skip
+    """Each hand's penetration probes (base frame) at every waypoint of ``phases``, the arms and
+    hands at that waypoint's targets: (labels, side -> [W, P, 3], side -> radii [P])."""
     import torch
 
     checker = _cached_checker(layout)
@@ -612,20 +610,74 @@ def finger_table_clearance(plan: ExecutionPlan, layout: DualArmLayout = DEFAULT_
                 poses[side].append(checker.base[side] @ homogeneous(pos, rot)
                                    @ checker.mount[side])  # fmt: skip
                 joints[side].append(np.asarray(hands[side], dtype=float))
+    probes: dict[str, np.ndarray] = {}
+    radii: dict[str, np.ndarray] = {}
     if not labels:
-        return math.inf, ""
-    best, where = math.inf, ""
+        return labels, probes, radii
     for side in SIDES:
         hk = _hand_kinematics(side)
         T = torch.as_tensor(np.stack(poses[side]), dtype=hk.dtype)
         with torch.no_grad():
             rot, pos = hk.forward(T[:, :3, 3], T[:, :3, :3],
                                   torch.as_tensor(np.stack(joints[side]), dtype=hk.dtype))
-            probes = hk.transform(rot, pos, hk.probe_body, hk.probe_local)
-            height = (probes[..., 2] - hk.probe_radius).min(-1).values.numpy()
+            probes[side] = hk.transform(rot, pos, hk.probe_body, hk.probe_local).numpy()
+        radii[side] = np.broadcast_to(np.asarray(hk.probe_radius, dtype=float),
+                                      probes[side].shape[1:2]).copy()  # fmt: skip
+    return labels, probes, radii
+
+
+def finger_table_clearance(plan: ExecutionPlan, layout: DualArmLayout = DEFAULT_LAYOUT,
+                           phases: tuple[str, ...] = ("pre-grasp", "approach")
+                           ) -> tuple[float, str]:  # fmt: skip
+    """Smallest height [m] of either hand's surface (its penetration probes, radius included)
+    above the table top over the waypoints of ``phases``, each at its arm and hand targets,
+    and where. A finger that drags on the table stops the arm short of its target."""
+    labels, probes, radii = _hand_probes(plan, layout, phases)
+    best, where = math.inf, ""
+    for side in probes:
+        height = (probes[side][..., 2] - radii[side]).min(-1)
         k = int(np.argmin(height))
         if height[k] - layout.table_top_z < best:
             best, where = float(height[k] - layout.table_top_z), f"{side} hand at {labels[k]}"
+    return best, where
+
+
+#: nearest object points whose normals vote on whether a hand probe is inside the object
+SIGN_NEIGHBOURS = 8
+
+
+def hand_object_clearance(plan: ExecutionPlan, points, normals,
+                          layout: DualArmLayout = DEFAULT_LAYOUT,
+                          phases: tuple[str, ...] = ("pre-grasp",)) -> tuple[float, str]:
+    """Smallest signed distance [m] between either hand's surface (its penetration probes with
+    the pre-shaped fingers, radius included) and the object's surface points with outward
+    ``normals`` over the waypoints of ``phases``, and where; negative: a finger or the palm
+    would pass through the object on the way. The sign is the side of the nearest points'
+    normals (:data:`SIGN_NEIGHBOURS` of them, on average)."""
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    nrm = np.asarray(normals, dtype=float).reshape(-1, 3)
+    if len(pts) == 0 or len(nrm) != len(pts) or not np.isfinite(pts).all() \
+            or not np.isfinite(nrm).all():  # fmt: skip
+        raise PlanError("object points and normals must be matching, finite (N, 3) arrays")
+    labels, probes, radii = _hand_probes(plan, layout, phases)
+    tree = cKDTree(pts)
+    k = min(SIGN_NEIGHBOURS, len(pts))
+    best, where = math.inf, ""
+    for side in probes:
+        q = probes[side].reshape(-1, 3)
+        dist, j = tree.query(q, k=k)
+        dist, j = dist.reshape(len(q), k), j.reshape(len(q), k)
+        # inside when the offsets from the nearest points lie behind their normals on average:
+        # a single nearest sample near an edge can sit on the other face
+        side_of = np.einsum("ikj,ikj->ik", q[:, None] - pts[j], nrm[j]).mean(1)
+        inside, dist = side_of < 0, dist[:, 0]
+        gap = (np.where(inside, -dist, dist).reshape(probes[side].shape[:2])
+               - radii[side]).min(-1)  # fmt: skip
+        k = int(np.argmin(gap))
+        if gap[k] < best:
+            best, where = float(gap[k]), f"{side} hand at {labels[k]}"
     return best, where
 
 

@@ -389,3 +389,24 @@ def test_finger_table_clearance_follows_the_hands_to_the_grasp(clamp_sim, checke
     q_low = solutions(checker, low)
     k, _, why = select_executable(BimanualGrasp.concatenate([low, g]), [q_low, q], box, strict)
     assert k == 1 and len(why) == 2, (k, why)
+
+
+def test_hand_object_clearance_sees_a_finger_through_the_object(clamp_sim, checker):
+    from bidex_arm_ik.execution import _hand_probes, hand_object_clearance
+
+    g, q, plan = clamp_plan(clamp_sim, checker)
+    box = np.asarray(clamp_sim.asset.points) + clamp_sim.object_pose()[0]
+    normals = np.asarray(clamp_sim.asset.normals)
+    clear, where = hand_object_clearance(plan, box, normals)
+    # on the way to the pre-grasp the open clamp hands stay off the box
+    assert clear > 0.0 and where.split(" hand at ")[1].startswith("pre-grasp"), (clear, where)
+    # a surface patch across the right hand's deepest probe at the pre-grasp: inside it
+    labels, probes, radii = _hand_probes(plan, DEFAULT_LAYOUT, ("pre-grasp",))
+    probe = probes["right"][-1, 0]
+    steps = (-0.01, 0.0, 0.01)
+    patch = probe + np.array([[dx, dy, 0.005] for dx in steps for dy in steps])
+    blocked, where2 = hand_object_clearance(plan, np.vstack([box, patch]),
+                                            np.vstack([normals, np.tile([0, 0, 1.0], (9, 1))]))
+    assert blocked < -radii["right"][0] + 1e-6 and where2.startswith("right hand at pre-grasp")
+    with pytest.raises(PlanError, match="matching, finite"):
+        hand_object_clearance(plan, box, normals[:-1])
