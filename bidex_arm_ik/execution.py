@@ -663,12 +663,12 @@ def hand_object_clearance(plan: ExecutionPlan, points, normals,
         raise PlanError("object points and normals must be matching, finite (N, 3) arrays")
     labels, probes, radii = _hand_probes(plan, layout, phases)
     tree = cKDTree(pts)
-    k = min(SIGN_NEIGHBOURS, len(pts))
+    n_vote = min(SIGN_NEIGHBOURS, len(pts))
     best, where = math.inf, ""
     for side in probes:
         q = probes[side].reshape(-1, 3)
-        dist, j = tree.query(q, k=k)
-        dist, j = dist.reshape(len(q), k), j.reshape(len(q), k)
+        dist, j = tree.query(q, k=n_vote)
+        dist, j = dist.reshape(len(q), n_vote), j.reshape(len(q), n_vote)
         # inside when the offsets from the nearest points lie behind their normals on average:
         # a single nearest sample near an edge can sit on the other face
         side_of = np.einsum("ikj,ikj->ik", q[:, None] - pts[j], nrm[j]).mean(1)
