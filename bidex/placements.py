@@ -50,9 +50,13 @@ def placement_pose(asset, face: str, yaw_deg: float, xy) -> np.ndarray:
 
 
 def run_placements(object_id: str, grasp_file: str, yaws: int = 12,
-                   positions=((0.55, 0.0), (0.45, 0.0)), log=print) -> dict:  # fmt: skip
-    """Every validated grasp x resting face x yaw x position: IK filter, then execution in
-    MuJoCo; counts by outcome (why synthesized grasps do or do not execute)."""
+                   positions=((0.55, 0.0), (0.45, 0.0)), log=print,
+                   stride: int = 1) -> dict:  # fmt: skip
+    """Every validated grasp (every ``stride``-th) x resting face x yaw x position: IK filter,
+    then execution in MuJoCo; counts by outcome (why synthesized grasps do or do not execute)
+    and, per executed placement, its outcome and the plan's clearances from the object (arm
+    links and palms with the whole-hand capsule, as the planner checks; the arm links alone;
+    the pre-shaped hands' probes)."""
     from scipy.spatial.transform import Rotation
 
     from bidex_arm_ik.execution import (
@@ -70,6 +74,7 @@ def run_placements(object_id: str, grasp_file: str, yaws: int = 12,
 
     asset = load_object(object_id)
     grasps = load_valid_grasps(grasp_file, object_id)
+    grasps = grasps[np.arange(0, len(grasps), stride)]
     if len(grasps) == 0:
         raise SystemExit(f"bidex placements: no validated grasps in {grasp_file}")
     checker, cfg = ReachabilityChecker(), ExecutionConfig()
@@ -113,6 +118,8 @@ def run_placements(object_id: str, grasp_file: str, yaws: int = 12,
                 executed.append({"grasp": i, "face": face, "yaw_deg": yaw, "xy": list(xy),
                                  "outcome": _bucket(key),
                                  "arm_object_clearance_m": round(arm_gap, 4),
+                                 "arm_links_clearance_m": round(arm_object_clearance(
+                                     plan, points, hands_in=())[0], 4),
                                  "hand_object_clearance_m": round(hand_object_clearance(
                                      plan, points, normals)[0], 4)})  # fmt: skip
                 if res.success:
@@ -126,7 +133,8 @@ def run_placements(object_id: str, grasp_file: str, yaws: int = 12,
         log(f"[placements] {object_id}: {len(grasps)} validated grasps x {n // len(grasps)} "
             f"placements = {n}; {reachable} reachable; {outcomes['executed: success']} lifted "
             f"and held")  # fmt: skip
-    return {"object": object_id, "grasp_file": str(grasp_file), "n_grasps": len(grasps),
+    return {"object": object_id, "grasp_file": str(grasp_file), "stride": stride,
+            "n_grasps": len(grasps),
             "faces": list(RESTING_FACES), "yaws": yaws, "positions": [list(p) for p in positions],
             "n_grasp_placements": n, "n_reachable": reachable,
             "n_success": outcomes["executed: success"],
@@ -155,9 +163,9 @@ def cmd_placements(args: argparse.Namespace) -> int:
         load_object(args.object)
     except UnknownObjectError as exc:
         raise SystemExit(f"bidex placements: {exc}") from None
-    if args.yaws < 1:
-        raise SystemExit("bidex placements: --yaws must be >= 1")
-    result = run_placements(args.object, args.grasps, args.yaws)
+    if args.yaws < 1 or args.stride < 1:
+        raise SystemExit("bidex placements: --yaws and --stride must be >= 1")
+    result = run_placements(args.object, args.grasps, args.yaws, stride=args.stride)
     for k, v in result["outcomes"].items():
         print(f"  {v:5d}  {k}")
     print(f"  executed, by the planner's arm-object clearance: "
@@ -174,5 +182,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--grasps", required=True,
                    help="bidex datagen shard or bidex synth .npz (validated grasps are used)")
     p.add_argument("--yaws", type=int, default=12, help="yaw angles per resting face")
+    p.add_argument("--stride", type=int, default=1,
+                   help="every N-th validated grasp (a subset that runs N times faster)")
     p.add_argument("--json", metavar="PATH", help="default out/placements_<object>.json")
     p.set_defaults(func=cmd_placements)

@@ -24,6 +24,16 @@ def test_every_placement_gets_exactly_one_outcome(tmp_path):
     assert r["n_success"] == len(r["successes"]) <= r["n_reachable"]
     # these six grasps of box/000 include placements the arms reach and execute in MuJoCo
     assert any(k.startswith("executed: ") for k in r["outcomes"]), r["outcomes"]
+    executed = sum(v for k, v in r["outcomes"].items() if k.startswith("executed: "))
+    assert len(r["executed"]) == executed
+    for e in r["executed"]:
+        assert e["outcome"] in r["outcomes"]
+        # the planner's check includes the arm links' own clearance, and more
+        assert e["arm_object_clearance_m"] <= e["arm_links_clearance_m"] + 1e-4
+        assert -0.2 < e["hand_object_clearance_m"] < 1.0
+    half = run_placements("box/000", str(path), yaws=1, positions=((0.55, 0.0),), log=None,
+                          stride=2)  # fmt: skip
+    assert half["n_grasps"] == 3 and half["stride"] == 2
     for s in r["successes"]:
         assert s["face"] in RESTING_FACES and 0 <= s["grasp"] < 6 and s["lift_height_m"] > 0
 
