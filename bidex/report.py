@@ -495,7 +495,9 @@ def headline_lines(results: Results) -> list[str]:
     ours = _row(t1, method="ours", steps=1000)
     base_1k, base_10k = (_row(t1, method="bimangrasp", steps=s) for s in (1000, 10000))
     if ours and base_1k and base_10k:
-        lines.append(f"- **Table I**, validated grasps on unseen objects: ours "
+        n_obj = ours["groups"]["unseen"]["n"] // max(int(t1.get("candidates_per_object") or 1), 1)
+        lines.append(f"- **Table I**, validated grasps on {n_obj} unseen "
+                     f"object{'' if n_obj == 1 else 's'}: ours "
                      f"{_pct(ours['groups']['unseen'])} at 1K steps; BimanGrasp "
                      f"{_pct(base_1k['groups']['unseen'])} at 1K, "
                      f"{_pct(base_10k['groups']['unseen'])} at 10K.")  # fmt: skip
@@ -507,7 +509,9 @@ def headline_lines(results: Results) -> list[str]:
         low, high = ("inf" if v is None else f"{v:.2f}" for v in vs_10k["ci95"])
         early = [cells.get(f"ours@{k}/unseen") for k in (10, 100)]
         early_s = " and ".join(f"{_pct_cell(c)} at {c['steps']}" for c in early if c)
-        lines.append(f"- **Affordance start**, unseen objects: ours at 1K steps validates "
+        per_obj = max(int(targets.get("candidates_per_object") or 1), 1)
+        n_obj = cells["ours@1000/unseen"]["n"] // per_obj if "ours@1000/unseen" in cells else "the"
+        lines.append(f"- **Affordance start**, {n_obj} unseen objects: ours at 1K steps validates "
                      f"{vs_10k['value']:.2f}x as often as BimanGrasp at 10K (95 % interval "
                      f"{low}-{high}); ours {early_s} steps.")  # fmt: skip
         novel = [cells.get(k) for k in ("ours@1000/novel", "bimangrasp@10000/novel")]
@@ -533,15 +537,17 @@ def headline_lines(results: Results) -> list[str]:
     if trials:
         cells = ", ".join(f"{r['method']} {r['successes']}/{r['trials']}" for r in trials["rows"])
         lines.append(f"- **Simulated trials** (perception to lift, in process): {cells}.")
-    graph = results.get("bench_graph")
-    if graph:
-        lines.append(f"- **ROS 2 graph**: {graph['successes']} of {len(graph['requests'])} "
-                     f"requests on {graph['object']} lifted, median request "
-                     f"{graph['request_total_median_s']} s.")  # fmt: skip
+    graphs = [results[s] for s in GRAPH_HEADLINES if s in results]
+    if graphs:
+        cells = "; ".join(f"{g['method']} {g['successes']} of {len(g['requests'])} lifted "
+                          f"(median request {g['request_total_median_s']} s)" for g in graphs)
+        lines.append(f"- **ROS 2 graph**, requests on {graphs[0]['object']}: {cells}.")
     return lines
 
 
-HEADLINE_SOURCES = ("table1", "targets", "table2", "table3", "sim_trials", "bench_graph")
+#: the graph benches in the headline: the paper's start and the arms in generation
+GRAPH_HEADLINES = ("bench_graph", "bench_graph_ours_reach")
+HEADLINE_SOURCES = ("table1", "targets", "table2", "table3", "sim_trials", *GRAPH_HEADLINES)
 
 
 def headline_block(results: Results) -> str:

@@ -84,7 +84,7 @@ def test_the_page_and_headlines_follow_the_results(tmp_path):
     loaded = load_results(results)
     lines = headline_lines(loaded)
     assert lines == [
-        "- **Table I**, validated grasps on unseen objects: ours 70.0 % (7/10) at 1K steps; "
+        "- **Table I**, validated grasps on 1 unseen object: ours 70.0 % (7/10) at 1K steps; "
         "BimanGrasp 20.0 % (2/10) at 1K, 50.0 % (5/10) at 10K.",
         "- **Simulated trials** (perception to lift, in process): ours 4/9.",
     ]
