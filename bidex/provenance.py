@@ -126,15 +126,16 @@ def git_commit() -> str | None:
     return _git("rev-parse", "HEAD")
 
 
-#: folders that commands write their outputs into: a change there is a result being written
-#: (often by the very run that asks), not a change to what produced it
-OUTPUT_DIRS = ("results", "docs")
+#: where commands write their outputs (bidex report also rewrites the README's headline
+#: block): a change there is a result being written (often by the very run that asks), not a
+#: change to what produced it
+OUTPUT_PATHS = ("results", "docs", "README.md")
 
 
 def git_dirty() -> bool | None:
-    """Whether tracked files outside :data:`OUTPUT_DIRS` differ from the commit (untracked
+    """Whether tracked files outside :data:`OUTPUT_PATHS` differ from the commit (untracked
     files do not count)."""
-    excluded = [f":(exclude){d}" for d in OUTPUT_DIRS]
+    excluded = [f":(exclude){d}" for d in OUTPUT_PATHS]
     status = _git("status", "--porcelain", "--untracked-files=no", "--", ".", *excluded)
     return None if status is None else bool(status)
 
