@@ -7,13 +7,14 @@ saves after every object (an interrupted run resumes), then prints and writes it
 A record is reused only while what produced it is unchanged: it carries the method's
 configuration hash (``method_config``), its start source (``source``: the checkpoint's name
 and hash, or ``labels``) and a ``fingerprint`` of the code that computes records
-(:data:`RECORD_CODE`), the validation protocol's version, the full checkpoint sha256 and the
+(:func:`record_code`), the validation protocol's version, the full checkpoint sha256 and the
 dataset manifest's sha256. A change to any of them makes the record stale, and it is run again.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import json
 import math
@@ -41,15 +42,19 @@ BASELINES = ("bimangrasp", "uni2bim")
 TABLE1_METHODS = ("uni2bim", "bimangrasp", "ddpm", "ours-joint", "ours-uni", "ours",
                   "ours-ray")
 GROUPS = ("seen", "unseen", "lamp", "basket")  # Table I columns
-#: the source files whose code turns a method configuration into an evaluation record (starts,
-#: energy, optimiser, hands, validator, labels): records are stale once any of them changes
-RECORD_CODE = (
-    "bidex_refine/energy.py", "bidex_refine/optimizer.py", "bidex_refine/initializations.py",
-    "bidex_refine/hand_pair.py", "bidex_refine/object_model.py",
-    "bidex_common/hand_kinematics.py", "bidex_sim_bridge/validator.py",
-    "bidex_sim_bridge/scene.py", "bidex_affordance/labels.py", "bidex_affordance/evaluation.py",
-    "bidex_affordance/inference.py", "bidex_refine/grasp_prior.py",
-)
+#: the modules that turn a method configuration into an evaluation record; every project file
+#: they import (bidex.code_closure: energy, optimiser, starts, hands, objects, validator,
+#: labels, the DDPM sampler) is part of a record's fingerprint
+RECORD_ROOTS = ("bidex_affordance/evaluation.py", "bidex_baselines/ddpm.py")
+
+
+@functools.cache
+def record_code() -> tuple[str, ...]:
+    """The source files whose code can change an evaluation record: records are stale once
+    any of them changes."""
+    from bidex.code_closure import imported_files
+
+    return imported_files(RECORD_ROOTS)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -92,7 +97,7 @@ def file_tag(path: str | Path) -> str:
 def record_fingerprint(code_sha: str, protocol: str, source_sha: str | None,
                        manifest_sha: str | None) -> str:  # fmt: skip
     """The hash a current record carries beside its method config: of the record code
-    (:func:`bidex.provenance.files_sha256` over RECORD_CODE), the validation protocol's
+    (:func:`bidex.provenance.files_sha256` over :func:`record_code`), the validation protocol's
     version, the start source's checkpoint sha256 and the dataset manifest's sha256."""
     text = json.dumps([code_sha, protocol, source_sha, manifest_sha])
     return hashlib.sha256(text.encode()).hexdigest()[:16]
@@ -260,7 +265,7 @@ def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[st
                             threads=args.threads)  # fmt: skip
     # what a current record of each method carries: its init source, its config hash and the
     # fingerprint of the code, protocol, checkpoint and labels that computed it
-    code_sha, protocol = files_sha256(RECORD_CODE), protocol_version()
+    code_sha, protocol = files_sha256(record_code()), protocol_version()
     manifest = Path(args.data) / "manifest.json"
     manifest_sha = sha256_file(manifest) if "labels" in tags and manifest.is_file() else None
     checksums = {key: sha256_file(path) for key, path in files.items()}

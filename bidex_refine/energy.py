@@ -167,8 +167,8 @@ def e_hand_hand(hands: HandPair, posed: PosedHands) -> torch.Tensor:
     checks only one). Evaluated only for pairs whose hands are within reach of each other
     and whose bounding spheres come within a probe radius, and there only for the probes
     inside the other hand's bounding sphere (grown by the probe's radius): every other
-    probe's SDF is at least its radius, so its penetration is exactly zero. This term was
-    half the energy's cost before the cut."""
+    probe's SDF is at least its radius, so its penetration is exactly zero: without the cut
+    this term dominates the energy's cost."""
     b = posed.probes.shape[0]
     centre = posed.spen.mean(2)  # [B, 2, 3]
     near = torch.nonzero((centre[:, 0] - centre[:, 1]).norm(dim=-1) < HAND_PAIR_RANGE)[:, 0]

@@ -168,7 +168,8 @@ def test_a_change_to_the_record_code_or_protocol_invalidates_records(
 
     code = tmp_path / "energy_stand_in.py"  # one more file of the record code, edited below
     code.write_text("WEIGHT = 1.0\n")
-    monkeypatch.setattr(eval_cmds, "RECORD_CODE", (*eval_cmds.RECORD_CODE, str(code)))
+    files = (*eval_cmds.record_code(), str(code))
+    monkeypatch.setattr(eval_cmds, "record_code", lambda: files)
     store, table = tmp_path / "eval_records.json", tmp_path / "table1.json"
     args = _args(tiny_dataset, tmp_path, "--objects", "box/010", "--methods", "bimangrasp")
 
