@@ -357,12 +357,16 @@ def test_a_namespaced_graph_runs_beside_the_root_one_with_its_config(graph, stat
         stats["rig_ready_s"] = round(rig.wait_ready(timeout=120.0), 2)
         p = Probe(RIG_PROBE, ros_env(DOMAIN), prelude=RIG_PRELUDE)
         try:
-            # both graphs' publishers are discovered independently: wait for the two clouds
+            # both graphs' endpoints are discovered independently, topics and services
+            # apart: wait for the two clouds and the two spawn services
             want = ("/rig/object/cloud", "/object/cloud")
+            services = ("/rig/sim/spawn_object", "/sim/spawn_object")
             deadline = time.monotonic() + 60.0
             while True:
                 g = p("graph", timeout=60.0)
-                if all(t in g["topics"] for t in want) or time.monotonic() > deadline:
+                found = all(t in g["topics"] for t in want) and \
+                    all(s in g["services"] for s in services)  # fmt: skip
+                if found or time.monotonic() > deadline:
                     break
                 time.sleep(0.5)
             assert g["topics"].get("/rig/object/cloud") == ["sensor_msgs/msg/PointCloud2"], g
