@@ -78,6 +78,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="table1/steps/table3: the splits to draw objects from; labels: the "
                         "splits to score (table2 always scores unseen and novel)")  # fmt: skip
     p.add_argument("--objects", nargs="+", help="explicit object ids (instead of --splits)")
+    p.add_argument("--set", default="library", choices=("library", "real"),
+                   help="the object set --splits draws from (bidex objects --set); give the "
+                        "real set its own --results")  # fmt: skip
     p.add_argument("--threads", type=int, default=1,
                    help="torch and rollout threads (one per process: run one process per "
                         "core, they share the record store)")  # fmt: skip
@@ -107,9 +110,9 @@ def _objects(args: argparse.Namespace) -> list[tuple[str, str]]:
     """(object id, split) in a balanced order: instance r of every category, r = 0, 1, ..."""
     from bidex_common.objects import list_objects
 
-    infos = list_objects(None)
+    infos = list_objects(None, object_set=getattr(args, "set", "library"))
     if args.objects:
-        split_of = {i.id: i.split for i in infos}
+        split_of = {i.id: i.split for i in list_objects(None, object_set="all")}
         unknown = [o for o in args.objects if o not in split_of]
         if unknown:
             raise SystemExit(f"error: unknown object ids {unknown} (see bidex objects)")
@@ -360,6 +363,13 @@ def _group_of(record: dict) -> str:
     return record["category"] if record["split"] == "novel" else record["split"]
 
 
+def _groups(records: list[dict]) -> tuple[str, ...]:
+    """Table I's columns: seen, unseen and one per novel category, the library's lamp and
+    basket always (their paper figures sit there), any other novel category evaluated after."""
+    novel = sorted({_group_of(r) for r in records} - set(GROUPS))
+    return GROUPS + tuple(novel)
+
+
 def _rate(records: list[dict], method: str, steps: int, group: str) -> dict | None:
     from bidex_affordance.evaluation import aggregate
 
@@ -396,14 +406,15 @@ def cmd_table1(args: argparse.Namespace) -> int:
     budgets = {m: _budgets(args, m in BASELINES) for m in methods}
     got = collect(args, methods, budgets)
     records = got.records
-    header = "| method | steps | " + " | ".join(GROUPS) + " | diversity (m) | paper (s/u/l/b) |"
-    rows, lines = [], [header, "|---" * (len(GROUPS) + 4) + "|"]
+    groups = _groups(records)
+    header = "| method | steps | " + " | ".join(groups) + " | diversity (m) | paper (s/u/l/b) |"
+    rows, lines = [], [header, "|---" * (len(groups) + 4) + "|"]
     for method in methods:
         main = budgets[method][-1]
         # baselines: their own 10K budget and the 1K budget of the keypoint methods
         shown = [main] + [b for b in budgets[method][:-1] if method in BASELINES and b == 1000]
         for steps in shown:
-            cells = {g: _rate(records, method, steps, g) for g in GROUPS}
+            cells = {g: _rate(records, method, steps, g) for g in groups}
             div = [c["diversity_m"] for c in cells.values() if c]
             paper = PAPER_TABLE1.get(method)
             paper_s = (" / ".join("—" if v is None else f"{v}" for v in paper[:4]) + f" @{paper[4]}"
@@ -411,7 +422,7 @@ def cmd_table1(args: argparse.Namespace) -> int:
             rows.append({"method": method, "steps": steps,
                          "groups": {g: c for g, c in cells.items()}, "paper": paper})  # fmt: skip
             div_s = f"{sum(div) / len(div):.3f}" if div else "—"
-            cells_s = " | ".join(_cell(cells[g]) for g in GROUPS)
+            cells_s = " | ".join(_cell(cells[g]) for g in groups)
             lines.append(f"| {method} | {steps} | {cells_s} | {div_s} | {paper_s} |")
     return _write_table(args, got, "table1", rows, lines)
 

@@ -267,12 +267,16 @@ class PipelineResult:
         return dict(self.timings)
 
 
-def reach_oversample(method: str) -> int:
-    """Keypoint pairs per candidate that ``method`` ranks by reachability (1: none)."""
+def keypoint_oversample(method: str) -> int:
+    """Keypoint pairs per candidate that ``method`` ranks before refining (1: none): by the
+    arms' reachability (``ReachConfig.oversample``), else by how much the starts collide
+    (``InitConfig.start_pool``)."""
     from bidex_refine.methods import METHODS
 
-    reach = METHODS[method].reach if method in METHODS else None
-    return reach.oversample if reach is not None else 1
+    if method not in METHODS:
+        return 1
+    reach = METHODS[method].reach
+    return reach.oversample if reach is not None else METHODS[method].init_config.start_pool
 
 
 def keypoint_method(method: str) -> bool:
@@ -348,8 +352,10 @@ async def run_pipeline(spec: GraspRequestSpec, stages: Stages,
                 return out
             n_pairs = (min(spec.n_candidates, config.affordance_max_pairs)
                        if spec.n_candidates > 0 else config.affordance_pairs)  # fmt: skip
-            # methods with the arms in generation rank more pairs than they refine
-            n_pairs = min(n_pairs * reach_oversample(spec.method), config.affordance_max_pairs)
+            # methods with a start pool or the arms in generation rank more pairs than they
+            # refine
+            n_pairs = min(n_pairs * keypoint_oversample(spec.method),
+                          config.affordance_max_pairs)  # fmt: skip
             first, second = await timed("affordance", lambda: stages.affordance.keypoints(
                 cloud, n_pairs, spec.seed))
             out.first_keypoints, out.second_keypoints = first, second

@@ -38,7 +38,13 @@ from bidex_affordance.inference import (
 from bidex_affordance.synthesis import EnergyFilter, wrist_diversity
 from bidex_refine.energy import GraspEnergy
 from bidex_refine.hand_pair import HandPair
-from bidex_refine.initializations import initial_state, keypoint_init, random_init
+from bidex_refine.initializations import (
+    initial_state,
+    keypoint_init,
+    least_colliding,
+    random_init,
+    start_collision,
+)
 from bidex_refine.methods import get_method
 from bidex_refine.object_model import ObjectModel
 from bidex_refine.optimizer import optimize
@@ -129,14 +135,19 @@ def prepare_run(method_name: str, asset, settings: EvalSettings, sources: InitSo
     """Start poses, active contacts and the energy of ``method_name`` on ``asset``."""
     method = get_method(method_name)
     n, seed = settings.candidates, settings.seed
-    (pos, rot, q), first_hand, pairs = start_poses(method_name, asset, n, seed, sources)
+    pool = method.init_config.start_pool if method.init == "keypoints" else 1
+    (pos, rot, q), first_hand, pairs = start_poses(method_name, asset, n * pool, seed, sources)
     hands = HandPair()
     obj = ObjectModel.from_asset(asset)
     nearest = method.init_config.contacts == "nearest"
     pose, idx = initial_state(hands, pos, rot, q, seed,
                               obj.signed_distance if nearest else None)  # fmt: skip
-    return PreparedRun(hands, GraspEnergy(obj, method.energy, hands), pose, idx, first_hand,
-                       pairs)  # fmt: skip
+    energy = GraspEnergy(obj, method.energy, hands)
+    if pool > 1:
+        keep = least_colliding(start_collision(energy, pose, idx), n)
+        pose, idx, first_hand = pose[keep], idx[keep], first_hand[keep]
+        pairs = pairs.take(keep) if pairs is not None else None
+    return PreparedRun(hands, energy, pose, idx, first_hand, pairs)
 
 
 def classify_failures(asset, reasons: Sequence[str], pairs: KeypointPairs | None,

@@ -30,6 +30,11 @@ class KeypointPairs:
     def __len__(self) -> int:
         return len(self.keypoints)
 
+    def take(self, index: np.ndarray) -> KeypointPairs:
+        """The pairs at ``index`` (an index array into the B pairs)."""
+        return KeypointPairs(self.keypoints[index], self.first_hand[index],
+                             self.first_index[index], self.second_index[index])  # fmt: skip
+
 
 def pairs_by_y(points: np.ndarray, first_index: np.ndarray, second_index: np.ndarray
                ) -> KeypointPairs:  # fmt: skip

@@ -46,6 +46,11 @@ class InitConfig:
     # active contacts at the start: "random" (DexGraspNet) or "nearest" (the contact
     # candidates nearest the surface, one per body: the links that face it)
     contacts: str = "random"
+    # keypoints: draw this many times the candidates' keypoint pairs, build every start and
+    # keep the candidates whose starts collide least (object, other hand, own fingers: see
+    # start_collision). A start through a thin wall or into the other hand stays there; 1 =
+    # no pool
+    start_pool: int = 1
 
     def __post_init__(self) -> None:
         if self.start not in ("ray", "prior"):
@@ -54,6 +59,8 @@ class InitConfig:
             raise ValueError(f"contacts must be 'random' or 'nearest', got {self.contacts!r}")
         if not 0.0 <= self.prior_open <= 1.0:
             raise ValueError(f"prior_open must be in [0, 1], got {self.prior_open}")
+        if not (isinstance(self.start_pool, int) and self.start_pool >= 1):
+            raise ValueError(f"start_pool must be a positive integer, got {self.start_pool!r}")
 
 
 def palm_center_local(side: str) -> np.ndarray:
@@ -302,3 +309,25 @@ def initial_state(hands: HandPair, pos: np.ndarray, rot: np.ndarray, joints: np.
     idx = torch.randint(hands.n_contact_candidates, (pose.shape[0], 2, N_ACTIVE_CONTACTS),
                         generator=gen)  # fmt: skip
     return pose, idx
+
+
+def start_collision(energy, pose: torch.Tensor, contact_idx: torch.Tensor) -> np.ndarray:
+    """How much each start [B, 2, 31] collides -> [B]: the weighted penetration terms of
+    ``energy`` (a :class:`bidex_refine.energy.GraspEnergy`): hand-object (``pen``),
+    hand-hand and self-penetration, summed over both hands. The other terms (contact
+    distance, force closure, joint limits) are what a short refinement fixes; a collision
+    through a thin wall or into the other hand it seldom undoes."""
+    with torch.no_grad():
+        terms = energy.terms(pose, contact_idx)
+    cfg = energy.config
+    total = (cfg.w_pen * terms["pen"] + cfg.w_hand_hand * terms["hand_hand"]
+             + cfg.w_spen * terms["spen"])  # fmt: skip
+    return total.sum(-1).double().numpy()
+
+
+def least_colliding(collision: np.ndarray, n: int) -> np.ndarray:
+    """Indices of the ``n`` least colliding starts (``start_collision``), in their drawn
+    order; NaN ranks last."""
+    collision = np.where(np.isfinite(collision), collision, np.inf)
+    keep = np.argsort(collision, kind="stable")[:n]
+    return np.sort(keep)

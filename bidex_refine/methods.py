@@ -42,7 +42,11 @@ _SURFACE_NORMAL = InitConfig(normal_weight=1.0)
 # only (scripts/tune_prior_start.py, results/tune_prior_rerank.json: six seen objects, 72
 # candidates, valid at 10/100/1K steps, random draw -> rerank: ours 8/29/45 -> 31/41/43,
 # oracle 7/14/29 -> 17/29/44).
-_PRIOR_START = InitConfig(start="prior", contacts="nearest", prior_rerank=True)
+# From four times the keypoint pairs a method refines, it keeps the starts that collide least
+# (start_pool: through thin walls, into the other hand). Chosen on seen objects only
+# (scripts/tune_prior_start.py, results/tune_start_pool.json: eight seen objects, 128
+# candidates, valid at 10/100/1K steps).
+_PRIOR_START = InitConfig(start="prior", contacts="nearest", prior_rerank=True, start_pool=4)
 # A start that is nearly a grasp needs a local search, not BimanGrasp's hot one (T0 = 18
 # throws the retrieved pose away in the first hundred steps). Chosen on seen objects only
 # (scripts/tune_prior_start.py, results/tune_prior_start.json: ours on six seen objects, 72
@@ -79,7 +83,9 @@ METHODS: dict[str, MethodConfig] = {
     ),
     "ours-reach": MethodConfig(
         "ours-reach", "keypoints", keypoint_source="model", default_steps=1000,
-        init_config=_PRIOR_START, annealing=_PRIOR_ANNEALING, reach=ReachConfig(),
+        # its pool is the reach ranking (ReachConfig.oversample), not the collision one
+        init_config=replace(_PRIOR_START, start_pool=1), annealing=_PRIOR_ANNEALING,
+        reach=ReachConfig(),
         description="ours with the arms in generation: keypoint pairs and hand assignments "
                     "ranked by the arms' reachability field, which also enters the energy "
                     "(base-frame clouds only: the graph and bidex trials)",

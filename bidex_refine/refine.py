@@ -38,7 +38,13 @@ from bidex_common.grasp import FRAMES, BimanualGrasp
 from bidex_common.hand import SIDES
 from bidex_refine.energy import GraspEnergy
 from bidex_refine.hand_pair import HandPair
-from bidex_refine.initializations import initial_state, keypoint_init, random_init
+from bidex_refine.initializations import (
+    initial_state,
+    keypoint_init,
+    least_colliding,
+    random_init,
+    start_collision,
+)
 from bidex_refine.methods import METHODS, get_method
 from bidex_refine.object_model import CloudGeometry, ObjectModel
 from bidex_refine.optimizer import optimize
@@ -239,7 +245,9 @@ def refine_cloud(points, normals, first_keypoints=(), second_keypoints=(),
             take = np.arange(max(n, len(pairs))) % len(pairs)
         else:
             pairs, pair_first = assign_hands(first, second, config.hand_assignment, layout)
-            take = np.arange(n) % len(pairs)
+            # a start pool: every pair is started, the least colliding n are refined
+            pool = method.init_config.start_pool > 1
+            take = np.arange(max(n, len(pairs)) if pool else n) % len(pairs)
         keypoints, first_hand = pairs[take], pair_first[take]
     t_grid = time.perf_counter()
     obj = object_model or ObjectModel.from_geometry(geo, config.grid_resolution, config.grid_pad)
@@ -269,6 +277,10 @@ def refine_cloud(points, normals, first_keypoints=(), second_keypoints=(),
     nearest = method.init_config.contacts == "nearest"
     pose, idx = initial_state(hands, pos, rot, q, config.seed,
                               obj.signed_distance if nearest else None)  # fmt: skip
+    if method.reach is None and len(pose) > n:  # the start pool (InitConfig.start_pool)
+        keep = least_colliding(start_collision(GraspEnergy(obj, energy_config, hands), pose,
+                                               idx), n)  # fmt: skip
+        pose, idx, first_hand = pose[keep], idx[keep], first_hand[keep]
     t_opt = time.perf_counter()
     threads_before = torch.get_num_threads()
     if config.torch_threads:

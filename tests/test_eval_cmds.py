@@ -265,3 +265,22 @@ def test_wilson_interval_and_the_ratio_bootstrap():
     lo, hi = _ratio_interval(a, b, "rate")
     assert lo < a["n_success"] / b["n_success"] < hi and lo > 1.5
     assert _pooled(records, "c", 1000, objs) is None
+
+
+def test_the_real_set_is_drawn_by_split_and_its_ids_are_known():
+    import argparse
+
+    from bidex.eval_cmds import _groups, _objects
+    from bidex_common.objects import list_objects
+
+    args = argparse.Namespace(objects=None, splits="unseen,novel", per_category=1, quick=False,
+                              set="real")  # fmt: skip
+    chosen = _objects(args)
+    real = {i.id: i for i in list_objects(None, object_set="real")}
+    assert chosen and all(oid in real and real[oid].split == split for oid, split in chosen)
+    novel_categories = {real[o].category for o, s in chosen if s == "novel"}
+    assert len(novel_categories) >= 2
+    explicit = argparse.Namespace(objects=[chosen[0][0], "box/010"], set="library")
+    assert _objects(explicit) == [chosen[0], ("box/010", "unseen")]
+    records = [{"split": "novel", "category": c} for c in novel_categories]
+    assert set(_groups(records)) == {"seen", "unseen", "lamp", "basket", *novel_categories}

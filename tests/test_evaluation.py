@@ -90,3 +90,24 @@ def test_label_pairs_are_read_from_the_objects_shards_and_a_bad_shard_is_named(t
     dst.write_bytes(b"truncated")
     with pytest.raises(ValueError, match="box_000.npz: unreadable"):
         load_label_pairs(tmp_path, ["box/000"])
+
+
+def test_a_start_pool_draws_more_pairs_and_keeps_the_candidates():
+    from bidex.paths import ROOT
+    from bidex_affordance.checkpoint import load_checkpoint
+    from bidex_affordance.defaults import AFFORDANCE_CHECKPOINT, GRASP_PRIOR
+    from bidex_affordance.evaluation import EvalSettings, InitSources, prepare_run
+    from bidex_refine.grasp_prior import load_prior_cached
+    from bidex_refine.initializations import start_collision
+    from bidex_refine.methods import get_method
+
+    assert get_method("ours").init_config.start_pool > 1
+    asset = load_object("box/000")
+    sources = InitSources(model=load_checkpoint(ROOT / AFFORDANCE_CHECKPOINT)[0],
+                          prior=load_prior_cached(ROOT / GRASP_PRIOR))  # fmt: skip
+    run = prepare_run("ours", asset, EvalSettings(candidates=3), sources)
+    assert run.pose.shape[0] == 3 and len(run.pairs) == 3 and len(run.first_hand) == 3
+    # the same seed keeps the same three
+    kept = start_collision(run.energy, run.pose, run.contact_idx).sum()
+    raw = prepare_run("ours", asset, EvalSettings(candidates=3), sources)
+    assert np.isclose(start_collision(raw.energy, raw.pose, raw.contact_idx).sum(), kept)

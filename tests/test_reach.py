@@ -9,7 +9,7 @@ import torch
 from grasp_fixtures import BOX_ON_TABLE, box_cloud_on_table
 
 from bidex.paths import ROOT
-from bidex.pipeline import reach_oversample
+from bidex.pipeline import keypoint_oversample
 from bidex_arm_ik.reach_field import REACH_FIELD, load_field_cached
 from bidex_refine.energy import GraspEnergy
 from bidex_refine.hand_pair import HandPair
@@ -66,7 +66,8 @@ def test_methods_without_the_arms_keep_their_fingerprint():
     assert ours.reach is None and "reach" not in str(asdict(ours)["init_config"])
     reach = METHODS["ours-reach"]
     assert method_fingerprint(reach) != method_fingerprint(ours)
-    assert method_fingerprint(get_method("ours", reach=ReachConfig())) == method_fingerprint(reach)
+    same = get_method("ours", reach=ReachConfig(), init_config=reach.init_config)
+    assert method_fingerprint(same) == method_fingerprint(reach)
 
 
 def test_the_reach_term_joins_the_energy_with_a_gradient(field, cloud):
@@ -116,6 +117,7 @@ def test_ours_reach_starts_are_more_reachable_than_ours_on_the_same_keypoints(cl
 
 
 def test_the_pipeline_asks_reach_methods_for_more_pairs():
-    assert reach_oversample("ours-reach") == METHODS["ours-reach"].reach.oversample > 1
-    assert reach_oversample("ours") == 1
-    assert reach_oversample("no-such-method") == 1
+    assert keypoint_oversample("ours-reach") == METHODS["ours-reach"].reach.oversample > 1
+    assert keypoint_oversample("ours") == METHODS["ours"].init_config.start_pool
+    assert keypoint_oversample("ours-ray") == 1
+    assert keypoint_oversample("no-such-method") == 1

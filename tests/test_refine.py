@@ -21,9 +21,11 @@ from bidex_refine.initializations import (
     InitConfig,
     initial_state,
     keypoint_init,
+    least_colliding,
     open_pose,
     palm_center_local,
     random_init,
+    start_collision,
 )
 from bidex_refine.methods import METHODS, get_method
 from bidex_refine.object_model import ObjectModel
@@ -333,6 +335,26 @@ def test_keypoint_init_places_palms_at_offset_facing_the_centre(box):
         keypoint_init(box, np.full((1, 2, 3), np.nan), 0)
     with pytest.raises(ValueError, match=r"\[B, 2, 3\]"):
         keypoint_init(box, np.zeros((4, 3)), 0)
+
+
+def test_the_start_pool_keeps_the_starts_that_collide_least(box, box_model):
+    kp = np.array([[[0.08, 0.0, 0.0], [-0.08, 0.0, 0.0]]] * 3)
+    outside = keypoint_init(box, kp, seed=0)  # palms 5 cm out
+    inside = keypoint_init(box, kp, seed=0, config=InitConfig(keypoint_offset=-0.04))
+    hands = HandPair()
+    # drawn order: inside, outside, inside, outside, ...
+    pos, rot, q = (np.stack([a, b], 1).reshape(6, *a.shape[1:])
+                   for a, b in zip(inside, outside, strict=True))  # fmt: skip
+    pose, idx = initial_state(hands, pos, rot, q, 0)
+    collision = start_collision(GraspEnergy(box_model, hands=hands), pose, idx)
+    assert collision.shape == (6,)
+    assert collision[0::2].min() > 100 * collision[1::2].max()
+    assert least_colliding(collision, 3).tolist() == [1, 3, 5]  # the free ones, in order
+    collision[1] = np.nan  # a non-finite start ranks last
+    kept = least_colliding(collision, 3).tolist()
+    assert 1 not in kept and {3, 5} <= set(kept)
+    with pytest.raises(ValueError, match="start_pool"):
+        InitConfig(start_pool=0)
 
 
 def test_keypoint_init_normal_weight_tilts_the_approach_to_the_surface_normal(box):

@@ -170,3 +170,15 @@ def test_bad_configs_are_refine_errors():
         RefineConfig(n_candidates=0)
     with pytest.raises(RefineError, match="steps"):
         RefineConfig(steps=-1)
+
+
+def test_a_start_pool_refines_the_candidates_from_more_pairs(cloud, keypoints, prior):
+    from bidex_refine.methods import METHODS
+
+    pts, nrm = cloud
+    plus_y, minus_y = keypoints
+    assert METHODS["ours"].init_config.start_pool > 1
+    cfg = RefineConfig(steps=2, n_candidates=2, grid_resolution=24, hand_assignment="by_y")
+    res = refine_cloud(pts, nrm, [plus_y] * 5, [minus_y] * 5, cfg, prior=prior,
+                       frame="object")  # fmt: skip
+    assert res.n_candidates == 2 and len(res) == 2
