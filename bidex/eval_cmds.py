@@ -364,10 +364,11 @@ def _group_of(record: dict) -> str:
 
 
 def _groups(records: list[dict]) -> tuple[str, ...]:
-    """Table I's columns: seen, unseen and one per novel category, the library's lamp and
-    basket always (their paper figures sit there), any other novel category evaluated after."""
-    novel = sorted({_group_of(r) for r in records} - set(GROUPS))
-    return GROUPS + tuple(novel)
+    """Table I's columns: seen, unseen and one per novel category evaluated, the paper's
+    (lamp, basket) first."""
+    present = {_group_of(r) for r in records}
+    novel = [g for g in GROUPS[2:] if g in present] + sorted(present - set(GROUPS))
+    return GROUPS[:2] + tuple(novel)
 
 
 def _rate(records: list[dict], method: str, steps: int, group: str) -> dict | None:

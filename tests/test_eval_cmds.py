@@ -55,7 +55,7 @@ def test_table3_then_table1_and_steps_share_records(tiny_dataset, tmp_path):
     t1 = json.loads((tmp_path / "table1.json").read_text())
     ours = next(r for r in t1["rows"] if r["method"] == "ours")
     assert ours["groups"]["seen"]["n"] == 2 and ours["groups"]["unseen"]["n"] == 2
-    assert ours["groups"]["lamp"] is None
+    assert ours["groups"].get("lamp") is None
 
 
 def test_unknown_method_and_object_are_clear_errors(tiny_dataset, tmp_path):
@@ -283,4 +283,6 @@ def test_the_real_set_is_drawn_by_split_and_its_ids_are_known():
     explicit = argparse.Namespace(objects=[chosen[0][0], "box/010"], set="library")
     assert _objects(explicit) == [chosen[0], ("box/010", "unseen")]
     records = [{"split": "novel", "category": c} for c in novel_categories]
-    assert set(_groups(records)) == {"seen", "unseen", "lamp", "basket", *novel_categories}
+    assert set(_groups(records)) == {"seen", "unseen", *novel_categories}
+    library = [{"split": "novel", "category": c} for c in ("basket", "lamp")]
+    assert _groups(library) == ("seen", "unseen", "lamp", "basket")
