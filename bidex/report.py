@@ -31,7 +31,8 @@ Results = dict[str, dict[str, Any]]  # file name (without .json) -> its content
 def load_results(results_dir: Path = RESULTS_DIR, tracked_only: bool = False) -> Results:
     """Every ``*.json`` under ``results_dir``, by stem, in name order; ``tracked_only``: only
     those git tracks (what a fresh clone holds; files still being written are left out)."""
-    paths = sorted(results_dir.glob("*.json"))
+    # one folder down: results of another object set (results/real/: the real-object set)
+    paths = sorted(results_dir.glob("*.json")) + sorted(results_dir.glob("*/*.json"))
     if tracked_only:
         import subprocess
 
@@ -39,7 +40,8 @@ def load_results(results_dir: Path = RESULTS_DIR, tracked_only: bool = False) ->
                                 capture_output=True, text=True, check=True).stdout.split()
         tracked = {(results_dir / name).resolve() for name in listed}
         paths = [p for p in paths if p.resolve() in tracked]
-    return {p.stem: json.loads(p.read_text()) for p in paths}
+    return {p.relative_to(results_dir).with_suffix("").as_posix(): json.loads(p.read_text())
+            for p in paths}  # fmt: skip
 
 
 # --- formatting --------------------------------------------------------------------------------
@@ -72,14 +74,23 @@ def _plot(results: Results, name: str, data: dict, title: str) -> list[str]:
 
 
 # --- sections ------------------------------------------------------------------------------------
+def _table1_groups(data: dict) -> tuple[str, ...]:
+    """The library's columns, or for another object set its own novel categories."""
+    present = {g for r in data["rows"] for g, c in r["groups"].items() if c}
+    if present <= set(TABLE1_GROUPS):
+        return TABLE1_GROUPS
+    return TABLE1_GROUPS[:2] + tuple(sorted(present - set(TABLE1_GROUPS[:2])))
+
+
 def _table1(data: dict) -> list[str]:
     rows = []
+    groups = _table1_groups(data)
     for r in data["rows"]:
         paper = r.get("paper")
         paper_s = " / ".join("—" if v is None else str(v) for v in paper[:4]) if paper else "—"
         rows.append([r["method"], str(r["steps"])]
-                    + [_pct(r["groups"].get(g)) for g in TABLE1_GROUPS] + [paper_s])  # fmt: skip
-    out = _table(["method", "steps", *TABLE1_GROUPS, "paper (s/u/l/b)"], rows)
+                    + [_pct(r["groups"].get(g)) for g in groups] + [paper_s])  # fmt: skip
+    out = _table(["method", "steps", *groups, "paper (s/u/l/b)"], rows)
     out += ["", f"Success (valid / candidates), {data.get('candidates_per_object')} candidates "
             "per object and method; paper: its Table I (Isaac Gym validator)."]
     return out + _normal_start_ablation(data) + _skipped(data)
@@ -414,6 +425,9 @@ SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
     "table2": ("Table II: affordance prediction (shipped model)", _table2),
     "steps": ("Fig. 3: success against optimiser steps", _steps),
     "table3": ("Table III: oracle keypoints and failure modes", _table3),
+    "real/targets": ("Real objects: the affordance start's claims, with intervals", _targets),
+    "real/table1": ("Real objects: Table I on real household meshes", _table1),
+    "real/steps": ("Real objects: success against optimiser steps", _steps),
     "sim_trials": ("Simulated trials: perception to lift, in process", _sim_trials),
     "sim_trials_through_graph": ("Simulated trials in process and through the graph",
                                  _sim_trials_through_graph),
@@ -582,7 +596,8 @@ def build_report(results: Results) -> str:
            "last commit that touched the file, and what was not recorded is left empty.", "",
            "## Headline figures", "", *headline_lines(results), ""]
     order = [s for s in SECTIONS if s in results] + sorted(
-        s for s in results if s not in SECTIONS and s not in MERGED_PARTS and s != "eval_records")
+        s for s in results if s not in SECTIONS and s not in MERGED_PARTS
+        and Path(s).name != "eval_records")  # fmt: skip
     for stem in order:
         data = results[stem]
         title, section = SECTIONS.get(stem, (f"{stem}", _generic))
@@ -597,6 +612,10 @@ def build_report(results: Results) -> str:
                 "method, object and step budget) that Tables I and III and Fig. 3 are views "
                 "of; a record is reused only while its method config and fingerprint match "
                 "(docs/testing.md).", "", _provenance_line(store), ""]
+    for stem in sorted(s for s in results if s.endswith("/eval_records")):
+        out += [f"`results/{stem}.json` holds {len(results[stem]['records'])} records of "
+                f"the `{Path(stem).parent}` object set.", "", _provenance_line(results[stem]),
+                ""]  # fmt: skip
     parts = [s for s in MERGED_PARTS if s in results]
     if parts:
         out += ["## Parts merged into other files", ""]

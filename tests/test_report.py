@@ -117,3 +117,23 @@ def test_bidex_report_writes_checks_and_updates_a_headline_block(tmp_path, monke
     assert main([*args, "--check"]) == 0
     page.write_text(page.read_text() + "a hand edit\n")
     assert main([*args, "--check"]) == 1
+
+
+def test_another_object_sets_results_get_their_own_sections(tmp_path):
+    results = tmp_path / "results"
+    _write_results(results)
+    rows = [{"method": "ours", "steps": 1000, "paper": None,
+             "groups": {"seen": None, "unseen": _agg(3, 10), "toy": _agg(1, 4)}}]
+    (results / "real").mkdir()
+    (results / "real" / "table1.json").write_text(json.dumps(
+        {"command": "bidex eval table1 --set real", "candidates_per_object": 2, "rows": rows}))
+    (results / "real" / "eval_records.json").write_text(json.dumps({"records": [{}, {}]}))
+    loaded = load_results(results)
+    assert {"real/table1", "real/eval_records", "table1"} <= set(loaded)
+    page = build_report(loaded)
+    assert "## Real objects: Table I on real household meshes" in page
+    assert "`results/real/table1.json`: `bidex eval table1 --set real`" in page
+    assert "| method | steps | seen | unseen | toy | paper (s/u/l/b) |" in page
+    assert "| ours | 1000 | — | 30.0 % (3/10) | 25.0 % (1/4) | — |" in page
+    assert "`results/real/eval_records.json` holds 2 records" in page
+    assert "## real/eval_records" not in page
