@@ -460,6 +460,8 @@ SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
     "tune_prior_rerank": ("Choosing the grasp-ready start's record: random draw or least "
                           "penetrating (seen objects)", _tune),
     "tune_prior_start": ("Choosing the grasp-ready start's annealing (seen objects)", _tune),
+    "tune_start_pool": ("Choosing the start pool: keypoint pairs per refined candidate (seen "
+                        "objects)", _tune),
     "reach_field": ("The arms' reachability field (ours-reach)", _reach_field),
     "tune_reach": ("Choosing ours-reach's reach weight (seen objects' trials)", _tune_reach),
 }
