@@ -425,7 +425,42 @@ def cmd_table1(args: argparse.Namespace) -> int:
             div_s = f"{sum(div) / len(div):.3f}" if div else "—"
             cells_s = " | ".join(_cell(cells[g]) for g in groups)
             lines.append(f"| {method} | {steps} | {cells_s} | {div_s} | {paper_s} |")
-    return _write_table(args, got, "table1", rows, lines)
+    shown = [(r["method"], r["steps"]) for r in rows]
+    categories = by_category(records, shown)
+    lines += ["", "| category | split | objects | " + " | ".join(f"{m}@{s}" for m, s in shown)
+              + " | commonest failures of ours |", "|---" * (len(shown) + 4) + "|"]
+    for c in categories:
+        cells_s = " | ".join(_cell(c["methods"].get(f"{m}@{s}")) for m, s in shown)
+        why = ", ".join(f"{k} {v}" for k, v in c["ours_failures"].items()) or "—"
+        lines.append(f"| {c['category']} | {c['split']} | {c['n_objects']} | {cells_s} | {why} |")
+    return _write_table(args, got, "table1", rows, lines, {"categories": categories})
+
+
+def by_category(records: list[dict], shown: list[tuple[str, int]]) -> list[dict]:
+    """Per object category (and split): each (method, steps)'s pooled success and the three
+    commonest verdicts of ours' failures (validator reasons; ``slip:*`` counted together)."""
+    from collections import Counter
+
+    from bidex_affordance.evaluation import aggregate
+
+    out = []
+    for split, category in sorted({(r["split"], r["category"]) for r in records},
+                                  key=lambda sc: (("seen", "unseen", "novel").index(sc[0])
+                                                  if sc[0] in ("seen", "unseen", "novel")
+                                                  else 3, sc[1])):  # fmt: skip
+        mine = [r for r in records if r["split"] == split and r["category"] == category]
+        cells = {f"{m}@{s}": aggregate(mine, m, s) for m, s in shown}
+        main = max((s for m, s in shown if m == "ours"), default=None)
+        failures: Counter = Counter()
+        for r in mine:
+            if r["method"] == "ours" and r["steps"] == main:
+                for reason, count in r.get("reasons", {}).items():
+                    failures[reason.split(":")[0]] += count
+        out.append({"category": category, "split": split,
+                    "n_objects": len({r["object"] for r in mine}),
+                    "methods": {k: v for k, v in cells.items() if v},
+                    "ours_failures": dict(failures.most_common(3))})  # fmt: skip
+    return out
 
 
 def cmd_steps(args: argparse.Namespace) -> int:

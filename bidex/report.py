@@ -93,7 +93,22 @@ def _table1(data: dict) -> list[str]:
     out = _table(["method", "steps", *groups, "paper (s/u/l/b)"], rows)
     out += ["", f"Success (valid / candidates), {data.get('candidates_per_object')} candidates "
             "per object and method; paper: its Table I (Isaac Gym validator)."]
-    return out + _normal_start_ablation(data) + _skipped(data)
+    return out + _categories(data) + _normal_start_ablation(data) + _skipped(data)
+
+
+def _categories(data: dict) -> list[str]:
+    """Table I per object category, where the file has the breakdown."""
+    cats = data.get("categories")
+    if not cats:
+        return []
+    shown = [f"{r['method']}@{r['steps']}" for r in data["rows"]]
+    rows = [[c["category"], c["split"], str(c["n_objects"])]
+            + [_pct(c["methods"].get(k)) for k in shown]
+            + [", ".join(f"{k} {v}" for k, v in c["ours_failures"].items()) or "—"]
+            for c in cats]  # fmt: skip
+    return ["", "Per category (the validator's verdicts of ours' failed candidates: "
+            "`energy_filter` = stopped before simulation):", ""] + _table(
+        ["category", "split", "objects", *shown, "commonest failures of ours"], rows)
 
 
 def _normal_start_ablation(data: dict) -> list[str]:

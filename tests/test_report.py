@@ -125,8 +125,11 @@ def test_another_object_sets_results_get_their_own_sections(tmp_path):
     rows = [{"method": "ours", "steps": 1000, "paper": None,
              "groups": {"seen": None, "unseen": _agg(3, 10), "toy": _agg(1, 4)}}]
     (results / "real").mkdir()
+    categories = [{"category": "toy", "split": "novel", "n_objects": 1,
+                   "methods": {"ours@1000": _agg(1, 4)}, "ours_failures": {"slip": 3}}]
     (results / "real" / "table1.json").write_text(json.dumps(
-        {"command": "bidex eval table1 --set real", "candidates_per_object": 2, "rows": rows}))
+        {"command": "bidex eval table1 --set real", "candidates_per_object": 2, "rows": rows,
+         "categories": categories}))
     (results / "real" / "eval_records.json").write_text(json.dumps({"records": [{}, {}]}))
     loaded = load_results(results)
     assert {"real/table1", "real/eval_records", "table1"} <= set(loaded)
@@ -135,5 +138,6 @@ def test_another_object_sets_results_get_their_own_sections(tmp_path):
     assert "`results/real/table1.json`: `bidex eval table1 --set real`" in page
     assert "| method | steps | seen | unseen | toy | paper (s/u/l/b) |" in page
     assert "| ours | 1000 | — | 30.0 % (3/10) | 25.0 % (1/4) | — |" in page
+    assert "| toy | novel | 1 | 25.0 % (1/4) | slip 3 |" in page
     assert "`results/real/eval_records.json` holds 2 records" in page
     assert "## real/eval_records" not in page
