@@ -551,6 +551,15 @@ def headline_lines(results: Results) -> list[str]:
                          f"at 1K steps, BimanGrasp {_pct_cell(novel[1])} at 10K"
                          + (" (why ours falls short there: docs/diagnosis.md)."
                             if novel[0]["rate"] < novel[1]["rate"] else "."))  # fmt: skip
+    real = results.get("real/table1")
+    ours, base_1k, base_10k = (_row(real, method=m, steps=s) for m, s in (
+        ("ours", 1000), ("bimangrasp", 1000), ("bimangrasp", 10000)))  # fmt: skip
+    if ours and base_1k and base_10k and ours["groups"].get("unseen"):
+        per_obj = max(int(real.get("candidates_per_object") or 1), 1)
+        lines.append(f"- **Real meshes**, {ours['groups']['unseen']['n'] // per_obj} unseen "
+                     f"household objects: ours {_pct(ours['groups']['unseen'])} at 1K steps; "
+                     f"BimanGrasp {_pct(base_1k['groups'].get('unseen'))} at 1K, "
+                     f"{_pct(base_10k['groups'].get('unseen'))} at 10K.")  # fmt: skip
     t2 = results.get("table2")
     first, second = _row(t2, setting="first", split="unseen"), _row(t2, setting="second_gt",
                                                                    split="unseen")  # fmt: skip
@@ -578,7 +587,8 @@ def headline_lines(results: Results) -> list[str]:
 
 #: the graph benches in the headline: the paper's start and the arms in generation
 GRAPH_HEADLINES = ("bench_graph", "bench_graph_ours_reach")
-HEADLINE_SOURCES = ("table1", "targets", "table2", "table3", "sim_trials", *GRAPH_HEADLINES)
+HEADLINE_SOURCES = ("table1", "targets", "real/table1", "table2", "table3", "sim_trials",
+                    *GRAPH_HEADLINES)
 
 
 def headline_block(results: Results) -> str:

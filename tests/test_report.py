@@ -123,7 +123,10 @@ def test_another_object_sets_results_get_their_own_sections(tmp_path):
     results = tmp_path / "results"
     _write_results(results)
     rows = [{"method": "ours", "steps": 1000, "paper": None,
-             "groups": {"seen": None, "unseen": _agg(3, 10), "toy": _agg(1, 4)}}]
+             "groups": {"seen": None, "unseen": _agg(3, 10), "toy": _agg(1, 4)}}] + [
+        {"method": "bimangrasp", "steps": s, "paper": None,
+         "groups": {"seen": None, "unseen": _agg(k, 10), "toy": _agg(0, 4)}}
+        for s, k in ((1000, 1), (10000, 4))]  # fmt: skip
     (results / "real").mkdir()
     categories = [{"category": "toy", "split": "novel", "n_objects": 1,
                    "methods": {"ours@1000": _agg(1, 4)}, "ours_failures": {"slip": 3}}]
@@ -138,6 +141,8 @@ def test_another_object_sets_results_get_their_own_sections(tmp_path):
     assert "`results/real/table1.json`: `bidex eval table1 --set real`" in page
     assert "| method | steps | seen | unseen | toy | paper (s/u/l/b) |" in page
     assert "| ours | 1000 | — | 30.0 % (3/10) | 25.0 % (1/4) | — |" in page
-    assert "| toy | novel | 1 | 25.0 % (1/4) | slip 3 |" in page
+    assert "| toy | novel | 1 | 25.0 % (1/4) | — | — | slip 3 |" in page
     assert "`results/real/eval_records.json` holds 2 records" in page
     assert "## real/eval_records" not in page
+    assert ("- **Real meshes**, 5 unseen household objects: ours 30.0 % (3/10) at 1K steps; "
+            "BimanGrasp 10.0 % (1/10) at 1K, 40.0 % (4/10) at 10K.") in headline_lines(loaded)
