@@ -255,7 +255,7 @@ def cmd_datagen(args: argparse.Namespace) -> int:
                              "library and real ids; `bidex objects --set all` lists them)")
         ids = args.objects
     else:
-        ids = [o.id for o in list_objects(args.split)]
+        ids = [o.id for o in list_objects(args.split, object_set=args.set)]
     if args.limit:
         ids = ids[: args.limit]
     from bidex_refine.methods import get_method
@@ -404,6 +404,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("datagen", help="build the affordance dataset (resumable, parallel)")
     p.add_argument("--split", default="seen", choices=["seen", "unseen", "novel"])
+    p.add_argument("--set", default="library", choices=["library", "real"],
+                   help="the object set --split draws from (bidex objects --set)")  # fmt: skip
     p.add_argument("--objects", nargs="+", help="explicit object ids (default: the split)")
     p.add_argument("--limit", type=int, default=0, help="only the first N objects")
     p.add_argument("--method", default="bimangrasp")

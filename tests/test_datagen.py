@@ -422,3 +422,13 @@ def test_plan_counts_the_chunks_left_and_prices_them_from_the_recorded_timings(t
     odd = plan_datagen(tmp_path / "odd", target, ids[:1])
     assert odd["chunks_left"] == 3 and odd["objects_started"] == 0
     assert odd["cost_from"] == "chunk timings"  # its chunks were still timed
+
+
+def test_a_split_of_the_real_set_is_planned(tmp_path, capsys):
+    from bidex_common.objects import list_objects
+
+    seen = [o for o in list_objects("seen", object_set="real")]
+    assert main(["datagen", "--set", "real", "--split", "seen", "--candidates", "64",
+                 "--plan", "--out", str(tmp_path)]) == 0  # fmt: skip
+    out = capsys.readouterr().out
+    assert f"objects: {len(seen)}" in out and f"candidates_planned: {64 * len(seen)}" in out
