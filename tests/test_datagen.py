@@ -425,9 +425,10 @@ def test_plan_counts_the_chunks_left_and_prices_them_from_the_recorded_timings(t
 
 
 def test_a_split_of_the_real_set_is_planned(tmp_path, capsys):
+    from bidex.cli import main
     from bidex_common.objects import list_objects
 
-    seen = [o for o in list_objects("seen", object_set="real")]
+    seen = list_objects("seen", object_set="real")
     assert main(["datagen", "--set", "real", "--split", "seen", "--candidates", "64",
                  "--plan", "--out", str(tmp_path)]) == 0  # fmt: skip
     out = capsys.readouterr().out
