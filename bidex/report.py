@@ -77,9 +77,8 @@ def _plot(results: Results, name: str, data: dict, title: str) -> list[str]:
 def _table1_groups(data: dict) -> tuple[str, ...]:
     """The library's columns, or for another object set its own novel categories."""
     present = {g for r in data["rows"] for g, c in r["groups"].items() if c}
-    if present <= set(TABLE1_GROUPS):
-        return TABLE1_GROUPS
-    return TABLE1_GROUPS[:2] + tuple(sorted(present - set(TABLE1_GROUPS[:2])))
+    novel = [g for g in TABLE1_GROUPS[2:] if g in present]
+    return TABLE1_GROUPS[:2] + tuple(novel + sorted(present - set(TABLE1_GROUPS)))
 
 
 def _table1(data: dict) -> list[str]:

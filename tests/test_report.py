@@ -89,7 +89,7 @@ def test_the_page_and_headlines_follow_the_results(tmp_path):
         "- **Simulated trials** (perception to lift, in process): ours 4/9.",
     ]
     page = build_report(loaded)
-    assert "| ours | 1000 | 10.0 % (1/10) | 70.0 % (7/10) | — | — | — |" in page
+    assert "| ours | 1000 | 10.0 % (1/10) | 70.0 % (7/10) | — |" in page
     assert "## odd_one" in page and "`bidex something`" in page  # an unknown file: listed
     assert "Provenance: none recorded." in page
     assert "median 12.5 ms, fastest 11.0 ms" in page and "load average 0.5 before" in page
