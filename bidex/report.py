@@ -400,6 +400,23 @@ def _diagnosis(data: dict) -> list[str]:
     return out
 
 
+def _baseline_gap(data: dict) -> list[str]:
+    proc, real = data["procedural"], data["real"]
+    lo, hi = real["predicted_ci95"]
+    rows = [["procedural unseen", str(proc["n_objects"]), f"{100 * proc['mean_rate']:.1f} %",
+             "—", f"{proc['median_extent_m']:.2f}", f"{proc['median_mass_kg']:.2f}"],
+            ["real unseen", str(real["n_objects"]), f"{100 * real['mean_rate']:.1f} %",
+             f"{100 * real['predicted_from_extent_and_mass']:.1f} % ({100 * lo:.1f}-"
+             f"{100 * hi:.1f})", f"{real['median_extent_m']:.2f}",
+             f"{real['median_mass_kg']:.2f}"]]  # fmt: skip
+    corr = data["correlation_with_rate"]
+    return _table(["objects", "n", f"bimangrasp@{data['steps']} mean", "predicted from size "
+                   "and mass (95 %)", "median extent (m)", "median mass (kg)"], rows) + [
+        "", f"Per-object success correlates with extent ({corr['extent_m']:.2f}) and mass "
+        f"({corr['mass_kg']:.2f}); the fit on the procedural objects predicts part of the real "
+        "set's higher success from its smaller, lighter objects."]
+
+
 def _targets(data: dict) -> list[str]:
     rows = []
     for c in data["rows"]:
@@ -442,6 +459,7 @@ SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
     "real/targets": ("Real objects: the affordance start's claims, with intervals", _targets),
     "real/table1": ("Real objects: Table I on real household meshes", _table1),
     "real/steps": ("Real objects: success against optimiser steps", _steps),
+    "real/baseline_gap": ("Real objects: why BimanGrasp does better on them", _baseline_gap),
     "sim_trials": ("Simulated trials: perception to lift, in process", _sim_trials),
     "sim_trials_through_graph": ("Simulated trials in process and through the graph",
                                  _sim_trials_through_graph),
