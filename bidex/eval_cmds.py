@@ -444,10 +444,9 @@ def by_category(records: list[dict], shown: list[tuple[str, int]]) -> list[dict]
     from bidex_affordance.evaluation import aggregate
 
     out = []
+    order = ("seen", "unseen", "novel")
     for split, category in sorted({(r["split"], r["category"]) for r in records},
-                                  key=lambda sc: (("seen", "unseen", "novel").index(sc[0])
-                                                  if sc[0] in ("seen", "unseen", "novel")
-                                                  else 3, sc[1])):  # fmt: skip
+                                  key=lambda sc: (order.index(sc[0]), sc[1])):  # fmt: skip
         mine = [r for r in records if r["split"] == split and r["category"] == category]
         cells = {f"{m}@{s}": aggregate(mine, m, s) for m, s in shown}
         main = max((s for m, s in shown if m == "ours"), default=None)
