@@ -75,10 +75,12 @@ def _plot(results: Results, name: str, data: dict, title: str) -> list[str]:
 
 # --- sections ------------------------------------------------------------------------------------
 def _table1_groups(data: dict) -> tuple[str, ...]:
-    """The library's columns, or for another object set its own novel categories."""
-    present = {g for r in data["rows"] for g, c in r["groups"].items() if c}
-    novel = [g for g in TABLE1_GROUPS[2:] if g in present]
-    return TABLE1_GROUPS[:2] + tuple(novel + sorted(present - set(TABLE1_GROUPS)))
+    """Seen, unseen, then the novel columns the file has figures for, in its own order (bidex
+    eval writes them in column order)."""
+    rows = data["rows"]
+    novel = [g for g in (rows[0]["groups"] if rows else ())
+             if g not in TABLE1_GROUPS[:2] and any(r["groups"].get(g) for r in rows)]  # fmt: skip
+    return TABLE1_GROUPS[:2] + tuple(novel)
 
 
 def _table1(data: dict) -> list[str]:
