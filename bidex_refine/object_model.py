@@ -63,14 +63,27 @@ class ObjectModel:
     plane_samples: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
-        # grid_sample's cost is per channel: bulk distance queries use a 1-channel copy, and
-        # their gradient is the stored normal of the nearest voxel (an SDF's gradient is its
-        # unit normal) instead of grid_sample's backward, which costs 3-4x the forward pass.
-        self._sdf_volume = self.volume[:, :1].contiguous()
+        # Bulk distance queries (the hand probes, most of a step's cost) interpolate from a
+        # table holding each cell's 8 corner samples side by side: one row gather per point
+        # instead of grid_sample's 8 scattered reads, about 2x faster on CPU. Their gradient
+        # is the stored normal of the nearest voxel (an SDF's gradient is its unit normal)
+        # instead of grid_sample's backward, which costs 3-4x the forward pass.
+        sdf = self.volume[0, 0]  # [D, H, W]
+        d, h, w = sdf.shape
+        self._sdf_corners = torch.stack([
+            sdf[dz:d - 1 + dz, dy:h - 1 + dy, dx:w - 1 + dx]
+            for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)], -1).reshape(-1, 8)  # fmt: skip
         self._normal_table = self.volume[0, 1:].reshape(3, -1).T.contiguous()  # [DHW, 3]
         self._dims = torch.tensor(self.volume.shape[2:][::-1])  # (W, H, D) = x, y, z counts
-        self._planes_t = (None if self.part_planes is None
-                          else self.part_planes.transpose(1, 2).contiguous())  # (K, 4, F)
+        # grid units per metre, the last cell's lower corner, and flat strides (x fastest)
+        self._to_grid = (self._dims - 1) / (self.hi - self.lo)
+        self._last_cell = (self._dims - 2).clamp(min=0).to(self.lo.dtype)
+        self._cell_strides = torch.tensor([1, w - 1, (w - 1) * (h - 1)], dtype=self.lo.dtype)
+        self._voxel_strides = torch.tensor([1, w, w * h], dtype=self.lo.dtype)
+        # each part's own faces as (4, F_k), without the padding that never wins the max: a
+        # many-sided part pads every other part to its count, and the band's cost is the faces
+        self._planes_t = [] if self.part_planes is None else [
+            part[(part[:, :3] != 0).any(-1)].T.contiguous() for part in self.part_planes]
         self._part_boxes = [] if self.part_bounds is None else [
             (b[0] - BAND_M, b[1] + BAND_M) for b in self.part_bounds]
 
@@ -508,19 +521,24 @@ def _needs_planes(asset, sdf: np.ndarray, axes: list[np.ndarray], spacing: float
 
 
 class _GridSDF(torch.autograd.Function):
-    """Trilinear SDF lookup whose backward uses the nearest voxel's stored unit normal."""
+    """Trilinear SDF lookup (points inside the grid box) whose backward uses the nearest
+    voxel's stored unit normal; the same values as grid_sample with align_corners."""
 
     @staticmethod
     def forward(ctx, points: torch.Tensor, model: ObjectModel) -> torch.Tensor:  # type: ignore[override]
-        unit = (points - model.lo) / (model.hi - model.lo)
-        coords = unit * 2 - 1
-        value = F.grid_sample(model._sdf_volume, coords.view(1, -1, 1, 1, 3), mode="bilinear",
-                              padding_mode="border", align_corners=True).view(-1)  # fmt: skip
+        grid = (points - model.lo) * model._to_grid
+        corner = torch.minimum(grid.floor().clamp_(min=0), model._last_cell)
+        frac = grid - corner
+        # flat indices as float matmuls: exact below 2^24 cells, a 256^3 grid's 1.7e7
+        cell = (corner @ model._cell_strides).long()
+        c = model._sdf_corners.index_select(0, cell)  # [M, 8]: x fastest, then y, then z
+        fx, fy, fz = frac[:, 0:1], frac[:, 1:2], frac[:, 2]
+        c = torch.lerp(c[:, 0::2], c[:, 1::2], fx)  # [M, 4]
+        c = torch.lerp(c[:, 0::2], c[:, 1::2], fy)  # [M, 2]
+        value = torch.lerp(c[:, 0], c[:, 1], fz)
         if ctx.needs_input_grad[0]:
-            dims = model._dims
-            cell = (unit * (dims - 1)).round().long()
-            cell = torch.minimum(cell.clamp(min=0), dims - 1)
-            flat = (cell[:, 2] * dims[1] + cell[:, 1]) * dims[0] + cell[:, 0]
+            nearest = corner + (frac > 0.5).to(frac.dtype)
+            flat = (nearest @ model._voxel_strides).long()
             ctx.save_for_backward(model._normal_table.index_select(0, flat))
         return value
 

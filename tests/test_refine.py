@@ -28,7 +28,7 @@ from bidex_refine.initializations import (
     start_collision,
 )
 from bidex_refine.methods import METHODS, get_method
-from bidex_refine.object_model import ObjectModel
+from bidex_refine.object_model import ObjectModel, _GridSDF
 from bidex_refine.optimizer import AnnealingConfig, OptimizationStopped, optimize
 from bidex_sim_bridge.fixtures import box_asset
 
@@ -73,6 +73,28 @@ def test_sdf_gradient_is_the_surface_normal(box_model):
                      requires_grad=True)  # fmt: skip
     box_model.signed_distance(x).sum().backward()
     np.testing.assert_allclose(x.grad.numpy(), [[1, 0, 0], [0, 0, 1], [0, 1, 0]], atol=0.05)
+
+
+def test_grid_lookup_is_grid_samples_trilinear_value_with_the_nearest_voxel_normal(box):
+    # a grid whose sides differ, so that an x/y/z mix-up in the corner table shows
+    model = ObjectModel.from_asset(box, resolution=24)
+    gen = torch.Generator().manual_seed(0)
+    x = model.lo + torch.rand(3000, 3, generator=gen) * (model.hi - model.lo)
+    x = torch.cat([x, model.lo[None], model.hi[None]])  # the box's corners: the edge cells
+    x.requires_grad_(True)
+    value = _GridSDF.apply(x, model)
+    coords = ((x.detach() - model.lo) / (model.hi - model.lo) * 2 - 1).view(1, -1, 1, 1, 3)
+    expected = torch.nn.functional.grid_sample(model.volume[:, :1], coords, mode="bilinear",
+                                               padding_mode="border", align_corners=True)
+    torch.testing.assert_close(value, expected.view(-1), atol=1e-6, rtol=0)
+    value.sum().backward()
+    dims = torch.tensor(model.volume.shape[2:][::-1])
+    voxel = ((x.detach() - model.lo) / (model.hi - model.lo) * (dims - 1)).round().long()
+    normal = model.volume[0, 1:, voxel[:, 2], voxel[:, 1], voxel[:, 0]].T
+    # a point half-way between two voxels may round either way: compare the others
+    frac = (x.detach() - model.lo) / (model.hi - model.lo) * (dims - 1) % 1
+    clear = ((frac - 0.5).abs() > 1e-3).all(-1)
+    torch.testing.assert_close(x.grad[clear], normal[clear])
 
 
 def test_object_without_points_is_a_clear_error(box):
