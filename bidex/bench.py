@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import statistics
 import time
 from pathlib import Path
 
@@ -119,10 +120,14 @@ def bench_synth(args: argparse.Namespace) -> dict:
         energy = GraspEnergy(obj, get_method("bimangrasp").energy, hands)
         optimize(energy, pose, idx, 2)  # warm-up
         n = 5 if args.quick else 20
-        res = optimize(energy, pose, idx, n)
-        ms = res.wall_s / n * 1e3
-        out["step_time"].append({"batch": b, "ms_per_step": round(ms, 1)})
-        print(f"optimizer step B={b}: {ms:.1f} ms")
+        # the median of rounds: one round on this shared machine varies by a third
+        rounds = [optimize(energy, pose, idx, n).wall_s / n * 1e3
+                  for _ in range(2 if args.quick else 7)]  # fmt: skip
+        ms = statistics.median(rounds)
+        out["step_time"].append({"batch": b, "ms_per_step": round(ms, 1),
+                                 "rounds_ms": [round(r, 1) for r in rounds]})  # fmt: skip
+        print(f"optimizer step B={b}: {ms:.1f} ms (median of {len(rounds)} rounds of {n} "
+              f"steps; {min(rounds):.1f}-{max(rounds):.1f})")  # fmt: skip
 
     if args.only_step_time:
         return out
