@@ -90,7 +90,11 @@ class ExecutionConfig:
     # arms lift the object's weight through the fingers alone (of 24 ours trials that dropped
     # the object at 0.05 rad, 11 lifted and held it at 0.15 rad; 1 of 24 on a rerun at 0.05).
     squeeze_rad: float = 0.15
-    palm_squeeze_m: float = 0.0  # close: palms this much further along their normals
+    # close: palms this much further along their normals, so that the two hands press the
+    # object between them. Without it fingertip grasps slid off during the lift (the commonest
+    # failed trial); on the seen trial objects (scripts/tune_execution.py, 20 trials each,
+    # results/tune_execution.json) 0 / 0.01 / 0.015 / 0.02 m lifted 11 / 14 / 16 / 16.
+    palm_squeeze_m: float = 0.015
     success_lift_m: float = 0.10
     max_slip_m: float = 0.03  # object motion relative to the palms during the hold
     max_push_m: float = 0.03  # object motion before the fingers close

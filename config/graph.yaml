@@ -166,7 +166,7 @@ executor:
     max_step_jump_rad: 0.6
     open_rad: 0.3
     squeeze_rad: 0.15
-    palm_squeeze_m: 0.0
+    palm_squeeze_m: 0.015
     success_lift_m: 0.10
     max_slip_m: 0.03
     max_push_m: 0.03

@@ -103,16 +103,18 @@ def test_plan_phases_targets_and_a_straight_vertical_lift(clamp_sim, checker):
     assert math.isclose(pre.duration_s, cfg.pregrasp_s)
     assert math.isclose(plan.phase("lift").duration_s, cfg.lift_s)
     assert len(plan.phase("lift").waypoints) == cfg.lift_waypoints
-    # every lift waypoint keeps the palm orientation and raises it by equal steps
+    # every lift waypoint keeps the palm orientation and raises the squeezed palm (pressed
+    # palm_squeeze_m along its normal, -y of the palm) by equal steps
+    assert cfg.palm_squeeze_m > 0
     ik = checker.ik
     for side in SIDES:
-        z0 = plan.palm_poses[side][2, 3]
+        squeezed = plan.palm_poses[side][:3, 3] - cfg.palm_squeeze_m * plan.palm_poses[side][:3, 1]
         for k, wp in enumerate(plan.phase("lift").waypoints, start=1):
             pos, rot = ik.fk(wp.arms[side])
             T = checker.base[side] @ _h(pos, rot) @ checker.mount[side]
             np.testing.assert_allclose(T[:3, :3], plan.palm_poses[side][:3, :3], atol=2e-3)
-            np.testing.assert_allclose(T[:2, 3], plan.palm_poses[side][:2, 3], atol=2e-3)
-            assert abs(T[2, 3] - z0 - cfg.lift_height_m * k / cfg.lift_waypoints) < 2e-3
+            np.testing.assert_allclose(T[:2, 3], squeezed[:2], atol=2e-3)
+            assert abs(T[2, 3] - squeezed[2] - cfg.lift_height_m * k / cfg.lift_waypoints) < 2e-3
     json.dumps(plan.to_dict())  # plain data
 
 
