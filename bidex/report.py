@@ -186,6 +186,19 @@ def _tune(data: dict) -> list[str]:
         f"{data.get('candidates')} candidates each, seed {data.get('seed')}."]
 
 
+def _tune_execution(data: dict) -> list[str]:
+    rows = [[r["variant"], ", ".join(f"{k}={v}" for k, v in r.get("execution", {}).items()) or
+             "defaults of its commit", f"{r['successes']}/{r['trials']}",
+             f"{100 * r['interval95'][0]:.0f}-{100 * r['interval95'][1]:.0f} %",
+             str(r["arm_failures"]),
+             ", ".join(f"{k} {n}" for k, n in r.get("failures_by_stage", {}).items()) or "—"]
+            for r in data.get("table", [])]  # fmt: skip
+    return _table(["variant", "settings", "lifted", "95 % interval", "arm failures",
+                   "failures by stage"], rows) + [  # fmt: skip
+        "", f"Method {data.get('method', '—')}; seen objects only: "
+        f"{', '.join(data.get('objects', []))}; the same trial poses for every variant."]
+
+
 def _tune_reach(data: dict) -> list[str]:
     rows = [[r["variant"], f"{r['successes']}/{r['trials']}",
              f"{100 * r['interval95'][0]:.0f}-{100 * r['interval95'][1]:.0f} %",
@@ -498,6 +511,7 @@ SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
                         "objects)", _tune),
     "reach_field": ("The arms' reachability field (ours-reach)", _reach_field),
     "tune_reach": ("Choosing ours-reach's reach weight (seen objects' trials)", _tune_reach),
+    "tune_execution": ("Choosing execution settings (seen objects' trials)", _tune_execution),
 }
 #: merged into another file (listed in its provenance, not given a section of their own)
 MERGED_PARTS = ("bench_synth_bimangrasp", "bench_synth_uni2bim")
