@@ -500,6 +500,8 @@ SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
     "table2_density_trained": ("Table II of an unshipped model: density-trained", _table2),
     "table2_previous": ("Table II of an earlier model: 32-candidate labels", _table2),
     "table2_protocol1": ("Table II of the model trained on protocol-1 labels", _table2),
+    "sim_trials_squeeze": ("Simulated trials of ours-reach at today's execution defaults (the "
+                           "palms' squeeze)", _sim_trials),
     "sim_trials_ours_draw": ("Simulated trials: ours drawing the start's record at random "
                              "(three objects)", _sim_trials),
     "sim_trials_protocol1": ("Simulated trials under validation protocol 1 (earlier model)",
@@ -609,6 +611,10 @@ def headline_lines(results: Results) -> list[str]:
     trials = results.get("sim_trials")
     if trials:
         cells = ", ".join(f"{r['method']} {r['successes']}/{r['trials']}" for r in trials["rows"])
+        squeeze = results.get("sim_trials_squeeze")
+        if squeeze:  # the earlier execution defaults for the three-method comparison
+            cells += "; at today's execution defaults (palms pressed 15 mm at the close): " + \
+                ", ".join(f"{r['method']} {r['successes']}/{r['trials']}" for r in squeeze["rows"])
         lines.append(f"- **Simulated trials** (perception to lift, in process): {cells}.")
     graphs = [results[s] for s in GRAPH_HEADLINES if s in results]
     if graphs:
@@ -621,7 +627,7 @@ def headline_lines(results: Results) -> list[str]:
 #: the graph benches in the headline: the paper's start and the arms in generation
 GRAPH_HEADLINES = ("bench_graph", "bench_graph_ours_reach")
 HEADLINE_SOURCES = ("table1", "targets", "real/table1", "table2", "table3", "sim_trials",
-                    *GRAPH_HEADLINES)
+                    "sim_trials_squeeze", *GRAPH_HEADLINES)
 
 
 def headline_block(results: Results) -> str:
