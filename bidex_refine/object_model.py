@@ -21,7 +21,10 @@ On a robot only a sensed cloud exists: :meth:`ObjectModel.from_point_cloud` samp
 grid from :class:`CloudGeometry`, the signed distance to the nearest cloud point's *surfel* (a
 disk of the cloud's spacing, signed by that point's normal). A cloud seen from one camera
 covers one side of the object: just behind the visible surface the field is negative (inside),
-so the optimiser treats the unseen part as solid, which is the conservative reading.
+so the optimiser treats the unseen part as solid, which is the conservative reading. A cloud's
+grid is built per request, so it is sampled exactly only within reach of the surface and
+interpolated from every other sample elsewhere (:func:`_banded_sdf`, about a third of the
+nearest-point queries).
 """
 
 from __future__ import annotations
@@ -39,6 +42,8 @@ GRID_VERSION = 4  # 3: from the collision parts, not the visual mesh; 4: + plane
 BAND_M = 0.017  # beyond the largest hand probe radius (13 mm) + margin + the grid error
 BLEND_M = 0.002
 PLANE_TOL_M = 1e-4  # grid interpolation error above which the face planes take over
+EXACT_BAND_M = 0.012  # a banded grid is exact this close to the surface (contacts, probes)
+CLOUD_COARSE_STRIDE = 2  # a cloud's grid: exact distance every 2 samples + near the surface
 
 
 @dataclass
@@ -65,7 +70,7 @@ class ObjectModel:
     def __post_init__(self) -> None:
         # Bulk distance queries (the hand probes, most of a step's cost) interpolate from a
         # table holding each cell's 8 corner samples side by side: one row gather per point
-        # instead of grid_sample's 8 scattered reads, about 2x faster on CPU. Their gradient
+        # instead of grid_sample's 8 scattered reads (a 1.1x faster step, B = 256). Their gradient
         # is the stored normal of the nearest voxel (an SDF's gradient is its unit normal)
         # instead of grid_sample's backward, which costs 3-4x the forward pass.
         sdf = self.volume[0, 0]  # [D, H, W]
@@ -143,8 +148,9 @@ class ObjectModel:
             raise ValueError(f"grid resolution must be >= 2, got {resolution}")
         lo = geo.bounds[0] - pad
         hi, _ = grid_box(lo, geo.bounds[1] + pad, resolution)
-        volume = (_cached_grid(geo, lo, hi, resolution, cache_dir) if cache
-                  else _sample_grid(geo, lo, hi, resolution))  # fmt: skip
+        stride = CLOUD_COARSE_STRIDE
+        volume = (_cached_grid(geo, lo, hi, resolution, cache_dir, stride) if cache
+                  else _sample_grid(geo, lo, hi, resolution, stride))  # fmt: skip
         return cls(
             object_id=geo.id,
             points=torch.as_tensor(geo.points.astype(np.float32)),
@@ -445,10 +451,11 @@ def _cache_root(cache_dir: Path | None) -> Path:
 
 
 def _cached_grid(asset, lo: np.ndarray, hi: np.ndarray, resolution: int,
-                 cache_dir: Path | None) -> np.ndarray:  # fmt: skip
+                 cache_dir: Path | None, coarse_stride: int = 1) -> np.ndarray:  # fmt: skip
+    banded = f"|banded{coarse_stride}:{EXACT_BAND_M}" if coarse_stride > 1 else ""
     key = hashlib.sha256(
         f"{GRID_VERSION}|{asset.geometry_hash}|{np.round(lo, 6)}|{np.round(hi, 6)}|{resolution}"
-        .encode()
+        f"{banded}".encode()
     ).hexdigest()[:20]  # fmt: skip
     root = _cache_root(cache_dir)
     path = root / f"{key}.npy"
@@ -459,7 +466,7 @@ def _cached_grid(asset, lo: np.ndarray, hi: np.ndarray, resolution: int,
                 return vol
         except (OSError, ValueError):
             pass  # corrupt cache entry: rebuild below
-    vol = _sample_grid(asset, lo, hi, resolution)
+    vol = _sample_grid(asset, lo, hi, resolution, coarse_stride)
     root.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.npy")
     np.save(tmp, vol)
@@ -476,13 +483,20 @@ def grid_box(lo: np.ndarray, hi: np.ndarray, resolution: int) -> tuple[np.ndarra
     return lo + spacing * (counts - 1), counts
 
 
-def _sample_grid(asset, lo: np.ndarray, hi: np.ndarray, resolution: int) -> np.ndarray:
+def _sample_grid(asset, lo: np.ndarray, hi: np.ndarray, resolution: int,
+                 coarse_stride: int = 1) -> np.ndarray:
+    """(4 or 5, D, H, W) grid channels: signed distance, outward unit normal, and for assets with
+    convex parts the face-plane flags (:func:`_needs_planes`). ``coarse_stride`` k > 1: the
+    exact distance only within reach of the surface (:func:`_banded_sdf`)."""
     spacing = float((hi - lo).max()) / (resolution - 1)
     _, counts = grid_box(lo, hi, resolution)
     axes = [np.linspace(lo[i], hi[i], counts[i]) for i in range(3)]
-    zz, yy, xx = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
-    query = np.stack([xx, yy, zz], axis=-1).reshape(-1, 3)
-    sdf = np.asarray(asset.signed_distance(query), dtype=np.float32).reshape(zz.shape)
+    if coarse_stride > 1:
+        sdf = _banded_sdf(asset, lo, spacing, counts, coarse_stride)
+    else:
+        zz, yy, xx = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
+        query = np.stack([xx, yy, zz], axis=-1).reshape(-1, 3)
+        sdf = np.asarray(asset.signed_distance(query), dtype=np.float32).reshape(zz.shape)
     grads = np.gradient(sdf, spacing)  # along z, y, x
     normal = np.stack([grads[2], grads[1], grads[0]])
     normal /= np.linalg.norm(normal, axis=0, keepdims=True) + 1e-9
@@ -490,6 +504,66 @@ def _sample_grid(asset, lo: np.ndarray, hi: np.ndarray, resolution: int) -> np.n
     if getattr(asset, "convex_parts", None):
         channels.append(_needs_planes(asset, sdf, axes, spacing)[None])
     return np.concatenate(channels, axis=0)
+
+
+def _banded_sdf(asset, lo: np.ndarray, spacing: float, counts: np.ndarray,
+                stride: int) -> np.ndarray:
+    """(D, H, W) signed distance on the grid, exact only in the coarse cells that the surface
+    can reach and trilinear between coarse samples elsewhere.
+
+    The exact field is sampled first every ``stride`` samples. The distance's magnitude is
+    1-Lipschitz, so in a coarse cell whose eight corners agree in sign and are all farther from
+    the surface than the cell's diagonal plus ``EXACT_BAND_M``, every point is farther than
+    ``EXACT_BAND_M``: there the field only has to pull a far finger toward the object or push a
+    deep one out, and the coarse interpolation does. Most of a box around an object is such
+    cells, and the exact distance is the costly part of a cloud's grid (a nearest-point query
+    per sample)."""
+    coarse_counts = -(-(counts - 1) // stride) + 1  # the last coarse sample may lie past hi
+    step = stride * spacing
+    caxes = [lo[i] + step * np.arange(coarse_counts[i]) for i in range(3)]
+    zz, yy, xx = np.meshgrid(caxes[2], caxes[1], caxes[0], indexing="ij")
+    coarse = np.asarray(asset.signed_distance(np.stack([xx, yy, zz], -1).reshape(-1, 3)),
+                        dtype=np.float32).reshape(zz.shape)  # fmt: skip
+    corners = np.stack([coarse[i:i + coarse.shape[0] - 1, j:j + coarse.shape[1] - 1,
+                               k:k + coarse.shape[2] - 1]
+                        for i in (0, 1) for j in (0, 1) for k in (0, 1)])  # fmt: skip
+    # a cell whose corners disagree in sign holds the surface or one of the seams where the
+    # nearest point's normal flips the sign: neither interpolates
+    near_cell = ((np.abs(corners).min(0) <= step * np.sqrt(3.0) + EXACT_BAND_M)
+                 | ((corners.min(0) < 0) & (corners.max(0) > 0)))  # fmt: skip
+    # fine sample f along an axis lies in coarse cell f // k (the last cell for the end sample)
+    # and, on a cell boundary, also in the cell before: it is exact when either cell is near
+    dims = [counts[2], counts[1], counts[0]]  # z, y, x
+    cells = []
+    for axis, n in enumerate(dims):
+        f = np.arange(n)
+        c0 = np.minimum(f // stride, near_cell.shape[axis] - 1)
+        c1 = np.where((f % stride == 0) & (f > 0), f // stride - 1, c0)
+        cells.append((c0, c1))
+    need = np.zeros(dims, dtype=bool)
+    for cz in cells[0]:
+        for cy in cells[1]:
+            for cx in cells[2]:
+                need |= near_cell[np.ix_(cz, cy, cx)]
+    sdf = _upsample(coarse, stride, dims)
+    iz, iy, ix = np.nonzero(need)
+    exact = np.stack([lo[0] + spacing * ix, lo[1] + spacing * iy, lo[2] + spacing * iz], 1)
+    sdf[iz, iy, ix] = np.asarray(asset.signed_distance(exact), dtype=np.float32)
+    return sdf
+
+
+def _upsample(coarse: np.ndarray, stride: int, dims: list) -> np.ndarray:
+    """Trilinear interpolation of a coarse grid onto the samples f = 0..n-1 (coarse f / k)."""
+    out = coarse
+    for axis, n in enumerate(dims):
+        f = np.arange(n)
+        i0 = np.minimum(f // stride, coarse.shape[axis] - 2)
+        w = (f / stride - i0).astype(np.float32)
+        shape = [1, 1, 1]
+        shape[axis] = n
+        w = w.reshape(shape)
+        out = np.take(out, i0, axis=axis) * (1 - w) + np.take(out, i0 + 1, axis=axis) * w
+    return np.ascontiguousarray(out, dtype=np.float32)
 
 
 def _needs_planes(asset, sdf: np.ndarray, axes: list[np.ndarray], spacing: float) -> np.ndarray:

@@ -63,6 +63,25 @@ def test_grid_from_a_cloud_follows_the_exact_sdf_and_its_normals():
     assert model.radius == pytest.approx(np.linalg.norm([0.16, 0.12, 0.12]) / 2, rel=0.02)
 
 
+@pytest.mark.parametrize("stride", [2, 3])
+def test_a_banded_cloud_grid_is_exact_near_the_surface_and_close_elsewhere(stride):
+    from bidex_refine.object_model import EXACT_BAND_M, _sample_grid, grid_box
+
+    asset = load_object("pot/003")  # curved walls, a handle: seams in the nearest-normal sign
+    geo = CloudGeometry.build(asset.points[::4], asset.normals[::4], object_id="cloud/pot")
+    lo = geo.bounds[0] - 0.05
+    hi, _ = grid_box(lo, geo.bounds[1] + 0.05, 48)
+    full = _sample_grid(geo, lo, hi, 48)
+    banded = _sample_grid(geo, lo, hi, 48, coarse_stride=stride)
+    assert banded.shape == full.shape
+    near = np.abs(full[0]) < EXACT_BAND_M
+    assert near.sum() > 1000
+    np.testing.assert_array_equal(banded[0][near], full[0][near])
+    np.testing.assert_allclose(banded[1:, near], full[1:, near], atol=0.2)  # normals: 1-sided
+    far_error = np.abs(banded[0] - full[0])[~near]
+    assert np.median(far_error) < 1e-3 and 0 < far_error.max()  # interpolated, not copied
+
+
 def test_missing_normals_are_estimated_outward():
     box = box_asset()
     geo = CloudGeometry.build(box.points, None)
