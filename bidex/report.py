@@ -186,6 +186,19 @@ def _tune(data: dict) -> list[str]:
         f"{data.get('candidates')} candidates each, seed {data.get('seed')}."]
 
 
+def _bench_cloud_grid(data: dict) -> list[str]:
+    rows = [[r["object"], str(r["grid_samples"]), f"{r['before_s']:.2f} s",
+             f"{r['exact_s']:.2f} s", f"{r['banded_s']:.2f} s", f"{r['speedup']:.2f}x",
+             f"{1000 * r['near_surface_max_error_m']:.3f} mm",
+             f"{1000 * r['far_p99_error_m']:.2f} mm"] for r in data.get("rows", [])]  # fmt: skip
+    return _table(["object", "grid samples", "before", "exact, new tree", "banded",
+                   "before / banded", "max error near the surface", "p99 error farther out"],
+                  rows) + [  # fmt: skip
+        "", f"Resolution {data.get('resolution')}, coarse stride {data.get('coarse_stride')}, "
+        f"exact within {1000 * data.get('exact_band_m', 0):.0f} mm; medians of "
+        f"{data.get('rounds')} alternating rounds."]
+
+
 def _tune_execution(data: dict) -> list[str]:
     rows = [[r["variant"], ", ".join(f"{k}={v}" for k, v in r.get("execution", {}).items()) or
              "defaults of its commit", f"{r['successes']}/{r['trials']}",
@@ -487,6 +500,7 @@ SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
     "bench_step_time": ("Optimiser step time", _bench_synth),
     "bench_validate": ("Validator throughput", _bench_validate),
     "bench_predict": ("Affordance inference latency", _bench_predict),
+    "bench_cloud_grid": ("A sensed cloud's SDF grid: build time", _bench_cloud_grid),
     "label_curve": ("Label agreement against grasps per object", _label_curve),
     "placements_box_000": ("Arm placements of box/000's validated grasps", _placements),
     "table2_compatible": ("Table II: the shipped model against the compatible second-hand "
