@@ -23,7 +23,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bidex.paths import repo_path
+from bidex.paths import ROOT, repo_path
 from bidex.provenance import command_line, files_sha256, protocol_version, sha256_file, write_result
 from bidex_affordance.defaults import DDPM_CHECKPOINT, GRASP_PRIOR, JOINT_CHECKPOINT
 
@@ -480,7 +480,11 @@ def cmd_steps(args: argparse.Namespace) -> int:
 
     png = results / "steps.png"
     plot_success_vs_steps(rows, png, "success vs steps (Fig. 3, MuJoCo protocol)")
-    return _write_table(args, got, "steps", rows, lines, {"plot": str(png)})
+    try:  # repository-relative where it can be: the report links it from docs/
+        plot = png.resolve().relative_to(ROOT).as_posix()
+    except ValueError:
+        plot = str(png)
+    return _write_table(args, got, "steps", rows, lines, {"plot": plot})
 
 
 def cmd_table3(args: argparse.Namespace) -> int:

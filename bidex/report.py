@@ -70,7 +70,13 @@ def _plot(results: Results, name: str, data: dict, title: str) -> list[str]:
     png = data.get("plot") or (f"results/{name}.png" if name == "label_curve" else None)
     if not png:
         return []
-    return ["", f"![{title}](../{Path(png).as_posix()})"]
+    path = Path(png)
+    if path.is_absolute():  # written by a run from another checkout or with --results DIR
+        try:
+            path = path.relative_to(ROOT)
+        except ValueError:
+            path = Path("results") / path.name
+    return ["", f"![{title}](../{path.as_posix()})"]
 
 
 # --- sections ------------------------------------------------------------------------------------
