@@ -633,7 +633,7 @@ def headline_lines(results: Results) -> list[str]:
         cells = ", ".join(f"{r['method']} {r['successes']}/{r['trials']}" for r in trials["rows"])
         squeeze = results.get("sim_trials_squeeze")
         if squeeze:  # the earlier execution defaults for the three-method comparison
-            cells += "; at today's execution defaults (palms pressed 15 mm at the close): " + \
+            cells += "; with today's palm squeeze: " + \
                 ", ".join(f"{r['method']} {r['successes']}/{r['trials']}" for r in squeeze["rows"])
         lines.append(f"- **Simulated trials** (perception to lift, in process): {cells}.")
     graphs = [results[s] for s in GRAPH_HEADLINES if s in results]
