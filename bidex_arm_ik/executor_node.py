@@ -247,6 +247,8 @@ PARAMETERS: dict[str, tuple[object, str]] = {
                               "fresh [s]"),
     "arrive_tol_rad": (0.02, "an arm has arrived when within this of its target [rad]"),
     "arrive_slack_s": (3.0, "extra wall time to arrive when the sim runs behind [s]"),
+    "arrive_stall_s": (0.5, "an arm within max_arm_error_rad of its target that has not "
+                       "closed in for this long has arrived as far as it goes [s]"),
     "executor_threads": (3, "MultiThreadedExecutor threads (one blocks while the robot "
                          "moves; more cost CPU while idle)"),
     "base_frame": ("base", "frame of clouds, grasps and poses"),
@@ -352,9 +354,20 @@ class RosRobot:
             return
         deadline = time.monotonic() + settle_s + float(node.p["arrive_slack_s"]) + duration_s
         tol = float(node.p["arrive_tol_rad"])
+        # An arm pressing the object on purpose (the palms' squeeze, and the lift on that line)
+        # stops short of its target and stays there: near it and no longer closing in, it is
+        # as far as it goes. Farther off it may still be running behind, and waits.
+        near = float(node.p["max_arm_error_rad"])
+        stall_s, stall_rad = float(node.p["arrive_stall_s"]), 0.1 * tol
+        mark = None
         while time.monotonic() < deadline and not self.should_stop():
             err = max(float(np.abs(self.arm_q(s) - np.asarray(q)).max()) for s, q in arms.items())
             if err < tol:
+                break
+            now = time.monotonic()
+            if mark is None or err < mark[1] - stall_rad:
+                mark = (now, err)
+            elif err < near and now - mark[0] >= stall_s:
                 break
             time.sleep(0.02)
 

@@ -143,6 +143,7 @@ executor:
     joint_state_timeout_s: 5.0
     arrive_tol_rad: 0.02
     arrive_slack_s: 3.0
+    arrive_stall_s: 0.5
     executor_threads: 3            # more threads only cost CPU when idle (measured)
     base_frame: "base"
     controllers_file: ""          # as the sim's (bidex launch --controllers)
