@@ -527,9 +527,7 @@ def _banded_sdf(asset, lo: np.ndarray, spacing: float, counts: np.ndarray,
     zz, yy, xx = np.meshgrid(caxes[2], caxes[1], caxes[0], indexing="ij")
     coarse = np.asarray(asset.signed_distance(np.stack([xx, yy, zz], -1).reshape(-1, 3)),
                         dtype=np.float32).reshape(zz.shape)  # fmt: skip
-    corners = np.stack([coarse[i:i + coarse.shape[0] - 1, j:j + coarse.shape[1] - 1,
-                               k:k + coarse.shape[2] - 1]
-                        for i in (0, 1) for j in (0, 1) for k in (0, 1)])  # fmt: skip
+    corners = _cell_corners(coarse)
     # a cell whose corners disagree in sign holds the surface or one of the seams where the
     # nearest point's normal flips the sign: neither interpolates
     near_cell = ((np.abs(corners).min(0) <= step * np.sqrt(3.0) + EXACT_BAND_M)
@@ -555,6 +553,13 @@ def _banded_sdf(asset, lo: np.ndarray, spacing: float, counts: np.ndarray,
     return sdf
 
 
+def _cell_corners(grid: np.ndarray) -> np.ndarray:
+    """(8, D-1, H-1, W-1): each cell's eight corner samples of a (D, H, W) grid."""
+    d, h, w = grid.shape
+    return np.stack([grid[i:i + d - 1, j:j + h - 1, k:k + w - 1]
+                     for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+
+
 def _upsample(coarse: np.ndarray, stride: int, dims: list) -> np.ndarray:
     """Trilinear interpolation of a coarse grid onto the samples f = 0..n-1 (coarse f / k)."""
     out = coarse
@@ -578,9 +583,7 @@ def _needs_planes(asset, sdf: np.ndarray, axes: list[np.ndarray], spacing: float
     grown by one sample, so a point's nearest sample carries its cell's verdict."""
     from scipy.ndimage import binary_dilation
 
-    corners = np.stack([sdf[i:i + sdf.shape[0] - 1, j:j + sdf.shape[1] - 1,
-                            k:k + sdf.shape[2] - 1]
-                        for i in (0, 1) for j in (0, 1) for k in (0, 1)])  # fmt: skip
+    corners = _cell_corners(sdf)
     near = np.abs(corners).min(0) < BAND_M + spacing
     cz, cy, cx = np.nonzero(near)
     centres = np.stack([axes[0][cx] + spacing / 2, axes[1][cy] + spacing / 2,
