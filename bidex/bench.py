@@ -24,7 +24,8 @@ def _machine(load_before: tuple[float, float, float]) -> dict:
     shared at the time (a busy machine slows every timing)."""
     import mujoco
 
-    return {"cpu_count": torch.get_num_threads(), "platform": platform.platform(),
+    return {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+            "platform": platform.platform(),
             "torch": torch.__version__, "mujoco": mujoco.__version__,
             "load_avg_1m_before": round(load_before[0], 2),
             "load_avg_1m_after": round(os.getloadavg()[0], 2)}  # fmt: skip

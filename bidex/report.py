@@ -317,7 +317,10 @@ def _machine_line(data: dict) -> list[str]:
     if "load_avg_1m_before" in machine:
         load = (f"; load average {machine['load_avg_1m_before']} before, "
                 f"{machine['load_avg_1m_after']} after")
-    return ["", f"Machine: {machine.get('cpu_count')} torch threads, torch "
+    # files of earlier versions have the torch threads under "cpu_count" and no "torch_threads"
+    threads = machine.get("torch_threads", machine.get("cpu_count"))
+    cores = f"{machine['cpu_count']} cores, " if "torch_threads" in machine else ""
+    return ["", f"Machine: {cores}{threads} torch threads, torch "
             f"{machine.get('torch')}, MuJoCo {machine.get('mujoco')}{load}; wall "
             f"{data.get('wall_s')} s."]
 

@@ -85,6 +85,9 @@ class ExecutionConfig:
     line_step_m: float = 0.04  # Cartesian lines: at most this far per IK waypoint ...
     line_step_rad: float = 0.25  # ... and this much palm rotation
     max_step_jump_rad: float = 0.6  # a larger joint change between waypoints = IK branch change
+    # no arm joint commanded faster than this: a waypoint that needs more gets more time (a
+    # 3 rad wrist flip in a 0.12 s transfer step swept a hand through the object)
+    max_joint_speed_rad_s: float = 2.5
     open_rad: float = 0.3  # pre-shape: every flexion joint this much more open than the grasp
     # close: flexion joints this much past the grasp. More than the validator's 0.05 rad: the
     # arms lift the object's weight through the fingers alone (of 24 ours trials that dropped
@@ -114,7 +117,8 @@ class ExecutionConfig:
                      "via_height_m"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"ExecutionConfig.{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("line_step_m", "line_step_rad", "max_step_jump_rad"):
+        for name in ("line_step_m", "line_step_rad", "max_step_jump_rad",
+                     "max_joint_speed_rad_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ExecutionConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.lift_waypoints < 1:
@@ -363,12 +367,20 @@ class _Planner:
         n = n or self.steps([(starts[s], goal[s]) for s in SIDES])
         out: list[dict[str, np.ndarray]] = [{} for _ in range(n)]
         for side in SIDES:
-            poses = _slerp_poses(starts[side], goal[side], np.arange(1, n + 1) / n)
-            prev = np.asarray(start_q[side], dtype=float)
-            for k, T in enumerate(poses):
-                prev = self.solve(side, T, prev, f"{what} ({k + 1}/{n})",
-                                  self.config.max_step_jump_rad, local=True)  # fmt: skip
-                out[k][side] = prev
+            for k, q in enumerate(self.side_line(side, start_q[side], goal[side], what, n)):
+                out[k][side] = q
+        return out
+
+    def side_line(self, side: str, start_q: np.ndarray, goal: np.ndarray, what: str,
+                  n: int | None = None) -> list[np.ndarray]:  # fmt: skip
+        """:meth:`line` for one arm: its ``n`` waypoints (default: by the configured steps)."""
+        start = self.palm(side, start_q)
+        n = n or self.steps([(start, goal)])
+        prev, out = np.asarray(start_q, dtype=float), []
+        for k, T in enumerate(_slerp_poses(start, goal, np.arange(1, n + 1) / n)):
+            prev = self.solve(side, T, prev, f"{what} ({k + 1}/{n})",
+                              self.config.max_step_jump_rad, local=True)  # fmt: skip
+            out.append(prev)
         return out
 
 
@@ -398,14 +410,59 @@ def build_plan(grasp: BimanualGrasp, solutions: Mapping,
     if problem:
         raise PlanError(f"bad grasp: {problem}")
     q = _check_solutions(solutions)
-    palms = palm_poses_of(grasp, index)
     planner = _Planner(layout, config)
-    notes: list[str] = []
     if start_q is None:
         start = {s: np.asarray(ARM_HOME_Q, dtype=float) for s in SIDES}
     else:
         start = _check_start(start_q)
+    try:
+        return _plan(grasp, index, q, start, planner, config)
+    except _BranchChange as exc:
+        first, sides = str(exc), exc.sides
+    try:  # the same palm poses reached in the start's wrist branch, if it has them
+        q = {**q, **{s: _in_branch_of(planner, s, q[s], start[s]) for s in sides}}
+        plan = _plan(grasp, index, q, start, planner, config)
+    except PlanError:
+        raise PlanError(first) from None
+    plan.notes.append(f"the {' and '.join(sides)} arm's solutions solved again in the start's "
+                      f"IK branch ({first})")  # fmt: skip
+    return plan
 
+
+class _BranchChange(PlanError):
+    """The arms' solutions lie in another IK branch than their start (``sides``)."""
+
+    def __init__(self, message: str, sides: list[str]) -> None:
+        super().__init__(message)
+        self.sides = sides
+
+
+def _in_branch_of(planner: _Planner, side: str, solutions: dict[str, np.ndarray],
+                  start: np.ndarray) -> dict[str, np.ndarray]:  # fmt: skip
+    """``side``'s pre-grasp, grasp and lift solutions solved again for the same palm poses in
+    the branch of ``start``: along the plan's own lines from the start (to the via point, down
+    to the pre-grasp), then the grasp and the lift each seeded from the one before, no
+    restarts (PlanError if a pose has no solution on the way)."""
+    config = planner.config
+    pre = planner.palm(side, solutions["pregrasp"])
+    via = pre.copy()
+    via[2, 3] += config.via_height_m
+    q = planner.side_line(side, start, via, "the transfer line from the start")[-1]
+    out = {"pregrasp": planner.side_line(side, q, pre, "the way down from the via point")[-1]}
+    seed = out["pregrasp"]
+    for phase in SOLUTION_PHASES[1:]:
+        seed = planner.solve(side, planner.palm(side, solutions[phase]), seed,
+                             f"the {phase} pose in the start's IK branch", math.inf,
+                             local=True)  # fmt: skip
+        out[phase] = seed
+    return out
+
+
+def _plan(grasp: BimanualGrasp, index: int, q: dict[str, dict[str, np.ndarray]],
+          start: dict[str, np.ndarray], planner: _Planner, config: ExecutionConfig
+          ) -> ExecutionPlan:  # fmt: skip
+    palms = palm_poses_of(grasp, index)
+    notes: list[str] = []
     pre_hand, closed_hand = {}, {}
     for h, side in enumerate(SIDES):
         pre_hand[side], closed_hand[side] = hand_targets(side, grasp.joints[index, h], config)
@@ -414,6 +471,7 @@ def build_plan(grasp: BimanualGrasp, solutions: Mapping,
     pre_q = {s: q[s]["pregrasp"] for s in SIDES}
     moves = [pre_q]
     descend = 0
+    branch_change = None
     if config.via_height_m > 0:
         try:
             via_pose = {}
@@ -433,9 +491,13 @@ def build_plan(grasp: BimanualGrasp, solutions: Mapping,
                 except PlanError as exc:
                     notes.append(f"no Cartesian transfer ({exc}): joint-space move to the via "
                                  "point")  # fmt: skip
+                else:
+                    branch_change = _branch_change(start, back[-1], config)
             moves = transfer + moves[1:]
         except PlanError as exc:
             notes.append(f"no via point ({exc}): straight to the pre-grasp in joint space")
+    if branch_change:
+        raise _BranchChange(*branch_change)
     n_transfer = len(moves) - descend
     pre_wps = []
     for k, arms in enumerate(moves):
@@ -467,7 +529,73 @@ def build_plan(grasp: BimanualGrasp, solutions: Mapping,
         Phase("lift", [Waypoint(config.lift_s / len(lift), arms=a) for a in lift]),
         Phase("hold", [Waypoint(config.hold_s)] if config.hold_s > 0 else []),
     ]  # fmt: skip
+    phases, paced = _paced(start, phases, config)
+    if paced:
+        notes.append(paced)
     return ExecutionPlan(phases, palms, config.lift_height_m, config.hold_s, notes)
+
+
+def _branch_change(start: Mapping[str, np.ndarray], end: Mapping[str, np.ndarray],
+                   config: ExecutionConfig) -> tuple[str, list[str]] | None:
+    """Why the plan is refused, and the arms concerned (None if it is not), when the transfer
+    line, solved backwards from the via point, reaches the start pose in another IK branch
+    than the arm is in: the same palm pose, but (typically) the wrist flipped, joints 4-6
+    turned by about pi. Getting there is a joint-space swing of the whole hand next to the
+    object, which the clearance checks' capsules do not judge safely (one pushed bucket/000
+    36 cm)."""
+    why, sides = [], []
+    for s in SIDES:
+        jump = np.abs(np.asarray(end[s], dtype=float) - np.asarray(start[s], dtype=float))
+        if float(jump.max()) > config.max_step_jump_rad:
+            sides.append(s)
+            why.append(f"{s} arm: the transfer line reaches the start pose in another IK "
+                       f"branch (joint {int(jump.argmax()) + 1} differs by "
+                       f"{float(jump.max()):.2f} rad): the arm would swing its wrist around "
+                       "next to the object")  # fmt: skip
+    return ("; ".join(why), sides) if sides else None
+
+
+def _paced(start: Mapping[str, np.ndarray], phases: list[Phase], config: ExecutionConfig
+           ) -> tuple[list[Phase], str]:  # fmt: skip
+    """``phases`` with every arm move of more than ``max_step_jump_rad`` split into equal
+    joint-space steps, and every step given at least the time ``max_joint_speed_rad_s``
+    allows; and a note of what changed ("" if nothing).
+
+    A Cartesian line solved backwards from the via point can end in another IK branch than the
+    arm's start (a wrist flip: the same palm pose with joints 4-6 turned about pi). The move
+    from the start to that line's first waypoint is then a joint-space swing of ~3 rad; split
+    into steps, the arm-object clearance check sees every step of it."""
+    prev = {s: np.asarray(q, dtype=float) for s, q in start.items()}
+    out: list[Phase] = []
+    split, slowed = [], 0
+    for phase in phases:
+        wps: list[Waypoint] = []
+        for k, wp in enumerate(phase.waypoints):
+            if not wp.arms:
+                wps.append(wp)
+                continue
+            goal = {s: np.asarray(q, dtype=float) for s, q in wp.arms.items()}
+            jump = max(float(np.abs(goal[s] - prev[s]).max()) for s in goal if s in prev) \
+                if any(s in prev for s in goal) else 0.0
+            n = max(1, math.ceil(jump / config.max_step_jump_rad - 1e-9))
+            if n > 1:
+                split.append(f"{phase.name} {k + 1}/{len(phase.waypoints)} ({jump:.2f} rad)")
+            least = jump / n / config.max_joint_speed_rad_s
+            duration = wp.duration_s / n
+            if duration < least:
+                duration, slowed = least, slowed + 1
+            for i in range(1, n + 1):
+                arms = {s: prev[s] + (i / n) * (goal[s] - prev[s]) if s in prev else goal[s]
+                        for s in goal}  # fmt: skip
+                wps.append(Waypoint(duration, arms=arms, hands=wp.hands if i == 1 else None))
+            prev.update(goal)
+        out.append(Phase(phase.name, wps))
+    notes = []
+    if split:
+        notes.append("joint-space steps for the arm moves of " + ", ".join(split))
+    if slowed:
+        notes.append(f"{slowed} waypoint(s) slowed to {config.max_joint_speed_rad_s:g} rad/s")
+    return out, "; ".join(notes)
 
 
 def _check_start(start_q: Mapping) -> dict[str, np.ndarray]:

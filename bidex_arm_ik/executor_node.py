@@ -199,6 +199,7 @@ _EXEC_TEXT = {
     "line_step_m": "Cartesian line step [m]",
     "line_step_rad": "Cartesian line rotation step [rad]",
     "max_step_jump_rad": "largest joint change between line waypoints [rad]",
+    "max_joint_speed_rad_s": "no arm joint commanded faster than this [rad/s]",
     "open_rad": "pre-shape: flexion joints opened this much from the grasp [rad]",
     "squeeze_rad": "close: flexion joints this much past the grasp [rad]",
     "palm_squeeze_m": "close: palms pressed this much further along their normals [m]",

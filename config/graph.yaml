@@ -165,6 +165,7 @@ executor:
     line_step_m: 0.04
     line_step_rad: 0.25
     max_step_jump_rad: 0.6
+    max_joint_speed_rad_s: 2.5
     open_rad: 0.3
     squeeze_rad: 0.15
     palm_squeeze_m: 0.015

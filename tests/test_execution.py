@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from grasp_fixtures import fixture_grasp, placed_pose
 
+from bidex_arm_ik import execution
 from bidex_arm_ik.execution import (
     PHASES,
     ExecutionConfig,
@@ -27,7 +28,7 @@ from bidex_arm_ik.execution import (
     transform_grasp,
 )
 from bidex_arm_ik.reachability import ReachabilityChecker
-from bidex_common.arm import DEFAULT_LAYOUT, SIDES
+from bidex_common.arm import ARM_HOME_Q, DEFAULT_LAYOUT, SIDES
 from bidex_common.grasp import BimanualGrasp
 from bidex_sim_bridge.fixtures import box_asset, palm_half_thickness
 from bidex_sim_bridge.robot_sim import RobotSim
@@ -152,6 +153,67 @@ def test_bad_plans_fail_with_a_reason(clamp_sim, checker):
         build_plan(nan, q)
     with pytest.raises(ValueError, match="success_lift_m"):
         ExecutionConfig(success_lift_m=0.2)
+
+
+def _other_wrist_branch(checker: ReachabilityChecker, q: np.ndarray) -> np.ndarray:
+    """Joints with the same flange pose as ``q`` in the other wrist branch (4 and 6 turned by
+    about pi, 5 negated; the shoulder and elbow follow), found by IK seeded there."""
+    q = np.asarray(q, dtype=float)
+    seed = q.copy()
+    seed[3] += math.pi
+    seed[4] = -seed[4]
+    seed[5] += math.pi if seed[5] < 0 else -math.pi
+    pos, rot = checker.ik.fk(q)
+    r = checker.ik.solve(pos, rot, seed, max_restarts=0)
+    assert r.success and float(np.abs(r.q - q).max()) > 2.0, r
+    return r.q
+
+
+def test_a_start_in_another_wrist_branch_is_met_there_or_refused(clamp_sim, checker,
+                                                                  monkeypatch):  # fmt: skip
+    # an arm starting in the other wrist branch than the grasp's solutions: before the check,
+    # the plan's first step was a ~pi joint swing in 0.1 s (in the graph it threw bucket/000).
+    # Now the solutions are solved again in the start's branch, or the grasp is refused.
+    clamp_sim.reset()
+    g = clamp_grasp(clamp_sim, 0.003)
+    q = solutions(checker, g)
+    home = np.asarray(ARM_HOME_Q, dtype=float)
+    start = {"right": _other_wrist_branch(checker, home), "left": home}
+    plan = build_plan(g, q, start_q=start)
+    assert any("solved again in the start" in n for n in plan.notes), plan.notes
+    first = plan.phases[0].waypoints[0].arms
+    for s in SIDES:
+        assert float(np.abs(first[s] - start[s]).max()) <= ExecutionConfig().max_step_jump_rad
+
+    def no_solution(*args, **kw):
+        raise PlanError("no IK solution there")
+
+    monkeypatch.setattr(execution, "_in_branch_of", no_solution)
+    with pytest.raises(PlanError, match="right arm: the transfer line .* another IK branch"):
+        build_plan(g, q, start_q=start)
+    build_plan(g, q, start_q={s: home for s in SIDES})  # the home branch plans as before
+
+
+def test_joint_space_moves_are_split_and_paced(clamp_sim, checker):
+    # without the Cartesian transfer, the move to the via point from the other wrist branch is
+    # one joint-space swing: it comes in steps the clearance checks see, none too fast
+    clamp_sim.reset()
+    g = clamp_grasp(clamp_sim, 0.003)
+    q = solutions(checker, g)
+    cfg = ExecutionConfig(cartesian_transfer=False)
+    start = {"right": _other_wrist_branch(checker, np.asarray(ARM_HOME_Q, dtype=float)),
+             "left": np.asarray(ARM_HOME_Q, dtype=float)}
+    plan = build_plan(g, q, cfg, start_q=start)
+    assert any("joint-space steps" in n for n in plan.notes), plan.notes
+    prev = dict(start)
+    for phase in plan.phases:
+        for wp in phase.waypoints:
+            if not wp.arms:
+                continue
+            jump = max(float(np.abs(np.asarray(wp.arms[s]) - prev[s]).max()) for s in SIDES)
+            assert jump <= cfg.max_step_jump_rad + 1e-9, (phase.name, jump)
+            assert jump / wp.duration_s <= cfg.max_joint_speed_rad_s + 1e-6, (phase.name, wp)
+            prev = {**prev, **wp.arms}
 
 
 def test_palm_clamp_lifts_the_box_and_holds_it(clamp_sim, checker):
