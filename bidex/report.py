@@ -537,6 +537,8 @@ SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
     "reach_field": ("The arms' reachability field (ours-reach)", _reach_field),
     "tune_reach": ("Choosing ours-reach's reach weight (seen objects' trials)", _tune_reach),
     "tune_execution": ("Choosing execution settings (seen objects' trials)", _tune_execution),
+    "tune_execution_close": ("Choosing the fingers' squeeze and the lift's speed (seen "
+                             "objects' trials)", _tune_execution),
 }
 #: merged into another file (listed in its provenance, not given a section of their own)
 MERGED_PARTS = ("bench_synth_bimangrasp", "bench_synth_uni2bim")
