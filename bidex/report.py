@@ -537,6 +537,8 @@ SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
     "reach_field": ("The arms' reachability field (ours-reach)", _reach_field),
     "tune_reach": ("Choosing ours-reach's reach weight (seen objects' trials)", _tune_reach),
     "tune_execution": ("Choosing execution settings (seen objects' trials)", _tune_execution),
+    "tune_approach": ("Choosing how far short of the grasp an arm held up by the object may "
+                      "stop (seen objects' trials)", _tune_execution),
     "tune_execution_close": ("Choosing the fingers' squeeze and the lift's speed (seen "
                              "objects' trials)", _tune_execution),
 }

@@ -102,6 +102,11 @@ class ExecutionConfig:
     max_slip_m: float = 0.03  # object motion relative to the palms during the hold
     max_push_m: float = 0.03  # object motion before the fingers close
     max_arm_error_rad: float = 0.08  # an arm further than this from its target is blocked
+    # ... except at the end of the approach, where the hand meets the object: an arm held up
+    # there by the object (which has not moved more than max_push_m) may stop this far short
+    # and the fingers still close. On the seen trial objects (results/tune_approach.json, 20
+    # trials each) 0.08 / 0.2 / 0.3 rad lifted 14 / 16 / 16.
+    max_approach_error_rad: float = 0.2
     # planning check: the arm links (not the hands) stay this far from the object's points on
     # the way to the grasp (the IK filter checks arm-arm and arm-table only)
     arm_object_margin_m: float = 0.0
@@ -114,7 +119,7 @@ class ExecutionConfig:
             if not getattr(self, name) > 0:
                 raise ValueError(f"ExecutionConfig.{name} must be > 0, got {getattr(self, name)}")
         for name in ("hold_s", "settle_s", "open_rad", "squeeze_rad", "palm_squeeze_m",
-                     "via_height_m"):
+                     "via_height_m", "max_approach_error_rad"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"ExecutionConfig.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("line_step_m", "line_step_rad", "max_step_jump_rad",
@@ -1000,7 +1005,8 @@ def run_plan(robot: Robot, plan: ExecutionPlan, config: ExecutionConfig = Execut
                     else "the hands pushed it before the fingers closed")  # fmt: skip
             return f"{name}: the object moved {100 * disp:.1f} cm ({what})"
         err, who = arm_error()
-        if err > config.max_arm_error_rad:
+        limit = config.max_approach_error_rad if name == "approach" else config.max_arm_error_rad
+        if err > limit:
             return (f"{name}: the {who} arm stopped {err:.2f} rad short of its target (blocked "
                     "by a collision)")
         return ""

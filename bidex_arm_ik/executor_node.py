@@ -207,6 +207,8 @@ _EXEC_TEXT = {
     "max_slip_m": "success: object motion relative to the palms during the hold below [m]",
     "max_push_m": "failure: the object moved more than this before the fingers closed [m]",
     "max_arm_error_rad": "failure: an arm this far from its target after a phase [rad]",
+    "max_approach_error_rad": "failure: an arm this far from its grasp target after the "
+                              "approach (held up by the object, which did not move) [rad]",
     "arm_object_margin_m": "planning: arm links at least this far from the object cloud [m]",
     "finger_table_margin_m": "planning: prefer grasps whose fingers stay this far above the "
                              "table on the way to the grasp [m]",
@@ -356,9 +358,10 @@ class RosRobot:
         deadline = time.monotonic() + settle_s + float(node.p["arrive_slack_s"]) + duration_s
         tol = float(node.p["arrive_tol_rad"])
         # An arm pressing the object on purpose (the palms' squeeze, and the lift on that line)
-        # stops short of its target and stays there: near it and no longer closing in, it is
-        # as far as it goes. Farther off it may still be running behind, and waits.
-        near = float(node.p["max_arm_error_rad"])
+        # or held up by it at the end of the approach stops short of its target and stays
+        # there: near it and no longer closing in, it is as far as it goes. Farther off it may
+        # still be running behind, and waits.
+        near = max(float(node.p["max_arm_error_rad"]), float(node.p["max_approach_error_rad"]))
         stall_s, stall_rad = float(node.p["arrive_stall_s"]), 0.1 * tol
         mark = None
         while time.monotonic() < deadline and not self.should_stop():

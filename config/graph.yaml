@@ -173,5 +173,6 @@ executor:
     max_slip_m: 0.03
     max_push_m: 0.03
     max_arm_error_rad: 0.08
+    max_approach_error_rad: 0.2
     arm_object_margin_m: 0.0
     finger_table_margin_m: 0.0

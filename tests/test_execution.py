@@ -20,7 +20,10 @@ from bidex_arm_ik import execution
 from bidex_arm_ik.execution import (
     PHASES,
     ExecutionConfig,
+    ExecutionPlan,
+    Phase,
     PlanError,
+    Waypoint,
     build_plan,
     execute_on_sim,
     flexion_direction,
@@ -393,6 +396,40 @@ def test_a_long_hold_is_short_waits_and_a_cancel_lands_within_one():
     assert not res.success and res.reason == "hold: cancelled", res.reason
     assert max(robot.waits) <= 0.1 + 1e-12
     assert robot.t < 0.35 + 0.1 + 1e-9
+
+
+class _HeldUpRobot(_ClockRobot):
+    """Arms that stop ``short`` rad before every target (a hand held up by the object)."""
+
+    def __init__(self, short: float) -> None:
+        super().__init__()
+        self.short, self.q = short, {s: np.zeros(6) for s in SIDES}
+
+    def move(self, arms, hands, duration_s, settle_s):
+        super().move(arms, hands, duration_s, settle_s)
+        for s, q in (arms or {}).items():
+            self.q[s] = np.asarray(q, dtype=float) - self.short
+
+    def arm_q(self, side):
+        return self.q[side]
+
+
+@pytest.mark.parametrize("limit, failed", [(0.08, "approach"), (None, "lift")])
+def test_an_arm_held_up_at_the_approach_may_stop_short_of_it(limit, failed):
+    """0.15 rad short of the grasp: within max_approach_error_rad (default 0.2) the fingers
+    close and the run goes on (here to the lift, where nothing rises); with 0.08 (the other
+    phases' limit) the arm is blocked."""
+    from bidex_arm_ik.execution import run_plan
+
+    q = {s: np.full(6, 0.5) for s in SIDES}
+    plan = ExecutionPlan([Phase("approach", [Waypoint(1.0, arms=q)]),
+                          Phase("close", [Waypoint(1.0, hands={s: np.zeros(22) for s in SIDES})]),
+                          Phase("lift", [Waypoint(1.0, arms=q)])], {}, 0.15, 0.0)  # fmt: skip
+    cfg = ExecutionConfig() if limit is None else ExecutionConfig(max_approach_error_rad=limit)
+    res = run_plan(_HeldUpRobot(0.15), plan, cfg)
+    assert not res.success and res.failed_phase == failed, res.reason
+    if failed == "approach":
+        assert "stopped 0.15 rad short" in res.reason
 
 
 def test_a_finished_hold_waits_its_whole_duration_in_steps():

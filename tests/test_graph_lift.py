@@ -7,7 +7,7 @@ spawn -> cloud -> affordance keypoints -> refinement (16 candidates x 600 steps)
 simulator's ground truth: lifted >= 10 cm and still held after the hold.
 
 A single grasp attempt holds or not like a real one does: the graph's default method
-(`ours-reach`, bidex.graph_bench.DEMO_METHOD) lifted bucket/000 with 6 of the 10 seeds 0-9,
+(`ours-reach`, bidex.graph_bench.DEMO_METHOD) lifted bucket/000 with 9 of the 10 seeds 0-9,
 the demo's seed 0 among them (`bidex bench graph --seeds 0-9 --graph-method ours-reach`,
 docs/results.md). The graph is not deterministic for a seed: which camera frame the request's
 cloud comes from, and the real-time execution on a loaded machine, vary. So the test sends the
