@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from bidex.paths import ROOT, repo_path
-from bidex.ros_env import LEASE_S, content_named_file, ros_env
+from bidex.ros_env import LEASE_S, content_named_file, remove_stale_shm, ros_env
 from bidex_common.processes import die_with_parent
 
 #: node name -> Python module run with ``python -m``
@@ -121,6 +121,7 @@ class Graph:
         self._readers: list[threading.Thread] = []
         self._codes: dict[str, int | None] | None = None
         self._shutdown_timeout = 10.0
+        self._clean_shm()  # what earlier runs left
         self.launched_at = time.monotonic()
         self._supervisor = threading.Thread(target=self._supervise, name="bidex-launcher",
                                             daemon=True)  # fmt: skip
@@ -205,6 +206,7 @@ class Graph:
             self._log("launcher", f"{node.name} exited with code {rc}; respawning in "
                                   f"{node.delay:.1f} s")  # fmt: skip
         elif node.next_start is not None and now >= node.next_start:
+            self._clean_shm()  # the dead process's shared memory
             try:
                 self._spawn(node)
             except OSError as exc:
@@ -301,7 +303,20 @@ class Graph:
                     pass
         for _, p in procs:  # anything the nodes started themselves
             _signal_group(p.pid, signal.SIGKILL)
+        self._clean_shm()
         return {name: p.returncode for name, p in procs}
+
+    def _clean_shm(self) -> None:
+        """Free the shared memory that dead processes left (even a clean shutdown leaves each
+        node's 17 MB segment): :func:`bidex.ros_env.remove_stale_shm`."""
+        try:
+            files, size = remove_stale_shm()
+        except OSError as exc:
+            self._log("launcher", f"cannot clean /dev/shm: {exc}")
+            return
+        if files:
+            self._log("launcher", f"removed {files} shared-memory files of dead processes "
+                                  f"({size / 1e6:.0f} MB)")  # fmt: skip
 
     def __enter__(self) -> Graph:
         return self

@@ -212,6 +212,50 @@ def content_named_file(stem: str, suffix: str, text: str) -> Path:
     return path
 
 
+#: where Fast DDS keeps its shared-memory segments and ports (one file each, and a lock file)
+SHM_DIR = Path("/dev/shm")
+
+
+def remove_stale_shm(shm_dir: str | os.PathLike = SHM_DIR, dry_run: bool = False
+                     ) -> tuple[int, int]:  # fmt: skip
+    """Remove Fast DDS shared-memory files whose owner process is gone: (files, bytes).
+
+    Every participant maps a segment of :data:`SHM_SEGMENT_BYTES` and listens on shared-memory
+    ports, each a file in ``/dev/shm`` beside a ``<name>_el`` file its owner holds an exclusive
+    lock on while it lives. A process killed without goodbye (a node the launcher respawns, a
+    test that kills one) leaves both behind, and /dev/shm is memory: 839 of them held 13 GB of
+    this machine's 24 GB. A lock file that can be locked has no owner: its files go (with a
+    port's ``_sl`` lock and ``sem.<name>_mutex``). Files of live processes stay."""
+    import fcntl
+
+    root = Path(shm_dir)
+    if not root.is_dir():
+        return 0, 0
+    files = size = 0
+    for lock in sorted(root.glob("fastrtps_*_el")):
+        base = lock.name[: -len("_el")]
+        try:
+            fd = os.open(lock, os.O_RDWR)
+        except OSError:
+            continue
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                continue  # held: its owner is alive
+            for path in (root / base, root / f"{base}_sl", root / f"sem.{base}_mutex", lock):
+                try:
+                    n = path.stat().st_size
+                    if not dry_run:
+                        path.unlink()
+                except OSError:
+                    continue
+                files, size = files + 1, size + n
+        finally:
+            os.close(fd)
+    return files, size
+
+
 def fastdds_profile_path() -> Path:
     """:data:`FASTDDS_PROFILE` in a content-named temp file."""
     return content_named_file("bidex_fastdds", ".xml", FASTDDS_PROFILE)
