@@ -402,6 +402,9 @@ def build_plan(grasp: BimanualGrasp, solutions: Mapping,
     get there on straight Cartesian lines from the start pose (IK solved backwards from the via
     point, so the motion ends in the pre-grasp's IK branch), then descend. Lift: straight up in
     ``lift_waypoints`` steps. The squeezed palm poses (``palm_squeeze_m`` > 0) are solved too.
+    When the transfer line reaches the start pose in another IK branch than the arm starts in,
+    the arm's solutions are solved again from the start (noted), else PlanError. Every arm move
+    comes in steps of at most ``max_step_jump_rad`` at ``max_joint_speed_rad_s`` at most.
     Raises :class:`PlanError` when a lift or squeeze waypoint has no solution; a via point or
     transfer line without one falls back to a joint-space move (noted in ``plan.notes``)."""
     if not isinstance(grasp, BimanualGrasp):
@@ -566,10 +569,9 @@ def _paced(start: Mapping[str, np.ndarray], phases: list[Phase], config: Executi
     joint-space steps, and every step given at least the time ``max_joint_speed_rad_s``
     allows; and a note of what changed ("" if nothing).
 
-    A Cartesian line solved backwards from the via point can end in another IK branch than the
-    arm's start (a wrist flip: the same palm pose with joints 4-6 turned about pi). The move
-    from the start to that line's first waypoint is then a joint-space swing of ~3 rad; split
-    into steps, the arm-object clearance check sees every step of it."""
+    The moves in joint space (a fallback without the via point or the Cartesian transfer, the
+    approach) can be long: split into steps, the arm-object clearance check sees each of them,
+    and a rig's trajectory controller gets no step faster than its arms may go."""
     prev = {s: np.asarray(q, dtype=float) for s, q in start.items()}
     out: list[Phase] = []
     split, slowed = [], 0
@@ -580,8 +582,7 @@ def _paced(start: Mapping[str, np.ndarray], phases: list[Phase], config: Executi
                 wps.append(wp)
                 continue
             goal = {s: np.asarray(q, dtype=float) for s, q in wp.arms.items()}
-            jump = max(float(np.abs(goal[s] - prev[s]).max()) for s in goal if s in prev) \
-                if any(s in prev for s in goal) else 0.0
+            jump = max(float(np.abs(goal[s] - prev[s]).max()) for s in goal)
             n = max(1, math.ceil(jump / config.max_step_jump_rad - 1e-9))
             if n > 1:
                 split.append(f"{phase.name} {k + 1}/{len(phase.waypoints)} ({jump:.2f} rad)")
@@ -590,8 +591,7 @@ def _paced(start: Mapping[str, np.ndarray], phases: list[Phase], config: Executi
             if duration < least:
                 duration, slowed = least, slowed + 1
             for i in range(1, n + 1):
-                arms = {s: prev[s] + (i / n) * (goal[s] - prev[s]) if s in prev else goal[s]
-                        for s in goal}  # fmt: skip
+                arms = {s: prev[s] + (i / n) * (goal[s] - prev[s]) for s in goal}
                 wps.append(Waypoint(duration, arms=arms, hands=wp.hands if i == 1 else None))
             prev.update(goal)
         out.append(Phase(phase.name, wps))
