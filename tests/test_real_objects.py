@@ -133,6 +133,16 @@ def test_real_objects_load_and_compile(tmp_path, monkeypatch):
     assert load_object(LOAD_IDS[0], extent=0.3).extent_m == pytest.approx(0.3)
 
 
+def test_a_mesh_that_crashes_the_decomposition_is_an_error_not_an_abort(tmp_path, monkeypatch):
+    # CoACD fails an assertion in its C++ code on this model and aborts its process: before
+    # the decomposition ran in a child process, this test's process died with it
+    from bidex_common.objects import ObjectError
+
+    monkeypatch.setenv("BIDEX_CACHE_DIR", str(tmp_path))
+    with pytest.raises(ObjectError, match=r"real/box/002.*CoACD\) crashed"):
+        load_object("real/box/002")
+
+
 def test_unknown_real_id_says_what_exists():
     with pytest.raises(UnknownObjectError, match="bidex objects --set real"):
         load_object("real/vase/999")

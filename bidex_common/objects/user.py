@@ -98,14 +98,31 @@ def _validate(mesh: trimesh.Trimesh, name: str) -> None:
                           "volume to grasp")
 
 
-def _decompose(mesh: trimesh.Trimesh) -> list[trimesh.Trimesh]:
+def _coacd_parts(vertices: np.ndarray, faces: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     import coacd
 
     coacd.set_log_level("error")
-    parts = coacd.run_coacd(coacd.Mesh(np.asarray(mesh.vertices), np.asarray(mesh.faces)),
-                            threshold=COACD_THRESHOLD, max_convex_hull=COACD_MAX_HULLS,
-                            preprocess_resolution=30, resolution=1000, mcts_iterations=60,
-                            mcts_nodes=15, seed=0)
+    parts = coacd.run_coacd(coacd.Mesh(vertices, faces), threshold=COACD_THRESHOLD,
+                            max_convex_hull=COACD_MAX_HULLS, preprocess_resolution=30,
+                            resolution=1000, mcts_iterations=60, mcts_nodes=15, seed=0)
+    return [(np.asarray(v), np.asarray(f)) for v, f in parts]
+
+
+def _decompose(mesh: trimesh.Trimesh, name: str) -> list[trimesh.Trimesh]:
+    """Convex parts of ``mesh`` by CoACD, run in a child process: on some meshes CoACD fails
+    an assertion in its C++ triangle intersection and aborts whatever process runs it
+    (real/box/002 took down a datagen run, and would a sim node); here that is an ObjectError."""
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+    from multiprocessing import get_context
+
+    try:
+        with ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
+            parts = pool.submit(_coacd_parts, np.asarray(mesh.vertices, dtype=np.float64),
+                                np.asarray(mesh.faces, dtype=np.int64)).result()
+    except BrokenProcessPool:
+        raise ObjectError(f"{name}: the convex decomposition (CoACD) crashed on this mesh (its "
+                          "process aborted)") from None
     out = []
     for verts, faces in parts:
         part = trimesh.Trimesh(verts, faces, process=True)
@@ -186,7 +203,7 @@ def load_user_mesh(path: Path | str, extent: float, cache: bool = True,
         raise ObjectError(f"{name}: degenerate mesh (zero volume)")
     mass = default_mass(float(extent))
     com, inertia = mass_properties(solid, mass)
-    parts = _decompose(solid)
+    parts = _decompose(solid, name)
     points, normals = sample_surface(mesh, seed_from(f"points:{key}"))
     asset = ObjectAsset(id=f"user/{path.stem}", category="user", split="user", mesh=mesh,
                         convex_parts=parts, mass=mass, com=com, inertia=inertia, points=points,
