@@ -294,7 +294,7 @@ def test_user_meshes_load_normalise_and_cache(tmp_path: Path,
     cached = list((lib.cache_root() / "user_objects").glob("*.npz"))
     assert len(cached) >= 2
 
-    def no_decompose(_: trimesh.Trimesh) -> list[trimesh.Trimesh]:
+    def no_decompose(_: trimesh.Trimesh, name: str) -> list[trimesh.Trimesh]:
         raise AssertionError("should have loaded from the cache")
 
     monkeypatch.setattr(user_mod, "_decompose", no_decompose)
