@@ -294,11 +294,13 @@ def cmd_datagen(args: argparse.Namespace) -> int:
                            address=args.address, deadline=deadline,
                            order=args.order)  # fmt: skip
     summary = {k: manifest[k] for k in ("objects_planned", "objects_done", "objects_partial",
-                                        "n_candidates", "n_valid", "compute_s", "config_hash",
-                                        "generation")}  # fmt: skip
+                                        "objects_failed", "n_candidates", "n_valid",
+                                        "compute_s", "config_hash", "generation")}  # fmt: skip
     for k, v in summary.items():
         print(f"{k:>16}: {v}")
-    left = manifest["objects_planned"] - manifest["objects_done"]
+    for failure in manifest["failed"]:  # in the manifest too, with the reason
+        print(f"{'failed':>16}: {failure['object_id']}: {failure['reason']}")
+    left = manifest["objects_planned"] - manifest["objects_done"] - manifest["objects_failed"]
     if deadline is not None and time.time() >= deadline and left:
         print(f"time budget of {args.hours} h used up with {left} object(s) unfinished; "
               "the same command continues them")  # fmt: skip

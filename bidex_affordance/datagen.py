@@ -17,7 +17,7 @@ import hashlib
 import json
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -171,15 +171,17 @@ def generate_shard(object_id: str, config: DatagenConfig, out_dir: str | Path,
                    threads: int = 1, deadline: float | None = None) -> dict | None:
     """Synthesize, validate and label the candidates of one object that its shard lacks, a
     chunk at a time, rewriting the shard after each chunk; the final header, or None when
-    ``deadline`` passed before this call added a chunk. Only each chunk's new valid grasps
-    are labelled (a grasp's keypoints do not depend on the others). No chunk starts after
+    ``deadline`` passed before this call added a chunk, or ``{"object_id", "error"}`` when the
+    object cannot be loaded (e.g. its collision geometry cannot be built). Only each chunk's
+    new valid grasps are labelled (a grasp's keypoints do not depend on the others). No chunk
+    starts after
     ``deadline`` (epoch seconds); one in progress finishes, so the shard stays extendable."""
     import torch
 
     from bidex_affordance.labels import contact_keypoints
     from bidex_affordance.synthesis import EnergyFilter, synthesize
     from bidex_common.grasp import BimanualGrasp
-    from bidex_common.objects import load_object
+    from bidex_common.objects import ObjectError, load_object
     from bidex_refine.methods import get_method
     from bidex_refine.object_model import ObjectModel
     from bidex_sim_bridge.validator import GraspValidator, ValidationConfig
@@ -188,7 +190,10 @@ def generate_shard(object_id: str, config: DatagenConfig, out_dir: str | Path,
         return None
     torch.set_num_threads(threads)
     t0 = time.perf_counter()
-    asset = load_object(object_id)
+    try:
+        asset = load_object(object_id)
+    except ObjectError as exc:  # one mesh that cannot be loaded must not end the whole run
+        return {"object_id": object_id, "error": str(exc)}
     state = _resume_point(Path(out_dir), object_id, config)
     n_done = len(state.energy)
     header = None
@@ -265,11 +270,23 @@ def write_shard(out_dir: str | Path, asset, config: DatagenConfig, valid_grasps,
     return header
 
 
-def write_manifest(out_dir: Path, config: DatagenConfig, object_ids: Sequence[str]) -> dict:
+def write_manifest(out_dir: Path, config: DatagenConfig, object_ids: Sequence[str],
+                   failed: Mapping[str, str] | None = None) -> dict:  # fmt: skip
     """The manifest of every shard of this generation in ``out_dir`` (finished, or partial:
     fewer candidates than ``config`` asks for): this run's ``object_ids``
     first, then the shards earlier runs (other object lists) left there, which a rerun with a
-    new list must not drop from the record."""
+    new list must not drop from the record. ``failed`` (object id -> reason) adds objects that
+    could not be loaded to the manifest's ``failed`` list, which keeps the earlier runs' entries
+    of this generation until the object has a shard."""
+    manifest_path = Path(out_dir) / "manifest.json"
+    failures: dict[str, str] = {}
+    try:
+        old = json.loads(manifest_path.read_text())
+        if old.get("config_hash") == config.hash():
+            failures = {f["object_id"]: f["reason"] for f in old.get("failed", [])}
+    except (OSError, ValueError, KeyError, TypeError):
+        pass  # no readable manifest yet: nothing to keep
+    failures.update(failed or {})
     headers: dict[str, dict | None] = {oid: None for oid in object_ids}
     for oid in object_ids:
         headers[oid] = _read_shard_header(shard_path(out_dir, oid))
@@ -281,19 +298,22 @@ def write_manifest(out_dir: Path, config: DatagenConfig, object_ids: Sequence[st
             for h in headers.values() if _same_generation(h, config)]  # fmt: skip
     planned = set(object_ids) | {r["object_id"] for r in rows}
     done = sum(r["n_candidates"] >= config.candidates for r in rows)
+    have_shard = {r["object_id"] for r in rows}
+    failed_rows = [{"object_id": oid, "reason": reason} for oid, reason in sorted(failures.items())
+                   if oid not in have_shard]  # fmt: skip
     manifest = {
         "version": DATASET_VERSION, "config": config.to_dict(), "config_hash": config.hash(),
         "generation": config.generation(),
         "objects_planned": len(planned), "objects_done": done,
-        "objects_partial": len(rows) - done,
+        "objects_partial": len(rows) - done, "objects_failed": len(failed_rows),
         "n_candidates": sum(r["n_candidates"] for r in rows),
         "n_valid": sum(r["n_valid"] for r in rows),
         "compute_s": round(sum(r["wall_s"] for r in rows), 1), "shards": rows,
+        "failed": failed_rows,
     }  # fmt: skip
-    path = Path(out_dir) / "manifest.json"
-    tmp = path.with_name(f"manifest.json.tmp{os.getpid()}")  # two runs may share a directory
+    tmp = manifest_path.with_name(f"manifest.json.tmp{os.getpid()}")  # runs may share a dir
     tmp.write_text(json.dumps(manifest, indent=1) + "\n")
-    tmp.replace(path)
+    tmp.replace(manifest_path)
     return manifest
 
 
@@ -360,32 +380,38 @@ def run_datagen(out_dir: str | Path, config: DatagenConfig, object_ids: Sequence
     n_chunks = -(-config.candidates // config.chunk)
     targets = ([config.candidates] if order == "depth" else
                [min(k * config.chunk, config.candidates) for k in range(1, n_chunks + 1)])
+    failed: dict[str, str] = {}  # object id -> why it cannot be loaded; not retried this run
     for target in targets:
         if _past(deadline):
             break
         round_config = replace(config, candidates=target)
         desc = f"datagen {target}/{config.candidates}" if order == "breadth" else "datagen"
         _run_round(out, round_config, object_ids, workers, backend, address, progress,
-                   on_shard, deadline, desc, manifest_config=config)  # fmt: skip
-    return write_manifest(out, config, object_ids)
+                   on_shard, deadline, desc, manifest_config=config, failed=failed)  # fmt: skip
+    return write_manifest(out, config, object_ids, failed)
 
 
 def _run_round(out: Path, config: DatagenConfig, object_ids: Sequence[str], workers: int,
                backend: str, address: str | None, progress: bool,
                on_shard: Callable[[dict], None] | None, deadline: float | None,
-               desc: str, manifest_config: DatagenConfig) -> None:  # fmt: skip
+               desc: str, manifest_config: DatagenConfig,
+               failed: dict[str, str] | None = None) -> None:  # fmt: skip
     """Bring every shard of ``object_ids`` to ``config.candidates`` (see run_datagen). The
     manifest, rewritten after each object, speaks of the whole run's ``manifest_config``
-    (a breadth-first round's target is only a step toward it)."""
-    todo = [oid for oid in object_ids if not shard_is_done(out, oid, config)]
+    (a breadth-first round's target is only a step toward it). Objects that cannot be loaded
+    are added to ``failed`` (id -> reason); those already in it are not tried again."""
+    failed = {} if failed is None else failed
+    todo = [oid for oid in object_ids
+            if oid not in failed and not shard_is_done(out, oid, config)]  # fmt: skip
     if not todo:
         return
     from tqdm import tqdm
 
-    bar = tqdm(total=len(object_ids), initial=len(object_ids) - len(todo), desc=desc,
+    skipped = sum(oid in failed for oid in object_ids)
+    bar = tqdm(total=len(object_ids), initial=len(object_ids) - len(todo) - skipped, desc=desc,
                unit="object", disable=not progress)  # fmt: skip
 
-    postfix: dict[str, int] = {}
+    postfix: dict[str, int] = {"failed": len(failed)} if failed else {}
 
     def done(header: dict | None) -> None:
         # the bar counts the objects that reached this round's target; the budget's leftovers
@@ -394,11 +420,20 @@ def _run_round(out: Path, config: DatagenConfig, object_ids: Sequence[str], work
             postfix["untouched"] = postfix.get("untouched", 0) + 1
             bar.set_postfix(postfix)
             return
+        if "error" in header:  # recorded with its reason; the run goes on with the others
+            failed[header["object_id"]] = header["error"]
+            postfix["failed"] = len(failed)
+            bar.write(f"skipped {header['object_id']}: {header['error']}")
+            write_manifest(out, manifest_config, object_ids, failed)
+            bar.set_postfix(postfix)
+            if on_shard:
+                on_shard(header)
+            return
         if header["n_candidates"] >= config.candidates:
             bar.update(1)
         else:  # the deadline fell between two of its chunks
             postfix["partial"] = postfix.get("partial", 0) + 1
-        write_manifest(out, manifest_config, object_ids)
+        write_manifest(out, manifest_config, object_ids, failed)
         postfix["valid"] = header["n_valid"]
         bar.set_postfix(postfix, refresh=False)
         if on_shard:

@@ -133,6 +133,23 @@ def test_datagen_is_resumable_and_writes_a_manifest(tmp_path):
     assert manifest["objects_done"] == manifest["objects_planned"] == 2
 
 
+def test_an_object_that_cannot_be_loaded_is_recorded_and_the_run_goes_on(tmp_path):
+    """real/box/002's mesh makes CoACD abort (an ObjectError): the run records it with the
+    reason, tries it once, not once per round, and finishes the other objects."""
+    config = DatagenConfig(steps=20, candidates=4, chunk=2)
+    seen = []
+    manifest = run_datagen(tmp_path, config, ["real/box/002", "box/000"], workers=1,
+                           progress=False, order="breadth", on_shard=seen.append)  # fmt: skip
+    assert manifest["objects_done"] == 1 and manifest["objects_failed"] == 1
+    assert [f["object_id"] for f in manifest["failed"]] == ["real/box/002"]
+    assert "CoACD" in manifest["failed"][0]["reason"]
+    assert sum("error" in h for h in seen) == 1
+    assert not shard_path(tmp_path, "real/box/002").exists()
+    # a later run over other objects keeps the record of the failure
+    manifest = run_datagen(tmp_path, config, ["box/000"], workers=1, progress=False)
+    assert [f["object_id"] for f in manifest["failed"]] == ["real/box/002"]
+
+
 def test_shards_with_valid_grasps_load_as_training_samples(tmp_path):
     """A shard of known-valid grasps (the palm clamp on the fixture box) goes through the same
     labelling and loading path as a generated one."""
