@@ -25,8 +25,12 @@ def main() -> None:
                    "trial protocol's seen objects)")
     p.add_argument("--method", default="ours-reach")
     p.add_argument("--variant", action="append", required=True,
-                   help="name[:field=value,...], fields of ExecutionConfig or steps")
+                   help="name[:field=value,...], fields of ExecutionConfig, steps or "
+                   "n_candidates")
     p.add_argument("--trials", type=int, default=4)
+    p.add_argument("--first-trial", type=int, default=0,
+                   help="the first trial pose (e.g. 4 to check a choice on poses it was not "
+                   "made on)")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--json", metavar="PATH")
     args = p.parse_args()
@@ -35,12 +39,15 @@ def main() -> None:
     for text in args.variant:
         name, overrides = parse_variant(text)
         steps = int(overrides.pop("steps", TrialConfig.steps))
+        n_candidates = int(overrides.pop("n_candidates", TrialConfig.n_candidates))
         cfg = TrialConfig(objects=tuple(objects), trials=args.trials, methods=(args.method,),
-                          steps=steps, workers=args.workers,
+                          steps=steps, n_candidates=n_candidates, workers=args.workers,
+                          first_trial=args.first_trial,
                           execution=tuple(sorted(overrides.items())))  # fmt: skip
         out = run_trials(cfg, log=None)
         recs = [dict(r, variant=name) for r in out["trials"]]
         table.append({**trial_variant_row(name, recs), "steps": steps,
+                      "n_candidates": n_candidates, "first_trial": args.first_trial,
                       "execution": dict(cfg.execution)})  # fmt: skip
         trials += recs
         configs[name] = out["config"]
