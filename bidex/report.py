@@ -205,9 +205,19 @@ def _bench_cloud_grid(data: dict) -> list[str]:
         f"{data.get('rounds')} alternating rounds."]
 
 
+def _variant_settings(row: dict, data: dict) -> str:
+    """A tuning variant's overrides: execution fields, and the refinement budget where it
+    differs from the other variants'."""
+    parts = [f"{k}={v}" for k, v in row.get("execution", {}).items()]
+    for key in ("steps", "n_candidates"):
+        values = {r.get(key) for r in data.get("table", [])}
+        if len(values) > 1:
+            parts.append(f"{key}={row.get(key)}")
+    return ", ".join(parts) or "defaults of its commit"
+
+
 def _tune_execution(data: dict) -> list[str]:
-    rows = [[r["variant"], ", ".join(f"{k}={v}" for k, v in r.get("execution", {}).items()) or
-             "defaults of its commit", f"{r['successes']}/{r['trials']}",
+    rows = [[r["variant"], _variant_settings(r, data), f"{r['successes']}/{r['trials']}",
              f"{100 * r['interval95'][0]:.0f}-{100 * r['interval95'][1]:.0f} %",
              str(r["arm_failures"]),
              ", ".join(f"{k} {n}" for k, n in r.get("failures_by_stage", {}).items()) or "—"]
@@ -541,6 +551,12 @@ SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
                       "stop (seen objects' trials)", _tune_execution),
     "tune_execution_close": ("Choosing the fingers' squeeze and the lift's speed (seen "
                              "objects' trials)", _tune_execution),
+    "tune_steps": ("Choosing the refinement budget of the graph and the trials (seen objects' "
+                   "trials 0-3)", _tune_execution),
+    "tune_steps_poses4to9": ("The refinement budget checked on poses it was not chosen on "
+                             "(seen objects' trials 4-9)", _tune_execution),
+    "tune_open_rad": ("Choosing how far the fingers open before the approach (seen objects' "
+                      "trials 0-9; base: results/tune_steps*.json)", _tune_execution),
 }
 #: merged into another file (listed in its provenance, not given a section of their own)
 MERGED_PARTS = ("bench_synth_bimangrasp", "bench_synth_uni2bim")
