@@ -423,7 +423,7 @@ def _run_round(out: Path, config: DatagenConfig, object_ids: Sequence[str], work
         if "error" in header:  # recorded with its reason; the run goes on with the others
             failed[header["object_id"]] = header["error"]
             postfix["failed"] = len(failed)
-            bar.write(f"skipped {header['object_id']}: {header['error']}")
+            bar.write(f"skipped: {header['error']}")
             write_manifest(out, manifest_config, object_ids, failed)
             bar.set_postfix(postfix)
             if on_shard:
