@@ -38,6 +38,7 @@ import numpy as np
 from bidex.graph_bench import CHECKPOINT
 from bidex.paths import repo_path
 from bidex.tuning import parse_variant
+from bidex_refine.defaults import GRAPH_CANDIDATES, GRAPH_STEPS
 
 #: seen (000, 001 instances) and unseen (010) objects of the trial protocol
 TRIAL_OBJECTS = ("box/000", "pot/000", "bucket/000", "basin/001", "kettle/000",
@@ -52,8 +53,8 @@ class TrialConfig:
     objects: tuple[str, ...] = TRIAL_OBJECTS
     trials: int = 10
     methods: tuple[str, ...] = ("ours", "bimangrasp")
-    steps: int = 600
-    n_candidates: int = 16
+    steps: int = GRAPH_STEPS  # the graph's refine defaults
+    n_candidates: int = GRAPH_CANDIDATES
     seed: int = 0
     depth_noise_std_m: float = 0.001  # RealSense-like
     extrinsic_error_deg: float = 0.5  # a calibrated camera, a little off
@@ -482,9 +483,10 @@ def cmd_trials(args: argparse.Namespace) -> int:
         objects=objects, trials=args.trials if args.trials is not None else (1 if args.quick
                                                                               else 10),
         methods=tuple(m for m in args.methods.split(",") if m),
-        steps=args.steps if args.steps is not None else (100 if args.quick else 600),
-        n_candidates=args.candidates if args.candidates is not None else (4 if args.quick
-                                                                          else 16),
+        steps=args.steps if args.steps is not None else (100 if args.quick
+                                                         else TrialConfig.steps),
+        n_candidates=args.candidates if args.candidates is not None else (
+            4 if args.quick else TrialConfig.n_candidates),
         seed=args.seed, depth_noise_std_m=args.depth_noise,
         extrinsic_error_deg=args.extrinsic_error_deg, extrinsic_error_m=args.extrinsic_error_m,
         checkpoint=args.checkpoint, workers=args.workers, first_trial=args.first_trial,
@@ -552,8 +554,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--objects", help=f"comma-separated ids (default: {','.join(TRIAL_OBJECTS)})")
     p.add_argument("--trials", type=int, help="trials per object (default 10; --quick 1)")
     p.add_argument("--methods", default="ours,bimangrasp")
-    p.add_argument("--steps", type=int, help="optimiser steps (default 600; --quick 100)")
-    p.add_argument("--candidates", type=int, help="hand pairs (default 16; --quick 4)")
+    p.add_argument("--steps", type=int,
+                   help=f"optimiser steps (default {TrialConfig.steps}; --quick 100)")
+    p.add_argument("--candidates", type=int,
+                   help=f"hand pairs (default {TrialConfig.n_candidates}; --quick 4)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--depth-noise", type=float, default=TrialConfig.depth_noise_std_m,
                    help="depth noise std [m]")

@@ -62,6 +62,7 @@ from bidex_common.ros_msgs import (
 )
 from bidex_common.ros_node import ManagedNode, declare_parameters, exit_process, spin_node
 from bidex_common.text import clip, quote
+from bidex_refine.defaults import GRAPH_CANDIDATES, GRAPH_STEPS
 from bidex_refine.grasp_prior import load_prior_cached
 from bidex_refine.methods import METHODS
 from bidex_refine.refine import HAND_ASSIGNMENTS, RefineConfig, RefineError, refine_cloud
@@ -76,10 +77,10 @@ CANCELS_KEPT = 64
 PARAMETERS: dict[str, tuple[object, str]] = {
     "method": ("ours", f"method when the request names none ({', '.join(sorted(METHODS))}; "
                "the 'poses' method ddpm is not served)"),
-    "steps": (600, "optimiser steps when the request gives <= 0 (one request on the 2-core "
+    "steps": (GRAPH_STEPS, "optimiser steps when the request gives <= 0 (one request on the 2-core "
               "dev machine shared with a 2-worker datagen job: 16 x 600 in 20-32 s, 16 x 1000 "
               "in 30-46 s; the grasp request's budget is 60 s end to end)"),
-    "n_candidates": (16, "hand pairs optimised when the request gives <= 0"),
+    "n_candidates": (GRAPH_CANDIDATES, "hand pairs optimised when the request gives <= 0"),
     "max_steps": (20000, "requests with more steps are rejected"),
     "max_candidates": (256, "requests with more candidates are rejected"),
     "max_grasps": (0, "return at most this many ranked grasps (0 = all candidates)"),

@@ -73,7 +73,7 @@ refine:
     autostart: true               # configure + activate at start (lifecycle)
     method: "ours"                # when a request names none
     steps: 600                    # when a request gives <= 0
-    n_candidates: 16
+    n_candidates: 32
     max_steps: 20000
     max_candidates: 256
     max_grasps: 0                 # 0 = return every ranked candidate

@@ -2,8 +2,8 @@
 refine, ik_filter, executor) started by bidex.launcher as real processes over real Fast DDS,
 at its shipped parameters (config/graph.yaml) and with the shipped affordance checkpoint, and
 full grasp requests from client processes (bidex.client, ``/bidex/grasp`` with execute):
-spawn -> cloud -> affordance keypoints -> refinement (16 candidates x 600 steps) -> IK filter
--> plan -> pre-grasp, approach, close, lift, hold. Success is the executor's, from the
+spawn -> cloud -> affordance keypoints -> refinement (the refine node's default budget) -> IK
+filter -> plan -> pre-grasp, approach, close, lift, hold. Success is the executor's, from the
 simulator's ground truth: lifted >= 10 cm and still held after the hold.
 
 A single grasp attempt holds or not like a real one does: the graph's default method
