@@ -535,6 +535,8 @@ SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
     "table2_protocol1": ("Table II of the model trained on protocol-1 labels", _table2),
     "sim_trials_squeeze": ("Simulated trials of ours-reach at today's execution defaults (the "
                            "palms' squeeze)", _sim_trials),
+    "sim_trials_candidates": ("Simulated trials of ours-reach at today's defaults (32 "
+                              "candidates)", _sim_trials),
     "sim_trials_ours_draw": ("Simulated trials: ours drawing the start's record at random "
                              "(three objects)", _sim_trials),
     "sim_trials_protocol1": ("Simulated trials under validation protocol 1 (earlier model)",
@@ -551,6 +553,8 @@ SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
                       "stop (seen objects' trials)", _tune_execution),
     "tune_execution_close": ("Choosing the fingers' squeeze and the lift's speed (seen "
                              "objects' trials)", _tune_execution),
+    "tune_candidates": ("Choosing the candidates per request: 32 (seen objects' trials 0-9; "
+                        "16: results/tune_steps*.json)", _tune_execution),
     "tune_steps": ("Choosing the refinement budget of the graph and the trials (seen objects' "
                    "trials 0-3)", _tune_execution),
     "tune_steps_poses4to9": ("The refinement budget checked on poses it was not chosen on "
@@ -654,10 +658,11 @@ def headline_lines(results: Results) -> list[str]:
     trials = results.get("sim_trials")
     if trials:
         cells = ", ".join(f"{r['method']} {r['successes']}/{r['trials']}" for r in trials["rows"])
-        squeeze = results.get("sim_trials_squeeze")
-        if squeeze:  # the earlier execution defaults for the three-method comparison
-            cells += "; with today's palm squeeze: " + \
-                ", ".join(f"{r['method']} {r['successes']}/{r['trials']}" for r in squeeze["rows"])
+        # the three-method comparison ran at earlier defaults; ours-reach's latest at today's
+        today = results.get("sim_trials_candidates") or results.get("sim_trials_squeeze")
+        if today:
+            cells += "; at today's defaults: " + \
+                ", ".join(f"{r['method']} {r['successes']}/{r['trials']}" for r in today["rows"])
         lines.append(f"- **Simulated trials** (perception to lift, in process): {cells}.")
     graphs = [results[s] for s in GRAPH_HEADLINES if s in results]
     if graphs:
@@ -670,7 +675,7 @@ def headline_lines(results: Results) -> list[str]:
 #: the graph benches in the headline: the paper's start and the arms in generation
 GRAPH_HEADLINES = ("bench_graph", "bench_graph_ours_reach")
 HEADLINE_SOURCES = ("table1", "targets", "real/table1", "table2", "table3", "sim_trials",
-                    "sim_trials_squeeze", *GRAPH_HEADLINES)
+                    "sim_trials_squeeze", "sim_trials_candidates", *GRAPH_HEADLINES)
 
 
 def headline_block(results: Results) -> str:
