@@ -255,6 +255,17 @@ def _reach_field(data: dict) -> list[str]:
                   f"the map: [reach_map.png](reach_map.png)."]
 
 
+def _reach_grasps(data: dict) -> list[str]:
+    rows = [[r["object"], r["method"], f"{r['n_reachable']}/{r['n_candidates']}",
+             "; ".join(f"{k} x{v}" for k, v in list(r["rejected_by_reason"].items())[:3]) or "—"]
+            for r in data.get("rows", [])]  # fmt: skip
+    out = _table(["object", "method", "reachable", "commonest reasons for the others"], rows)
+    png = Path(data.get("png") or "docs/reach_grasps.png").name
+    return out + ["", f"Each object at its first trial pose, {data.get('n_candidates')} "
+                  f"candidates x {data.get('steps')} steps, the same cloud seed for both "
+                  f"methods. The picture: [{png}]({png})."]
+
+
 def _sim_trials(data: dict) -> list[str]:
     from bidex.trials import ARM_STAGES
 
@@ -553,6 +564,8 @@ SECTIONS: dict[str, tuple[str, Callable[[dict], list[str]]]] = {
                       "stop (seen objects' trials)", _tune_execution),
     "tune_execution_close": ("Choosing the fingers' squeeze and the lift's speed (seen "
                              "objects' trials)", _tune_execution),
+    "reach_grasps": ("Refined grasps the arms can execute: ours against ours-reach",
+                     _reach_grasps),
     "tune_candidates": ("Choosing the candidates per request: 32 (seen objects' trials 0-9; "
                         "16: results/tune_steps*.json)", _tune_execution),
     "tune_steps": ("Choosing the refinement budget of the graph and the trials (seen objects' "
