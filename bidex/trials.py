@@ -141,6 +141,11 @@ class TrialRunner:
                     self.model_tag = file_tag(path)
 
     def run(self, asset, method: str, pose, seed: int) -> dict:
+        return trial_record(self.pipeline_result(asset, method, pose, seed))
+
+    def pipeline_result(self, asset, method: str, pose, seed: int, execute: bool = True):
+        """The in-process pipeline's result of one trial (``execute`` False: it ends after
+        the plan, with every refined candidate in ``candidates``)."""
         from bidex.local_stages import (
             LocalReachability,
             LocalRefiner,
@@ -153,7 +158,7 @@ class TrialRunner:
 
         cfg = self.cfg
         spec = GraspRequestSpec(object_id="", method=method, steps=cfg.steps,
-                                n_candidates=cfg.n_candidates, seed=seed, execute=True)
+                                n_candidates=cfg.n_candidates, seed=seed, execute=execute)
         with RobotSim(asset, object_pose=pose, depth_noise_std_m=cfg.depth_noise_std_m,
                       extrinsic_error=(cfg.extrinsic_error_deg, cfg.extrinsic_error_m),
                       seed=seed) as sim:  # fmt: skip
@@ -161,8 +166,7 @@ class TrialRunner:
             stages = Stages(SimScene(sim, seed), ModelAffordance(self.model, self.model_error),
                             LocalRefiner(self.checker), LocalReachability(self.checker),
                             SimExecution(sim, self.exec_config))  # fmt: skip
-            res = run_sync(run_pipeline(spec, stages, self.pipeline_config))
-        return trial_record(res)
+            return run_sync(run_pipeline(spec, stages, self.pipeline_config))
 
 
 def trial_record(res) -> dict:

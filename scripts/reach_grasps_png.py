@@ -28,23 +28,9 @@ def candidates_and_reachability(runner: TrialRunner, asset, pose, method: str, s
                                 ) -> tuple[np.ndarray, np.ndarray, Counter]:  # fmt: skip
     """Palm positions [N, 2, 3] of every refined candidate, whether the IK filter accepts
     each [N], and its reasons for the others."""
-    import bidex.local_stages as ls
-    from bidex.pipeline import GraspRequestSpec, Stages, run_pipeline, run_sync
     from bidex_arm_ik.execution import palm_poses_of
-    from bidex_sim_bridge.robot_sim import RobotSim
 
-    cfg = runner.cfg
-    spec = GraspRequestSpec(object_id="", method=method, steps=cfg.steps,
-                            n_candidates=cfg.n_candidates, seed=seed, execute=False)
-    with RobotSim(asset, object_pose=pose, depth_noise_std_m=cfg.depth_noise_std_m,
-                  extrinsic_error=(cfg.extrinsic_error_deg, cfg.extrinsic_error_m),
-                  seed=seed) as sim:  # fmt: skip
-        sim.step(int(0.3 / sim.dt))
-        stages = Stages(ls.SimScene(sim, seed),
-                        ls.ModelAffordance(runner.model, runner.model_error),
-                        ls.LocalRefiner(runner.checker), ls.LocalReachability(runner.checker),
-                        ls.SimExecution(sim, runner.exec_config))  # fmt: skip
-        res = run_sync(run_pipeline(spec, stages, runner.pipeline_config))
+    res = runner.pipeline_result(asset, pose=pose, method=method, seed=seed, execute=False)
     grasps = res.candidates
     if grasps is None:
         raise SystemExit(f"{method}: no candidates ({res.stage}: {res.reason})")
