@@ -174,8 +174,8 @@ def generate_shard(object_id: str, config: DatagenConfig, out_dir: str | Path,
     ``deadline`` passed before this call added a chunk, or ``{"object_id", "error"}`` when the
     object cannot be loaded (e.g. its collision geometry cannot be built). Only each chunk's
     new valid grasps are labelled (a grasp's keypoints do not depend on the others). No chunk
-    starts after
-    ``deadline`` (epoch seconds); one in progress finishes, so the shard stays extendable."""
+    starts after ``deadline`` (epoch seconds); one in progress finishes, so the shard stays
+    extendable."""
     import torch
 
     from bidex_affordance.labels import contact_keypoints
