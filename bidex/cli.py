@@ -532,6 +532,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds",
                    help="bench graph: one request per seed, e.g. 0-4 or 0,3 (default: the "
                         "demo's seed)")  # fmt: skip
+    p.add_argument("--idle-s", type=float, default=None,
+                   help="bench graph: seconds to measure the idle graph's CPU share per node "
+                        "before the first request (default 20; 0 with --quick)")  # fmt: skip
     p.add_argument("--quick", action="store_true", help="small sizes (smoke test)")
     p.set_defaults(func=cmd_bench)
 

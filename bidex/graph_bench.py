@@ -38,6 +38,7 @@ DEMO_SEED = 0
 DEMO_METHOD = "ours-reach"
 #: the affordance checkpoint the graph (config/graph.yaml) and the trials load
 CHECKPOINT = AFFORDANCE_CHECKPOINT
+IDLE_S = 20.0  # bench graph: the idle window measured before the first request
 
 
 def free_domain_id() -> int:
@@ -76,6 +77,8 @@ class GraphRun:
     nodes: list[str]
     log_tail: list[str] = field(default_factory=list)
     node_exits: list[str] = field(default_factory=list)  # launcher lines: a node exited
+    # share of one core per node over an idle window before the first request (empty: none)
+    idle_cpu_share: dict[str, float] = field(default_factory=dict)
     # nodes that exited by themselves after the last answer, before the shutdown began
     exits_after: list[str] = field(default_factory=list)
 
@@ -113,10 +116,13 @@ def requests_through_graph(requests: list[GraphRequest], domain_id: int | None =
                            ready_timeout: float = 300.0, request_timeout: float = 600.0,
                            parameters: dict | None = None, log=print,
                            log_file: str | os.PathLike | None = None,
-                           until: Callable[[dict], bool] | None = None) -> GraphRun:  # fmt: skip
+                           until: Callable[[dict], bool] | None = None,
+                           idle_s: float = 0.0) -> GraphRun:  # fmt: skip
     """Launch the whole graph once, send the grasp requests one after another from client
     processes, shut down. ``log_file``: every (prefixed) output line of every node goes there
-    too. ``until(answer)`` true: send no further request (fewer answers than requests)."""
+    too. ``until(answer)`` true: send no further request (fewer answers than requests).
+    ``idle_s`` > 0: first measure each node's CPU share over that long with nothing
+    requested."""
     from bidex.launcher import DEFAULT_NODES, LaunchError, launch
 
     domain = free_domain_id() if domain_id is None else int(domain_id)
@@ -149,6 +155,9 @@ def requests_through_graph(requests: list[GraphRequest], domain_id: int | None =
                             rss.stop(), list(DEFAULT_NODES), lines[-60:], exits)  # fmt: skip
         if log is not None:
             log(f"[graph] ready in {ready:.1f} s (ROS_DOMAIN_ID={domain})")
+        idle = rss.idle_share(idle_s) if idle_s > 0 else {}
+        if idle and log is not None:
+            log(f"[graph] idle CPU share per node over {idle_s:.0f} s: {idle}")
         answers, walls = [], []
         rss.mark()  # CPU seconds per node count over all the requests
         for req in requests:
@@ -162,7 +171,7 @@ def requests_through_graph(requests: list[GraphRequest], domain_id: int | None =
                 break
         during = list(exits)
         run = GraphRun(answers, ready, walls, rss.stop(), list(DEFAULT_NODES), lines[-60:],
-                       during)  # fmt: skip
+                       during, idle_cpu_share=idle)  # fmt: skip
     finally:
         rss.stop()
         graph.shutdown()
@@ -234,8 +243,10 @@ def bench_graph(args: argparse.Namespace) -> dict:
     method, note = choose_method(getattr(args, "graph_method", None) or DEMO_METHOD)
     steps, n = (50, 4) if quick else (0, 0)  # 0 = the refine node's defaults (graph.yaml)
     log_file = Path("out") / "bench_graph.log"
+    idle_s = float(getattr(args, "idle_s", None) or (0.0 if quick else IDLE_S))
     run = requests_through_graph(
-        [GraphRequest(object_id, method, steps, n, seed=s) for s in seeds], log_file=log_file)
+        [GraphRequest(object_id, method, steps, n, seed=s) for s in seeds], log_file=log_file,
+        idle_s=idle_s)  # fmt: skip
     requests = []
     for seed, a, wall in zip(seeds, run.answers, run.client_s, strict=True):
         timings = a.get("timings", {})
@@ -269,7 +280,10 @@ def bench_graph(args: argparse.Namespace) -> dict:
         "budget_request_s": 60.0,
         "within_budget": bool(totals) and all(r["within_budget"] for r in requests),
         "graph_ready_s": round(run.ready_s, 2),
-        "rss": run.rss, "budget_rss_mb": 6144, "graph_log": str(log_file),
+        "rss": run.rss, "budget_rss_mb": 6144,
+        "idle_s": idle_s, "idle_cpu_share": run.idle_cpu_share,
+        "idle_cpu_share_total": round(sum(run.idle_cpu_share.values()), 3),
+        "graph_log": str(log_file),
         "node_exits": run.node_exits,
     }  # fmt: skip
 

@@ -70,6 +70,16 @@ class RssSampler:
                 total += kb / 1024
             self.peak_total_mb = max(self.peak_total_mb, total)
 
+    def idle_share(self, seconds: float) -> dict[str, float]:
+        """The share of one core each node uses over ``seconds`` with nothing requested: what
+        an idle graph takes from the cores a request will need."""
+        cpu0 = {n: _group_usage(p)[1] if p else 0.0 for n, p in self.graph.pids().items()}
+        t0 = time.monotonic()
+        time.sleep(seconds)
+        cpu1 = {n: _group_usage(p)[1] if p else 0.0 for n, p in self.graph.pids().items()}
+        wall = time.monotonic() - t0
+        return {n: round((cpu1[n] - cpu0.get(n, 0.0)) / wall, 3) for n in cpu1}
+
     def mark(self) -> None:
         """Start of the measured request: CPU seconds count from here."""
         self._cpu0 = {n: _group_usage(p)[1] if p else 0.0 for n, p in self.graph.pids().items()}

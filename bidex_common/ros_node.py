@@ -14,10 +14,10 @@ its callbacks; what was the same in all of them lives here once:
 - :func:`spin_node`: ``rclpy.init``; build the node (a bad parameter is an exit status 2 with
   the reason on stderr, not a traceback); configure and, with ``autostart`` (a parameter,
   default true), activate it; print the ready line the launcher waits for once it is active;
-  spin a MultiThreadedExecutor (:func:`spin_until_shutdown`: its
-  waits are bounded, so a lost wake-up cannot keep it from seeing the shutdown); on Ctrl-C or
-  an external shutdown let ``before_stop`` wait for a request in progress, then shut down in
-  order;
+  spin a :class:`SubmitOnceExecutor` (rclpy's MultiThreadedExecutor without its busy spin;
+  :func:`spin_until_shutdown`: its waits are bounded, so a lost wake-up cannot keep it from
+  seeing the shutdown); on Ctrl-C or an external shutdown let ``before_stop`` wait for a
+  request in progress, then shut down in order;
 - :func:`ended_by_shutdown`: rclpy's shutdown race (an error raised on the context the signal
   handler just shut down) is a normal stop, status 0, not a crash.
 """
@@ -27,6 +27,7 @@ from __future__ import annotations
 import faulthandler
 import os
 import sys
+import threading
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -40,7 +41,13 @@ from rcl_interfaces.msg import (
     SetParametersResult,
 )
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import (
+    ConditionReachedException,
+    ExternalShutdownException,
+    MultiThreadedExecutor,
+    ShutdownException,
+    TimeoutException,
+)
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
 
@@ -48,6 +55,8 @@ EXIT_BAD_PARAMETERS = 2
 POOL_JOIN_TIMEOUT_S = 5.0
 #: the longest one wait of a node's executor lasts before the context is checked again
 SPIN_POLL_S = 0.5
+#: the longest the executor's main thread waits for a worker thread to take up a callback
+HANDOVER_WAIT_S = 0.05
 SIM_TIME_REFUSED = ("use_sim_time: refused, nothing in this graph publishes /clock (the sim "
                     "node runs in wall time); request timeouts run on a steady clock")
 
@@ -205,6 +214,50 @@ def declare_parameters(node: Node, parameters: Mapping[str, tuple[Any, str]],
     return {name: node.get_parameter(name).value for name in parameters}
 
 
+class SubmitOnceExecutor(MultiThreadedExecutor):
+    """rclpy's MultiThreadedExecutor without its busy spin: a ready callback is handed to a
+    worker thread once, and the main thread waits until a worker has taken it up.
+
+    With rclpy 7.1.6 (Jazzy) the base class spins while a callback it handed over is still
+    queued: its wait returns at once with nothing ready, the task is yielded again as "in
+    progress" and handed over again, until a worker thread wins the GIL from the spinning
+    main thread. Measured on this machine: one node with one 50 Hz subscription, 0.9 of a
+    core (0.04 with the SingleThreadedExecutor); an idle graph of six nodes, 1.2 of the 2
+    cores, which a grasp request's refinement then did not get. Here a task is handed over
+    again only after its last hand-over has finished (a coroutine's task that awaits a future
+    is handed over again on each wake-up: that is how rclpy resumes it), and the main thread
+    waits up to ``HANDOVER_WAIT_S`` for a worker to start it."""
+
+    def __init__(self, num_threads: int | None = None, *, context=None) -> None:
+        super().__init__(num_threads, context=context)
+        # task -> (the pool's future of its last hand-over, set once a worker started it)
+        self._handed_over: dict = {}
+
+    def _spin_once_impl(self, timeout_sec=None, wait_condition=lambda: False) -> None:
+        try:
+            handler, _, _ = self.wait_for_ready_callbacks(timeout_sec, None, wait_condition)
+        except (ExternalShutdownException, ShutdownException, TimeoutException,
+                ConditionReachedException):  # fmt: skip
+            handler = None
+        if handler is not None:
+            last = self._handed_over.get(handler)
+            if last is None or last[0].done():
+                started = threading.Event()
+                self._handed_over[handler] = (self._executor.submit(_run_started, handler,
+                                                                    started), started)
+            else:  # still queued: every worker is busy; let one finish instead of spinning
+                started = last[1]
+            started.wait(HANDOVER_WAIT_S)
+        for task in [t for t in self._handed_over if t.done()]:
+            del self._handed_over[task]
+            task.result()  # a callback's exception ends the spin, as in the base class
+
+
+def _run_started(task, started: threading.Event) -> None:
+    started.set()
+    task()
+
+
 def wait_idle(node: Node, attribute: str = "busy", timeout_s: float = 5.0) -> None:
     """Let a request in progress finish (the node holds ``node.<attribute>``, a Lock, while
     serving): rclpy's MultiThreadedExecutor.shutdown does not wait for running callbacks, and
@@ -235,8 +288,7 @@ def spin_node(make_node: Callable[[], Node], name: str, ready_line: str, *,
             warm_up = getattr(node, "warm_up", None)
             if warm_up is not None:
                 warm_up()
-        executor = MultiThreadedExecutor(num_threads=threads(node) if callable(threads)
-                                         else threads)  # fmt: skip
+        executor = SubmitOnceExecutor(threads(node) if callable(threads) else threads)
         executor.add_node(node)
         start_managed(node, ready_line)
         spin_until_shutdown(executor)
@@ -258,7 +310,7 @@ def spin_node(make_node: Callable[[], Node], name: str, ready_line: str, *,
     return 0
 
 
-def spin_until_shutdown(executor: MultiThreadedExecutor, poll_s: float = SPIN_POLL_S) -> None:
+def spin_until_shutdown(executor: SubmitOnceExecutor, poll_s: float = SPIN_POLL_S) -> None:
     """``executor.spin()`` with every wait bounded to ``poll_s``, until the context is shut down.
 
     ``spin()`` waits without a timeout, and a node stops only when something wakes that wait:

@@ -319,3 +319,110 @@ def test_parameters_are_read_only_with_their_ranges_in_the_descriptors():
     assert out["float_range"] == [[0.1, 60.0]] and out["int_range"] == [[1, 8]], out
     assert out["set"][0] is False and "read-only" in out["set"][1], out
     assert "timeout_s" in out["out_of_range"] and out["out_of_range"] != "accepted", out
+
+
+WAKEUPS = r"""
+import json, sys, threading, time
+import rclpy
+from rclpy.executors import MultiThreadedExecutor
+from std_msgs.msg import String
+from bidex_common.ros_node import SubmitOnceExecutor
+
+KIND = sys.argv[1]
+rclpy.init()
+listener, talker = rclpy.create_node("wakeup_listener"), rclpy.create_node("wakeup_talker")
+got = []
+listener.create_subscription(String, "wakeup_probe", lambda m: got.append(m.data), 10)
+pub = talker.create_publisher(String, "wakeup_probe", 10)
+executor = (SubmitOnceExecutor if KIND == "submit_once" else MultiThreadedExecutor)(2)
+executor.add_node(listener)
+stop = threading.Event()
+
+def talk():  # 50 Hz, like the sim's /joint_states, from outside the executor
+    while not stop.wait(0.02):
+        pub.publish(String(data="x"))
+
+threading.Thread(target=talk, daemon=True).start()
+spins, t0 = 0, time.monotonic()
+while len(got) < 60 and time.monotonic() - t0 < 30:
+    executor.spin_once(timeout_sec=0.5)
+    spins += 1
+stop.set()
+print(json.dumps({"messages": len(got), "spins": spins}), flush=True)
+executor.shutdown()
+rclpy.try_shutdown()
+"""
+
+CALLBACKS = r"""
+import json, sys
+import rclpy
+from rclpy.callback_groups import ReentrantCallbackGroup
+from std_srvs.srv import Trigger
+from bidex_common.ros_node import SubmitOnceExecutor
+
+rclpy.init()
+node = rclpy.create_node("callbacks_probe")
+group = ReentrantCallbackGroup()
+node.create_service(Trigger, "probe_inner", lambda rq, rs: setattr(rs, "success", True) or rs,
+                    callback_group=group)
+inner = node.create_client(Trigger, "probe_inner", callback_group=group)
+
+async def outer(rq, rs):  # a coroutine that awaits another service, as the executor node does
+    rs.success = (await inner.call_async(Trigger.Request())).success
+    rs.message = "awaited"
+    return rs
+
+node.create_service(Trigger, "probe_outer", outer, callback_group=group)
+outer_client = node.create_client(Trigger, "probe_outer", callback_group=group)
+executor = SubmitOnceExecutor(2)
+executor.add_node(node)
+out = {}
+assert outer_client.wait_for_service(10.0)
+future = outer_client.call_async(Trigger.Request())
+executor.spin_until_future_complete(future, timeout_sec=20.0)
+out["awaited"] = future.done() and future.result().message == "awaited"
+
+def fail():
+    raise RuntimeError("a failing callback")
+
+node.create_timer(0.01, fail, callback_group=group)
+try:
+    for _ in range(200):
+        executor.spin_once(timeout_sec=0.5)
+    out["raised"] = ""
+except RuntimeError as exc:
+    out["raised"] = str(exc)
+print(json.dumps(out), flush=True)
+executor.shutdown()
+rclpy.try_shutdown()
+"""
+
+
+def _child_json(code: str, *args: str) -> dict:
+    import json
+
+    proc = subprocess.run([sys.executable, "-c", code, *args], cwd=ROOT,
+                          env=ros_test_env(DOMAIN), capture_output=True, text=True,
+                          timeout=120)  # fmt: skip
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    assert lines, proc.stdout[-2000:] + proc.stderr[-2000:]
+    return json.loads(lines[-1])
+
+
+def test_the_node_executor_wakes_about_once_per_message():
+    ours = _child_json(WAKEUPS, "submit_once")
+    assert ours["messages"] >= 60
+    assert ours["spins"] < 5 * ours["messages"], ours
+
+
+def test_rclpy_multithreaded_executor_still_spins_per_message():
+    # Why SubmitOnceExecutor exists. When this fails, rclpy no longer spins while a callback
+    # waits for a worker, and the subclass can go.
+    stock = _child_json(WAKEUPS, "stock")
+    assert stock["spins"] > 20 * max(stock["messages"], 1), stock
+
+
+def test_the_node_executor_resumes_coroutines_and_raises_callback_errors():
+    out = _child_json(CALLBACKS)
+    assert out["awaited"], out
+    assert out["raised"] == "a failing callback", out
