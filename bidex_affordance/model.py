@@ -49,6 +49,7 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from bidex_affordance.defaults import DEFAULT_TEMPERATURE  # re-exported: model.DEFAULT_TEMPERATURE
@@ -61,6 +62,8 @@ except ImportError:  # pragma: no cover - fpsample is a project dependency
 MODES = ("sequential", "joint")
 NORMS = ("layer", "batch", "none")
 PHI_BASE = 4  # relative position (3) + distance (1)
+SECOND_HEAD_CHUNK = 2  # conditionings per pass of the second head at inference (2: its
+# intermediates stay in cache; 0.8 s for 64 x 8192 against 2.2 s in one pass, this machine)
 _EVAL_PRIORITY_SEED = 1234  # fixed ball-query priorities in eval mode
 
 
@@ -454,6 +457,34 @@ class AffordanceNet(nn.Module):
     def second_heatmap(self, features: Tensor, points: Tensor, first_xyz: Tensor) -> Tensor:
         return torch.sigmoid(self.second_logits(features, points, first_xyz))
 
+    def second_heatmaps_one_cloud(self, features: Tensor, points: Tensor,
+                                  first_xyz: Tensor) -> Tensor:  # fmt: skip
+        """:meth:`second_heatmap` of one cloud under ``n`` conditionings, [n, N]: ``features``
+        [1, N, C] and ``points`` [1, N, 3] are one cloud's, ``first_xyz`` [n, 3]; eval only.
+
+        The same numbers as ``second_heatmap(features.expand(n, ...), ...)``, cheaper: the
+        head's first layer is linear in its input [f_i, phi(x_i, x_first)], so its part on the
+        features, which all n conditionings share, is computed once instead of n times, and
+        the rest runs ``SECOND_HEAD_CHUNK`` conditionings at a time, so that no [n, N, C]
+        input is ever built (a grasp request's 64 pairs on 8192 points: 400 MB)."""
+        cfg = self.config
+        first_layer = self.head_second[0] if cfg.mode == "sequential" else None
+        if (self.training or cfg.second_first_feature or cfg.second_context > 0
+                or not isinstance(first_layer, nn.Linear)):
+            n = first_xyz.shape[0]
+            return self.second_heatmap(features.expand(n, -1, -1), points.expand(n, -1, -1),
+                                       first_xyz)  # fmt: skip
+        c = features.shape[-1]
+        shared = F.linear(features[0], first_layer.weight[:, :c], first_layer.bias)  # [N, H]
+        w_phi = first_layer.weight[:, c:]
+        rest = self.head_second[1:]
+        out = []
+        for start in range(0, first_xyz.shape[0], SECOND_HEAD_CHUNK):
+            xyz = first_xyz[start:start + SECOND_HEAD_CHUNK]
+            phi = self.phi(points.expand(len(xyz), -1, -1), xyz)  # [b, N, phi_dim]
+            out.append(torch.sigmoid(rest(shared + F.linear(phi, w_phi)).squeeze(-1)))
+        return torch.cat(out)
+
     # ---------------------------------------------------------------- inference
     @torch.no_grad()
     def predict(self, points: np.ndarray, normals: np.ndarray, selection: str = "argmax",
@@ -505,7 +536,7 @@ class AffordanceNet(nn.Module):
                 i1 = torch.full((n,), int(first_index), dtype=torch.long)
             else:
                 i1 = select_keypoint(h1.expand(n, -1), selection, temperature, generator)
-            h2 = self.second_heatmap(f.expand(n, *f.shape[1:]), p.expand(n, -1, -1), p[0, i1])
+            h2 = self.second_heatmaps_one_cloud(f, p, p[0, i1])
             i2 = select_keypoint(h2, selection, temperature, generator)
         finally:
             self.train(was_training)

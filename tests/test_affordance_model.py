@@ -275,6 +275,23 @@ def test_select_keypoint():
 # ----------------------------------------------------------------------------- predict()
 
 
+@pytest.mark.parametrize("kw", [{}, {"second_first_feature": True}, {"mode": "joint"}])
+def test_second_maps_of_one_cloud_equal_the_batched_ones(kw):
+    # the inference path (first layer's feature part once, a few conditionings per pass)
+    # gives the numbers of the batched head, for an odd count across chunk boundaries; and
+    # configurations it does not cover take the batched path
+    model = _tiny_model(**kw).eval()
+    pts = torch.randn(1, 300, 3) * 0.2
+    first = pts[0, [0, 7, 19, 55, 123]]
+    with torch.no_grad():
+        f = model.encode(pts, pts)
+        batched = model.second_heatmap(f.expand(5, -1, -1), pts.expand(5, -1, -1), first)
+        fast = model.second_heatmaps_one_cloud(f, pts, first)
+    assert fast.shape == (5, 300)
+    torch.testing.assert_close(fast, batched, atol=1e-6, rtol=1e-5)
+    assert not torch.equal(fast[0], fast[1]) or kw.get("mode") == "joint"
+
+
 def _sphere(n, seed=0):
     rng = np.random.default_rng(seed)
     p = rng.normal(size=(n, 3))
