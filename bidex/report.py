@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -310,10 +311,24 @@ def _bench_graph(data: dict) -> list[str]:
              _num(r.get("request_total_s"), 1), r.get("reason") or ""] for r in requests]
     out = _table(["seed", "lifted", "lift (cm)", "request (s)", "reason"], rows)
     rss = data.get("rss") or {}
-    return out + ["", f"Object {data.get('object')}, method {data.get('method')}: "
-                  f"{data.get('successes')} of {len(requests)} requests lifted; median request "
-                  f"{data.get('request_total_median_s')} s; peak memory of the graph "
-                  f"{rss.get('peak_total_mb', '—')} MB. Pipeline: {data.get('pipeline', '—')}"]
+    out += ["", f"Object {data.get('object')}, method {data.get('method')}: "
+            f"{data.get('successes')} of {len(requests)} requests lifted; median request "
+            f"{data.get('request_total_median_s')} s; peak memory of the graph "
+            f"{rss.get('peak_total_mb', '—')} MB. Pipeline: {data.get('pipeline', '—')}"]
+    phases: dict[str, list[float]] = {}
+    for r in requests:
+        for k, v in (r.get("phases_s") or {}).items():
+            phases.setdefault(k, []).append(float(v))
+    if phases:
+        out += ["", "Median seconds per step over the requests: " + ", ".join(
+            f"{k} {statistics.median(v):.1f}" for k, v in phases.items()) + "."]
+    idle = data.get("idle_cpu_share") or {}
+    if idle:
+        out += ["", f"Idle graph, {data.get('idle_s')} s before the first request: "
+                + ", ".join(f"{k} {v:.2f}" for k, v in idle.items())
+                + f" of a core (total {data.get('idle_cpu_share_total')} of the machine's "
+                f"{(data.get('machine') or {}).get('cpu_count', '—')})."]
+    return out
 
 
 def _bench_synth(data: dict) -> list[str]:
