@@ -54,15 +54,20 @@ rclpy.try_shutdown()
 """
 
 
-def run_pool(sleep_s: float, join_s: float) -> dict:
+def _child_json(code: str, *args: str) -> dict:
+    """The last JSON line a child process running ``code`` printed (ROS environment)."""
     import json
 
-    proc = subprocess.run([sys.executable, "-c", POOL, str(sleep_s), str(join_s)], cwd=ROOT,
+    proc = subprocess.run([sys.executable, "-c", code, *args], cwd=ROOT,
                           env=ros_test_env(DOMAIN), capture_output=True, text=True,
                           timeout=120)  # fmt: skip
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
     assert lines, proc.stdout[-2000:] + proc.stderr[-2000:]
     return json.loads(lines[-1])
+
+
+def run_pool(sleep_s: float, join_s: float) -> dict:
+    return _child_json(POOL, str(sleep_s), str(join_s))
 
 
 def test_stop_thread_pool_waits_for_a_running_callback():
@@ -398,28 +403,18 @@ rclpy.try_shutdown()
 """
 
 
-def _child_json(code: str, *args: str) -> dict:
-    import json
-
-    proc = subprocess.run([sys.executable, "-c", code, *args], cwd=ROOT,
-                          env=ros_test_env(DOMAIN), capture_output=True, text=True,
-                          timeout=120)  # fmt: skip
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
-    assert lines, proc.stdout[-2000:] + proc.stderr[-2000:]
-    return json.loads(lines[-1])
-
-
 def test_the_node_executor_wakes_about_once_per_message():
     ours = _child_json(WAKEUPS, "submit_once")
     assert ours["messages"] >= 60
-    assert ours["spins"] < 5 * ours["messages"], ours
+    assert ours["spins"] < 3 * ours["messages"], ours  # measured: one per message
 
 
 def test_rclpy_multithreaded_executor_still_spins_per_message():
     # Why SubmitOnceExecutor exists. When this fails, rclpy no longer spins while a callback
     # waits for a worker, and the subclass can go.
     stock = _child_json(WAKEUPS, "stock")
-    assert stock["spins"] > 20 * max(stock["messages"], 1), stock
+    # measured 24-100 per message (fewer on a loaded machine, where the spinner gets less CPU)
+    assert stock["spins"] > 5 * max(stock["messages"], 1), stock
 
 
 def test_the_node_executor_resumes_coroutines_and_raises_callback_errors():
