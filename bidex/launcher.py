@@ -62,6 +62,8 @@ NODE_MODULES: dict[str, str] = {
 DEFAULT_NODES = ("sim", "perception", "affordance", "refine", "ik_filter", "executor")
 DEFAULT_CONFIG = "config/graph.yaml"
 READY_PREFIX = "BIDEX_READY"
+#: the longest shutdown waits, after SIGKILL, for what a node started to be reaped
+GROUP_EXIT_WAIT_S = 2.0
 
 
 class LaunchError(RuntimeError):
@@ -303,6 +305,12 @@ class Graph:
                     pass
         for _, p in procs:  # anything the nodes started themselves
             _signal_group(p.pid, signal.SIGKILL)
+        # a killed child of a node (a mesh-loading worker, multiprocessing's resource
+        # tracker) is gone only once reaped: shutdown returns with the groups empty
+        deadline = time.monotonic() + GROUP_EXIT_WAIT_S
+        for _, p in procs:
+            while _group_alive(p.pid) and time.monotonic() < deadline:
+                time.sleep(0.02)
         self._clean_shm()
         return {name: p.returncode for name, p in procs}
 
@@ -323,6 +331,16 @@ class Graph:
 
     def __exit__(self, *exc) -> None:
         self.shutdown()
+
+
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _signal_group(pgid: int, sig: int) -> None:
