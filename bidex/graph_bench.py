@@ -243,7 +243,8 @@ def bench_graph(args: argparse.Namespace) -> dict:
     method, note = choose_method(getattr(args, "graph_method", None) or DEMO_METHOD)
     steps, n = (50, 4) if quick else (0, 0)  # 0 = the refine node's defaults (graph.yaml)
     log_file = Path("out") / "bench_graph.log"
-    idle_s = float(getattr(args, "idle_s", None) or (0.0 if quick else IDLE_S))
+    idle_s = getattr(args, "idle_s", None)
+    idle_s = (0.0 if quick else IDLE_S) if idle_s is None else max(0.0, float(idle_s))
     run = requests_through_graph(
         [GraphRequest(object_id, method, steps, n, seed=s) for s in seeds], log_file=log_file,
         idle_s=idle_s)  # fmt: skip
