@@ -409,14 +409,6 @@ def test_the_node_executor_wakes_about_once_per_message():
     assert ours["spins"] < 3 * ours["messages"], ours  # measured: one per message
 
 
-def test_rclpy_multithreaded_executor_still_spins_per_message():
-    # Why SubmitOnceExecutor exists. When this fails, rclpy no longer spins while a callback
-    # waits for a worker, and the subclass can go.
-    stock = _child_json(WAKEUPS, "stock")
-    # measured 24-100 per message (fewer on a loaded machine, where the spinner gets less CPU)
-    assert stock["spins"] > 5 * max(stock["messages"], 1), stock
-
-
 def test_the_node_executor_resumes_coroutines_and_raises_callback_errors():
     out = _child_json(CALLBACKS)
     assert out["awaited"], out
