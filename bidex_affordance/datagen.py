@@ -79,6 +79,32 @@ def points_fingerprint(points: np.ndarray) -> str:
     return hashlib.sha256(blob).hexdigest()[:16]
 
 
+def collision_fingerprint(asset) -> str:
+    """Hash of an object's convex collision parts: its grasps were synthesized and validated
+    against them, so a shard made on other parts (a redone decomposition) is stale."""
+    h = hashlib.sha256()
+    for part in asset.convex_parts:
+        h.update(np.ascontiguousarray(np.round(part.vertices, 6) + 0.0).tobytes())
+        h.update(np.ascontiguousarray(part.faces, dtype=np.int64).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _same_parts(header: dict, asset) -> bool:
+    """The shard was made on ``asset``'s collision parts (shards from before the record are
+    taken to be)."""
+    stored = header.get("collision_hash")
+    return stored is None or stored == collision_fingerprint(asset)
+
+
+def _check_parts(path: Path, header: dict, asset) -> None:
+    """ValueError when a shard's grasps were made on other collision parts than ``asset``'s."""
+    if not _same_parts(header, asset):
+        raise ValueError(f"shard {path}: its grasps were made on other collision parts of "
+                         f"{header['object_id']} than the ones loaded now (parts hash "
+                         f"{header['collision_hash']} vs {collision_fingerprint(asset)}; "
+                         "was it decomposed again?); rerun bidex datagen for it")
+
+
 def _check_cloud(path: Path, header: dict, keypoints: np.ndarray, points: np.ndarray) -> None:
     """ValueError when a shard's keypoints cannot index ``points`` or were made on another
     cloud (shards from before the fingerprint are checked by index range only)."""
@@ -129,15 +155,17 @@ class _ShardState:
     chunk_s: list = field(default_factory=list)  # worker seconds of each chunk since recorded
 
 
-def _resume_point(out_dir: Path, object_id: str, config: DatagenConfig) -> _ShardState:
-    """The state of a shard this config extends; empty when there is none, it is of another
-    generation, or it ends inside a chunk (a chunk's seed fixes all its candidates, so a
-    partial one cannot be continued)."""
+def _resume_point(out_dir: Path, asset, config: DatagenConfig) -> _ShardState:
+    """The state of ``asset``'s shard that this config extends; empty when there is none, it
+    is of another generation or was made on other collision parts, or it ends inside a chunk
+    (a chunk's seed fixes all its candidates, so a partial one cannot be continued)."""
     from bidex_common.grasp import BimanualGrasp
 
+    object_id = asset.id
     path = shard_path(out_dir, object_id)
     header = _read_shard_header(path)
-    if not _same_generation(header, config) or header["n_candidates"] % config.chunk:
+    if (not _same_generation(header, config) or header["n_candidates"] % config.chunk
+            or not _same_parts(header, asset)):  # fmt: skip
         return _ShardState()
     if str(header.get("protocol_version", "1")) != PROTOCOL_VERSION:
         # extending it would mix grasps judged under two protocols in one shard
@@ -194,7 +222,7 @@ def generate_shard(object_id: str, config: DatagenConfig, out_dir: str | Path,
         asset = load_object(object_id)
     except ObjectError as exc:  # one mesh that cannot be loaded must not end the whole run
         return {"object_id": object_id, "error": str(exc)}
-    state = _resume_point(Path(out_dir), object_id, config)
+    state = _resume_point(Path(out_dir), asset, config)
     n_done = len(state.energy)
     header = None
     if n_done < config.candidates:
@@ -247,6 +275,7 @@ def write_shard(out_dir: str | Path, asset, config: DatagenConfig, valid_grasps,
               "config": config.to_dict(), "n_candidates": n_candidates, "n_valid": n_valid,
               "reasons": reasons, "wall_s": round(wall_s, 1),
               "points_hash": points_fingerprint(asset.points),
+              "collision_hash": collision_fingerprint(asset),
               "protocol_version": PROTOCOL_VERSION}  # fmt: skip
     if chunk_s is not None:
         header["chunk_s"] = [float(t) for t in chunk_s]
@@ -545,6 +574,7 @@ def load_samples(out_dir: str | Path, object_ids: Sequence[str] | None = None,
         pts = np.asarray(asset.points, dtype=np.float32)
         nrm = np.asarray(asset.normals, dtype=np.float32)
         _check_cloud(path, header, keypoints, np.asarray(asset.points))
+        _check_parts(path, header, asset)
         first = first_hand_target(pts, keypoints, sigma)
         labels = ObjectLabels(header["object_id"], keypoints, first, sigma)
         samples += [{"object_id": header["object_id"], "points": pts, "normals": nrm,
@@ -565,6 +595,7 @@ def shard_labels(out_dir: str | Path, asset) -> tuple[ObjectLabels, dict]:
         raise ValueError(f"{asset.id}: none of its {header['n_candidates']} candidates is a "
                          f"validated grasp, so it has no labels ({path})")
     _check_cloud(path, header, keypoints, np.asarray(asset.points))
+    _check_parts(path, header, asset)
     points = np.asarray(asset.points, dtype=np.float64)
     return ObjectLabels(asset.id, keypoints, first_hand_target(points, keypoints, sigma),
                         sigma), header

@@ -206,6 +206,38 @@ def test_load_samples_refuses_what_it_cannot_trust(tmp_path):
         load_samples(tmp_path, loader=lambda oid: asset)
 
 
+def test_a_shard_made_on_other_collision_parts_is_redone_and_not_trained_on(tmp_path):
+    """A redone decomposition (other convex parts, same surface sample) makes the object's
+    grasps stale: datagen starts its shard over and training refuses it, naming the file;
+    a shard from before the parts' record is taken as it is."""
+    from dataclasses import replace as replace_asset
+
+    from bidex_affordance.datagen import _resume_point, collision_fingerprint
+
+    asset = box_asset()
+    config = DatagenConfig(steps=0, candidates=4, chunk=4)
+    header = write_shard(tmp_path, asset, config, palm_clamp(n=4), 4, {"success": 4}, 1.0,
+                         np.zeros(4, np.float32))  # fmt: skip
+    assert header["collision_hash"] == collision_fingerprint(asset)
+    finer = replace_asset(asset, convex_parts=[p.copy() for p in asset.convex_parts])
+    finer.convex_parts[0].apply_translation([0.0, 0.0, 1e-3])
+    assert collision_fingerprint(finer) != collision_fingerprint(asset)
+    more = replace(config, candidates=8)
+    assert len(_resume_point(tmp_path, asset, more).energy) == 4
+    assert len(_resume_point(tmp_path, finer, more).energy) == 0
+    assert len(load_samples(tmp_path, loader=lambda oid: asset)) == 8
+    with pytest.raises(ValueError, match=r"box\.npz.*other collision parts of fixture/box"):
+        load_samples(tmp_path, loader=lambda oid: finer)
+    with np.load(shard_path(tmp_path, asset.id)) as data:
+        arrays = dict(data)
+    legacy = json.loads(str(arrays["header"]))
+    del legacy["collision_hash"]
+    arrays["header"] = np.array(json.dumps(legacy))
+    np.savez_compressed(shard_path(tmp_path, asset.id), **arrays)
+    assert len(load_samples(tmp_path, loader=lambda oid: finer)) == 8
+    assert len(_resume_point(tmp_path, finer, more).energy) == 4
+
+
 def test_parallel_workers_give_the_same_shards_as_serial(tmp_path):
     config = DatagenConfig(steps=10, candidates=2, chunk=2)
     ids = ["box/000", "pot/001"]
@@ -298,7 +330,7 @@ def test_a_shard_with_valid_grasps_keeps_energies_and_resumes_with_its_keypoints
     energy = np.arange(4, dtype=np.float32)
     header = write_shard(tmp_path, asset, config, grasps, 4, {"success": 4}, 1.0, energy)
     assert header["n_valid"] == 4
-    state = _resume_point(tmp_path, asset.id, replace(config, candidates=8))
+    state = _resume_point(tmp_path, asset, replace(config, candidates=8))
     np.testing.assert_array_equal(state.energy, energy)
     np.testing.assert_array_equal(state.keypoints, label_object(asset, grasps).keypoints)
     assert len(state.grasps) == 4 and state.reasons == {"success": 4} and state.wall_s == 1.0

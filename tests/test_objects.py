@@ -294,7 +294,7 @@ def test_user_meshes_load_normalise_and_cache(tmp_path: Path,
     cached = list((lib.cache_root() / "user_objects").glob("*.npz"))
     assert len(cached) >= 2
 
-    def no_decompose(_: trimesh.Trimesh, name: str) -> list[trimesh.Trimesh]:
+    def no_decompose(_: trimesh.Trimesh, name: str) -> tuple:
         raise AssertionError("should have loaded from the cache")
 
     monkeypatch.setattr(user_mod, "_decompose", no_decompose)
@@ -310,6 +310,33 @@ def test_user_mesh_nonconvex_gets_several_parts(tmp_path: Path) -> None:
     trimesh.creation.annulus(r_min=0.5, r_max=1.0, height=0.5).export(ring)
     a = load_object(str(ring), extent=0.3, cache=False)
     assert len(a.convex_parts) >= 3
+    assert a.signed_distance(np.zeros((1, 3)))[0] > 0  # the hole is outside
+
+
+def test_parts_that_bulge_past_the_mesh_are_decomposed_again_finer(tmp_path: Path,
+                                                                   monkeypatch) -> None:
+    """A decomposition whose parts bulge past the mesh beyond the limit (two parts cannot
+    follow a ring: they fill its hole) is redone with the next, finer setting, and the cache
+    records which setting was kept and what each one tried measured."""
+    from bidex_common.objects.asset import load_asset
+
+    ring = tmp_path / "ring.ply"
+    trimesh.creation.annulus(r_min=0.5, r_max=1.0, height=0.5).export(ring)
+    monkeypatch.setattr(user_mod, "BULGE_LIMIT_MM", 8.0)
+    monkeypatch.setattr(user_mod, "DECOMPOSITIONS", (
+        user_mod.Decomposition(0.08, 2, "auto"), user_mod.Decomposition(0.05, 12, "off"),
+        user_mod.Decomposition(0.02, 24, "off")))  # fmt: skip
+    a = load_object(str(ring), extent=0.3)
+    key = user_mod._cache_file_key(user_mod._cache_key(ring, 0.3))
+    _, extra = load_asset(lib.cache_root() / "user_objects" / f"{key}.npz")
+    record = json.loads(str(extra["decomposition"]))
+    tried = record["tried"]
+    assert tried[0]["parts"] <= 2 and tried[0]["bulge_max_mm"] > 8.0
+    assert len(tried) == 2 and tried[1]["bulge_max_mm"] <= 8.0  # the third was not needed
+    assert record["kept"] == {"threshold": 0.05, "max_hulls": 12, "preprocess": "off"}
+    assert len(a.convex_parts) == tried[1]["parts"] > 2
+    deviation = json.loads(str(extra["collision_vs_mesh"]))
+    assert deviation["bulge_max_mm"] == tried[1]["bulge_max_mm"]
     assert a.signed_distance(np.zeros((1, 3)))[0] > 0  # the hole is outside
 
 

@@ -25,7 +25,7 @@ from bidex_common.objects.real import (
 REPO = Path(__file__).resolve().parents[1]
 LICENCES = {"CC0-1.0", "CC-BY-3.0", "CC-BY-3.0-US"}
 ID_RE = re.compile(r"^real/([a-z_]+)/(\d{3})$")
-# One seen, one unseen and one novel instance whose CoACD decomposition is quick.
+# One seen, one unseen and one novel instance (small meshes: quick to load).
 LOAD_IDS = ("real/tray/003", "real/box/000", "real/lamp/006")
 
 
@@ -134,13 +134,51 @@ def test_real_objects_load_and_compile(tmp_path, monkeypatch):
 
 
 def test_a_mesh_that_crashes_the_decomposition_is_an_error_not_an_abort(tmp_path, monkeypatch):
-    # CoACD fails an assertion in its C++ code on this model and aborts its process: before
-    # the decomposition ran in a child process, this test's process died with it
+    # CoACD fails an assertion in its C++ code on real/box/002's mesh and aborts its process:
+    # before the decomposition ran in a child process, this test's process died with it. The
+    # set's parts build recorded that, so the real id fails with the same reason.
     from bidex_common.objects import ObjectError
+    from bidex_common.objects.real import real_mesh_path
 
     monkeypatch.setenv("BIDEX_CACHE_DIR", str(tmp_path))
+    with pytest.raises(ObjectError, match=r"box_002.ply.*CoACD\) crashed"):
+        load_object(str(real_mesh_path("real/box/002")), extent=0.6)
     with pytest.raises(ObjectError, match=r"real/box/002.*CoACD\) crashed"):
         load_object("real/box/002")
+
+
+def test_every_real_object_ships_its_collision_parts_and_loads_them(tmp_path, monkeypatch):
+    """Each object has a parts file (or a recorded reason why not), and loading takes the
+    shipped parts without running the decomposition; a corrupt parts file is an error that
+    names it."""
+    import bidex_common.objects.user as user_mod
+    from bidex_common.objects import ObjectError
+    from bidex_common.objects.real import PARTS_DIR, real_parts_path
+    from bidex_common.objects.user import BULGE_LIMIT_MM, load_parts
+
+    failed = json.loads((PARTS_DIR / "failed.json").read_text())
+    for rec in real_records():
+        assert real_parts_path(rec["id"]).is_file() != (rec["id"] in failed), rec["id"]
+    assert set(failed) <= {r["id"] for r in real_records()}
+    parts, deviation, record = load_parts(real_parts_path("real/bowl/003"), "bowl")
+    assert len(parts) == 32 and deviation["bulge_max_mm"] <= BULGE_LIMIT_MM  # redone finer
+    assert record["kept"]["max_hulls"] == 32 and record["tried"][0]["bulge_max_mm"] > 20
+
+    def no_decompose(*_):
+        raise AssertionError("the real set's parts are shipped, not decomposed")
+
+    monkeypatch.setenv("BIDEX_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(user_mod, "_decompose", no_decompose)
+    asset = load_object(LOAD_IDS[0])
+    shipped, _, _ = load_parts(real_parts_path(LOAD_IDS[0]), LOAD_IDS[0])
+    assert len(asset.convex_parts) == len(shipped)
+    for a, b in zip(asset.convex_parts, shipped, strict=True):
+        np.testing.assert_allclose(a.vertices, b.vertices)
+    broken = tmp_path / "broken.npz"
+    broken.write_bytes(b"PK\x03\x04 not a zip")
+    monkeypatch.setattr("bidex_common.objects.real.real_parts_path", lambda _: broken)
+    with pytest.raises(ObjectError, match="unreadable collision parts file .*broken.npz"):
+        load_object(LOAD_IDS[1])
 
 
 def test_unknown_real_id_says_what_exists():

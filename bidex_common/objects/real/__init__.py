@@ -22,11 +22,12 @@ import json
 from pathlib import Path
 from typing import Any
 
-from ..asset import SPLITS, ObjectAsset, ObjectInfo, UnknownObjectError
+from ..asset import SPLITS, ObjectAsset, ObjectError, ObjectInfo, UnknownObjectError
 
 REAL_DIR = Path(__file__).resolve().parent
 MANIFEST_PATH = REAL_DIR / "manifest.json"
 MESH_DIR = REAL_DIR / "meshes"
+PARTS_DIR = REAL_DIR / "parts"
 REAL_PREFIX = "real/"
 
 _MANIFEST: dict[str, Any] | None = None
@@ -74,6 +75,11 @@ def real_mesh_path(object_id: str) -> Path:
     return REAL_DIR / real_record(object_id)["mesh"]
 
 
+def real_parts_path(object_id: str) -> Path:
+    """The committed convex collision parts of a real object (``parts/<mesh stem>.npz``)."""
+    return PARTS_DIR / f"{Path(real_record(object_id)['mesh']).stem}.npz"
+
+
 def load_real_object(object_id: str, cache: bool = True) -> ObjectAsset:
     """A real object as an asset: the user-mesh pipeline, then the manifest's identity and mass.
 
@@ -82,8 +88,14 @@ def load_real_object(object_id: str, cache: bool = True) -> ObjectAsset:
     from ..user import load_user_mesh
 
     rec = real_record(object_id)
+    parts = real_parts_path(object_id)
+    if not parts.is_file():
+        failed = PARTS_DIR / "failed.json"
+        reason = json.loads(failed.read_text()).get(object_id) if failed.is_file() else None
+        raise ObjectError(reason or f"{object_id}: its collision parts file {parts} is missing "
+                          "(scripts/build_real_parts.py writes the set's parts)")
     asset = load_user_mesh(REAL_DIR / rec["mesh"], float(rec["extent_m"]), cache=cache,
-                           name=rec["id"])
+                           name=rec["id"], parts_file=parts)
     mass = float(rec["mass_kg"])
     return dataclasses.replace(asset, id=rec["id"], category=rec["category"], split=rec["split"],
                                mass=mass, inertia=asset.inertia * (mass / asset.mass))
