@@ -79,21 +79,11 @@ def points_fingerprint(points: np.ndarray) -> str:
     return hashlib.sha256(blob).hexdigest()[:16]
 
 
-def collision_fingerprint(asset) -> str:
-    """Hash of an object's convex collision parts: its grasps were synthesized and validated
-    against them, so a shard made on other parts (a redone decomposition) is stale."""
-    h = hashlib.sha256()
-    for part in asset.convex_parts:
-        h.update(np.ascontiguousarray(np.round(part.vertices, 6) + 0.0).tobytes())
-        h.update(np.ascontiguousarray(part.faces, dtype=np.int64).tobytes())
-    return h.hexdigest()[:16]
-
-
 def _same_parts(header: dict, asset) -> bool:
     """The shard was made on ``asset``'s collision parts (shards from before the record are
     taken to be)."""
     stored = header.get("collision_hash")
-    return stored is None or stored == collision_fingerprint(asset)
+    return stored is None or stored == asset.parts_hash
 
 
 def _check_parts(path: Path, header: dict, asset) -> None:
@@ -101,7 +91,7 @@ def _check_parts(path: Path, header: dict, asset) -> None:
     if not _same_parts(header, asset):
         raise ValueError(f"shard {path}: its grasps were made on other collision parts of "
                          f"{header['object_id']} than the ones loaded now (parts hash "
-                         f"{header['collision_hash']} vs {collision_fingerprint(asset)}; "
+                         f"{header['collision_hash']} vs {asset.parts_hash}; "
                          "was it decomposed again?); rerun bidex datagen for it")
 
 
@@ -275,7 +265,7 @@ def write_shard(out_dir: str | Path, asset, config: DatagenConfig, valid_grasps,
               "config": config.to_dict(), "n_candidates": n_candidates, "n_valid": n_valid,
               "reasons": reasons, "wall_s": round(wall_s, 1),
               "points_hash": points_fingerprint(asset.points),
-              "collision_hash": collision_fingerprint(asset),
+              "collision_hash": asset.parts_hash,
               "protocol_version": PROTOCOL_VERSION}  # fmt: skip
     if chunk_s is not None:
         header["chunk_s"] = [float(t) for t in chunk_s]

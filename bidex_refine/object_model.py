@@ -456,9 +456,12 @@ def _cache_root(cache_dir: Path | None) -> Path:
 def _cached_grid(asset, lo: np.ndarray, hi: np.ndarray, resolution: int,
                  cache_dir: Path | None, coarse_stride: int = 1) -> np.ndarray:  # fmt: skip
     banded = f"|banded{coarse_stride}:{EXACT_BAND_M}" if coarse_stride > 1 else ""
+    # the grid samples the collision parts: a redone decomposition keeps the mesh's
+    # geometry_hash, so the parts' hash is part of the key (clouds have no parts)
+    parts = getattr(asset, "parts_hash", "")
     key = hashlib.sha256(
-        f"{GRID_VERSION}|{asset.geometry_hash}|{np.round(lo, 6)}|{np.round(hi, 6)}|{resolution}"
-        f"{banded}".encode()
+        f"{GRID_VERSION}|{asset.geometry_hash}|{parts}|{np.round(lo, 6)}|{np.round(hi, 6)}|"
+        f"{resolution}{banded}".encode()
     ).hexdigest()[:20]  # fmt: skip
     root = _cache_root(cache_dir)
     path = root / f"{key}.npy"

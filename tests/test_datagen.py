@@ -212,16 +212,16 @@ def test_a_shard_made_on_other_collision_parts_is_redone_and_not_trained_on(tmp_
     a shard from before the parts' record is taken as it is."""
     from dataclasses import replace as replace_asset
 
-    from bidex_affordance.datagen import _resume_point, collision_fingerprint
+    from bidex_affordance.datagen import _resume_point
 
     asset = box_asset()
     config = DatagenConfig(steps=0, candidates=4, chunk=4)
     header = write_shard(tmp_path, asset, config, palm_clamp(n=4), 4, {"success": 4}, 1.0,
                          np.zeros(4, np.float32))  # fmt: skip
-    assert header["collision_hash"] == collision_fingerprint(asset)
+    assert header["collision_hash"] == asset.parts_hash
     finer = replace_asset(asset, convex_parts=[p.copy() for p in asset.convex_parts])
     finer.convex_parts[0].apply_translation([0.0, 0.0, 1e-3])
-    assert collision_fingerprint(finer) != collision_fingerprint(asset)
+    assert finer.parts_hash != asset.parts_hash
     more = replace(config, candidates=8)
     assert len(_resume_point(tmp_path, asset, more).energy) == 4
     assert len(_resume_point(tmp_path, finer, more).energy) == 0

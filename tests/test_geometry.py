@@ -149,3 +149,19 @@ def test_user_mesh_import_reports_parts_that_bulge_past_the_mesh(tmp_path, monke
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         load_user_mesh(tmp_path / "box.stl", extent=0.3)
+
+
+def test_the_grid_cache_follows_the_collision_parts_not_the_mesh(tmp_path):
+    """A decomposition redone finer keeps the mesh (and its geometry_hash) but changes the
+    parts the grid samples: the cached grid of the old parts must not be reused for them."""
+    from dataclasses import replace
+
+    coarse = thin_tray()
+    floor_only = replace(coarse, convex_parts=coarse.convex_parts[:1])
+    assert floor_only.geometry_hash == coarse.geometry_hash
+    assert floor_only.parts_hash != coarse.parts_hash
+    first = ObjectModel.from_asset(coarse, resolution=32, cache_dir=tmp_path)
+    second = ObjectModel.from_asset(floor_only, resolution=32, cache_dir=tmp_path)
+    assert len(list(tmp_path.glob("*.npy"))) == 2
+    wall_top = torch.tensor([[0.0, 0.1 - WALL / 2, 0.039]])  # inside a wall, above the floor
+    assert first.signed_distance(wall_top).item() < 0 < second.signed_distance(wall_top).item()

@@ -82,6 +82,17 @@ class ObjectAsset:
         return float(np.linalg.norm(self.mesh.extents))
 
     @property
+    def parts_hash(self) -> str:
+        """Hash of the convex collision parts (vertices to 1 µm, faces): what the optimiser's
+        distance field and the simulator are built from, so caches and labels made on the
+        parts are keyed by it (a redone decomposition keeps ``geometry_hash``, the mesh's)."""
+        h = hashlib.sha256()
+        for part in self.convex_parts:
+            h.update(np.ascontiguousarray(np.round(part.vertices, 6) + 0.0).tobytes())
+            h.update(np.ascontiguousarray(part.faces, dtype=np.int64).tobytes())
+        return h.hexdigest()[:16]
+
+    @property
     def collision(self) -> PartsGeometry:
         """The collision shape (the union of the convex parts) MuJoCo collides with."""
         if self._collision is None:

@@ -31,7 +31,7 @@ MESH_SUFFIXES = (".obj", ".stl", ".ply", ".glb", ".gltf", ".off")
 USER_PIPELINE_VERSION = "1"
 # Version of the convex decomposition (DECOMPOSITIONS, BULGE_LIMIT_MM): a change rebuilds the
 # cached parts but leaves the surface sample, so labels of objects whose parts stay the same
-# stay valid (datagen shards record their parts' hash, ``collision_fingerprint``).
+# stay valid (datagen shards record their parts' hash, ``ObjectAsset.parts_hash``).
 DECOMPOSITION_VERSION = "2"
 # Collision parts that bulge past the mesh by more than this (CoACD fills concavities) get a
 # warning on import: grasps are judged against the parts, which then misrepresent the object.
