@@ -290,9 +290,14 @@ def cmd_datagen(args: argparse.Namespace) -> int:
     if args.hours is not None and args.hours <= 0:
         raise SystemExit(f"error: --hours must be positive, got {args.hours}")
     deadline = None if args.hours is None else time.time() + 3600 * args.hours
-    manifest = run_datagen(args.out, config, ids, workers=args.workers, backend=args.backend,
-                           address=args.address, deadline=deadline,
-                           order=args.order)  # fmt: skip
+    try:
+        manifest = run_datagen(args.out, config, ids, workers=args.workers,
+                               backend=args.backend, address=args.address, deadline=deadline,
+                               order=args.order)  # fmt: skip
+    except KeyboardInterrupt:
+        print(f"\ndatagen: interrupted; every finished chunk is kept in {args.out} (its "
+              "manifest lists them): the same command continues from there", file=sys.stderr)
+        return 130
     summary = {k: manifest[k] for k in ("objects_planned", "objects_done", "objects_partial",
                                         "objects_failed", "n_candidates", "n_valid",
                                         "compute_s", "config_hash", "generation")}  # fmt: skip

@@ -400,13 +400,18 @@ def run_datagen(out_dir: str | Path, config: DatagenConfig, object_ids: Sequence
     targets = ([config.candidates] if order == "depth" else
                [min(k * config.chunk, config.candidates) for k in range(1, n_chunks + 1)])
     failed: dict[str, str] = {}  # object id -> why it cannot be loaded; not retried this run
-    for target in targets:
-        if _past(deadline):
-            break
-        round_config = replace(config, candidates=target)
-        desc = f"datagen {target}/{config.candidates}" if order == "breadth" else "datagen"
-        _run_round(out, round_config, object_ids, workers, backend, address, progress,
-                   on_shard, deadline, desc, manifest_config=config, failed=failed)  # fmt: skip
+    try:
+        for target in targets:
+            if _past(deadline):
+                break
+            round_config = replace(config, candidates=target)
+            desc = f"datagen {target}/{config.candidates}" if order == "breadth" else "datagen"
+            _run_round(out, round_config, object_ids, workers, backend, address, progress,
+                       on_shard, deadline, desc, manifest_config=config,
+                       failed=failed)  # fmt: skip
+    except KeyboardInterrupt:  # Ctrl-C: the chunks written so far are kept, and listed
+        write_manifest(out, config, object_ids, failed)
+        raise
     return write_manifest(out, config, object_ids, failed)
 
 
@@ -473,14 +478,18 @@ def _run_round(out: Path, config: DatagenConfig, object_ids: Sequence[str], work
                                  initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
             futures = [pool.submit(generate_shard, oid, config, out, threads, deadline)
                        for oid in todo]  # fmt: skip
-            for fut in as_completed(futures):
-                try:
-                    header = fut.result()
-                except BaseException:  # fail now, not after every queued object has run
-                    for other in futures:
-                        other.cancel()
-                    raise
-                done(header)
+            try:
+                for fut in as_completed(futures):
+                    done(fut.result())
+            except BaseException:
+                # Fail (or stop on Ctrl-C) now, not after every queued object has run: drop
+                # the queue and end the workers' chunks in progress. Shards are rewritten
+                # atomically after each chunk, so every shard stays as its last chunk left it.
+                workers_now = list((getattr(pool, "_processes", None) or {}).values())
+                pool.shutdown(wait=False, cancel_futures=True)
+                for process in workers_now:
+                    process.terminate()
+                raise
     bar.close()
 
 

@@ -482,3 +482,43 @@ def test_a_split_of_the_real_set_is_planned(tmp_path, capsys):
                  "--plan", "--out", str(tmp_path)]) == 0  # fmt: skip
     out = capsys.readouterr().out
     assert f"objects: {len(seen)}" in out and f"candidates_planned: {64 * len(seen)}" in out
+
+
+def test_ctrl_c_stops_a_parallel_run_at_once_and_keeps_its_chunks(tmp_path):
+    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) ends a two-worker
+    run within seconds, not after every queued object has run (which the pool's shutdown
+    waited for), says how to continue, and leaves a manifest of the chunks written so far;
+    the same command then continues."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    ids = ["box/000", "tray/001", "bucket/000", "pot/000", "jug/000", "crate/000"]
+    cmd = [sys.executable, "-m", "bidex", "datagen", "--objects", *ids, "--candidates", "16",
+           "--chunk", "2", "--steps", "60", "--workers", "2", "--out", str(tmp_path)]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, env=env)  # fmt: skip
+    try:
+        t0 = time.monotonic()
+        while not list((tmp_path / "shards").glob("*.npz")) and time.monotonic() - t0 < 300:
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.2)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)  # the whole run takes minutes
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, err[-2000:]
+    assert "interrupted; every finished chunk is kept" in err
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    written = {p.name for p in (tmp_path / "shards").glob("*.npz")}
+    assert {shard_path(tmp_path, r["object_id"]).name for r in manifest["shards"]} == written
+    assert 0 < manifest["n_candidates"] < 16 * len(ids)
+    config = DatagenConfig(steps=60, candidates=16, chunk=2)
+    manifest = run_datagen(tmp_path, config, ids[:1], workers=1, progress=False)
+    assert shard_is_done(tmp_path, ids[0], config)
