@@ -174,6 +174,13 @@ def test_every_real_object_ships_its_collision_parts_and_loads_them(tmp_path, mo
     assert len(asset.convex_parts) == len(shipped)
     for a, b in zip(asset.convex_parts, shipped, strict=True):
         np.testing.assert_allclose(a.vertices, b.vertices)
+    import warnings
+
+    with warnings.catch_warnings():  # shipped parts within the limit load without a warning
+        warnings.simplefilter("error")
+        assert len(load_object("real/bowl/003").convex_parts) == 32
+    with pytest.warns(UserWarning, match=r"real/cup/004: .* bulge up to 26.2 mm"):
+        load_object("real/cup/004")  # the finest setting left it beyond the limit
     broken = tmp_path / "broken.npz"
     broken.write_bytes(b"PK\x03\x04 not a zip")
     monkeypatch.setattr("bidex_common.objects.real.real_parts_path", lambda _: broken)

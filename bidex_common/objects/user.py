@@ -200,8 +200,11 @@ def _open_mesh_warning(name: str) -> str:
             "the signed distance, mass properties and collision")
 
 
-def _deviation_warning(name: str, n_parts: int, deviation: dict) -> str | None:
-    if deviation["bulge_max_mm"] <= BULGE_WARN_MM:
+def _deviation_warning(name: str, n_parts: int, deviation: dict,
+                       shipped: bool = False) -> str | None:  # fmt: skip
+    # shipped parts (the real set's) were decomposed as finely as needed when the set was
+    # built: only those the finest setting left beyond the limit are worth a warning each load
+    if deviation["bulge_max_mm"] <= (BULGE_LIMIT_MM if shipped else BULGE_WARN_MM):
         return None
     return (f"{name}: its {n_parts} convex collision parts bulge up to "
             f"{deviation['bulge_max_mm']:.1f} mm past the mesh (95th percentile "
@@ -292,7 +295,8 @@ def load_user_mesh(path: Path | str, extent: float, cache: bool = True,
             if asset.sdf_source != "mesh":
                 warnings.warn(_open_mesh_warning(name), stacklevel=3)
             deviation = json.loads(str(extra["collision_vs_mesh"]))
-            message = _deviation_warning(name, len(asset.convex_parts), deviation)
+            message = _deviation_warning(name, len(asset.convex_parts), deviation,
+                                         shipped=parts_file is not None)  # fmt: skip
             if message:
                 warnings.warn(message, stacklevel=3)
             return asset
@@ -334,7 +338,7 @@ def load_user_mesh(path: Path | str, extent: float, cache: bool = True,
                         sdf_source=sdf_source, sdf_mesh=sdf_mesh)
     if sdf_mesh is not None and parts_file is None:  # fitted to the hull: measure on the mesh
         deviation = mesh_deviation(mesh, asset.collision, count=5000)
-    message = _deviation_warning(name, len(parts), deviation)
+    message = _deviation_warning(name, len(parts), deviation, shipped=parts_file is not None)
     if message:
         warnings.warn(message, stacklevel=3)
     if cache:
