@@ -6,9 +6,11 @@ method and object with snapshots at every budget). A command runs only the recor
 saves after every object (an interrupted run resumes), then prints and writes its table.
 A record is reused only while what produced it is unchanged: it carries the method's
 configuration hash (``method_config``), its start source (``source``: the checkpoint's name
-and hash, or ``labels``) and a ``fingerprint`` of the code that computes records
+and hash, or ``labels``), a ``fingerprint`` of the code that computes records
 (:func:`record_code`), the validation protocol's version, the full checkpoint sha256 and the
-dataset manifest's sha256. A change to any of them makes the record stale, and it is run again.
+dataset manifest's sha256, and the hash of the object's collision parts (``parts``,
+``ObjectAsset.parts_hash``). A change to any of them makes the record stale, and it is run
+again.
 """
 
 from __future__ import annotations
@@ -284,9 +286,15 @@ def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[st
         stamp[method] = (tag, method_fingerprint(m),
                          record_fingerprint(code_sha, protocol, source_sha, labels_sha))
 
+    @functools.cache
+    def parts_of(oid: str) -> str:
+        # the collision parts the record's grasps were refined and judged on: an object
+        # decomposed again (same code, new parts file) makes its records stale
+        return load_object(oid).parts_hash
+
     def current(r: dict) -> bool:
-        return (r.get("source"), r.get("method_config"), r.get("fingerprint")) == \
-            stamp[r["method"]]  # fmt: skip
+        return ((r.get("source"), r.get("method_config"), r.get("fingerprint"))
+                == stamp[r["method"]] and r.get("parts") == parts_of(r["object"]))  # fmt: skip
 
     skipped: dict[str, str] = {}
     runnable = []
@@ -329,10 +337,12 @@ def collect(args: argparse.Namespace, methods: tuple[str, ...], budgets: dict[st
         todo = []
     t0 = time.perf_counter()
     for method, oid, split in tqdm(todo, desc="eval", unit="run"):
-        new = run_object(method, load_object(oid), budgets[method], settings, sources, split)
+        asset = load_object(oid)
+        new = run_object(method, asset, budgets[method], settings, sources, split)
         tag, config, fingerprint = stamp[method]
         records = _store_records(store, [dict(r, source=tag, method_config=config,
-                                              fingerprint=fingerprint) for r in new])  # fmt: skip
+                                              fingerprint=fingerprint, parts=asset.parts_hash)
+                                         for r in new])  # fmt: skip
     print(f"{len(todo)} method x object runs in {time.perf_counter() - t0:.0f} s "
           f"({len(records)} records in {store})")  # fmt: skip
     for method, why in skipped.items():

@@ -86,7 +86,7 @@ def _same_parts(header: dict, asset) -> bool:
     return stored is None or stored == asset.parts_hash
 
 
-def _check_parts(path: Path, header: dict, asset) -> None:
+def check_parts(path: Path, header: dict, asset) -> None:
     """ValueError when a shard's grasps were made on other collision parts than ``asset``'s."""
     if not _same_parts(header, asset):
         raise ValueError(f"shard {path}: its grasps were made on other collision parts of "
@@ -126,10 +126,37 @@ def _same_generation(header: dict | None, config: DatagenConfig) -> bool:
         generation_of(header.get("config", {})) == config.generation())
 
 
-def shard_is_done(out_dir: Path, object_id: str, config: DatagenConfig) -> bool:
-    """The shard holds at least ``config.candidates`` candidates of this generation."""
+def shard_is_done(out_dir: Path, object_id: str, config: DatagenConfig,
+                  parts_hash: Callable[[str], str | None] | None = None) -> bool:  # fmt: skip
+    """The shard holds at least ``config.candidates`` candidates of this generation (and,
+    given ``parts_hash`` (object id -> its collision parts' hash, None when unknown), was made
+    on the object's current collision parts)."""
     header = _read_shard_header(shard_path(out_dir, object_id))
-    return _same_generation(header, config) and header["n_candidates"] >= config.candidates
+    if not (_same_generation(header, config) and header["n_candidates"] >= config.candidates):
+        return False
+    stored = header.get("collision_hash")
+    if stored is None or parts_hash is None:
+        return True
+    current = parts_hash(object_id)
+    return current is None or current == stored
+
+
+def _parts_hashes() -> Callable[[str], str | None]:
+    """A memo of object id -> its collision parts' hash (None when it cannot be loaded, which
+    its worker then records), for one run."""
+    from bidex_common.objects import ObjectError, load_object
+
+    memo: dict[str, str | None] = {}
+
+    def parts_hash(object_id: str) -> str | None:
+        if object_id not in memo:
+            try:
+                memo[object_id] = load_object(object_id).parts_hash
+            except ObjectError:
+                memo[object_id] = None
+        return memo[object_id]
+
+    return parts_hash
 
 
 @dataclass
@@ -400,6 +427,7 @@ def run_datagen(out_dir: str | Path, config: DatagenConfig, object_ids: Sequence
     targets = ([config.candidates] if order == "depth" else
                [min(k * config.chunk, config.candidates) for k in range(1, n_chunks + 1)])
     failed: dict[str, str] = {}  # object id -> why it cannot be loaded; not retried this run
+    parts_hash = _parts_hashes()
     try:
         for target in targets:
             if _past(deadline):
@@ -407,8 +435,8 @@ def run_datagen(out_dir: str | Path, config: DatagenConfig, object_ids: Sequence
             round_config = replace(config, candidates=target)
             desc = f"datagen {target}/{config.candidates}" if order == "breadth" else "datagen"
             _run_round(out, round_config, object_ids, workers, backend, address, progress,
-                       on_shard, deadline, desc, manifest_config=config,
-                       failed=failed)  # fmt: skip
+                       on_shard, deadline, desc, manifest_config=config, failed=failed,
+                       parts_hash=parts_hash)  # fmt: skip
     except KeyboardInterrupt:  # Ctrl-C: the chunks written so far are kept, and listed
         write_manifest(out, config, object_ids, failed)
         raise
@@ -419,14 +447,15 @@ def _run_round(out: Path, config: DatagenConfig, object_ids: Sequence[str], work
                backend: str, address: str | None, progress: bool,
                on_shard: Callable[[dict], None] | None, deadline: float | None,
                desc: str, manifest_config: DatagenConfig,
-               failed: dict[str, str] | None = None) -> None:  # fmt: skip
+               failed: dict[str, str] | None = None,
+               parts_hash: Callable[[str], str | None] | None = None) -> None:  # fmt: skip
     """Bring every shard of ``object_ids`` to ``config.candidates`` (see run_datagen). The
     manifest, rewritten after each object, speaks of the whole run's ``manifest_config``
     (a breadth-first round's target is only a step toward it). Objects that cannot be loaded
     are added to ``failed`` (id -> reason); those already in it are not tried again."""
     failed = {} if failed is None else failed
     todo = [oid for oid in object_ids
-            if oid not in failed and not shard_is_done(out, oid, config)]  # fmt: skip
+            if oid not in failed and not shard_is_done(out, oid, config, parts_hash)]  # fmt: skip
     if not todo:
         return
     from tqdm import tqdm
@@ -476,21 +505,33 @@ def _run_round(out: Path, config: DatagenConfig, object_ids: Sequence[str], work
         # spawn: forked torch/OpenMP state is not safe to reuse in children
         with ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
                                  initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
-            futures = [pool.submit(generate_shard, oid, config, out, threads, deadline)
-                       for oid in todo]  # fmt: skip
             try:
+                futures = [pool.submit(generate_shard, oid, config, out, threads, deadline)
+                           for oid in todo]  # fmt: skip
                 for fut in as_completed(futures):
                     done(fut.result())
             except BaseException:
                 # Fail (or stop on Ctrl-C) now, not after every queued object has run: drop
                 # the queue and end the workers' chunks in progress. Shards are rewritten
                 # atomically after each chunk, so every shard stays as its last chunk left it.
-                workers_now = list((getattr(pool, "_processes", None) or {}).values())
-                pool.shutdown(wait=False, cancel_futures=True)
-                for process in workers_now:
-                    process.terminate()
+                _stop_workers(pool, out)
                 raise
     bar.close()
+
+
+def _stop_workers(pool, out: Path) -> None:
+    """Cancel ``pool``'s queue, end its workers (waiting until they are gone, so nothing writes
+    after the caller's manifest) and remove the shard files they left half-written."""
+    # the executor keeps no public handle on its processes; without it they finish their
+    # chunks in the background
+    workers_now = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in workers_now:
+        process.terminate()
+    for process in workers_now:
+        process.join(10)
+        for tmp in (out / "shards").glob(f"*.npz.tmp{process.pid}"):
+            tmp.unlink(missing_ok=True)
 
 
 def _run_ray(todo: Sequence[str], config: DatagenConfig, out: Path, threads: int,
@@ -516,9 +557,14 @@ def _run_ray(todo: Sequence[str], config: DatagenConfig, out: Path, threads: int
     try:
         task = ray.remote(num_cpus=threads)(generate_shard)
         pending = [task.remote(oid, config, str(out), threads, deadline) for oid in todo]
-        while pending:
-            ready, pending = ray.wait(pending, num_returns=1)
-            done(ray.get(ready[0]))
+        try:
+            while pending:
+                ready, pending = ray.wait(pending, num_returns=1)
+                done(ray.get(ready[0]))
+        except BaseException:  # as the process pool: nothing left running on the cluster
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            raise
     finally:
         if started_here:
             ray.shutdown()
@@ -549,7 +595,8 @@ def load_samples(out_dir: str | Path, object_ids: Sequence[str] | None = None,
 
     ValueError, naming the file, for an unreadable shard, shards of more than one dataset
     generation (labels of different synthesis settings must not be mixed silently), or
-    keypoints that do not index the object's point cloud."""
+    keypoints that do not index the object's point cloud, or grasps made on other collision
+    parts than the object's."""
     if loader is None:
         from bidex_common.objects import load_object as loader
 
@@ -573,7 +620,7 @@ def load_samples(out_dir: str | Path, object_ids: Sequence[str] | None = None,
         pts = np.asarray(asset.points, dtype=np.float32)
         nrm = np.asarray(asset.normals, dtype=np.float32)
         _check_cloud(path, header, keypoints, np.asarray(asset.points))
-        _check_parts(path, header, asset)
+        check_parts(path, header, asset)
         first = first_hand_target(pts, keypoints, sigma)
         labels = ObjectLabels(header["object_id"], keypoints, first, sigma)
         samples += [{"object_id": header["object_id"], "points": pts, "normals": nrm,
@@ -584,7 +631,8 @@ def load_samples(out_dir: str | Path, object_ids: Sequence[str] | None = None,
 
 def shard_labels(out_dir: str | Path, asset) -> tuple[ObjectLabels, dict]:
     """(labels, shard header) of ``asset`` from its shard; ValueError saying why not (no
-    shard, an unreadable one, no valid grasp, keypoints beyond the object's cloud)."""
+    shard, an unreadable one, no valid grasp, keypoints beyond the object's cloud, grasps made
+    on other collision parts)."""
     path = shard_path(Path(out_dir), asset.id)
     if not path.is_file():
         raise ValueError(f"no shard for {asset.id} under {out_dir} (bidex datagen --objects "
@@ -594,7 +642,7 @@ def shard_labels(out_dir: str | Path, asset) -> tuple[ObjectLabels, dict]:
         raise ValueError(f"{asset.id}: none of its {header['n_candidates']} candidates is a "
                          f"validated grasp, so it has no labels ({path})")
     _check_cloud(path, header, keypoints, np.asarray(asset.points))
-    _check_parts(path, header, asset)
+    check_parts(path, header, asset)
     points = np.asarray(asset.points, dtype=np.float64)
     return ObjectLabels(asset.id, keypoints, first_hand_target(points, keypoints, sigma),
                         sigma), header

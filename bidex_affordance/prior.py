@@ -56,7 +56,7 @@ def build_grasp_prior(data_dir: str | Path, object_ids: Sequence[str],
     a shard or without valid grasps are skipped); see the module docstring."""
     from tqdm import tqdm
 
-    from bidex_affordance.datagen import points_fingerprint, shard_path
+    from bidex_affordance.datagen import check_parts, points_fingerprint, shard_path
     from bidex_affordance.labels import contact_keypoints
     from bidex_common.grasp import BimanualGrasp
     from bidex_sim_bridge.validator import PROTOCOL_VERSION, GraspValidator
@@ -78,6 +78,7 @@ def build_grasp_prior(data_dir: str | Path, object_ids: Sequence[str],
         take = np.sort(rng.choice(g, size=min(g, config.max_grasps_per_object), replace=False))
         a = {k: v[take] for k, v in a.items()}
         asset = loader(oid)
+        check_parts(path, header, asset)  # a prior of grasps on other parts is no prior
         grasps = BimanualGrasp(a["grasp_wrist_pos"], a["grasp_wrist_rot"], a["grasp_joints"],
                                a["grasp_first_hand"], "object", oid)  # fmt: skip
         keypoints = a["keypoints"]

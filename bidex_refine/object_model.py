@@ -5,7 +5,7 @@ backward pass dominates an optimiser step; a voxel grid costs O(points) whatever
 The grid is sampled once from the exact signed distance of the object's *collision* shape,
 the union of its convex parts that MuJoCo collides with (``ObjectAsset.signed_distance``, see
 :mod:`bidex_common.objects.geometry`), with outward normals from its central differences, and
-cached per geometry hash. Outside the grid the distance to the grid box is added, so the
+cached per mesh and parts hash. Outside the grid the distance to the grid box is added, so the
 field stays continuous and keeps pulling far-away points toward the object.
 
 Near the surface a 4 mm grid is not always good enough: trilinear interpolation rounds edges

@@ -28,6 +28,7 @@ Usage (needs the Debian package; tests and loading use only the committed output
 
     sudo apt-get install sweethome3d-furniture
     .venv/bin/python scripts/build_real_objects.py
+    .venv/bin/python scripts/build_real_parts.py   # the collision parts of the new meshes
 """
 
 from __future__ import annotations

@@ -45,16 +45,17 @@ FAILED_PATH = PARTS_DIR / "failed.json"
 def build_one(object_id: str) -> dict:
     """Decompose one object and write its parts file; its summary row."""
     from bidex_common.objects.asset import ObjectError
-    from bidex_common.objects.user import decompose_mesh_file, save_parts
+    from bidex_common.objects.user import decompose_mesh_file, mesh_key, save_parts
 
     warnings.simplefilter("ignore")  # the bulge warnings are what the row reports
     rec = real_record(object_id)
+    mesh, extent = REAL_DIR / rec["mesh"], float(rec["extent_m"])
     try:
-        parts, deviation, decomposition = decompose_mesh_file(
-            REAL_DIR / rec["mesh"], float(rec["extent_m"]), name=object_id)
+        parts, deviation, decomposition = decompose_mesh_file(mesh, extent, name=object_id)
     except ObjectError as exc:
         return {"id": object_id, "error": str(exc)}
-    save_parts(real_parts_path(object_id), parts, decomposition, deviation)
+    save_parts(real_parts_path(object_id), parts, decomposition, deviation,
+               mesh_key(mesh, extent))  # fmt: skip
     return {"id": object_id, "parts": len(parts), "kept": decomposition.get("kept"),
             "bulge_max_mm": deviation["bulge_max_mm"]}
 

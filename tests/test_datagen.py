@@ -133,9 +133,22 @@ def test_datagen_is_resumable_and_writes_a_manifest(tmp_path):
     assert manifest["objects_done"] == manifest["objects_planned"] == 2
 
 
-def test_an_object_that_cannot_be_loaded_is_recorded_and_the_run_goes_on(tmp_path):
-    """real/box/002's mesh makes CoACD abort (an ObjectError): the run records it with the
-    reason, tries it once, not once per round, and finishes the other objects."""
+def test_an_object_that_cannot_be_loaded_is_recorded_and_the_run_goes_on(tmp_path,
+                                                                          monkeypatch):
+    """An object whose geometry cannot be built (an ObjectError, e.g. a mesh CoACD aborts on)
+    is recorded with the reason, tried once, not once per round, and the other objects are
+    finished."""
+    import bidex_common.objects as objects
+    from bidex_common.objects import ObjectError
+
+    real_load = objects.load_object
+
+    def load(object_id, *args, **kwargs):
+        if object_id == "real/box/002":
+            raise ObjectError("real/box/002: the convex decomposition (CoACD) crashed")
+        return real_load(object_id, *args, **kwargs)
+
+    monkeypatch.setattr(objects, "load_object", load)
     config = DatagenConfig(steps=20, candidates=4, chunk=2)
     seen = []
     manifest = run_datagen(tmp_path, config, ["real/box/002", "box/000"], workers=1,
@@ -236,6 +249,28 @@ def test_a_shard_made_on_other_collision_parts_is_redone_and_not_trained_on(tmp_
     np.savez_compressed(shard_path(tmp_path, asset.id), **arrays)
     assert len(load_samples(tmp_path, loader=lambda oid: finer)) == 8
     assert len(_resume_point(tmp_path, finer, more).energy) == 4
+
+
+def test_a_finished_shard_made_on_other_parts_is_made_again(tmp_path):
+    """A shard that has all its candidates but was made on other collision parts than the
+    object's current ones is not done: the run makes it again on the current parts."""
+    from bidex_common.objects import load_object
+
+    config = DatagenConfig(steps=2, candidates=2, chunk=2)
+    run_datagen(tmp_path, config, ["box/000"], workers=1, progress=False)
+    path = shard_path(tmp_path, "box/000")
+    with np.load(path) as data:
+        arrays = dict(data)
+    header = json.loads(str(arrays["header"]))
+    assert header["collision_hash"] == load_object("box/000").parts_hash
+    arrays["header"] = np.array(json.dumps({**header, "collision_hash": "0" * 16}))
+    np.savez_compressed(path, **arrays)
+    assert shard_is_done(tmp_path, "box/000", config)  # no parts to compare with
+    assert not shard_is_done(tmp_path, "box/000", config,
+                             lambda oid: load_object(oid).parts_hash)  # fmt: skip
+    seen = []
+    run_datagen(tmp_path, config, ["box/000"], workers=1, progress=False, on_shard=seen.append)
+    assert len(seen) == 1 and seen[0]["collision_hash"] == header["collision_hash"]
 
 
 def test_parallel_workers_give_the_same_shards_as_serial(tmp_path):

@@ -182,6 +182,16 @@ def test_a_change_to_the_record_code_or_protocol_invalidates_records(
     assert main(["eval", "table1", *args, "--no-run"]) == 0  # unchanged: the records count
     assert json.loads(table.read_text())["skipped"] == {}
 
+    # the object decomposed again (other collision parts, same code): its records are stale
+    stored = json.loads(store.read_text())
+    assert {r["parts"] for r in stored["records"]} == {load_object("box/010").parts_hash}
+    store.write_text(json.dumps({**stored, "records": [dict(r, parts="0" * 16)
+                                                       for r in stored["records"]]}))
+    capsys.readouterr()
+    assert main(["eval", "table1", *args, "--no-run"]) == 0
+    assert "bimangrasp: --no-run: 1 objects lack" in capsys.readouterr().out
+    store.write_text(json.dumps(stored))
+
     code.write_text("WEIGHT = 2.0\n")
     capsys.readouterr()
     assert main(["eval", "table1", *args, "--no-run"]) == 0

@@ -134,17 +134,22 @@ def test_real_objects_load_and_compile(tmp_path, monkeypatch):
 
 
 def test_a_mesh_that_crashes_the_decomposition_is_an_error_not_an_abort(tmp_path, monkeypatch):
-    # CoACD fails an assertion in its C++ code on real/box/002's mesh and aborts its process:
-    # before the decomposition ran in a child process, this test's process died with it. The
-    # set's parts build recorded that, so the real id fails with the same reason.
+    # CoACD fails an assertion in its C++ code on real/box/002's mesh with its remeshing on
+    # ("auto") and aborts its process: before the decomposition ran in a child process, this
+    # test's process died with it. With only that setting to try it is an ObjectError; the
+    # set's other settings decompose the mesh.
+    import bidex_common.objects.user as user_mod
     from bidex_common.objects import ObjectError
     from bidex_common.objects.real import real_mesh_path
 
     monkeypatch.setenv("BIDEX_CACHE_DIR", str(tmp_path))
-    with pytest.raises(ObjectError, match=r"box_002.ply.*CoACD\) crashed"):
+    monkeypatch.setattr(user_mod, "DECOMPOSITIONS", user_mod.DECOMPOSITIONS[:1])
+    with pytest.raises(ObjectError, match=r"box_002.ply.*CoACD\) crashed .* every one of its 1"):
         load_object(str(real_mesh_path("real/box/002")), extent=0.6)
-    with pytest.raises(ObjectError, match=r"real/box/002.*CoACD\) crashed"):
-        load_object("real/box/002")
+    _, _, record = user_mod.load_parts(REAL_DIR / "parts" / "box_002.npz", "real/box/002")
+    assert record["tried"][0] == {**user_mod.DECOMPOSITIONS[0].to_dict(),
+                                  "error": "CoACD aborted"}  # fmt: skip
+    assert "parts" in record["tried"][-1]
 
 
 def test_every_real_object_ships_its_collision_parts_and_loads_them(tmp_path, monkeypatch):
@@ -185,6 +190,11 @@ def test_every_real_object_ships_its_collision_parts_and_loads_them(tmp_path, mo
     broken.write_bytes(b"PK\x03\x04 not a zip")
     monkeypatch.setattr("bidex_common.objects.real.real_parts_path", lambda _: broken)
     with pytest.raises(ObjectError, match="unreadable collision parts file .*broken.npz"):
+        load_object(LOAD_IDS[1])
+    # parts made for another mesh (or extent) are refused, not collided with
+    other = real_parts_path(LOAD_IDS[0])
+    monkeypatch.setattr("bidex_common.objects.real.real_parts_path", lambda _: other)
+    with pytest.raises(ObjectError, match="made for another mesh file or extent"):
         load_object(LOAD_IDS[1])
 
 

@@ -158,8 +158,8 @@ def _decompose(mesh: trimesh.Trimesh, name: str
     (:func:`mesh_deviation`) and the decomposition record (the setting kept, every bulge
     tried). CoACD runs in a child process: on some meshes it fails an assertion in its C++
     triangle intersection and aborts whatever process runs it (real/box/002 took down a
-    datagen run, and would a sim node); on the first setting that is an ObjectError, on a
-    finer one the finer setting is skipped."""
+    datagen run, and would a sim node): that setting is skipped, and when every setting
+    aborts, it is an ObjectError."""
     from concurrent.futures import ProcessPoolExecutor
     from concurrent.futures.process import BrokenProcessPool
     from multiprocessing import get_context
@@ -170,16 +170,12 @@ def _decompose(mesh: trimesh.Trimesh, name: str
     faces = np.asarray(mesh.faces, dtype=np.int64)
     best: tuple[list, dict, Decomposition] | None = None
     tried: list[dict] = []
+    # ``mesh`` is watertight (the repaired mesh or, failing that, its hull), which "off" needs
     for setting in DECOMPOSITIONS:
-        if setting.preprocess == "off" and not mesh.is_watertight:
-            continue  # CoACD needs a manifold mesh without its remeshing
         try:
             with ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
                 raw = pool.submit(_coacd_parts, vertices, faces, setting).result()
         except BrokenProcessPool:
-            if best is None:
-                raise ObjectError(f"{name}: the convex decomposition (CoACD) crashed on this "
-                                  "mesh (its process aborted)") from None
             tried.append({**setting.to_dict(), "error": "CoACD aborted"})
             continue
         parts = _hulls(raw, mesh)
@@ -190,6 +186,10 @@ def _decompose(mesh: trimesh.Trimesh, name: str
             best = (parts, deviation, setting)
         if deviation["bulge_max_mm"] <= BULGE_LIMIT_MM:
             break
+    if best is None:
+        raise ObjectError(f"{name}: the convex decomposition (CoACD) crashed on this mesh with "
+                          f"every one of its {len(DECOMPOSITIONS)} settings (its process "
+                          "aborted)")
     parts, deviation, setting = best
     record = {"version": DECOMPOSITION_VERSION, "kept": setting.to_dict(), "tried": tried}
     return parts, deviation, record
@@ -228,9 +228,10 @@ def _cache_file_key(key: str, parts_file: Path | None = None) -> str:
 
 
 def save_parts(path: Path, parts: list[trimesh.Trimesh], decomposition: dict,
-               deviation: dict) -> None:  # fmt: skip
+               deviation: dict, mesh_key: str) -> None:  # fmt: skip
     """Write convex parts with their decomposition record and deviation from the mesh (what
-    :func:`load_user_mesh` takes as ``parts_file``), atomically."""
+    :func:`load_user_mesh` takes as ``parts_file``), atomically. ``mesh_key`` (see
+    :func:`mesh_key`) names the mesh file and extent they were made for."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as fh:
@@ -240,16 +241,28 @@ def save_parts(path: Path, parts: list[trimesh.Trimesh], decomposition: dict,
             part_nv=np.array([len(p.vertices) for p in parts], np.int64),
             part_nf=np.array([len(p.faces) for p in parts], np.int64),
             decomposition=np.array(json.dumps(decomposition)),
-            collision_vs_mesh=np.array(json.dumps(deviation)))  # fmt: skip
+            collision_vs_mesh=np.array(json.dumps(deviation)), mesh_key=np.array(mesh_key))
     tmp.replace(path)
 
 
-def load_parts(path: Path, name: str) -> tuple[list[trimesh.Trimesh], dict, dict]:
+def mesh_key(path: Path | str, extent: float) -> str:
+    """The identity of a mesh file at an extent, which parts are made for (and which seeds its
+    surface sample)."""
+    return _cache_key(Path(path).expanduser(), extent)
+
+
+def load_parts(path: Path, name: str, mesh_key: str | None = None
+               ) -> tuple[list[trimesh.Trimesh], dict, dict]:  # fmt: skip
     """(parts, deviation, decomposition record) from a :func:`save_parts` file; ObjectError
-    naming it when it cannot be read."""
+    naming it when it cannot be read or, given ``mesh_key``, was made for another mesh file
+    or extent."""
     try:
         with np.load(path, allow_pickle=False) as z:
             d = {k: z[k] for k in z.files}
+        if mesh_key is not None and str(d["mesh_key"]) != mesh_key:
+            raise ObjectError(f"{name}: the collision parts in {path} were made for another "
+                              "mesh file or extent than the one loaded (was the mesh rebuilt? "
+                              "scripts/build_real_parts.py makes them again)")
         parts, ov, of = [], 0, 0
         for nv, nf in zip(d["part_nv"], d["part_nf"], strict=True):
             parts.append(trimesh.Trimesh(d["part_vertices"][ov:ov + nv],
@@ -257,6 +270,8 @@ def load_parts(path: Path, name: str) -> tuple[list[trimesh.Trimesh], dict, dict
             ov, of = ov + int(nv), of + int(nf)
         return (parts, json.loads(str(d["collision_vs_mesh"])),
                 json.loads(str(d["decomposition"])))
+    except ObjectError:
+        raise
     except Exception as exc:
         raise ObjectError(f"{name}: unreadable collision parts file {path} "
                           f"({type(exc).__name__}: {exc})") from exc
@@ -273,9 +288,10 @@ def decompose_mesh_file(path: Path | str, extent: float, name: str | None = None
         _, extra = load_asset(cpath)
         return (list(asset.convex_parts), json.loads(str(extra["collision_vs_mesh"])),
                 json.loads(str(extra["decomposition"])))
-    except (OSError, KeyError, ValueError):  # the cache could not be written: measure here
-        deviation = mesh_deviation(asset.mesh, asset.collision, count=5000)
-        return list(asset.convex_parts), deviation, {"version": DECOMPOSITION_VERSION}
+    except Exception as exc:  # the cache could not be written or read back
+        raise ObjectError(f"{name or path}: its decomposition was not cached at {cpath} "
+                          f"({type(exc).__name__}: {exc}); is the cache directory "
+                          "writable?") from exc
 
 
 def load_user_mesh(path: Path | str, extent: float, cache: bool = True,
@@ -328,7 +344,7 @@ def load_user_mesh(path: Path | str, extent: float, cache: bool = True,
     mass = default_mass(float(extent))
     com, inertia = mass_properties(solid, mass)
     if parts_file is not None:
-        parts, deviation, decomposition = load_parts(parts_file, name)
+        parts, deviation, decomposition = load_parts(parts_file, name, key)
     else:
         parts, deviation, decomposition = _decompose(solid, name)
     points, normals = sample_surface(mesh, seed_from(f"points:{key}"))
@@ -347,10 +363,9 @@ def load_user_mesh(path: Path | str, extent: float, cache: bool = True,
 
 
 def _save_cache(asset: ObjectAsset, cpath: Path, name: str, deviation: dict,
-                decomposition: dict | None = None) -> None:  # fmt: skip
-    extra = {"source": name, "collision_vs_mesh": json.dumps(deviation)}
-    if decomposition is not None:
-        extra["decomposition"] = json.dumps(decomposition)
+                decomposition: dict) -> None:  # fmt: skip
+    extra = {"source": name, "collision_vs_mesh": json.dumps(deviation),
+             "decomposition": json.dumps(decomposition)}
     try:
         save_asset(asset, cpath, extra=extra)
     except OSError as exc:
