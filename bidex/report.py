@@ -614,6 +614,8 @@ def _provenance_line(data: dict) -> str:
     if block.get("reconstructed"):
         line += (" **Reconstructed** after the fact (its `note` says what was not recorded; "
                  f"last committed {block.get('commit_date') or '—'}).")
+    if block.get("stale"):  # what changed under the figure since it was measured
+        line += f" **Stale:** {block['stale']}"
     return line
 
 

@@ -98,6 +98,11 @@ def test_the_page_and_headlines_follow_the_results(tmp_path):
     table1["rows"][2]["groups"]["unseen"] = _agg(8, 10)
     (results / "table1.json").write_text(json.dumps(table1))
     assert "80.0 % (8/10)" in build_report(load_results(results))
+    # a figure whose inputs changed since it was measured says so beside its provenance
+    table1["provenance"] = {"commit": "0" * 40, "stale": "measured on earlier parts."}
+    (results / "table1.json").write_text(json.dumps(table1))
+    assert "commit 000000000000;" in build_report(load_results(results))
+    assert "**Stale:** measured on earlier parts." in build_report(load_results(results))
 
 
 def test_bidex_report_writes_checks_and_updates_a_headline_block(tmp_path, monkeypatch):
