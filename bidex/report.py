@@ -671,7 +671,9 @@ def headline_lines(results: Results) -> list[str]:
         lines.append(f"- **Real meshes**, {ours['groups']['unseen']['n'] // per_obj} unseen "
                      f"household objects: ours {_pct(ours['groups']['unseen'])} at 1K steps; "
                      f"BimanGrasp {_pct(base_1k['groups'].get('unseen'))} at 1K, "
-                     f"{_pct(base_10k['groups'].get('unseen'))} at 10K.")  # fmt: skip
+                     f"{_pct(base_10k['groups'].get('unseen'))} at 10K"
+                     + (" (stale: docs/results.md)." if (real.get("provenance") or {}).get(
+                         "stale") else "."))  # fmt: skip
     t2 = results.get("table2")
     first, second = _row(t2, setting="first", split="unseen"), _row(t2, setting="second_gt",
                                                                    split="unseen")  # fmt: skip
