@@ -82,11 +82,12 @@ def test_datagen_refuses_to_extend_a_shard_of_an_older_protocol(tmp_path):
     import pytest
 
     from bidex_affordance.datagen import DatagenConfig, _resume_point
+    from bidex_common.objects import load_object
 
     data, _ = _small_v1_dataset(tmp_path, n=2)
     with np.load(data / "shards" / SHARD.name, allow_pickle=False) as d:
         header = json.loads(str(d["header"]))
     config = DatagenConfig(**{k: v for k, v in header["config"].items() if k != "labels"})
     with pytest.raises(ValueError, match="bidex validate --dataset"):
-        _resume_point(data, "box/000", config)
+        _resume_point(data, load_object("box/000"), config)
     shutil.rmtree(data)
