@@ -25,6 +25,16 @@ from bidex_affordance.labels import (
 from bidex_sim_bridge.fixtures import box_asset, palm_clamp
 
 
+def _edit_header(path, edit):
+    """Rewrite a shard's header as ``edit`` (header -> header) makes it; the old header."""
+    with np.load(path) as data:
+        arrays = dict(data)
+    header = json.loads(str(arrays["header"]))
+    arrays["header"] = np.array(json.dumps(edit(dict(header))))
+    np.savez_compressed(path, **arrays)
+    return header
+
+
 def test_keypoints_sit_under_the_palms():
     asset = box_asset()
     kp = contact_keypoints(asset.points, asset.bbox_diagonal, palm_clamp(n=1))
@@ -199,12 +209,8 @@ def test_load_samples_refuses_what_it_cannot_trust(tmp_path):
     with pytest.raises(ValueError, match="another point cloud of fixture/box"):
         load_samples(tmp_path, loader=lambda oid: moved)
     # a shard from before the fingerprint: the index range is still checked
-    with np.load(shard_path(tmp_path, asset.id)) as data:
-        arrays = dict(data)
-    header = json.loads(str(arrays["header"]))
-    del header["points_hash"]
-    arrays["header"] = np.array(json.dumps(header))
-    np.savez_compressed(shard_path(tmp_path, asset.id), **arrays)
+    _edit_header(shard_path(tmp_path, asset.id),
+                 lambda h: {k: v for k, v in h.items() if k != "points_hash"})  # fmt: skip
     assert len(load_samples(tmp_path, loader=lambda oid: moved)) == 6
     small = replace_asset(asset, points=asset.points[:64], normals=asset.normals[:64])
     with pytest.raises(ValueError, match="keypoint indices up to .* 64 points"):
@@ -241,12 +247,8 @@ def test_a_shard_made_on_other_collision_parts_is_redone_and_not_trained_on(tmp_
     assert len(load_samples(tmp_path, loader=lambda oid: asset)) == 8
     with pytest.raises(ValueError, match=r"box\.npz.*other collision parts of fixture/box"):
         load_samples(tmp_path, loader=lambda oid: finer)
-    with np.load(shard_path(tmp_path, asset.id)) as data:
-        arrays = dict(data)
-    legacy = json.loads(str(arrays["header"]))
-    del legacy["collision_hash"]
-    arrays["header"] = np.array(json.dumps(legacy))
-    np.savez_compressed(shard_path(tmp_path, asset.id), **arrays)
+    _edit_header(shard_path(tmp_path, asset.id),
+                 lambda h: {k: v for k, v in h.items() if k != "collision_hash"})  # fmt: skip
     assert len(load_samples(tmp_path, loader=lambda oid: finer)) == 8
     assert len(_resume_point(tmp_path, finer, more).energy) == 4
 
@@ -258,13 +260,9 @@ def test_a_finished_shard_made_on_other_parts_is_made_again(tmp_path):
 
     config = DatagenConfig(steps=2, candidates=2, chunk=2)
     run_datagen(tmp_path, config, ["box/000"], workers=1, progress=False)
-    path = shard_path(tmp_path, "box/000")
-    with np.load(path) as data:
-        arrays = dict(data)
-    header = json.loads(str(arrays["header"]))
+    header = _edit_header(shard_path(tmp_path, "box/000"),
+                          lambda h: {**h, "collision_hash": "0" * 16})  # fmt: skip
     assert header["collision_hash"] == load_object("box/000").parts_hash
-    arrays["header"] = np.array(json.dumps({**header, "collision_hash": "0" * 16}))
-    np.savez_compressed(path, **arrays)
     assert shard_is_done(tmp_path, "box/000", config)  # no parts to compare with
     assert not shard_is_done(tmp_path, "box/000", config,
                              lambda oid: load_object(oid).parts_hash)  # fmt: skip
